@@ -1,0 +1,361 @@
+"""Complete deterministic finite automata over the alphabet {0, ..., n_symbols - 1}.
+
+States are integers 0..n-1 internally; ``names`` keeps the task file's state names. The
+task JSON format (DESIGN.md) is ``{"states", "initial", "accepting", "transitions"}`` with
+transitions keyed by state name, then by the symbol as a string.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .world import N_SYMBOLS, REGION_NAMES
+
+Word = tuple[int, ...]
+
+
+class DFAFormatError(ValueError):
+    """A task file that is not a complete DFA."""
+
+
+@dataclass(frozen=True, eq=False)
+class DFA:
+    #: transitions[q, a] = next state
+    transitions: np.ndarray
+    accepting: frozenset[int]
+    initial: int = 0
+    names: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.transitions, dtype=np.int64)
+        if t.ndim != 2 or t.shape[0] < 1 or t.shape[1] < 1:
+            raise DFAFormatError("transitions must be a non-empty (states x symbols) table")
+        if t.min() < 0 or t.max() >= t.shape[0]:
+            raise DFAFormatError("a transition leads to a state that does not exist")
+        if not 0 <= self.initial < t.shape[0]:
+            raise DFAFormatError("the initial state does not exist")
+        if any(not 0 <= q < t.shape[0] for q in self.accepting):
+            raise DFAFormatError("an accepting state does not exist")
+        t = t.copy()
+        t.setflags(write=False)
+        object.__setattr__(self, "transitions", t)
+        object.__setattr__(self, "accepting", frozenset(int(q) for q in self.accepting))
+        if self.names is not None and len(self.names) != t.shape[0]:
+            raise DFAFormatError("one name per state")
+
+    # -- basics ---------------------------------------------------------------------------
+    @property
+    def n_states(self) -> int:
+        return int(self.transitions.shape[0])
+
+    @property
+    def n_symbols(self) -> int:
+        return int(self.transitions.shape[1])
+
+    def name(self, q: int) -> str:
+        return self.names[q] if self.names is not None else f"q{q}"
+
+    def step(self, q: int, symbol: int) -> int:
+        return int(self.transitions[q, symbol])
+
+    def run(self, word: Iterable[int], start: int | None = None) -> int:
+        q = self.initial if start is None else start
+        t = self.transitions
+        for a in word:
+            q = int(t[q, a])
+        return q
+
+    def accepts(self, word: Iterable[int]) -> bool:
+        return self.run(word) in self.accepting
+
+    def first_acceptance(self, word: Sequence[int]) -> int | None:
+        """Length of the shortest accepted prefix of ``word`` (None if there is none)."""
+        q = self.initial
+        if q in self.accepting:
+            return 0
+        for i, a in enumerate(word):
+            q = int(self.transitions[q, a])
+            if q in self.accepting:
+                return i + 1
+        return None
+
+    @property
+    def accepting_mask(self) -> np.ndarray:
+        m = np.zeros(self.n_states, dtype=bool)
+        m[list(self.accepting)] = True
+        return m
+
+    def accepting_absorbing(self) -> bool:
+        """Every accepting state loops to itself on every symbol (completion is permanent)."""
+        return all((self.transitions[q] == q).all() for q in self.accepting)
+
+    # -- structure ------------------------------------------------------------------------
+    def reachable(self) -> list[int]:
+        seen = [self.initial]
+        mark = {self.initial}
+        queue = deque(seen)
+        while queue:
+            q = queue.popleft()
+            for a in range(self.n_symbols):
+                r = int(self.transitions[q, a])
+                if r not in mark:
+                    mark.add(r)
+                    seen.append(r)
+                    queue.append(r)
+        return seen
+
+    def minimise(self) -> DFA:
+        """The minimal equivalent DFA (Moore partition refinement on the reachable part).
+
+        States are renumbered in breadth-first order from the initial state, so two
+        equivalent DFAs minimise to identical tables.
+        """
+        reach = self.reachable()
+        index = {q: i for i, q in enumerate(reach)}
+        t = np.array([[index[int(self.transitions[q, a])] for a in range(self.n_symbols)]
+                      for q in reach], dtype=np.int64)
+        block = np.array([1 if q in self.accepting else 0 for q in reach], dtype=np.int64)
+        while True:
+            sig = np.concatenate([block[:, None], block[t]], axis=1)
+            _, new = np.unique(sig, axis=0, return_inverse=True)
+            new = new.reshape(-1)
+            if len(np.unique(new)) == len(np.unique(block)):
+                block = new
+                break
+            block = new
+        # quotient, then canonical BFS order
+        n_blocks = int(block.max()) + 1
+        qt = np.zeros((n_blocks, self.n_symbols), dtype=np.int64)
+        for i in range(len(reach)):
+            qt[block[i]] = block[t[i]]
+        acc = {int(block[i]) for i, q in enumerate(reach) if q in self.accepting}
+        names = None
+        if self.names is not None:
+            first: dict[int, str] = {}
+            for i, q in enumerate(reach):
+                first.setdefault(int(block[i]), self.names[q])
+            names = tuple(first[b] for b in range(n_blocks))
+        quotient = DFA(qt, frozenset(acc), int(block[0]), names)
+        return quotient._canonical()
+
+    def _canonical(self) -> DFA:
+        order = self.reachable()
+        index = {q: i for i, q in enumerate(order)}
+        t = np.array([[index[int(self.transitions[q, a])] for a in range(self.n_symbols)]
+                      for q in order], dtype=np.int64)
+        names = tuple(self.names[q] for q in order) if self.names is not None else None
+        return DFA(t, frozenset(index[q] for q in self.accepting if q in index), 0, names)
+
+    def counterexample(self, other: DFA) -> Word | None:
+        """A shortest word on which the two DFAs disagree, or None if they are equivalent."""
+        if other.n_symbols != self.n_symbols:
+            raise ValueError("the DFAs have different alphabets")
+        start = (self.initial, other.initial)
+        parent: dict[tuple[int, int], tuple[tuple[int, int], int] | None] = {start: None}
+        queue = deque([start])
+        while queue:
+            p = queue.popleft()
+            if (p[0] in self.accepting) != (p[1] in other.accepting):
+                word: list[int] = []
+                while parent[p] is not None:
+                    p, a = parent[p]  # type: ignore[misc]
+                    word.append(a)
+                return tuple(reversed(word))
+            for a in range(self.n_symbols):
+                r = (int(self.transitions[p[0], a]), int(other.transitions[p[1], a]))
+                if r not in parent:
+                    parent[r] = (p, a)
+                    queue.append(r)
+        return None
+
+    def equivalent(self, other: DFA) -> bool:
+        return self.counterexample(other) is None
+
+    # -- files ----------------------------------------------------------------------------
+    def to_json(self) -> dict[str, Any]:
+        names = [self.name(q) for q in range(self.n_states)]
+        return {
+            "states": names,
+            "initial": names[self.initial],
+            "accepting": [names[q] for q in sorted(self.accepting)],
+            "transitions": {
+                names[q]: {str(a): names[int(self.transitions[q, a])] for a in range(self.n_symbols)}
+                for q in range(self.n_states)
+            },
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], n_symbols: int = N_SYMBOLS) -> DFA:
+        """Parse a task file; DFAFormatError says exactly what is wrong."""
+        if not isinstance(data, Mapping):
+            raise DFAFormatError("a task file is a JSON object")
+        for key in ("states", "initial", "accepting", "transitions"):
+            if key not in data:
+                raise DFAFormatError(f"missing {key!r}")
+        states = data["states"]
+        if (not isinstance(states, list) or not states
+                or not all(isinstance(s, str) and s for s in states)):
+            raise DFAFormatError("'states' must be a non-empty list of state names")
+        if len(set(states)) != len(states):
+            raise DFAFormatError("state names must be unique")
+        index = {s: i for i, s in enumerate(states)}
+        initial = data["initial"]
+        if initial not in index:
+            raise DFAFormatError(f"initial state {initial!r} is not in 'states'")
+        accepting = data["accepting"]
+        if not isinstance(accepting, list) or any(a not in index for a in accepting):
+            raise DFAFormatError("'accepting' must list states from 'states'")
+        trans = data["transitions"]
+        if not isinstance(trans, Mapping):
+            raise DFAFormatError("'transitions' must map each state to its moves")
+        table = np.zeros((len(states), n_symbols), dtype=np.int64)
+        for s in states:
+            moves = trans.get(s)
+            if not isinstance(moves, Mapping):
+                raise DFAFormatError(f"no transitions for state {s!r}")
+            extra = set(moves) - {str(a) for a in range(n_symbols)}
+            if extra:
+                raise DFAFormatError(f"state {s!r} has moves on unknown symbols {sorted(extra)}")
+            for a in range(n_symbols):
+                target = moves.get(str(a))
+                if target is None:
+                    raise DFAFormatError(f"state {s!r} has no move on symbol {a} (DFA not complete)")
+                if target not in index:
+                    raise DFAFormatError(f"state {s!r} on {a} goes to unknown state {target!r}")
+                table[index[s], a] = index[target]
+        extra_states = set(trans) - set(index)
+        if extra_states:
+            raise DFAFormatError(f"transitions for unknown states {sorted(extra_states)}")
+        return cls(table, frozenset(index[a] for a in accepting), index[initial], tuple(states))
+
+    def dumps(self) -> str:
+        return json.dumps(self.to_json(), indent=2)
+
+    @classmethod
+    def load(cls, path: str | Path) -> DFA:
+        try:
+            data = json.loads(Path(path).read_text())
+        except json.JSONDecodeError as exc:
+            raise DFAFormatError(f"{path}: not JSON ({exc})") from None
+        return cls.from_json(data)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.dumps() + "\n")
+
+    def to_dot(self, symbol_names: Sequence[str] | None = None, title: str | None = None) -> str:
+        """Graphviz DOT: accepting states double circles, parallel edges merged into one label."""
+        sym = list(symbol_names) if symbol_names is not None else [
+            f"R{a}" for a in range(self.n_symbols)]
+        lines = ["digraph DFA {", "  rankdir=LR;", '  node [shape=circle, fontname="Helvetica"];',
+                 '  edge [fontname="Helvetica"];', '  __start [shape=point, label=""];']
+        if title:
+            lines.insert(1, f'  label="{_esc(title)}"; labelloc=t;')
+        for q in range(self.n_states):
+            shape = "doublecircle" if q in self.accepting else "circle"
+            lines.append(f'  "{_esc(self.name(q))}" [shape={shape}];')
+        lines.append(f'  __start -> "{_esc(self.name(self.initial))}";')
+        for q in range(self.n_states):
+            groups: dict[int, list[int]] = {}
+            for a in range(self.n_symbols):
+                groups.setdefault(int(self.transitions[q, a]), []).append(a)
+            for r, syms in groups.items():
+                label = ",".join(sym[a] for a in syms)
+                lines.append(f'  "{_esc(self.name(q))}" -> "{_esc(self.name(r))}" [label="{label}"];')
+        lines.append("}")
+        return "\n".join(lines) + "\n"
+
+
+def _esc(s: str) -> str:
+    return s.replace("\\", "\\\\").replace('"', '\\"')
+
+
+# -- the paper's tasks ----------------------------------------------------------------------
+def _task(states: list[str], accepting: list[str], moves: dict[str, dict[int, str]]) -> DFA:
+    return DFA.from_json({
+        "states": states, "initial": states[0], "accepting": accepting,
+        "transitions": {s: {str(a): t for a, t in m.items()} for s, m in moves.items()},
+    })
+
+
+def _sequence_task(order: Sequence[int], reentry_ok: bool) -> DFA:
+    """Visit ``order`` in order; re-entering a visited type is harmless iff ``reentry_ok``."""
+    n = len(order)
+    states = [f"q{i}" for i in range(n + 1)] + ["qf"]
+    moves: dict[str, dict[int, str]] = {}
+    for i in range(n):
+        visited = set(order[:i])
+        moves[f"q{i}"] = {
+            a: f"q{i + 1}" if a == order[i] else (f"q{i}" if reentry_ok and a in visited else "qf")
+            for a in range(N_SYMBOLS)
+        }
+    moves[f"q{n}"] = {a: f"q{n}" for a in range(N_SYMBOLS)}
+    moves["qf"] = {a: "qf" for a in range(N_SYMBOLS)}
+    return _task(states, [f"q{n}"], moves)
+
+
+def task1() -> DFA:
+    """Visit 0,2,1 or 1,3,0 in order; re-entering a visited type changes nothing; else fail."""
+    moves = {
+        "q0": {0: "q1", 1: "q2", 2: "qf", 3: "qf"},
+        "q1": {0: "q1", 1: "qf", 2: "q3", 3: "qf"},
+        "q2": {0: "qf", 1: "q2", 2: "qf", 3: "q4"},
+        "q3": {0: "q3", 1: "q5", 2: "q3", 3: "qf"},
+        "q4": {0: "q5", 1: "q4", 2: "qf", 3: "q4"},
+        "q5": dict.fromkeys(range(N_SYMBOLS), "q5"),
+        "qf": dict.fromkeys(range(N_SYMBOLS), "qf"),
+    }
+    return _task(["q0", "q1", "q2", "q3", "q4", "q5", "qf"], ["q5"], moves)
+
+
+def task2() -> DFA:
+    """Visit 0,1,2,3 in order; re-entering a visited type changes nothing; else fail."""
+    return _sequence_task((0, 1, 2, 3), reentry_ok=True)
+
+
+def task3() -> DFA:
+    """Exactly 0,1,2,3,0: any other symbol, re-entries included, fails."""
+    return _sequence_task((0, 1, 2, 3, 0), reentry_ok=False)
+
+
+BUILTIN_TASKS = {"task1": task1, "task2": task2, "task3": task3}
+
+
+def load_task(name_or_path: str | Path) -> DFA:
+    """A built-in task by name, or a task file."""
+    if str(name_or_path) in BUILTIN_TASKS:
+        return BUILTIN_TASKS[str(name_or_path)]()
+    path = Path(name_or_path)
+    if not path.exists():
+        raise DFAFormatError(
+            f"{name_or_path!r} is neither a built-in task ({', '.join(BUILTIN_TASKS)}) nor a file")
+    return DFA.load(path)
+
+
+def region_symbol_names() -> list[str]:
+    return [f"R{k} {REGION_NAMES[k]}" for k in range(N_SYMBOLS)]
+
+
+def random_dfa(n_states: int, n_symbols: int, rng: np.random.Generator,
+               absorbing_accepting: bool = False, max_tries: int = 1000) -> DFA:
+    """A random DFA that is minimal with exactly ``n_states`` states."""
+    for _ in range(max_tries):
+        t = rng.integers(0, n_states, size=(n_states, n_symbols))
+        # a spanning tree from state 0 so everything is reachable
+        for q in range(1, n_states):
+            p = int(rng.integers(0, q))
+            t[p, int(rng.integers(0, n_symbols))] = q
+        acc = frozenset(int(q) for q in np.nonzero(rng.random(n_states) < 0.4)[0])
+        if absorbing_accepting:
+            for q in acc:
+                t[q, :] = q
+        d = DFA(t, acc, 0)
+        if d.minimise().n_states == n_states:
+            return d
+    raise RuntimeError(f"no minimal random DFA with {n_states} states found")
