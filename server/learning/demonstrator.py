@@ -1,0 +1,100 @@
+"""A scripted demonstrator that knows the task: answers membership questions truthfully and
+hands in shortest-path demonstrations from random start cells."""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+
+import numpy as np
+
+from .dfa import DFA
+from .knowledge import Answer
+from .planner import plan
+from .training import Demonstration
+from .world import ACTIONS, GridMap, emits
+
+Word = tuple[int, ...]
+
+
+class ScriptedDemonstrator:
+    def __init__(self, world: GridMap, task: DFA, demonstrations_per_word: int = 10,
+                 seed: int = 0) -> None:
+        self.world = world
+        self.task = task
+        self.n = demonstrations_per_word
+        self.rng = np.random.default_rng(seed)
+        self.questions = 0
+        self.free_demonstrations = 0
+
+    def answer(self, word: Sequence[int], n: int | None = None) -> tuple[Answer, list[Demonstration]]:
+        """The truthful answer to ``word`` and, when it completes the task, demonstrations."""
+        self.questions += 1
+        w = tuple(int(a) for a in word)
+        k = self.task.first_acceptance(w)
+        if k is None or plan(self.world, w) is None:
+            return Answer(w, False), []
+        demos = self.demonstrations(w, self.n if n is None else n)
+        return Answer(w, True, completed_at=k), demos
+
+    def demonstrations(self, word: Word, n: int) -> list[Demonstration]:
+        """``n`` shortest demonstrations of ``word`` from random start cells."""
+        out: list[Demonstration] = []
+        cells = self.rng.permutation(self.world.n_cells)
+        for c in cells:
+            if len(out) >= n:
+                break
+            found = plan(self.world, word, start=self.world.cell(int(c)), rng=self.rng)
+            if found is not None:
+                out.append(Demonstration.of(found[0], found[1]))
+        return out
+
+    def demonstrate(self, n: int | None = None) -> list[Demonstration]:
+        """Free demonstrations: the task done by a shortest route from random start cells."""
+        self.free_demonstrations += 1
+        n = self.n if n is None else n
+        out: list[Demonstration] = []
+        for c in self.rng.permutation(self.world.n_cells):
+            if len(out) >= n:
+                break
+            path = shortest_completion(self.world, self.task, self.world.cell(int(c)), self.rng)
+            if path is not None:
+                out.append(Demonstration.of(self.world.cell(int(c)), path))
+        return out
+
+
+def shortest_completion(world: GridMap, task: DFA, start: tuple[int, int],
+                        rng: np.random.Generator | None = None) -> list[str] | None:
+    """Shortest action list from ``start`` that completes ``task`` (BFS over map x DFA)."""
+    labels = world.labels
+    q0 = task.initial
+    e0 = emits(labels, None, start)
+    if e0 is not None:
+        q0 = task.step(q0, e0)
+    if q0 in task.accepting:
+        return []
+    parent: dict[tuple[tuple[int, int], int], tuple[tuple[tuple[int, int], int], int] | None] = {
+        (start, q0): None}
+    queue = deque([(start, q0)])
+    order = list(range(len(ACTIONS)))
+    while queue:
+        cell, q = queue.popleft()
+        if rng is not None:
+            rng.shuffle(order)
+        for a in order:
+            c2 = world.step(cell, a)
+            e = emits(labels, cell, c2)
+            q2 = task.step(q, e) if e is not None else q
+            key = (c2, q2)
+            if key in parent:
+                continue
+            parent[key] = ((cell, q), a)
+            if q2 in task.accepting:
+                actions = []
+                node = key
+                while parent[node] is not None:
+                    node, act = parent[node]  # type: ignore[misc]
+                    actions.append(ACTIONS[act])
+                return actions[::-1]
+            queue.append(key)
+    return None

@@ -1,0 +1,166 @@
+"""The reward learning module (the paper's Alg. 2): Adam on the exact likelihood gradient,
+a Monte Carlo success ratio every N steps, stop once it changes by less than epsilon.
+
+Training is resumable: :class:`TrainingState` holds the network and optimiser state, the
+step count and the success curve, and ``on_checkpoint`` is called with it every few steps.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .evaluate import Word, default_horizon, rollout, success_ratio
+from .irl import DemoPairs, Dynamics, IRLObjective
+from .product import Memory, ProductMDP
+from .reward_net import RewardNet, neighbourhoods
+from .world import GridMap, parse_action
+
+
+@dataclass(frozen=True)
+class TrainingParams:
+    gamma: float = 0.95
+    learning_rate: float = 5e-3
+    max_steps: int = 150
+    min_steps: int = 30
+    eval_every: int = 10
+    epsilon: float = 0.01
+    rollouts: int = 200
+    horizon: int | None = None
+    vi_tol: float = 1e-4
+    checkpoint_every: int = 10
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """A demonstration as stored: start cell and action indices."""
+
+    start: tuple[int, int]
+    actions: tuple[int, ...]
+
+    @classmethod
+    def of(cls, start: Sequence[int], actions: Sequence[str | int]) -> Demonstration:
+        return cls((int(start[0]), int(start[1])), tuple(parse_action(a) for a in actions))
+
+
+@dataclass
+class TrainingState:
+    net_state: dict
+    optimiser_state: dict
+    step: int = 0
+    #: (step, success ratio) pairs
+    curve: list[tuple[int, float]] = field(default_factory=list)
+    log_likelihood: list[tuple[int, float]] = field(default_factory=list)
+    done: bool = False
+
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        torch.save({"net": self.net_state, "opt": self.optimiser_state, "step": self.step,
+                    "curve": self.curve, "ll": self.log_likelihood, "done": self.done}, buf)
+        return buf.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> TrainingState:
+        d = torch.load(io.BytesIO(data), weights_only=False)
+        return cls(d["net"], d["opt"], d["step"], [tuple(x) for x in d["curve"]],
+                   [tuple(x) for x in d["ll"]], d["done"])
+
+    @property
+    def success_ratio(self) -> float:
+        return self.curve[-1][1] if self.curve else 0.0
+
+
+def build_net(memory: Memory, seed: int) -> RewardNet:
+    gen_state = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    net = RewardNet(memory.feature_dim)
+    torch.random.set_rng_state(gen_state)
+    return net
+
+
+class Trainer:
+    """Trains one reward network on one product MDP from given demonstrations."""
+
+    def __init__(self, world: GridMap, memory: Memory, demos: Sequence[Demonstration],
+                 params: TrainingParams, judge: Callable[[Word], bool],
+                 state: TrainingState | None = None) -> None:
+        self.world = world
+        self.memory = memory
+        self.params = params
+        self.judge = judge
+        self.mdp = ProductMDP(world, memory)
+        pairs = [self.mdp.project(d.start, list(d.actions)) for d in demos]
+        self.demos = DemoPairs.from_arrays([p for p in pairs if len(p[0])])
+        self.objective = IRLObjective(
+            Dynamics(self.mdp), neighbourhoods(world), torch.from_numpy(memory.features),
+            self.demos, gamma=params.gamma, vi_tol=params.vi_tol)
+        self.net = build_net(memory, params.seed)
+        self.optimiser = torch.optim.Adam(self.net.parameters(), lr=params.learning_rate)
+        if state is not None:
+            self.net.load_state_dict(state.net_state)
+            self.optimiser.load_state_dict(state.optimiser_state)
+            self.state = state
+        else:
+            self.state = TrainingState(self.net.state_dict(), self.optimiser.state_dict())
+        self.horizon = params.horizon or default_horizon(self.mdp)
+
+    def evaluate(self, policy: torch.Tensor, step: int) -> float:
+        rng = np.random.default_rng([self.params.seed, 7, step])
+        ro = rollout(self.mdp, policy.numpy(), self.params.rollouts, rng, self.horizon)
+        return success_ratio(ro.words, self.judge)
+
+    def _snapshot(self) -> None:
+        self.state.net_state = {k: v.clone() for k, v in self.net.state_dict().items()}
+        self.state.optimiser_state = self.optimiser.state_dict()
+
+    def run(self, on_checkpoint: Callable[[TrainingState], None] | None = None,
+            should_stop: Callable[[], bool] | None = None,
+            on_step: Callable[[int, float], None] | None = None) -> TrainingState:
+        p = self.params
+        st = self.state
+        if len(self.demos) == 0:
+            st.done = True
+            return st
+        while not st.done:
+            if should_stop is not None and should_stop():
+                break
+            self.optimiser.zero_grad()
+            g = self.objective.accumulate_gradient(self.net)
+            if st.step % p.eval_every == 0:
+                beta = self.evaluate(g.policy, st.step)
+                st.curve.append((st.step, beta))
+                st.log_likelihood.append((st.step, g.log_likelihood))
+                if on_step is not None:
+                    on_step(st.step, beta)
+                if st.step >= p.min_steps and len(st.curve) >= 2 and \
+                        abs(st.curve[-1][1] - st.curve[-2][1]) < p.epsilon:
+                    st.done = True
+            if not st.done:
+                self.optimiser.step()
+                st.step += 1
+                if st.step >= p.max_steps:
+                    pol = self.objective.policy(self.net)
+                    st.curve.append((st.step, self.evaluate(pol, st.step)))
+                    st.done = True
+            if on_checkpoint is not None and (st.done or st.step % p.checkpoint_every == 0):
+                self._snapshot()
+                on_checkpoint(st)
+        self._snapshot()
+        return st
+
+    def policy(self) -> torch.Tensor:
+        return self.objective.policy(self.net)
+
+
+def plan_policy(net: RewardNet, world: GridMap, memory: Memory, gamma: float,
+                tol: float = 1e-5) -> tuple[ProductMDP, torch.Tensor]:
+    """Soft VI with a trained reward on any map: the product MDP and its policy."""
+    mdp = ProductMDP(world, memory)
+    obj = IRLObjective(Dynamics(mdp), neighbourhoods(world), torch.from_numpy(memory.features),
+                       DemoPairs.from_arrays([]), gamma=gamma, vi_tol=tol)
+    return mdp, obj.policy(net)
