@@ -1,0 +1,446 @@
+"""ATIG-DIRL (the paper's Alg. 1) as a resumable, non-blocking session, and a driver.
+
+:class:`AtigSession` never waits: :meth:`AtigSession.next` says what it needs next — a free
+demonstration, membership answers, a confirmation of contradicting answers, a training run
+for a hypothesis — or that it has finished. Whoever drives it (the in-process
+:func:`run_atig`, or the service's job runner, which may take hours per answer) feeds the
+results back. Everything it has been fed can be exported and restored, and a restored
+session is in the same state and asks nothing again.
+
+The loop: a free demonstration first (task languages are needles; L*'s first hypothesis
+rejects everything and rollouts never hit the task by chance), L* with the cached,
+planner-pruned membership oracle, then for each hypothesis: any known word it misjudges is
+a counterexample at no cost; otherwise the reward network is trained on the product MDP and
+the conjecture is checked by rollouts — the policy's own, hotter ones and ones with a
+forced deviation, since a decisive policy rarely leaves the demonstrated path to show that
+a hypothesis is wrong — whose distinct unknown words are asked (a bounded number per
+iteration). A disagreement is a counterexample; if there is none and the success ratio is
+at most kappa, another free demonstration is asked for, then a bounded search of
+one-symbol edits of the positive words. Every counterexample's source is recorded.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from .dfa import DFA
+from .evaluate import Word, rollout, success_ratio
+from .knowledge import Answer, Conflict, Knowledge
+from .lstar import Conjecture, LStar, Questions
+from .planner import executable
+from .product import Memory, ProductMDP, dfa_memory, memoryless, visited_bits
+from .training import Demonstration, Trainer, TrainingParams, TrainingState
+from .world import N_SYMBOLS, GridMap, replay
+
+Method = Literal["atig-dirl", "memoryless", "irl-ib"]
+METHODS: tuple[str, ...] = ("atig-dirl", "memoryless", "irl-ib")
+
+
+@dataclass(frozen=True)
+class AtigParams:
+    method: Method = "atig-dirl"
+    demonstrations_per_word: int = 10
+    training: TrainingParams = field(default_factory=TrainingParams)
+    kappa: float = 0.95
+    max_iterations: int = 8
+    check_rollouts: int = 200
+    explore_rollouts: int = 100
+    explore_temperature: float = 3.0
+    max_check_questions: int = 30
+    max_free_demonstrations: int = 3
+    search_questions: int = 20
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AtigParams:
+        d = dict(d)
+        tr = d.pop("training", None) or {}
+        return cls(training=TrainingParams(**tr), **d)
+
+
+# -- what the session asks for ----------------------------------------------------------------
+@dataclass(frozen=True)
+class AskDemonstration:
+    """A free demonstration: "show me the task done, any way you like"."""
+
+    index: int
+    demonstrations_wanted: int
+
+
+@dataclass(frozen=True)
+class AskMembership:
+    words: tuple[Word, ...]
+    demonstrations_wanted: int
+    purpose: str  # "task inference" | "conjecture check" | "counterexample search"
+
+
+@dataclass(frozen=True)
+class AskConfirmation:
+    conflict: Conflict
+
+
+@dataclass(frozen=True)
+class Train:
+    iteration: int
+    hypothesis: DFA | None  # None for the memory baselines
+    memory: Memory
+
+
+@dataclass(frozen=True)
+class Finished:
+    dfa: DFA | None
+    success_ratio: float
+    reason: str
+
+
+Step = AskDemonstration | AskMembership | AskConfirmation | Train | Finished
+
+
+@dataclass
+class Counterexample:
+    word: Word
+    source: str  # "free demonstration" | "known answer" | "policy rollout" | "exploration" | ...
+    iteration: int
+
+
+@dataclass
+class Iteration:
+    index: int
+    hypothesis: DFA | None
+    training: TrainingState | None = None
+    success_ratio: float | None = None
+    counterexample: Counterexample | None = None
+    check_questions: int = 0
+    questions_before: int = 0  # demonstrator questions asked before this iteration's training
+    closed: bool = False
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "iteration": self.index,
+            "hypothesis": self.hypothesis.to_json() if self.hypothesis is not None else None,
+            "states": self.hypothesis.n_states if self.hypothesis is not None else None,
+            "training_steps": self.training.step if self.training else 0,
+            "success_curve": [list(p) for p in self.training.curve] if self.training else [],
+            "success_ratio": self.success_ratio,
+            "counterexample": list(self.counterexample.word) if self.counterexample else None,
+            "counterexample_source": self.counterexample.source if self.counterexample else None,
+            "questions_before": self.questions_before,
+            "check_questions": self.check_questions,
+        }
+
+
+def memory_for(method: str, hypothesis: DFA | None) -> Memory:
+    if method == "atig-dirl":
+        assert hypothesis is not None
+        return dfa_memory(hypothesis)
+    if method == "memoryless":
+        return memoryless()
+    if method == "irl-ib":
+        return visited_bits()
+    raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+
+
+class AtigSession:
+    def __init__(self, world: GridMap, params: AtigParams | None = None) -> None:
+        self.world = world
+        self.params = params or AtigParams()
+        self.knowledge = Knowledge(task_like=True, executable=lambda w: executable(world, w))
+        self.learner = LStar(N_SYMBOLS, self.knowledge)
+        self.demonstrations: list[tuple[Demonstration, Word]] = []
+        self.free_words: list[Word] = []
+        self.free_requested = 0
+        self.counterexamples: list[Counterexample] = []
+        self.iterations: list[Iteration] = []
+        self.conflicts: list[Conflict] = []
+        self.questions = 0  # membership answers received from the demonstrator
+        self.searched = False
+        #: why each word was put to the demonstrator (the source of a counterexample it yields)
+        self.asked_for: dict[Word, str] = {}
+        self._finished: Finished | None = None
+
+    # -- feeding --------------------------------------------------------------------------
+    def receive_answer(self, answer: Answer, demos: Sequence[Demonstration] = ()) -> Conflict | None:
+        """A membership answer (and its demonstrations when it is positive)."""
+        conflict = self.knowledge.record(answer)
+        self.questions += 1
+        if conflict is not None:
+            self.conflicts.append(conflict)
+            return conflict
+        if answer.accepted:
+            for d in demos:
+                self.demonstrations.append((d, answer.word))
+        return None
+
+    def receive_free_demonstrations(self, demos: Sequence[Demonstration]) -> None:
+        """Free demonstrations: each one's event word completes the task."""
+        self.free_requested += 1
+        for d in demos:
+            word = replay(self.world, d.start, list(d.actions)).word
+            self.demonstrations.append((d, word))
+            if word not in self.free_words:
+                self.free_words.append(word)
+            if self.knowledge.lookup(word) is None:
+                self.knowledge.record(Answer(word, True))
+
+    def receive_confirmation(self, answers: Sequence[Answer]) -> None:
+        """The demonstrator's confirmed answers settle all pending conflicts; replay L*."""
+        confirmed = {a.word: a for a in answers}
+        kept = [a for a in self.knowledge.answers.values() if a.word not in confirmed]
+        self.knowledge.replace([*kept, *confirmed.values()])
+        self.conflicts = []
+        self.learner.rebuild()
+
+    def receive_training(self, iteration: int, state: TrainingState) -> None:
+        self.iterations[iteration].training = state
+
+    # -- deciding -------------------------------------------------------------------------
+    def next(self) -> Step:
+        if self._finished is not None:
+            return self._finished
+        p = self.params
+        if self.conflicts:
+            return AskConfirmation(self.conflicts[0])
+        if p.method != "atig-dirl":
+            return self._baseline_step()
+        if self.free_requested == 0:
+            return AskDemonstration(0, p.demonstrations_per_word)
+        while True:
+            st = self.learner.status()
+            if isinstance(st, Questions):
+                return self._ask(st.words, "task inference")
+            assert isinstance(st, Conjecture)
+            hyp = st.dfa
+            known = self._known_counterexample(hyp)
+            if known is not None:
+                source = "free demonstration" if known in self.free_words else \
+                    self.asked_for.get(known, "task inference")
+                self._add_counterexample(known, source)
+                continue
+            it = self._iteration_for(hyp)
+            if it.training is None or not it.training.done:
+                if it.index >= p.max_iterations:
+                    return self._finish(hyp, it, "iteration budget spent")
+                return Train(it.index, hyp, dfa_memory(hyp))
+            step = self._check(it)
+            if step is not None:
+                return step
+            if it.closed:
+                continue  # a counterexample was found; L* moves on
+            assert it.success_ratio is not None
+            if it.success_ratio > p.kappa:
+                return self._finish(hyp, it, "success ratio above kappa, no counterexample found")
+            if self.free_requested < p.max_free_demonstrations:
+                return AskDemonstration(self.free_requested, p.demonstrations_per_word)
+            step = self._search(hyp, it)
+            if step is not None:
+                return step
+            if it.closed:
+                continue
+            return self._finish(hyp, it, "no counterexample found; success ratio below kappa")
+
+    # -- pieces ---------------------------------------------------------------------------
+    def _baseline_step(self) -> Step:
+        if not self.iterations:
+            self.iterations.append(Iteration(0, None, questions_before=self.questions))
+        it = self.iterations[0]
+        if it.training is None or not it.training.done:
+            return Train(0, None, memory_for(self.params.method, None))
+        it.success_ratio = it.training.success_ratio
+        it.closed = True
+        self._finished = Finished(None, it.success_ratio, "trained")
+        return self._finished
+
+    def _finish(self, hyp: DFA, it: Iteration, reason: str) -> Finished:
+        it.closed = True
+        self._finished = Finished(hyp, it.success_ratio or 0.0, reason)
+        return self._finished
+
+    def _iteration_for(self, hyp: DFA) -> Iteration:
+        if self.iterations and not self.iterations[-1].closed:
+            last = self.iterations[-1]
+            if last.hypothesis is not None and last.hypothesis.equivalent(hyp):
+                return last
+            last.closed = True
+        it = Iteration(len(self.iterations), hyp, questions_before=self.questions)
+        self.iterations.append(it)
+        return it
+
+    def _known_counterexample(self, hyp: DFA) -> Word | None:
+        candidates = list(self.free_words) + list(self.knowledge.answers)
+        best: Word | None = None
+        for w in candidates:
+            v = self.knowledge.lookup(w)
+            if v is not None and v != accepts_permanently(hyp, w) and (best is None or len(w) < len(best)):
+                best = w
+        return best
+
+    def _add_counterexample(self, word: Word, source: str) -> None:
+        idx = len(self.iterations) - 1 if self.iterations else 0
+        cx = Counterexample(tuple(word), source, idx)
+        self.counterexamples.append(cx)
+        self.learner.add_counterexample(word)
+        if self.iterations and not self.iterations[-1].closed:
+            self.iterations[-1].counterexample = cx
+            self.iterations[-1].closed = True
+
+    def check_words(self, it: Iteration) -> tuple[list[Word], list[tuple[Word, str]]]:
+        """Deterministic rollouts of the iteration's trained policy.
+
+        Returns the policy's own words (for the success ratio) and every distinct word seen
+        in order of interest with its source: policy words first, then exploratory ones,
+        shorter before longer.
+        """
+        assert it.training is not None and it.hypothesis is not None
+        trainer = Trainer(self.world, dfa_memory(it.hypothesis), [], self.params.training,
+                          judge=lambda w: False, state=it.training)
+        pol = trainer.policy().numpy()
+        mdp = trainer.mdp
+        rng = np.random.default_rng([self.params.seed, 11, it.index])
+        own = rollout(mdp, pol, self.params.check_rollouts, rng, trainer.horizon).words
+        hot = rollout(mdp, pol, self.params.explore_rollouts, rng, trainer.horizon,
+                      temperature=self.params.explore_temperature).words
+        dev = rollout(mdp, pol, self.params.explore_rollouts, rng, trainer.horizon,
+                      deviate=True).words
+        seen: dict[Word, str] = {}
+        for words, src in ((own, "policy rollout"), (dev, "exploration (forced deviation)"),
+                           (hot, "exploration (hot policy)")):
+            for w in sorted(set(words), key=lambda x: (len(x), x)):
+                seen.setdefault(w, src)
+        return own, list(seen.items())
+
+    def _check(self, it: Iteration) -> Step | None:
+        own, candidates = self.check_words(it)
+        budget = self.params.max_check_questions - it.check_questions
+        unknown = [w for w, _ in candidates if self.knowledge.lookup(w) is None]
+        if unknown and budget > 0:
+            batch = tuple(unknown[:budget])
+            it.check_questions += len(batch)
+            sources = dict(candidates)
+            for w in batch:
+                self.asked_for.setdefault(w, f"conjecture check: {sources[w]}")
+            return self._ask(batch, "conjecture check")
+        hyp = it.hypothesis
+        assert hyp is not None
+        for w, src in candidates:
+            v = self.knowledge.lookup(w)
+            if v is not None and v != accepts_permanently(hyp, w):
+                self._add_counterexample(w, src)
+                return None
+        it.success_ratio = success_ratio(own, self.judge(hyp))
+        return None
+
+    def _search(self, hyp: DFA, it: Iteration) -> Step | None:
+        """Bounded search: one-symbol edits of the positive words, asked where unknown."""
+        if self.searched:
+            return None
+        cands: dict[Word, None] = {}
+        for w in self.free_words + [a.word for a in self.knowledge.answers.values() if a.accepted]:
+            for i in range(len(w) + 1):
+                for a in range(N_SYMBOLS):
+                    cands.setdefault(w[:i] + (a,) + w[i:], None)
+                    if i < len(w):
+                        cands.setdefault(w[:i] + (a,) + w[i + 1:], None)
+                if i < len(w):
+                    cands.setdefault(w[:i] + w[i + 1:], None)
+        ordered = sorted(cands, key=lambda x: (len(x), x))
+        for w in ordered:
+            v = self.knowledge.lookup(w)
+            if v is not None and v != accepts_permanently(hyp, w):
+                self._add_counterexample(w, "counterexample search")
+                return None
+        unknown = [w for w in ordered if self.knowledge.lookup(w) is None]
+        self.searched = True
+        if unknown:
+            return self._ask(tuple(unknown[: self.params.search_questions]), "counterexample search")
+        return None
+
+    def _ask(self, words: tuple[Word, ...], purpose: str) -> AskMembership:
+        for w in words:
+            self.asked_for.setdefault(w, purpose)
+        return AskMembership(words, self.params.demonstrations_per_word, purpose)
+
+    def judge(self, hyp: DFA | None) -> Callable[[Word], bool]:
+        """Success of a word: the demonstrator's answers where known, else the hypothesis."""
+        def j(w: Word) -> bool:
+            v = self.knowledge.lookup(w)
+            if v is not None:
+                return v
+            return hyp is not None and accepts_permanently(hyp, w)
+        return j
+
+    def training_demonstrations(self) -> list[Demonstration]:
+        return [d for d, _ in self.demonstrations]
+
+    def history(self) -> list[dict[str, Any]]:
+        return [it.summary() for it in self.iterations]
+
+
+def accepts_permanently(dfa: DFA, word: Sequence[int]) -> bool:
+    """Whether the task, read as a hypothesis, is complete after ``word`` (some prefix accepted)."""
+    return dfa.first_acceptance(word) is not None
+
+
+# -- the in-process driver ----------------------------------------------------------------------
+@dataclass
+class AtigResult:
+    dfa: DFA | None
+    success_ratio: float
+    reason: str
+    iterations: list[dict[str, Any]]
+    questions: int
+    free_demonstrations: int
+    demonstrations: list[Demonstration]
+    counterexamples: list[Counterexample]
+    training: TrainingState | None
+    memory: Memory | None
+
+
+def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
+             on_progress: Callable[[str, dict[str, Any]], None] | None = None,
+             session: AtigSession | None = None, train_judge: Callable | None = None) -> AtigResult:
+    """Drive a session to the end with an in-process demonstrator (tests, experiments).
+
+    ``demonstrator`` has ``answer(word) -> (Answer, demos)`` and ``demonstrate() -> demos``.
+    """
+    session = session or AtigSession(world, params)
+    p = session.params
+    notify = on_progress or (lambda *_: None)
+    while True:
+        step = session.next()
+        if isinstance(step, AskDemonstration):
+            notify("demonstrate", {"index": step.index})
+            session.receive_free_demonstrations(demonstrator.demonstrate(step.demonstrations_wanted))
+        elif isinstance(step, AskMembership):
+            notify("questions", {"n": len(step.words), "purpose": step.purpose})
+            for w in step.words:
+                if session.knowledge.lookup(w) is None:
+                    ans, demos = demonstrator.answer(w)
+                    session.receive_answer(ans, demos)
+        elif isinstance(step, AskConfirmation):
+            session.receive_confirmation([demonstrator.answer(w)[0] for w in step.conflict.words])
+        elif isinstance(step, Train):
+            notify("train", {"iteration": step.iteration})
+            judge = train_judge or session.judge(step.hypothesis)
+            trainer = Trainer(world, step.memory, session.training_demonstrations(), p.training, judge)
+            state = trainer.run(on_step=lambda s, b: notify("step", {"step": s, "success": b}))
+            session.receive_training(step.iteration, state)
+        else:
+            last = session.iterations[-1] if session.iterations else None
+            return AtigResult(
+                step.dfa, step.success_ratio, step.reason, session.history(), session.questions,
+                session.free_requested, session.training_demonstrations(),
+                list(session.counterexamples), last.training if last else None,
+                memory_for(p.method, step.dfa) if (step.dfa is not None or p.method != "atig-dirl")
+                else None)
+
+
+def demonstrations_to_product(world: GridMap, memory: Memory, demos: Sequence[Demonstration]):
+    mdp = ProductMDP(world, memory)
+    return [mdp.project(d.start, list(d.actions)) for d in demos]

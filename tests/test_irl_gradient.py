@@ -1,0 +1,87 @@
+"""The exact likelihood gradient (signed occupancy + one backward) against autograd through
+unrolled soft value iteration, in float64."""
+
+import numpy as np
+import pytest
+import torch
+
+from server.learning.dfa import task2
+from server.learning.irl import DemoPairs, Dynamics, IRLObjective
+from server.learning.mapgen import generate_map
+from server.learning.planner import plan
+from server.learning.product import ProductMDP, dfa_memory, visited_bits
+from server.learning.reward_net import RewardNet, neighbourhoods
+from server.learning.world import GridMap, parse_action
+
+
+def _objective(slip: float, memory):
+    world = GridMap(generate_map(9, 9, seed=1).grid, slip=slip)
+    mdp = ProductMDP(world, memory)
+    rng = np.random.default_rng(0)
+    pairs = []
+    for _ in range(3):
+        start, actions = plan(world, (0, 1, 2, 3), rng=rng)
+        pairs.append(mdp.project(start, [parse_action(a) for a in actions]))
+    dyn = Dynamics(mdp, torch.float64)
+    obj = IRLObjective(dyn, neighbourhoods(world, torch.float64),
+                       torch.from_numpy(memory.features).double(), DemoPairs.from_arrays(pairs),
+                       gamma=0.9, vi_tol=1e-13, occ_tol=1e-15)
+    return obj
+
+
+def _flat_grad(net):
+    return torch.cat([p.grad.reshape(-1) for p in net.parameters()]).clone()
+
+
+@pytest.mark.parametrize("slip", [0.0, 0.2])
+@pytest.mark.parametrize("memory", [dfa_memory(task2()), visited_bits()], ids=["dfa", "irl-ib"])
+def test_gradient_matches_autograd_through_unrolled_soft_vi(slip, memory):
+    torch.manual_seed(0)
+    obj = _objective(slip, memory)
+    net = RewardNet(memory.feature_dim).double()
+    # give the reward some scale so the policy is far from uniform
+    with torch.no_grad():
+        for p in net.parameters():
+            p.mul_(3.0)
+    net.zero_grad()
+    obj.accumulate_gradient(net)
+    ours = _flat_grad(net)
+
+    net.zero_grad()
+    r = obj.reward_table(net)
+    q = r
+    for _ in range(500):
+        v = torch.logsumexp(q, 1) * obj.dyn.live
+        q = r + obj.gamma * obj.dyn.expected_next(v)
+    logp = q - torch.logsumexp(q, 1, keepdim=True)
+    (-logp[obj.demos.z, obj.demos.a].sum()).backward()
+    reference = _flat_grad(net)
+
+    assert reference.norm() > 1e-3
+    assert float((ours - reference).abs().max()) < 1e-8
+
+
+def test_table_equals_per_sample_network():
+    world = generate_map(10, 10, seed=3)
+    mem = dfa_memory(task2())
+    net = RewardNet(mem.feature_dim).double()
+    patches = neighbourhoods(world, torch.float64)
+    feats = torch.from_numpy(mem.features).double()
+    table = net.table(patches, feats, chunk=512)  # (M, S, A)
+    m_idx, s_idx, a_idx = np.meshgrid(np.arange(mem.n_states), np.arange(world.n_cells),
+                                      np.arange(4), indexing="ij")
+    m_idx, s_idx, a_idx = (torch.from_numpy(x.reshape(-1)) for x in (m_idx, s_idx, a_idx))
+    direct = net(patches[s_idx], feats[m_idx], torch.eye(4, dtype=torch.float64)[a_idx])
+    assert torch.allclose(table.reshape(-1), direct, atol=1e-12)
+
+
+def test_neighbourhood_is_one_hot_and_zero_off_map():
+    world = generate_map(8, 8, seed=0)
+    patches = neighbourhoods(world)
+    assert patches.shape == (64, 6, 7, 7)
+    centre = patches[:, :, 3, 3]
+    assert torch.equal(centre.argmax(1), torch.from_numpy(world.grid.reshape(-1).astype(np.int64)))
+    # the corner cell sees three rows and columns off the map
+    assert float(patches[0, :, :3, :].sum()) == 0.0
+    assert float(patches[0, :, :, :3].sum()) == 0.0
+    assert torch.all(patches.sum(1) <= 1)
