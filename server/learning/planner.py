@@ -26,15 +26,21 @@ def _initial_progress(labels: np.ndarray, cell_index: int, word: Sequence[int]) 
 
 
 def plan(
-    world: GridMap, word: Sequence[int], start: Cell | None = None, rng: np.random.Generator | None = None
+    world: GridMap,
+    word: Sequence[int],
+    start: Cell | None = None,
+    rng: np.random.Generator | None = None,
 ) -> tuple[Cell, list[str]] | None:
     """A shortest (start cell, action names) whose event word is exactly ``word``.
 
     With ``start=None`` the best start cell over the whole map is chosen. ``rng`` breaks ties
     between equally short paths at random (otherwise the first in action order wins).
-    Returns None when the word can't be realised (from that start).
+    Returns None when the word can't be realised (from that start); ValueError for a start
+    cell off the map.
     """
     word = tuple(int(x) for x in word)
+    if start is not None and (len(start) != 2 or not world.inside(start)):
+        raise ValueError(f"start cell {list(start)} is not on the {world.height}x{world.width} map")
     starts = range(world.n_cells) if start is None else [world.index(start)]
     found = _bfs(world, word, starts, rng)
     if found is None:
@@ -97,7 +103,9 @@ def _bfs(
     return None
 
 
-def _unwind(parent: dict[int, tuple[int, int]], sid: int, n_cells: int) -> tuple[list[int], list[int]]:
+def _unwind(
+    parent: dict[int, tuple[int, int]], sid: int, n_cells: int
+) -> tuple[list[int], list[int]]:
     cells: list[int] = []
     actions: list[int] = []
     while True:

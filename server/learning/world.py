@@ -182,14 +182,16 @@ def parse_action(action: str | int) -> int:
     """An action by name or index; ValueError for anything else."""
     if isinstance(action, bool):
         raise ValueError(f"not an action: {action!r}")
-    if isinstance(action, int):
+    if isinstance(action, int | np.integer):
         if 0 <= action < N_ACTIONS:
-            return action
+            return int(action)
         raise ValueError(f"action index out of range: {action}")
     try:
         return ACTIONS.index(action)
     except ValueError:
-        raise ValueError(f"unknown action {action!r}; expected one of {', '.join(ACTIONS)}") from None
+        raise ValueError(
+            f"unknown action {action!r}; expected one of {', '.join(ACTIONS)}"
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -212,7 +214,9 @@ class ReplayError(ValueError):
 def replay(world: GridMap, start: Sequence[int], actions: Sequence[str | int]) -> Replay:
     """Replay a demonstration with intended moves, raising ReplayError where it goes wrong."""
     if len(start) != 2 or not world.inside(start):
-        raise ReplayError(-1, f"start cell {list(start)} is not on the {world.height}x{world.width} map")
+        raise ReplayError(
+            -1, f"start cell {list(start)} is not on the {world.height}x{world.width} map"
+        )
     cur: Cell = (int(start[0]), int(start[1]))
     states = [cur]
     word: list[int] = []
@@ -274,4 +278,6 @@ def check_demonstration(
 
 
 def _sym(k: int) -> str:
-    return f"R{k} ({REGION_NAMES[k]})"
+    if 0 <= k < N_SYMBOLS:
+        return f"R{k} ({REGION_NAMES[k]})"
+    return f"symbol {k} (no such region type)"
