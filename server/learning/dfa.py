@@ -186,7 +186,8 @@ class DFA:
             "initial": names[self.initial],
             "accepting": [names[q] for q in sorted(self.accepting)],
             "transitions": {
-                names[q]: {str(a): names[int(self.transitions[q, a])] for a in range(self.n_symbols)}
+                names[q]: {str(a): names[int(self.transitions[q, a])]
+                           for a in range(self.n_symbols)}
                 for q in range(self.n_states)
             },
         }
@@ -226,7 +227,8 @@ class DFA:
             for a in range(n_symbols):
                 target = moves.get(str(a))
                 if target is None:
-                    raise DFAFormatError(f"state {s!r} has no move on symbol {a} (DFA not complete)")
+                    raise DFAFormatError(
+                        f"state {s!r} has no move on symbol {a} (DFA not complete)")
                 if target not in index:
                     raise DFAFormatError(f"state {s!r} on {a} goes to unknown state {target!r}")
                 table[index[s], a] = index[target]
@@ -267,7 +269,8 @@ class DFA:
                 groups.setdefault(int(self.transitions[q, a]), []).append(a)
             for r, syms in groups.items():
                 label = ",".join(sym[a] for a in syms)
-                lines.append(f'  "{_esc(self.name(q))}" -> "{_esc(self.name(r))}" [label="{label}"];')
+                lines.append(
+                    f'  "{_esc(self.name(q))}" -> "{_esc(self.name(r))}" [label="{label}"];')
         lines.append("}")
         return "\n".join(lines) + "\n"
 
@@ -353,6 +356,9 @@ def random_dfa(n_states: int, n_symbols: int, rng: np.random.Generator,
             t[p, int(rng.integers(0, n_symbols))] = q
         acc = frozenset(int(q) for q in np.nonzero(rng.random(n_states) < 0.4)[0])
         if absorbing_accepting:
+            # absorbing accepting states are all equivalent: a minimal DFA has at most one;
+            # the last state is a leaf of the spanning tree, so it can absorb safely
+            acc = frozenset({n_states - 1}) if n_states > 1 else acc
             for q in acc:
                 t[q, :] = q
         d = DFA(t, acc, 0)

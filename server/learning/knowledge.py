@@ -10,6 +10,11 @@ A membership answer is about one word; the domain makes it say more:
 
 An answer that contradicts what is known is not believed: it becomes a :class:`Conflict`
 to put back to the demonstrator, and nothing already known changes until it is settled.
+Settling it: the demonstrator confirms the right answers, :meth:`Knowledge.confirm` believes
+each one and drops whatever earlier answer contradicts it, and the learner is rebuilt
+(:meth:`~server.learning.lstar.LStar.rebuild`) so nothing it did with the dropped answer stays.
+Storage keeps every answer in order, confirmations included: :meth:`Knowledge.replace` on
+that list (later answers win) gives back the same knowledge.
 """
 
 from __future__ import annotations
@@ -91,7 +96,8 @@ class Knowledge:
                     return (True, f2[1], f"its prefix {list(w[:i])} completed the task")
             src = self._false_prefixes.get(w)
             if src is not None:
-                return (False, src, f"it is a prefix of {list(src.word)}, which does not complete the task")
+                return (False, src,
+                        f"it is a prefix of {list(src.word)}, which does not complete the task")
         if not self.is_executable(w):
             return (False, None, "the map can't execute it")
         return None
@@ -155,19 +161,54 @@ class Knowledge:
                 for i in range(len(word) + 1):
                     self._false_prefixes.setdefault(word[:i], answer)
 
-    def replace(self, answers: Iterable[Answer]) -> None:
-        """Start over from ``answers`` (later ones win over earlier ones they contradict)."""
+    def confirm(self, answer: Answer) -> tuple[Answer, ...]:
+        """Believe ``answer`` (confirmed by the demonstrator) over anything it contradicts.
+
+        Returns the earlier answers dropped because they contradict it (an earlier answer to
+        the same word that differs included); the learner must be rebuilt afterwards.
+        Raises :class:`AnswerError` for an answer that is malformed or that the map rules out.
+        """
+        self.facts_of(answer)  # malformed answers raise here
+        earlier = [a for a in self.answers.values() if a != answer]
+        self._clear()
+        conflict = self.check(answer)
+        if conflict is not None:  # only the planner can object to an answer on its own
+            for a in earlier:
+                if self.check(a) is None:
+                    self._believe(a)
+            raise AnswerError(f"can't confirm: {conflict.reason}")
+        self._believe(answer)
+        dropped: list[Answer] = []
+        kept: list[Answer] = []
+        for a in earlier:
+            if a.word != answer.word and self.check(a) is None:
+                self._believe(a)
+                kept.append(a)
+            else:
+                dropped.append(a)
+        self.answers = {a.word: a for a in [*kept, answer]}
+        return tuple(dropped)
+
+    def _believe(self, answer: Answer) -> None:
+        self.answers[answer.word] = answer
+        self._absorb(answer)
+
+    def _clear(self) -> None:
         self.answers = {}
         self._facts = {}
         self._true_words = set()
         self._false_prefixes = {}
-        believed: list[Answer] = []
+
+    def replace(self, answers: Iterable[Answer]) -> None:
+        """Start over from ``answers`` (later ones win over earlier ones they contradict)."""
+        self._clear()
+        latest: dict[Word, Answer] = {}
         for a in answers:
-            believed = [b for b in believed if b.word != a.word]
-            believed.append(a)
+            latest.pop(a.word, None)
+            latest[a.word] = a
         # later answers take precedence: add newest first, skip what they contradict
         kept: list[Answer] = []
-        for a in reversed(believed):
+        for a in reversed(latest.values()):
             if self.check(a) is None:
                 self.answers[a.word] = a
                 self._absorb(a)

@@ -1,28 +1,39 @@
-"""Angluin's L* that never blocks, with Rivest–Schapire counterexample processing.
+"""The task-inference learner the service drives: it never blocks.
 
-The algorithm is written as a generator that yields what it needs (membership answers for
-some words, or a counterexample to a hypothesis) and reads answers from a
-:class:`~server.learning.knowledge.Knowledge`. :class:`LStar` drives it as far as the
-known answers allow and then reports :class:`Questions` or a :class:`Conjecture`. Because
-the generator is deterministic, a learner rebuilt from the stored answers and
-counterexamples replays to exactly the same state without asking anything.
+A learning algorithm is a generator that yields what it needs (membership answers for some
+words, or a counterexample to a hypothesis) and reads answers from a
+:class:`~server.learning.knowledge.Knowledge`. :class:`LStar` drives it as far as the known
+answers allow and then reports :class:`Questions` or a :class:`Conjecture`; answers may come
+at any time, in any order. Algorithms branch on answer values only, so a learner rebuilt
+from the stored answers and the list of counterexamples replays to exactly the same state
+and asks nothing again.
 
-Frugality: rows are distinct by construction (RS adds one distinguishing suffix per
-counterexample, so the table needs no consistency check); questions implied by the
-knowledge are never asked; with prefix-informative answers only the maximal words of a
-batch are handed out, since the answer to a longer word usually settles its prefixes; a
+``algorithm``:
+
+* ``"kv"`` (default): a discrimination-tree learner with Rivest–Schapire counterexample
+  analysis (:mod:`server.learning.kv`); a transition costs one question per tree node on
+  its path, which suits needle-like task languages; the fewest questions on the tasks.
+* ``"lstar"``: Angluin's observation table with Rivest–Schapire processing (one suffix per
+  counterexample, so rows stay distinct and no consistency check is needed); fewer
+  hypotheses on general languages, many more questions.
+
+Frugality common to both: answers implied by the knowledge (prefix completion,
+``completed_at``, the planner) are never asked; with prefix-informative answers only the
+maximal words of a batch are handed out, since one answer settles all its prefixes; a
 counterexample is reused while it still separates the new hypothesis from the target.
 """
 
 from __future__ import annotations
 
-from collections.abc import Generator, Iterable, Sequence
+from collections.abc import Callable, Generator, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .dfa import DFA
-from .knowledge import Knowledge
+from .knowledge import Answer, Knowledge
+from .kv import KV
+from .steps import Need, Offer
 
 Word = tuple[int, ...]
 
@@ -42,17 +53,6 @@ class Conjecture:
     index: int  # how many conjectures came before this one
 
 
-@dataclass(frozen=True)
-class _Need:
-    words: tuple[Word, ...]
-    sequential: bool = False
-
-
-@dataclass(frozen=True)
-class _Offer:
-    dfa: DFA
-
-
 @dataclass
 class TableStats:
     rows: int = 0
@@ -61,16 +61,29 @@ class TableStats:
     counterexamples_used: int = 0
 
 
+ALGORITHMS = ("kv", "lstar")
+
+
 @dataclass
 class LStar:
+    """The learner the service drives; ``algorithm`` picks the method (see module docstring).
+
+    ``counterexamples`` are the words handed to :meth:`add_counterexample` so far, in order;
+    together with the knowledge they determine the learner's state completely.
+    """
+
     n_symbols: int
     knowledge: Knowledge
     counterexamples: list[Word] = field(default_factory=list)
     prefix_informative: bool | None = None
+    algorithm: str = "kv"
 
     def __post_init__(self) -> None:
         if self.prefix_informative is None:
             self.prefix_informative = self.knowledge.task_like
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"unknown algorithm {self.algorithm!r}; one of {ALGORITHMS}")
+        self.counterexamples = [tuple(int(a) for a in w) for w in self.counterexamples]
         self._restart()
 
     # -- public ---------------------------------------------------------------------------
@@ -78,7 +91,7 @@ class LStar:
         """Advance as far as the knowledge allows; what the learner waits on now."""
         while True:
             item = self._current
-            if isinstance(item, _Need):
+            if isinstance(item, Need):
                 unknown = [w for w in item.words if self.knowledge.lookup(w) is None]
                 if unknown:
                     return Questions(self._reduce(unknown, item.sequential))
@@ -96,31 +109,32 @@ class LStar:
         self.counterexamples.append(tuple(int(a) for a in word))
 
     def rebuild(self) -> None:
-        """Replay from the knowledge (after answers were corrected)."""
+        """Replay from the knowledge and the counterexamples (after answers were corrected)."""
         self._restart()
 
     @property
-    def stats(self) -> TableStats:
-        return self._stats
+    def conjectures(self) -> int:
+        """How many hypotheses have been offered (equivalence queries)."""
+        return self._impl.stats.conjectures
 
     @property
-    def suffixes(self) -> list[Word]:
-        return list(self._E)
-
-    @property
-    def access_words(self) -> list[Word]:
-        return list(self._S)
+    def stats(self) -> object:
+        return self._impl.stats
 
     # -- internals ------------------------------------------------------------------------
     def _restart(self) -> None:
-        self._S: list[Word] = [()]
-        self._E: list[Word] = [()]
+        assert self.prefix_informative is not None
+        self._impl: _TableLStar | KV
+        if self.algorithm == "kv":
+            self._impl = KV(self.n_symbols, self.knowledge, self.prefix_informative)
+        else:
+            self._impl = _TableLStar(self.n_symbols, self.knowledge, self.prefix_informative)
         self._offers = 0
-        self._stats = TableStats()
-        self._gen = self._algorithm()
+        self._gen = self._impl.run()
         self._current = next(self._gen)
 
     def _reduce(self, words: list[Word], sequential: bool) -> tuple[Word, ...]:
+        """With prefix-informative answers ask only the maximal words: they settle the rest."""
         uniq = list(dict.fromkeys(words))
         if sequential or not self.prefix_informative:
             return tuple(uniq)
@@ -130,6 +144,18 @@ class LStar:
                 longer.add(w[:i])
         return tuple(w for w in uniq if w not in longer)
 
+
+class _TableLStar:
+    """Angluin's observation table; rows distinct by construction (RS adds one suffix)."""
+
+    def __init__(self, n_symbols: int, knowledge: Knowledge, prefix_informative: bool) -> None:
+        self.n_symbols = n_symbols
+        self.knowledge = knowledge
+        self.prefix_informative = prefix_informative
+        self._S: list[Word] = [()]
+        self._E: list[Word] = [()]
+        self.stats = TableStats()
+
     def _m(self, w: Word) -> bool:
         v = self.knowledge.lookup(w)
         assert v is not None, "asked before known"
@@ -138,19 +164,19 @@ class LStar:
     def _row(self, u: Word) -> tuple[bool, ...]:
         return tuple(self._m(u + e) for e in self._E)
 
-    def _fill(self) -> Generator[_Need, None, None]:
+    def _fill(self) -> Generator[Need, None, None]:
         words = [s + e for s in self._S for e in self._E]
-        words += [s + (a,) + e for s in self._S for a in range(self.n_symbols) for e in self._E]
+        words += [(*s, a, *e) for s in self._S for a in range(self.n_symbols) for e in self._E]
         if any(self.knowledge.lookup(w) is None for w in words):
-            yield _Need(tuple(words))
+            yield Need(tuple(words))
 
-    def _close(self) -> Generator[_Need, None, None]:
+    def _close(self) -> Generator[Need, None, None]:
         while True:
             yield from self._fill()
             rows = {self._row(s) for s in self._S}
             missing = next(
-                (s + (a,) for s in self._S for a in range(self.n_symbols)
-                 if self._row(s + (a,)) not in rows),
+                ((*s, a) for s in self._S for a in range(self.n_symbols)
+                 if self._row((*s, a)) not in rows),
                 None,
             )
             if missing is None:
@@ -159,7 +185,7 @@ class LStar:
 
     def _hypothesis(self) -> DFA:
         index = {self._row(s): i for i, s in enumerate(self._S)}
-        t = np.array([[index[self._row(s + (a,))] for a in range(self.n_symbols)]
+        t = np.array([[index[self._row((*s, a))] for a in range(self.n_symbols)]
                       for s in self._S], dtype=np.int64)
         acc = frozenset(i for i, s in enumerate(self._S) if self._m(s))
         return DFA(t, acc, 0, tuple(f"q{i}" for i in range(len(self._S))))
@@ -167,19 +193,20 @@ class LStar:
     def _access(self, dfa: DFA, w: Word) -> Word:
         return self._S[dfa.run(w)]
 
-    def _algorithm(self) -> Generator[_Need | _Offer, Word | None, None]:
+    def run(self) -> Generator[Need | Offer, Word | None, None]:
         yield from self._close()
         hyp = self._hypothesis()
+        self.stats.conjectures = 1
         while True:
-            self._stats.conjectures += 1
-            cex = yield _Offer(hyp)
+            cex = yield Offer(hyp)
             assert cex is not None
+            changed = False
             while True:
                 if self.knowledge.lookup(cex) is None:
-                    yield _Need((cex,), sequential=True)
+                    yield Need((cex,), sequential=True)
                 if self._m(cex) == hyp.accepts(cex):
                     break  # not (or no longer) a counterexample
-                self._stats.counterexamples_used += 1
+                self.stats.counterexamples_used += 1
                 suffix = yield from self._rivest_schapire(hyp, cex)
                 # With prefix-informative answers keep E prefix-closed: one question about
                 # u·e then settles row u on every prefix of e, so a row costs one question per
@@ -191,10 +218,13 @@ class LStar:
                         self._E.append(v)
                 yield from self._close()
                 hyp = self._hypothesis()
-            self._stats.rows = len(self._S)
-            self._stats.suffixes = len(self._E)
+                changed = True
+            if changed:
+                self.stats.conjectures += 1
+            self.stats.rows = len(self._S)
+            self.stats.suffixes = len(self._E)
 
-    def _rivest_schapire(self, hyp: DFA, w: Word) -> Generator[_Need, None, Word]:
+    def _rivest_schapire(self, hyp: DFA, w: Word) -> Generator[Need, None, Word]:
         """The suffix w[i+1:] at a breakpoint where alpha(i) != alpha(i+1)."""
 
         def alpha_word(i: int) -> Word:
@@ -206,7 +236,7 @@ class LStar:
             mid = (lo + hi) // 2
             word = alpha_word(mid)
             if self.knowledge.lookup(word) is None:
-                yield _Need((word,), sequential=True)
+                yield Need((word,), sequential=True)
             if self._m(word) == a_lo:
                 lo = mid
             else:
@@ -214,22 +244,31 @@ class LStar:
         return w[hi:]
 
 
-def learn(
+@dataclass(frozen=True)
+class LearnRun:
+    dfa: DFA
+    questions: int  # put to the answer callable
+    hypotheses: int  # conjectures shown to the equivalence callable, the final one included
+
+
+def run_learner(
     n_symbols: int,
     knowledge: Knowledge,
-    answer: callable,  # type: ignore[valid-type]
-    find_counterexample: callable,  # type: ignore[valid-type]
-    max_rounds: int = 10_000,
+    answer: Callable[[Word], Answer],
+    find_counterexample: Callable[[DFA], Word | None],
+    max_rounds: int = 100_000,
     prefix_informative: bool | None = None,
-) -> tuple[DFA, int]:
+    algorithm: str = "kv",
+) -> LearnRun:
     """Run the learner to the end against callables (tests and benchmarks).
 
     ``answer(word)`` returns an :class:`~server.learning.knowledge.Answer`;
-    ``find_counterexample(dfa)`` returns a word or None. Returns the final DFA and the
-    number of questions put to ``answer``.
+    ``find_counterexample(dfa)`` returns a word or None. An inconsistent oracle raises.
     """
-    learner = LStar(n_symbols, knowledge, prefix_informative=prefix_informative)
+    learner = LStar(n_symbols, knowledge, prefix_informative=prefix_informative,
+                    algorithm=algorithm)
     asked = 0
+    shown = 0
     for _ in range(max_rounds):
         st = learner.status()
         if isinstance(st, Questions):
@@ -240,16 +279,37 @@ def learn(
                     if conflict is not None:
                         raise RuntimeError(f"inconsistent oracle: {conflict.reason}")
             continue
+        shown += 1
         cex = find_counterexample(st.dfa)
         if cex is None:
-            return st.dfa, asked
+            return LearnRun(st.dfa, asked, shown)
         learner.add_counterexample(cex)
     raise RuntimeError("learner did not finish")
 
 
-def perfect_oracle(target: DFA, task_like: bool, prefix_labels: bool = False):
-    """Answer and equivalence callables for a known target (tests and benchmarks)."""
-    from .knowledge import Answer
+def learn(
+    n_symbols: int,
+    knowledge: Knowledge,
+    answer: Callable[[Word], Answer],
+    find_counterexample: Callable[[DFA], Word | None],
+    max_rounds: int = 100_000,
+    prefix_informative: bool | None = None,
+    algorithm: str = "kv",
+) -> tuple[DFA, int]:
+    """:func:`run_learner`, returning the final DFA and the number of questions."""
+    run = run_learner(n_symbols, knowledge, answer, find_counterexample, max_rounds,
+                      prefix_informative, algorithm)
+    return run.dfa, run.questions
+
+
+def perfect_oracle(
+    target: DFA, task_like: bool, prefix_labels: bool = False,
+) -> tuple[Callable[[Word], Answer], Callable[[DFA], Word | None]]:
+    """Answer and equivalence callables for a known target (tests and benchmarks).
+
+    With ``task_like`` an accepted word's answer carries ``completed_at``; with
+    ``prefix_labels`` every answer carries the label of every prefix.
+    """
 
     def answer(word: Iterable[int]) -> Answer:
         w = tuple(word)
