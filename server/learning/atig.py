@@ -163,10 +163,14 @@ class AtigSession:
         self.searched = False
         #: why each word was put to the demonstrator (the source of a counterexample it yields)
         self.asked_for: dict[Word, str] = {}
+        #: a task model to judge success by where no answer is known and there is no
+        #: hypothesis of our own (a baseline trained on another job's demonstrations)
+        self.reference: DFA | None = None
         self._finished: Finished | None = None
 
     # -- feeding --------------------------------------------------------------------------
-    def receive_answer(self, answer: Answer, demos: Sequence[Demonstration] = ()) -> Conflict | None:
+    def receive_answer(self, answer: Answer,
+                       demos: Sequence[Demonstration] = ()) -> Conflict | None:
         """A membership answer (and its demonstrations when it is positive)."""
         conflict = self.knowledge.record(answer)
         self.questions += 1
@@ -247,6 +251,11 @@ class AtigSession:
 
     # -- pieces ---------------------------------------------------------------------------
     def _baseline_step(self) -> Step:
+        if not self.demonstrations:
+            if self.free_requested == 0:
+                return AskDemonstration(0, self.params.demonstrations_per_word)
+            return self._finish_without(
+                "no demonstrations to learn from")
         if not self.iterations:
             self.iterations.append(Iteration(0, None, questions_before=self.questions))
         it = self.iterations[0]
@@ -255,6 +264,10 @@ class AtigSession:
         it.success_ratio = it.training.success_ratio
         it.closed = True
         self._finished = Finished(None, it.success_ratio, "trained")
+        return self._finished
+
+    def _finish_without(self, reason: str) -> Finished:
+        self._finished = Finished(None, 0.0, reason)
         return self._finished
 
     def _finish(self, hyp: DFA, it: Iteration, reason: str) -> Finished:
@@ -277,7 +290,8 @@ class AtigSession:
         best: Word | None = None
         for w in candidates:
             v = self.knowledge.lookup(w)
-            if v is not None and v != accepts_permanently(hyp, w) and (best is None or len(w) < len(best)):
+            wrong = v is not None and v != accepts_permanently(hyp, w)
+            if wrong and (best is None or len(w) < len(best)):
                 best = w
         return best
 
@@ -344,9 +358,9 @@ class AtigSession:
         for w in self.free_words + [a.word for a in self.knowledge.answers.values() if a.accepted]:
             for i in range(len(w) + 1):
                 for a in range(N_SYMBOLS):
-                    cands.setdefault(w[:i] + (a,) + w[i:], None)
+                    cands.setdefault((*w[:i], a, *w[i:]), None)
                     if i < len(w):
-                        cands.setdefault(w[:i] + (a,) + w[i + 1:], None)
+                        cands.setdefault((*w[:i], a, *w[i + 1:]), None)
                 if i < len(w):
                     cands.setdefault(w[:i] + w[i + 1:], None)
         ordered = sorted(cands, key=lambda x: (len(x), x))
@@ -358,7 +372,8 @@ class AtigSession:
         unknown = [w for w in ordered if self.knowledge.lookup(w) is None]
         self.searched = True
         if unknown:
-            return self._ask(tuple(unknown[: self.params.search_questions]), "counterexample search")
+            batch = tuple(unknown[: self.params.search_questions])
+            return self._ask(batch, "counterexample search")
         return None
 
     def _ask(self, words: tuple[Word, ...], purpose: str) -> AskMembership:
@@ -372,8 +387,77 @@ class AtigSession:
             v = self.knowledge.lookup(w)
             if v is not None:
                 return v
-            return hyp is not None and accepts_permanently(hyp, w)
+            model = hyp if hyp is not None else self.reference
+            return model is not None and accepts_permanently(model, w)
         return j
+
+    # -- persistence ----------------------------------------------------------------------
+    def export_ledger(self) -> dict[str, Any]:
+        """The session's own decisions, JSON-able (answers, demonstrations and training
+        states are kept by whoever feeds them and handed back to :meth:`restore`)."""
+        return {
+            "free_requested": self.free_requested,
+            "searched": self.searched,
+            "questions": self.questions,
+            "counterexamples": [
+                {"word": list(c.word), "source": c.source, "iteration": c.iteration}
+                for c in self.counterexamples],
+            "iterations": [
+                {"index": it.index,
+                 "hypothesis": it.hypothesis.to_json() if it.hypothesis is not None else None,
+                 "success_ratio": it.success_ratio,
+                 "counterexample": None if it.counterexample is None else
+                 {"word": list(it.counterexample.word), "source": it.counterexample.source,
+                  "iteration": it.counterexample.iteration},
+                 "check_questions": it.check_questions,
+                 "questions_before": it.questions_before, "closed": it.closed}
+                for it in self.iterations],
+            "asked_for": [[list(w), p] for w, p in self.asked_for.items()],
+            "finished": None if self._finished is None else {
+                "dfa": self._finished.dfa.to_json() if self._finished.dfa is not None else None,
+                "success_ratio": self._finished.success_ratio, "reason": self._finished.reason},
+        }
+
+    @classmethod
+    def restore(cls, world: GridMap, params: AtigParams, ledger: dict[str, Any] | None,
+                events: Sequence[tuple[str, Any]],
+                training: dict[int, TrainingState]) -> AtigSession:
+        """Rebuild a session from its ledger and the inputs it was fed, in their order.
+
+        ``events`` are ("free", [Demonstration, ...]), ("answer", (Answer, [Demonstration]))
+        and ("confirm", [Answer, ...]) items; ``training`` maps iteration -> state.
+        """
+        s = cls(world, params)
+        for kind, payload in events:
+            if kind == "free":
+                s.receive_free_demonstrations(payload)
+            elif kind == "answer":
+                s.receive_answer(*payload)
+            elif kind == "confirm":
+                s.receive_confirmation(payload)
+        if not ledger:
+            return s
+        s.free_requested = max(s.free_requested, int(ledger.get("free_requested", 0)))
+        s.searched = bool(ledger.get("searched", False))
+        s.questions = int(ledger.get("questions", s.questions))
+        s.counterexamples = [Counterexample(tuple(c["word"]), c["source"], c["iteration"])
+                             for c in ledger.get("counterexamples", [])]
+        s.learner = LStar(N_SYMBOLS, s.knowledge,
+                          counterexamples=[c.word for c in s.counterexamples])
+        s.asked_for = {tuple(w): p for w, p in ledger.get("asked_for", [])}
+        for d in ledger.get("iterations", []):
+            cx = d.get("counterexample")
+            it = Iteration(
+                d["index"], DFA.from_json(d["hypothesis"]) if d["hypothesis"] else None,
+                training.get(d["index"]), d.get("success_ratio"),
+                Counterexample(tuple(cx["word"]), cx["source"], cx["iteration"]) if cx else None,
+                d.get("check_questions", 0), d.get("questions_before", 0), d.get("closed", False))
+            s.iterations.append(it)
+        fin = ledger.get("finished")
+        if fin:
+            s._finished = Finished(DFA.from_json(fin["dfa"]) if fin["dfa"] else None,
+                                   fin["success_ratio"], fin["reason"])
+        return s
 
     def training_demonstrations(self) -> list[Demonstration]:
         return [d for d, _ in self.demonstrations]
@@ -428,7 +512,8 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
         elif isinstance(step, Train):
             notify("train", {"iteration": step.iteration})
             judge = train_judge or session.judge(step.hypothesis)
-            trainer = Trainer(world, step.memory, session.training_demonstrations(), p.training, judge)
+            trainer = Trainer(world, step.memory, session.training_demonstrations(), p.training,
+                              judge)
             state = trainer.run(on_step=lambda s, b: notify("step", {"step": s, "success": b}))
             session.receive_training(step.iteration, state)
         else:

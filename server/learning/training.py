@@ -7,6 +7,7 @@ step count and the success curve, and ``on_checkpoint`` is called with it every 
 
 from __future__ import annotations
 
+import copy
 import io
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -57,18 +58,22 @@ class TrainingState:
     curve: list[tuple[int, float]] = field(default_factory=list)
     log_likelihood: list[tuple[int, float]] = field(default_factory=list)
     done: bool = False
+    #: soft VI's last Q, the warm start of the next step: with it a resumed run repeats an
+    #: uninterrupted one exactly
+    q: torch.Tensor | None = None
 
     def to_bytes(self) -> bytes:
         buf = io.BytesIO()
         torch.save({"net": self.net_state, "opt": self.optimiser_state, "step": self.step,
-                    "curve": self.curve, "ll": self.log_likelihood, "done": self.done}, buf)
+                    "curve": self.curve, "ll": self.log_likelihood, "done": self.done,
+                    "q": self.q}, buf)
         return buf.getvalue()
 
     @classmethod
     def from_bytes(cls, data: bytes) -> TrainingState:
         d = torch.load(io.BytesIO(data), weights_only=False)
         return cls(d["net"], d["opt"], d["step"], [tuple(x) for x in d["curve"]],
-                   [tuple(x) for x in d["ll"]], d["done"])
+                   [tuple(x) for x in d["ll"]], d["done"], d.get("q"))
 
     @property
     def success_ratio(self) -> float:
@@ -105,6 +110,8 @@ class Trainer:
             self.net.load_state_dict(state.net_state)
             self.optimiser.load_state_dict(state.optimiser_state)
             self.state = state
+            if state.q is not None:
+                self.objective._q = state.q.clone()
         else:
             self.state = TrainingState(self.net.state_dict(), self.optimiser.state_dict())
         self.horizon = params.horizon or default_horizon(self.mdp)
@@ -116,7 +123,9 @@ class Trainer:
 
     def _snapshot(self) -> None:
         self.state.net_state = {k: v.clone() for k, v in self.net.state_dict().items()}
-        self.state.optimiser_state = self.optimiser.state_dict()
+        self.state.optimiser_state = copy.deepcopy(self.optimiser.state_dict())
+        q = self.objective._q
+        self.state.q = None if q is None else q.clone()
 
     def run(self, on_checkpoint: Callable[[TrainingState], None] | None = None,
             should_stop: Callable[[], bool] | None = None,

@@ -1,0 +1,167 @@
+"""A typed httpx client of the ATIG-DIRL REST API."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+
+RETRYABLE = (httpx.ConnectError, httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError,
+             httpx.ConnectTimeout, httpx.ReadTimeout, httpx.PoolTimeout)
+
+
+class ApiError(RuntimeError):
+    def __init__(self, status: int, detail: Any) -> None:
+        super().__init__(f"HTTP {status}: {detail}")
+        self.status = status
+        self.detail = detail
+
+
+@dataclass
+class Lease:
+    id: str
+    kind: str
+    word: tuple[int, ...] | None
+    demonstrations_wanted: int
+    lease_expires_at: str
+    purpose: str
+    reason: str | None = None
+
+
+class AtigClient:
+    """``retry_for`` seconds of retries with backoff ride out a server restart."""
+
+    def __init__(self, url: str, token: str, timeout: float = 30.0, retry_for: float = 60.0,
+                 demonstrator: str | None = None) -> None:
+        self.http = httpx.Client(base_url=url.rstrip("/"), timeout=timeout,
+                                 headers={"Authorization": f"Bearer {token}"})
+        self.retry_for = retry_for
+        self.demonstrator = demonstrator
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self) -> AtigClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def request(self, method: str, path: str, **kw) -> httpx.Response:
+        deadline = time.monotonic() + self.retry_for
+        delay = 0.2
+        while True:
+            try:
+                r = self.http.request(method, path, **kw)
+                if r.status_code < 500 and r.status_code != 429:
+                    return r
+                err: Exception = ApiError(r.status_code, _detail(r))
+            except RETRYABLE as exc:
+                err = exc
+            if time.monotonic() + delay > deadline:
+                raise err
+            time.sleep(delay)
+            delay = min(delay * 2, 5.0)
+
+    def _json(self, method: str, path: str, ok: tuple[int, ...] = (200, 201), **kw) -> Any:
+        r = self.request(method, path, **kw)
+        if r.status_code not in ok:
+            raise ApiError(r.status_code, _detail(r))
+        return r.json() if r.content else None
+
+    # -- maps -----------------------------------------------------------------------------
+    def generate_map(self, height: int = 16, width: int = 16, seed: int = 0,
+                     slip: float = 0.0) -> dict[str, Any]:
+        return self._json("POST", "/api/maps", json={
+            "generate": {"height": height, "width": width, "seed": seed}, "slip": slip})
+
+    def upload_map(self, grid: list[list[int]], slip: float = 0.0) -> dict[str, Any]:
+        return self._json("POST", "/api/maps", json={"grid": grid, "slip": slip})
+
+    def get_map(self, map_id: str) -> dict[str, Any]:
+        return self._json("GET", f"/api/maps/{map_id}")
+
+    # -- jobs -----------------------------------------------------------------------------
+    def create_job(self, map_id: str, method: str = "atig-dirl", params: dict | None = None,
+                   demonstrations_from: str | None = None) -> dict[str, Any]:
+        body: dict[str, Any] = {"map_id": map_id, "method": method, "params": params or {}}
+        if demonstrations_from:
+            body["demonstrations_from"] = demonstrations_from
+        return self._json("POST", "/api/jobs", json=body)
+
+    def jobs(self) -> list[dict[str, Any]]:
+        return self._json("GET", "/api/jobs")
+
+    def job(self, job_id: str) -> dict[str, Any]:
+        return self._json("GET", f"/api/jobs/{job_id}")
+
+    def cancel(self, job_id: str) -> dict[str, Any]:
+        return self._json("POST", f"/api/jobs/{job_id}/cancel")
+
+    def hypotheses(self, job_id: str) -> list[dict[str, Any]]:
+        return self._json("GET", f"/api/jobs/{job_id}/hypotheses")
+
+    def queries(self, job_id: str) -> list[dict[str, Any]]:
+        return self._json("GET", f"/api/jobs/{job_id}/queries")
+
+    def demonstrations(self, job_id: str) -> list[dict[str, Any]]:
+        return self._json("GET", f"/api/jobs/{job_id}/demonstrations")
+
+    def model(self, job_id: str) -> dict[str, Any]:
+        return self._json("GET", f"/api/jobs/{job_id}/model")
+
+    def evaluate(self, job_id: str, **body) -> dict[str, Any]:
+        return self._json("POST", f"/api/jobs/{job_id}/evaluations", json=body)
+
+    def events(self, job_id: str, after: int = 0) -> Iterator[tuple[int, str, str]]:
+        """(id, event, data) from the job's Server-Sent Events stream, until it ends."""
+        with self.http.stream("GET", f"/api/jobs/{job_id}/events", params={"after": after},
+                              timeout=None) as r:
+            if r.status_code != 200:
+                raise ApiError(r.status_code, r.read().decode())
+            ev_id, ev, data = 0, "message", []
+            for line in r.iter_lines():
+                if not line:
+                    if data:
+                        yield ev_id, ev, "\n".join(data)
+                    ev, data = "message", []
+                elif line.startswith("id:"):
+                    ev_id = int(line[3:].strip())
+                elif line.startswith("event:"):
+                    ev = line[6:].strip()
+                elif line.startswith("data:"):
+                    data.append(line[5:].strip())
+
+    # -- queries --------------------------------------------------------------------------
+    def lease(self, job_id: str, wait: float = 0.0) -> Lease | None:
+        params: dict[str, Any] = {"wait": wait}
+        if self.demonstrator:
+            params["demonstrator"] = self.demonstrator
+        r = self.request("POST", f"/api/jobs/{job_id}/queries/lease", params=params,
+                         timeout=wait + 30.0)
+        if r.status_code == 204:
+            return None
+        if r.status_code != 200:
+            raise ApiError(r.status_code, _detail(r))
+        d = r.json()
+        return Lease(d["id"], d["kind"], None if d["word"] is None else tuple(d["word"]),
+                     d["demonstrations_wanted"], d["lease_expires_at"], d["purpose"],
+                     d.get("reason"))
+
+    def answer(self, query_id: str, accepted: bool, completed_at: int | None = None,
+               demonstrations: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+        body: dict[str, Any] = {"accepted": accepted, "demonstrations": demonstrations or []}
+        if completed_at is not None:
+            body["completed_at"] = completed_at
+        params = {"demonstrator": self.demonstrator} if self.demonstrator else None
+        return self._json("POST", f"/api/queries/{query_id}/answer", json=body, params=params)
+
+
+def _detail(r: httpx.Response) -> Any:
+    try:
+        return r.json().get("detail", r.text)
+    except ValueError:
+        return r.text

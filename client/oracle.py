@@ -1,0 +1,79 @@
+"""The scripted demonstrator over HTTP: leases a job's queries and answers them truthfully
+from a task it holds, with shortest-path demonstrations from random start cells."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from server.learning.demonstrator import ScriptedDemonstrator
+from server.learning.dfa import DFA
+from server.learning.world import ACTIONS, GridMap
+
+from .api import ApiError, AtigClient
+
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
+def demo_json(d) -> dict:
+    return {"start": [int(d.start[0]), int(d.start[1])], "actions": [ACTIONS[a] for a in d.actions]}
+
+
+class ScriptedOracle:
+    def __init__(self, client: AtigClient, job_id: str, task: DFA, seed: int = 0,
+                 stop: threading.Event | None = None,
+                 on_answer: Callable[[str, tuple | None, bool], None] | None = None) -> None:
+        self.client = client
+        self.job_id = job_id
+        self.task = task
+        self.seed = seed
+        self.stop = stop or threading.Event()
+        self.on_answer = on_answer
+        self.answered = 0
+        self._demonstrator: ScriptedDemonstrator | None = None
+
+    def _world(self) -> ScriptedDemonstrator:
+        if self._demonstrator is None:
+            job = self.client.job(self.job_id)
+            m = self.client.get_map(job["map_id"])
+            world = GridMap(np.asarray(m["grid"]), slip=m["slip"])
+            self._demonstrator = ScriptedDemonstrator(world, self.task, seed=self.seed)
+        return self._demonstrator
+
+    def answer_one(self, wait: float = 5.0) -> bool:
+        """Lease and answer one query; False when there was none."""
+        lease = self.client.lease(self.job_id, wait=wait)
+        if lease is None:
+            return False
+        demo = self._world()
+        n = max(lease.demonstrations_wanted, 1)
+        if lease.kind == "demonstrate":
+            demos = demo.demonstrate(n)
+            body = {"accepted": True, "demonstrations": [demo_json(d) for d in demos]}
+        else:
+            ans, demos = demo.answer(lease.word or (), n)
+            body = {"accepted": ans.accepted, "completed_at": ans.completed_at,
+                    "demonstrations": [demo_json(d) for d in demos]}
+        try:
+            self.client.answer(lease.id, body["accepted"], body.get("completed_at"),
+                               body["demonstrations"])
+        except ApiError as exc:
+            if exc.status != 409:  # 409: closed meanwhile, or answered by us before a restart
+                raise
+        self.answered += 1
+        if self.on_answer:
+            self.on_answer(lease.kind, lease.word, body["accepted"])
+        return True
+
+    def run(self, poll: float = 5.0) -> str:
+        """Answer until the job ends (or ``stop`` is set); returns the job's final status."""
+        while not self.stop.is_set():
+            if not self.answer_one(wait=poll):
+                status = self.client.job(self.job_id)["status"]
+                if status in FINISHED:
+                    return status
+                time.sleep(0.05)
+        return self.client.job(self.job_id)["status"]

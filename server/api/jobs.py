@@ -1,0 +1,296 @@
+"""Jobs: start, monitor (REST and Server-Sent Events), cancel, results."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import io
+from collections.abc import AsyncIterator
+
+import numpy as np
+import torch
+from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, status
+from fastapi.responses import Response
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+from sqlalchemy import func, select
+from starlette.concurrency import run_in_threadpool
+
+from ..db.models import (
+    AnswerRow,
+    DemonstrationRow,
+    HypothesisRow,
+    Job,
+    JobEvent,
+    MapRow,
+    ModelRow,
+)
+from ..db.models import Query as QueryRow
+from ..jobs.runner import UNFINISHED, cancel_job, params_from_job
+from ..learning.atig import memory_for
+from ..learning.dfa import DFA
+from ..learning.evaluate import rollout, success_ratio
+from ..learning.mapgen import generate_map
+from ..learning.svg import dfa_svg
+from ..learning.training import TrainingState, build_net, plan_policy
+from .auth import Principal, digest, new_token, principal
+from .deps import db_of, get_job, get_map, runner_of, world_of
+from .schemas import (
+    DemonstrationOut,
+    EvaluationIn,
+    EvaluationOut,
+    HypothesisOut,
+    JobCreate,
+    JobCreated,
+    JobOut,
+    QueryOut,
+)
+
+router = APIRouter(prefix="/api/jobs", tags=["jobs"])
+
+
+def job_out(s, job: Job) -> JobOut:
+    counts = dict(s.execute(select(QueryRow.status, func.count()).where(
+        QueryRow.job_id == job.id).group_by(QueryRow.status)).all())
+    answered = counts.get("answered", 0)
+    return JobOut(
+        id=job.id, map_id=job.map_id, method=job.method, status=job.status, phase=job.phase,
+        iteration=job.iteration, success_ratio=job.success_ratio, history=job.history or [],
+        hypothesis_id=job.hypothesis_id, questions_asked=answered + counts.get("open", 0),
+        questions_answered=answered, error=job.error, params=job.params,
+        demonstrations_from=job.demonstrations_from, created_at=job.created_at,
+        updated_at=job.updated_at)
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=JobCreated,
+             summary="Start a job; the response carries its demonstrator token")
+def create_job(body: JobCreate, request: Request, who: Principal = Depends(principal)) -> JobCreated:
+    who.require_admin()
+    with db_of(request).session() as s:
+        get_map(s, body.map_id)
+        if body.demonstrations_from is not None:
+            src = get_job(s, body.demonstrations_from)
+            if src.map_id != body.map_id:
+                raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
+                                    "demonstrations_from must be a job on the same map")
+        elif body.method != "atig-dirl":
+            pass  # the baseline asks for free demonstrations itself
+        job = Job(map_id=body.map_id, method=body.method, params=body.params.model_dump(),
+                  demonstrations_from=body.demonstrations_from, token_hash="", history=[])
+        s.add(job)
+        s.flush()
+        token = f"{job.id}.{new_token()}"
+        job.token_hash = digest(token)
+        s.add(JobEvent(job_id=job.id, kind="status", data={"status": "queued", "phase": "queued"}))
+        s.flush()
+        out = job_out(s, job)
+    runner = runner_of(request)
+    if runner is not None:
+        runner.submit(out.id)
+    base = str(request.base_url).rstrip("/")
+    return JobCreated(**out.model_dump(), demonstrator_token=token,
+                      answer_url=f"{base}/answer/{out.id}#token={token}")
+
+
+@router.get("", response_model=list[JobOut], summary="All jobs, newest first")
+def list_jobs(request: Request, who: Principal = Depends(principal)) -> list[JobOut]:
+    who.require_admin()
+    with db_of(request).session() as s:
+        return [job_out(s, j) for j in s.scalars(select(Job).order_by(Job.created_at.desc()))]
+
+
+@router.get("/{job_id}", response_model=JobOut, summary="A job's status and history")
+def read_job(job_id: str, request: Request, who: Principal = Depends(principal)) -> JobOut:
+    who.require_job(job_id)
+    with db_of(request).session() as s:
+        return job_out(s, get_job(s, job_id))
+
+
+@router.post("/{job_id}/cancel", response_model=JobOut, summary="Cancel a job at any phase")
+def cancel(job_id: str, request: Request, who: Principal = Depends(principal)) -> JobOut:
+    who.require_admin()
+    db = db_of(request)
+    with db.session() as s:
+        job = get_job(s, job_id)
+        if job.status not in UNFINISHED:
+            raise HTTPException(status.HTTP_409_CONFLICT, f"the job has already {job.status}")
+    cancel_job(db, job_id)
+    runner = runner_of(request)
+    if runner is not None:
+        runner.notify_cancel(job_id)
+    with db.session() as s:
+        return job_out(s, get_job(s, job_id))
+
+
+@router.get("/{job_id}/queries", response_model=list[QueryOut], summary="A job's queries")
+def list_queries(job_id: str, request: Request, who: Principal = Depends(principal),
+                 status_: str | None = Query(None, alias="status")) -> list[QueryOut]:
+    who.require_job(job_id)
+    with db_of(request).session() as s:
+        get_job(s, job_id)
+        stmt = select(QueryRow, AnswerRow.accepted).outerjoin(
+            AnswerRow, AnswerRow.query_id == QueryRow.id).where(QueryRow.job_id == job_id)
+        if status_ is not None:
+            stmt = stmt.where(QueryRow.status == status_)
+        return [QueryOut(id=q.id, kind=q.kind, word=q.word, status=q.status, purpose=q.purpose,
+                         demonstrations_wanted=q.demonstrations_wanted,
+                         lease_holder=q.lease_holder, lease_expires_at=q.lease_expires_at,
+                         accepted=acc)
+                for q, acc in s.execute(stmt.order_by(QueryRow.seq))]
+
+
+@router.get("/{job_id}/demonstrations", response_model=list[DemonstrationOut],
+            summary="Every demonstration the job received")
+def list_demonstrations(job_id: str, request: Request,
+                        who: Principal = Depends(principal)) -> list[DemonstrationOut]:
+    who.require_job(job_id)
+    with db_of(request).session() as s:
+        get_job(s, job_id)
+        rows = s.scalars(select(DemonstrationRow).where(DemonstrationRow.job_id == job_id)
+                         .order_by(DemonstrationRow.id))
+        return [DemonstrationOut(id=d.id, start=[d.start_row, d.start_col], actions=d.actions,
+                                 word=d.word) for d in rows]
+
+
+@router.get("/{job_id}/hypotheses", response_model=list[HypothesisOut],
+            summary="Every hypothesis DFA, by iteration (task-file JSON)")
+def list_hypotheses(job_id: str, request: Request,
+                    who: Principal = Depends(principal)) -> list[HypothesisOut]:
+    who.require_job(job_id)
+    with db_of(request).session() as s:
+        get_job(s, job_id)
+        rows = s.scalars(select(HypothesisRow).where(HypothesisRow.job_id == job_id)
+                         .order_by(HypothesisRow.iteration))
+        return [HypothesisOut(id=h.id, iteration=h.iteration, dfa=h.dfa) for h in rows]
+
+
+@router.get("/{job_id}/hypotheses/{iteration}.svg", summary="One hypothesis drawn as SVG",
+            response_class=Response, responses={200: {"content": {"image/svg+xml": {}}}})
+def hypothesis_svg(job_id: str, iteration: int, request: Request,
+                   who: Principal = Depends(principal)) -> Response:
+    who.require_job(job_id)
+    with db_of(request).session() as s:
+        get_job(s, job_id)
+        h = s.scalar(select(HypothesisRow).where(HypothesisRow.job_id == job_id,
+                                                  HypothesisRow.iteration == iteration))
+        if h is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no hypothesis {iteration} yet")
+        return Response(dfa_svg(DFA.from_json(h.dfa)), media_type="image/svg+xml")
+
+
+def _final_model(s, job: Job) -> tuple[ModelRow, DFA | None]:
+    row = s.scalar(select(ModelRow).where(ModelRow.job_id == job.id, ModelRow.done)
+                   .order_by(ModelRow.iteration.desc()))
+    if row is None:
+        raise HTTPException(status.HTTP_409_CONFLICT, "the job has no trained model yet")
+    dfa = None
+    h = s.scalar(select(HypothesisRow).where(HypothesisRow.job_id == job.id,
+                                              HypothesisRow.iteration == row.iteration))
+    if h is not None:
+        dfa = DFA.from_json(h.dfa)
+    return row, dfa
+
+
+@router.get("/{job_id}/model", summary="The trained reward network and its DFA")
+def read_model(job_id: str, request: Request, who: Principal = Depends(principal)) -> dict:
+    who.require_job(job_id)
+    with db_of(request).session() as s:
+        job = get_job(s, job_id)
+        row, dfa = _final_model(s, job)
+        state = TrainingState.from_bytes(row.state)
+        buf = io.BytesIO()
+        torch.save(state.net_state, buf)
+        return {
+            "job_id": job.id, "method": job.method, "iteration": row.iteration,
+            "memory": row.memory_kind, "dfa": dfa.to_json() if dfa is not None else None,
+            "gamma": params_from_job(job).training.gamma, "training_steps": state.step,
+            "success_curve": [list(p) for p in state.curve],
+            "architecture": "7x7x6 one-hot -> conv6 2x2 -> conv8 2x2 -> [200 | memory | action4]"
+                            " -> 214 -> 50 -> 1 (server.learning.reward_net.RewardNet)",
+            "state_dict_pt_base64": base64.b64encode(buf.getvalue()).decode(),
+        }
+
+
+@router.post("/{job_id}/evaluations", response_model=EvaluationOut,
+             summary="Success ratio of the job's policy on other maps")
+def evaluate(job_id: str, body: EvaluationIn, request: Request,
+             who: Principal = Depends(principal)) -> EvaluationOut:
+    who.require_admin()
+    with db_of(request).session() as s:
+        job = get_job(s, job_id)
+        row, dfa = _final_model(s, job)
+        state = TrainingState.from_bytes(row.state)
+        params = params_from_job(job)
+        judge_dfa = dfa
+        if judge_dfa is None and job.demonstrations_from:
+            src = s.scalar(select(HypothesisRow).where(HypothesisRow.job_id == job.demonstrations_from)
+                           .order_by(HypothesisRow.iteration.desc()))
+            judge_dfa = DFA.from_json(src.dfa) if src is not None else None
+        if judge_dfa is None:
+            raise HTTPException(status.HTTP_409_CONFLICT, "no learned DFA to judge success by")
+        worlds = [(m, world_of(get_map(s, m))) for m in body.maps]
+    if body.generate is not None:
+        g = body.generate
+        worlds += [(f"generated:{g.height}x{g.width}:seed={g.seed + i}",
+                    generate_map(g.height, g.width, g.seed + i)) for i in range(body.count)]
+    memory = memory_for(job.method, dfa)
+    net = build_net(memory, 0)
+    net.load_state_dict(state.net_state)
+    results = []
+    for name, world in worlds:
+        mdp, pol = plan_policy(net, world, memory, params.training.gamma)
+        ro = rollout(mdp, pol.numpy(), body.rollouts, np.random.default_rng(params.seed))
+        beta = success_ratio(ro.words, lambda w: judge_dfa.first_acceptance(w) is not None)
+        results.append({"map": name, "success_ratio": beta})
+    mean = float(np.mean([r["success_ratio"] for r in results]))
+    return EvaluationOut(judged_by="the job's learned DFA" if dfa is not None else
+                         "the source job's learned DFA", results=results, mean=mean)
+
+
+@router.get("/{job_id}/events", summary="Server-Sent Events of the job's progress",
+            response_class=EventSourceResponse)
+async def events(job_id: str, request: Request, who: Principal = Depends(principal),
+                 last_event_id: str | None = Header(None, alias="Last-Event-ID"),
+                 after: int | None = Query(None, ge=0, description="resume after this event id"),
+                 ) -> EventSourceResponse:
+    who.require_job(job_id)
+    db = db_of(request)
+
+    def head() -> None:
+        with db.session() as s:
+            get_job(s, job_id)
+
+    await run_in_threadpool(head)
+    start = after or 0
+    if last_event_id is not None:
+        try:
+            start = max(start, int(last_event_id))
+        except ValueError:
+            raise HTTPException(status.HTTP_400_BAD_REQUEST,
+                                "Last-Event-ID must be an event id") from None
+
+    def fetch(since: int) -> tuple[list[JobEvent], bool]:
+        with db.session() as s:
+            rows = list(s.scalars(select(JobEvent).where(JobEvent.job_id == job_id,
+                                                         JobEvent.id > since)
+                                  .order_by(JobEvent.id).limit(500)))
+            job = s.get(Job, job_id)
+            return rows, job is not None and job.status not in UNFINISHED
+
+    async def stream() -> AsyncIterator[ServerSentEvent]:
+        since = start
+        while True:
+            rows, ended = await run_in_threadpool(fetch, since)
+            for r in rows:
+                since = r.id
+                yield ServerSentEvent(id=str(r.id), event=r.kind, data=r.data)
+            if ended and not rows:
+                return
+            if await request.is_disconnected():
+                return
+            await asyncio.sleep(0.3)
+
+    return EventSourceResponse(stream())
+
+
+def job_map(s, job: Job) -> MapRow:
+    return get_map(s, job.map_id)

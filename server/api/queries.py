@@ -1,0 +1,181 @@
+"""Queries: lease (with a TTL and a long poll) and answer (validated, idempotent)."""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import hashlib
+import json
+import time
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
+from sqlalchemy import and_, or_, select, update
+from starlette.concurrency import run_in_threadpool
+
+from ..db.models import AnswerRow, DemonstrationRow, Job, JobEvent, utcnow
+from ..db.models import Query as QueryRow
+from ..jobs.runner import UNFINISHED
+from ..learning.world import ReplayError, check_demonstration, parse_action
+from .auth import Principal, principal
+from .deps import db_of, get_job, get_map, runner_of, world_of
+from .schemas import AnswerIn, AnswerOut, LeaseOut
+
+router = APIRouter(prefix="/api", tags=["queries"])
+
+
+def _lease_once(db, job_id: str, holder: str, ttl: float) -> LeaseOut | None:
+    now = utcnow()
+    expires = now + dt.timedelta(seconds=ttl)
+    with db.session() as s:
+        job = get_job(s, job_id)
+        if job.status not in UNFINISHED:
+            return None
+        mine = s.scalar(select(QueryRow).where(
+            QueryRow.job_id == job_id, QueryRow.status == "open",
+            QueryRow.lease_holder == holder, QueryRow.lease_expires_at > now)
+            .order_by(QueryRow.seq).limit(1))
+        if mine is not None:
+            return _lease_out(mine)
+        free = or_(QueryRow.lease_expires_at.is_(None), QueryRow.lease_expires_at <= now)
+        for _ in range(5):
+            cand = s.scalar(select(QueryRow.id).where(QueryRow.job_id == job_id,
+                                                      QueryRow.status == "open", free)
+                            .order_by(QueryRow.seq).limit(1))
+            if cand is None:
+                return None
+            # claim it only if nobody else did in between (one statement, atomic)
+            res = s.execute(update(QueryRow).where(and_(QueryRow.id == cand,
+                                                        QueryRow.status == "open", free))
+                            .values(lease_holder=holder, lease_expires_at=expires))
+            if res.rowcount == 1:
+                s.commit()
+                return _lease_out(s.get(QueryRow, cand))
+        return None
+
+
+def _lease_out(q: QueryRow) -> LeaseOut:
+    return LeaseOut(id=q.id, kind=q.kind, word=q.word, demonstrations_wanted=q.demonstrations_wanted,
+                    lease_expires_at=q.lease_expires_at, purpose=q.purpose, reason=q.reason)
+
+
+@router.post("/jobs/{job_id}/queries/lease", response_model=LeaseOut,
+             responses={204: {"description": "no open query (after waiting up to `wait` s)"}},
+             summary="Lease the next open query of a job (long-poll up to `wait` seconds)")
+async def lease(job_id: str, request: Request, who: Principal = Depends(principal),
+                wait: float = Query(0.0, ge=0.0, le=3600.0),
+                demonstrator: str | None = Query(None, min_length=1, max_length=100,
+                                                 description="who leases; one open lease each"),
+                ) -> LeaseOut | Response:
+    who.require_job(job_id)
+    settings = request.app.state.settings
+    db = db_of(request)
+    holder = f"{who.name}/{demonstrator or 'default'}"
+    runner = runner_of(request)
+    deadline = time.monotonic() + min(wait, settings.max_long_poll_seconds)
+    while True:
+        ev = runner.queries_event(job_id) if runner is not None else None
+        got = await run_in_threadpool(_lease_once, db, job_id, holder, settings.lease_ttl_seconds)
+        if got is not None:
+            return got
+        left = deadline - time.monotonic()
+        if left <= 0 or await request.is_disconnected():
+            return Response(status_code=status.HTTP_204_NO_CONTENT)
+        try:
+            if ev is not None:
+                await asyncio.wait_for(ev.wait(), timeout=min(left, 1.0))
+            else:
+                await asyncio.sleep(min(left, 0.5))
+        except TimeoutError:
+            pass
+
+
+def _digest(body: AnswerIn) -> str:
+    canon = json.dumps(body.model_dump(), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canon.encode()).hexdigest()
+
+
+def _unprocessable(detail) -> HTTPException:
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail)
+
+
+def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str | None):
+    d = _digest(body)
+    with db.session() as s:
+        q = s.get(QueryRow, query_id)
+        if q is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id!r}")
+        who.require_job(q.job_id)
+        if q.status == "answered":
+            prev = s.scalar(select(AnswerRow).where(AnswerRow.query_id == q.id))
+            if prev is not None and prev.digest == d:
+                n = len(body.demonstrations)
+                return AnswerOut(query_id=q.id, accepted=prev.accepted,
+                                 completed_at=prev.completed_at, demonstrations=n,
+                                 status="answered"), False, q.job_id
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                "this query was already answered differently")
+        job = s.get(Job, q.job_id)
+        if q.status == "obsolete" or job.status not in UNFINISHED:
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                "this query is closed: the job no longer needs it")
+        word = None if q.kind == "demonstrate" else tuple(q.word or ())
+        if q.kind == "demonstrate":
+            if not body.accepted:
+                raise _unprocessable("a free demonstration answers accepted=true with at least "
+                                     "one demonstration of the task done")
+            if body.completed_at is not None:
+                raise _unprocessable("completed_at does not apply to a free demonstration")
+        if body.completed_at is not None:
+            if not body.accepted:
+                raise _unprocessable("completed_at goes with accepted=true only")
+            if word is not None and not 0 <= body.completed_at <= len(word):
+                raise _unprocessable(f"completed_at must be between 0 and {len(word)}, the "
+                                     "word's length")
+        n = len(body.demonstrations)
+        if body.accepted:
+            want = max(q.demonstrations_wanted, 1)
+            if n < 1:
+                raise _unprocessable("an accepted answer needs at least one demonstration")
+            if n > want:
+                raise _unprocessable(f"at most {want} demonstrations are wanted, got {n}")
+        elif n:
+            raise _unprocessable("a rejected word takes no demonstrations")
+        world = world_of(get_map(s, job.map_id))
+        replays = []
+        for i, demo in enumerate(body.demonstrations):
+            try:
+                rep = check_demonstration(world, demo.start, demo.actions, word)
+            except ReplayError as exc:
+                raise _unprocessable({"demonstration": i, "step": exc.step, "reason": exc.reason,
+                                      "message": f"demonstration {i}: {exc}"}) from None
+            replays.append(rep)
+        ans = AnswerRow(query_id=q.id, job_id=q.job_id, accepted=body.accepted,
+                        completed_at=body.completed_at, digest=d,
+                        demonstrator=demonstrator or who.name)
+        s.add(ans)
+        s.flush()
+        for demo, rep in zip(body.demonstrations, replays, strict=True):
+            s.add(DemonstrationRow(job_id=q.job_id, answer_id=ans.id, start_row=demo.start[0],
+                                   start_col=demo.start[1],
+                                   actions=[a for a in demo.actions if parse_action(a) >= 0],
+                                   word=list(rep.word)))
+        q.status = "answered"
+        job.questions_answered = (job.questions_answered or 0) + 1
+        s.add(JobEvent(job_id=q.job_id, kind="answer",
+                       data={"query_id": q.id, "kind": q.kind, "word": q.word,
+                             "accepted": body.accepted, "demonstrations": n}))
+        return AnswerOut(query_id=q.id, accepted=body.accepted, completed_at=body.completed_at,
+                         demonstrations=n, status="answered"), True, q.job_id
+
+
+@router.post("/queries/{query_id}/answer", response_model=AnswerOut,
+             responses={409: {"description": "answered differently before, or closed"},
+                        422: {"description": "a demonstration does not realise the word"}},
+             summary="Answer a query (idempotent for the same answer)")
+def answer(query_id: str, body: AnswerIn, request: Request, who: Principal = Depends(principal),
+           demonstrator: str | None = Query(None, min_length=1, max_length=100)) -> AnswerOut:
+    out, new, job_id = _answer(db_of(request), query_id, body, who, demonstrator)
+    runner = runner_of(request)
+    if new and runner is not None:
+        runner.notify_answer(job_id)
+    return out

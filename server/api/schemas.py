@@ -1,0 +1,183 @@
+"""Request and response models. Requests are strict: a 0 is not a boolean, "3" not an int."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from ..learning.mapgen import MAX_SIZE, MIN_SIZE
+
+ActionName = Literal["up", "down", "left", "right"]
+MethodName = Literal["atig-dirl", "memoryless", "irl-ib"]
+
+
+class StrictModel(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid")
+
+
+# -- maps ----------------------------------------------------------------------------------------
+class GenerateSpec(StrictModel):
+    height: int = Field(16, ge=MIN_SIZE, le=MAX_SIZE)
+    width: int = Field(16, ge=MIN_SIZE, le=MAX_SIZE)
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+
+
+class MapCreate(StrictModel):
+    generate: GenerateSpec | None = None
+    grid: list[list[int]] | None = Field(None, max_length=MAX_SIZE)
+    slip: float = Field(0.0, ge=0.0, lt=1.0)
+
+    @model_validator(mode="after")
+    def _one_source(self) -> MapCreate:
+        if (self.generate is None) == (self.grid is None):
+            raise ValueError("give exactly one of 'generate' and 'grid'")
+        if self.grid is not None:
+            if not self.grid or not self.grid[0]:
+                raise ValueError("'grid' must be a non-empty list of rows")
+            w = len(self.grid[0])
+            if w > MAX_SIZE or any(len(r) != w for r in self.grid):
+                raise ValueError(f"'grid' rows must all have the same length (at most {MAX_SIZE})")
+            if any(not 0 <= c <= 5 for r in self.grid for c in r):
+                raise ValueError("grid cells must be object ids 0..5")
+        return self
+
+
+class MapOut(BaseModel):
+    id: str
+    height: int
+    width: int
+    grid: list[list[int]]
+    labels: list[list[int | None]]
+    objects: list[str]
+    regions: list[str]
+    slip: float
+    seed: int | None = None
+
+
+# -- jobs ----------------------------------------------------------------------------------------
+class JobParams(StrictModel):
+    demonstrations_per_word: int = Field(10, ge=1, le=50)
+    gamma: float = Field(0.95, gt=0.0, lt=1.0)
+    learning_rate: float = Field(5e-3, gt=0.0, le=1.0)
+    max_steps: int = Field(150, ge=1, le=5000)
+    min_steps: int = Field(30, ge=0, le=5000)
+    eval_every: int = Field(10, ge=1, le=1000)
+    epsilon: float = Field(0.01, ge=0.0, le=1.0)
+    rollouts: int = Field(200, ge=10, le=5000)
+    horizon: int | None = Field(None, ge=1, le=100_000)
+    kappa: float = Field(0.95, ge=0.0, le=1.0)
+    max_iterations: int = Field(8, ge=1, le=50)
+    max_check_questions: int = Field(30, ge=0, le=1000)
+    max_free_demonstrations: int = Field(3, ge=1, le=20)
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+
+
+class JobCreate(StrictModel):
+    map_id: str = Field(min_length=1, max_length=64)
+    method: MethodName = "atig-dirl"
+    params: JobParams = Field(default_factory=JobParams)
+    demonstrations_from: str | None = Field(None, min_length=1, max_length=64)
+
+
+JobStatus = Literal["queued", "running", "waiting", "succeeded", "failed", "cancelled"]
+
+
+class JobOut(BaseModel):
+    id: str
+    map_id: str
+    method: str
+    status: JobStatus
+    phase: str
+    iteration: int
+    success_ratio: float | None
+    history: list[dict[str, Any]]
+    hypothesis_id: int | None
+    questions_asked: int
+    questions_answered: int
+    error: str | None
+    params: dict[str, Any]
+    demonstrations_from: str | None
+    created_at: dt.datetime
+    updated_at: dt.datetime
+
+
+class JobCreated(JobOut):
+    demonstrator_token: str
+    answer_url: str
+
+
+# -- queries -------------------------------------------------------------------------------------
+class LeaseOut(BaseModel):
+    id: str
+    kind: Literal["membership", "demonstrate", "confirm"]
+    word: list[int] | None
+    demonstrations_wanted: int
+    lease_expires_at: dt.datetime
+    purpose: str
+    reason: str | None = None
+
+
+class DemonstrationIn(StrictModel):
+    start: list[int] = Field(min_length=2, max_length=2)
+    actions: list[ActionName] = Field(max_length=100_000)
+
+
+class AnswerIn(StrictModel):
+    accepted: bool
+    completed_at: int | None = Field(None, ge=0)
+    demonstrations: list[DemonstrationIn] = Field(default_factory=list, max_length=200)
+
+
+class AnswerOut(BaseModel):
+    query_id: str
+    accepted: bool
+    completed_at: int | None
+    demonstrations: int
+    status: Literal["answered"]
+
+
+class QueryOut(BaseModel):
+    id: str
+    kind: str
+    word: list[int] | None
+    status: str
+    purpose: str
+    demonstrations_wanted: int
+    lease_holder: str | None
+    lease_expires_at: dt.datetime | None
+    accepted: bool | None = None
+
+
+class HypothesisOut(BaseModel):
+    id: int
+    iteration: int
+    dfa: dict[str, Any]
+
+
+class DemonstrationOut(BaseModel):
+    id: int
+    start: list[int]
+    actions: list[str]
+    word: list[int]
+
+
+# -- evaluation ----------------------------------------------------------------------------------
+class EvaluationIn(StrictModel):
+    maps: list[str] = Field(default_factory=list, max_length=20)
+    generate: GenerateSpec | None = None
+    count: int = Field(0, ge=0, le=20)
+    rollouts: int = Field(200, ge=10, le=5000)
+
+    @model_validator(mode="after")
+    def _something(self) -> EvaluationIn:
+        if not self.maps and (self.generate is None or self.count == 0):
+            raise ValueError("give 'maps' (ids) or 'generate' with a 'count' of maps")
+        return self
+
+
+class EvaluationOut(BaseModel):
+    judged_by: str
+    results: list[dict[str, Any]]
+    mean: float

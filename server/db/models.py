@@ -1,0 +1,166 @@
+"""SQLAlchemy 2 typed models: everything a job needs to resume lives here."""
+
+from __future__ import annotations
+
+import datetime as dt
+import uuid
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex[:16]
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC).replace(tzinfo=None)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+class Secret(Base):
+    __tablename__ = "secrets"
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[str] = mapped_column(String(256))
+
+
+class MapRow(Base):
+    __tablename__ = "maps"
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    height: Mapped[int] = mapped_column(Integer)
+    width: Mapped[int] = mapped_column(Integer)
+    grid: Mapped[list[Any]] = mapped_column(JSON)
+    slip: Mapped[float] = mapped_column(Float, default=0.0)
+    seed: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Job(Base):
+    __tablename__ = "jobs"
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    map_id: Mapped[str] = mapped_column(ForeignKey("maps.id"))
+    method: Mapped[str] = mapped_column(String(32))
+    params: Mapped[dict[str, Any]] = mapped_column(JSON)
+    demonstrations_from: Mapped[str | None] = mapped_column(ForeignKey("jobs.id"), nullable=True)
+    status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    phase: Mapped[str] = mapped_column(String(64), default="queued")
+    iteration: Mapped[int] = mapped_column(Integer, default=0)
+    success_ratio: Mapped[float | None] = mapped_column(Float, nullable=True)
+    history: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    hypothesis_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    questions_asked: Mapped[int] = mapped_column(Integer, default=0)
+    questions_answered: Mapped[int] = mapped_column(Integer, default=0)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    #: the learning session's own decisions (AtigSession.export_ledger)
+    ledger: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    token_hash: Mapped[str] = mapped_column(String(128))
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow)
+
+
+class Query(Base):
+    __tablename__ = "queries"
+    __table_args__ = (
+        UniqueConstraint("job_id", "key", name="uq_queries_job_key"),
+        Index("ix_queries_job_status", "job_id", "status"),
+    )
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"))
+    seq: Mapped[int] = mapped_column(Integer)
+    #: "membership" | "demonstrate" | "confirm"
+    kind: Mapped[str] = mapped_column(String(16))
+    #: what makes the query unique within its job, e.g. "m:0,1,2" or "d:0" or "c:1:0,1"
+    key: Mapped[str] = mapped_column(String(512))
+    word: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+    purpose: Mapped[str] = mapped_column(String(128), default="")
+    reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    demonstrations_wanted: Mapped[int] = mapped_column(Integer, default=0)
+    #: "open" | "answered" | "obsolete"
+    status: Mapped[str] = mapped_column(String(16), default="open")
+    lease_holder: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    lease_expires_at: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class AnswerRow(Base):
+    __tablename__ = "answers"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    query_id: Mapped[str] = mapped_column(ForeignKey("queries.id"), unique=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    accepted: Mapped[bool] = mapped_column(Boolean)
+    completed_at: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    #: digest of the canonical answer body, for idempotent retries
+    digest: Mapped[str] = mapped_column(String(64))
+    demonstrator: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class DemonstrationRow(Base):
+    __tablename__ = "demonstrations"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    answer_id: Mapped[int] = mapped_column(ForeignKey("answers.id"))
+    start_row: Mapped[int] = mapped_column(Integer)
+    start_col: Mapped[int] = mapped_column(Integer)
+    actions: Mapped[list[Any]] = mapped_column(JSON)
+    word: Mapped[list[Any]] = mapped_column(JSON)
+
+
+class HypothesisRow(Base):
+    __tablename__ = "hypotheses"
+    __table_args__ = (UniqueConstraint("job_id", "iteration", name="uq_hypotheses_job_iteration"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    iteration: Mapped[int] = mapped_column(Integer)
+    dfa: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class ModelRow(Base):
+    """A training checkpoint per (job, iteration); ``done`` once training finished."""
+
+    __tablename__ = "models"
+    __table_args__ = (UniqueConstraint("job_id", "iteration", name="uq_models_job_iteration"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    iteration: Mapped[int] = mapped_column(Integer)
+    step: Mapped[int] = mapped_column(Integer, default=0)
+    done: Mapped[bool] = mapped_column(Boolean, default=False)
+    state: Mapped[bytes] = mapped_column(LargeBinary)
+    memory_kind: Mapped[str] = mapped_column(String(32))
+    updated_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow)
+
+
+class JobEvent(Base):
+    __tablename__ = "job_events"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    kind: Mapped[str] = mapped_column(String(32))
+    data: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
