@@ -41,11 +41,18 @@ def test_unexecutable_words_are_false_without_asking() -> None:
         return 3 not in w
 
     k = Knowledge(task_like=True, executable=executable)
-    assert k.lookup((0, 3)) is False and k.lookup((0, 3)) is False
+    assert k.lookup((3,)) is None  # settled by (), the longest executable prefix
+    assert k.lookup((0, 3)) is None  # ...but (0, 3) is as complete as (0,) is
+    assert k.question_for((0, 3, 1)) == (0,)
     assert calls.count((0, 3)) == 1  # cached
     assert k.lookup((0, 1)) is None
     c = k.record(Answer((0, 3), True, completed_at=2))
     assert c is not None and "execute" in c.reason
+    assert k.record(Answer((0,), False)) is None
+    assert k.lookup((0, 3, 2)) is False
+    k2 = Knowledge(task_like=True, executable=executable)
+    assert k2.record(Answer((0, 1), True, completed_at=1)) is None
+    assert k2.lookup((0, 3)) is True  # completed at (0,): permanent, executable or not
 
 
 def test_conflicts_are_reported_not_believed() -> None:

@@ -99,8 +99,37 @@ class Knowledge:
                 return (False, src,
                         f"it is a prefix of {list(src.word)}, which does not complete the task")
         if not self.is_executable(w):
-            return (False, None, "the map can't execute it")
+            k = self._executable_prefix(w)
+            if not self.task_like or k is None:
+                return (False, None, "the map can't execute it")
+            # Completion is permanent, so beyond what the map can execute the answer is that
+            # of the longest executable prefix: True exactly when the task completed there.
+            inner = self._explain(w[:k])
+            if inner is None:
+                return None
+            return (inner[0], inner[1], f"the map can't execute it past {list(w[:k])}, and "
+                    f"{list(w[:k])} {'completes' if inner[0] else 'does not complete'} the task")
         return None
+
+    def _executable_prefix(self, w: Word) -> int | None:
+        """Length of the longest prefix of ``w`` the map can execute (None: not even the empty word)."""
+        for k in range(len(w) - 1, -1, -1):
+            if self.is_executable(w[:k]):
+                return k
+        return None
+
+    def question_for(self, word: Sequence[int]) -> Word:
+        """The word to put to the demonstrator to settle ``word``.
+
+        For an unexecutable word of a task that is its longest executable prefix (see
+        :meth:`_explain`); any other word is asked as it is.
+        """
+        w = tuple(word)
+        if self.task_like and self.executable is not None and not self.is_executable(w):
+            k = self._executable_prefix(w)
+            if k is not None:
+                return w[:k]
+        return w
 
     # -- writing ---------------------------------------------------------------------------
     def facts_of(self, answer: Answer) -> list[tuple[Word, bool]]:
@@ -127,6 +156,13 @@ class Knowledge:
     def check(self, answer: Answer) -> Conflict | None:
         """The conflict this answer would cause, if any (nothing is recorded)."""
         facts = self.facts_of(answer)
+        w = answer.word
+        if answer.accepted and self.executable is not None and not self.is_executable(w):
+            k = self._executable_prefix(w)
+            if k is None or answer.completed_at is None or answer.completed_at > k:
+                where = "at all" if k is None else f"past {list(w[:k])}"
+                return Conflict(answer, (), f"{list(w)}: the map can't execute it {where}, so the "
+                                "task can't have completed after that")
         for word, value in facts:
             known = self._explain(word)
             if known is not None and known[0] != value:

@@ -92,7 +92,8 @@ class LStar:
         while True:
             item = self._current
             if isinstance(item, Need):
-                unknown = [w for w in item.words if self.knowledge.lookup(w) is None]
+                unknown = [self.knowledge.question_for(w) for w in item.words
+                           if self.knowledge.lookup(w) is None]
                 if unknown:
                     return Questions(self._reduce(unknown, item.sequential))
                 self._current = self._gen.send(None)

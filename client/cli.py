@@ -1,0 +1,258 @@
+"""The `atig` command line: serve, run (the main job, embedded), oracle, jobs, reproduce."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import sys
+import threading
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+console = Console()
+
+
+# -- serve -----------------------------------------------------------------------------------------
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    overrides = {}
+    if args.database_url:
+        overrides["database_url"] = args.database_url
+    settings = Settings(**overrides)
+    app = create_app(settings)
+
+    @app.on_event("startup")
+    async def _announce() -> None:  # pragma: no cover - printed for the operator
+        token = app.state.generated_admin_token
+        if token:
+            console.print(f"[bold]admin token[/] (generated, stored hashed; shown once): {token}")
+        console.print(f"ATIG-DIRL on http://{args.host}:{args.port}  (API docs at /docs)")
+
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
+    return 0
+
+
+# -- run -------------------------------------------------------------------------------------------
+def _dfa_table(dfa) -> Table:
+    t = Table(title="learned DFA", show_lines=False)
+    t.add_column("state")
+    for a in range(dfa.n_symbols):
+        t.add_column(f"R{a}")
+    for q in range(dfa.n_states):
+        mark = ("→ " if q == dfa.initial else "") + dfa.name(q) + (" ✓" if q in dfa.accepting else "")
+        t.add_row(mark, *[dfa.name(dfa.step(q, a)) for a in range(dfa.n_symbols)])
+    return t
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import torch
+
+    from server.learning.dfa import DFA, DFAFormatError, load_task
+    from server.learning.svg import dfa_svg
+
+    from .api import AtigClient
+    from .embedded import EmbeddedServer
+    from .oracle import ScriptedOracle
+
+    torch.set_num_threads(1)
+    try:
+        task = load_task(args.task)
+    except DFAFormatError as exc:
+        console.print(f"[red]{exc}[/]")
+        return 2
+    h, w = args.size
+    run_dir = Path(args.out) / time.strftime("%Y%m%d-%H%M%S")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(16)
+    t0 = time.monotonic()
+    with EmbeddedServer(run_dir, token) as srv:
+        admin = AtigClient(srv.url, token)
+        m = admin.generate_map(h, w, args.map_seed)
+        params = {"seed": args.seed, "demonstrations_per_word": args.demos}
+        if args.max_steps:
+            params["max_steps"] = args.max_steps
+        job = admin.create_job(m["id"], "atig-dirl", params)
+        stop = threading.Event()
+        oracle = ScriptedOracle(AtigClient(srv.url, job["demonstrator_token"]), job["id"], task,
+                                seed=args.seed, stop=stop)
+        worker = threading.Thread(target=oracle.run, kwargs={"poll": 1.0}, daemon=True)
+        worker.start()
+        state = job
+        with Live(console=console, refresh_per_second=4, transient=True) as live:
+            while state["status"] not in ("succeeded", "failed", "cancelled"):
+                time.sleep(0.25)
+                state = admin.job(job["id"])
+                sr = state["success_ratio"]
+                live.update(
+                    f"[bold]{state['status']}[/] · {state['phase']} · iteration {state['iteration']}"
+                    f" · questions {state['questions_answered']}/{state['questions_asked']}"
+                    f" · success {'-' if sr is None else f'{sr:.3f}'}"
+                    f" · {time.monotonic() - t0:.0f}s")
+        stop.set()
+        worker.join(timeout=10)
+        hyps = admin.hypotheses(job["id"])
+        wall = time.monotonic() - t0
+    if state["status"] != "succeeded" or not hyps:
+        console.print(f"[red]job {state['status']}[/]: {state.get('error') or state['phase']}")
+        return 1
+    dfa = DFA.from_json(hyps[-1]["dfa"])
+    exact = dfa.equivalent(task)
+    console.print(_dfa_table(dfa))
+    console.print(f"success ratio on the training map: [bold]{state['success_ratio']:.3f}[/]")
+    console.print(f"DFA equivalent to the task: [bold]{exact}[/] · iterations: {state['iteration']}"
+                  f" · questions put to the demonstrator: {state['questions_answered']}"
+                  f" · wall time: [bold]{wall:.1f}s[/]")
+    report = {"task": args.task, "map": {"height": h, "width": w, "seed": args.map_seed},
+              "job_id": job["id"], "dfa": dfa.to_json(), "dfa_equivalent_to_task": exact,
+              "success_ratio": state["success_ratio"], "iterations": state["iteration"],
+              "questions": state["questions_answered"], "history": state["history"],
+              "wall_seconds": round(wall, 2)}
+    (run_dir / "report.json").write_text(json.dumps(report, indent=2))
+    (run_dir / "dfa.svg").write_text(dfa_svg(dfa))
+    (run_dir / "dfa.dot").write_text(dfa.to_dot())
+    lines = [f"# ATIG-DIRL run: {args.task} on a {h}x{w} map (seed {args.map_seed})", "",
+             f"- DFA equivalent to the task: **{exact}** ({dfa.n_states} states)",
+             f"- success ratio on the training map: **{state['success_ratio']:.3f}**",
+             f"- iterations: {state['iteration']}; questions: {state['questions_answered']}",
+             f"- wall time: {wall:.1f} s", "", "![learned DFA](dfa.svg)", "",
+             "| iteration | states | training steps | success | counterexample (source) |",
+             "|---|---|---|---|---|"]
+    for it in state["history"]:
+        cx = it.get("counterexample")
+        lines.append(f"| {it['iteration']} | {it['states']} | {it['training_steps']} | "
+                     f"{it['success_ratio'] if it['success_ratio'] is not None else '-'} | "
+                     f"{cx if cx else '-'} ({it.get('counterexample_source') or '-'}) |")
+    (run_dir / "report.md").write_text("\n".join(lines) + "\n")
+    console.print(f"report: {run_dir / 'report.md'}")
+    return 0 if exact else 1
+
+
+# -- oracle ----------------------------------------------------------------------------------------
+def cmd_oracle(args: argparse.Namespace) -> int:
+    from server.learning.dfa import DFAFormatError, load_task
+
+    from .api import AtigClient
+    from .oracle import ScriptedOracle
+
+    try:
+        task = load_task(args.task)
+    except DFAFormatError as exc:
+        console.print(f"[red]{exc}[/]")
+        return 2
+    client = AtigClient(args.url, args.token, retry_for=args.retry_for, demonstrator=args.name)
+
+    def show(kind, word, accepted) -> None:
+        console.print(f"{kind} {list(word) if word is not None else ''} -> {accepted}")
+
+    status = ScriptedOracle(client, args.job, task, seed=args.seed,
+                            on_answer=None if args.quiet else show).run()
+    console.print(f"job {args.job}: {status}")
+    return 0 if status == "succeeded" else 1
+
+
+# -- jobs ------------------------------------------------------------------------------------------
+def _client(args):
+    from .api import AtigClient
+
+    token = args.token or os.environ.get("ATIG_TOKEN") or os.environ.get("ATIG_ADMIN_TOKEN")
+    if not token:
+        console.print("[red]give --token or set ATIG_TOKEN[/]")
+        raise SystemExit(2)
+    return AtigClient(args.url, token)
+
+
+def cmd_jobs(args: argparse.Namespace) -> int:
+    client = _client(args)
+    if args.action is None:
+        t = Table(title="jobs")
+        for col in ("id", "method", "status", "phase", "iter", "success", "questions"):
+            t.add_column(col)
+        for j in client.jobs():
+            sr = j["success_ratio"]
+            t.add_row(j["id"], j["method"], j["status"], j["phase"], str(j["iteration"]),
+                      "-" if sr is None else f"{sr:.3f}",
+                      f"{j['questions_answered']}/{j['questions_asked']}")
+        console.print(t)
+        return 0
+    if not args.job_id:
+        console.print("[red]give a job id[/]")
+        return 2
+    if args.action == "show":
+        console.print_json(json.dumps(client.job(args.job_id)))
+        return 0
+    for ev_id, kind, data in client.events(args.job_id):
+        console.print(f"[dim]{ev_id}[/] [bold]{kind}[/] {data}")
+    return 0
+
+
+# -- reproduce -------------------------------------------------------------------------------------
+def _reproduce_module():
+    from server.experiments import reproduce
+
+    return reproduce
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="atig", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("serve", help="run the server")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--database-url", default=None,
+                   help="SQLAlchemy URL (default: ATIG_DATABASE_URL, else a SQLite file)")
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("run", help="the main job, embedded: server, job and scripted oracle")
+    p.add_argument("--task", default="task3", help="task1, task2, task3 or a task file")
+    p.add_argument("--map-seed", type=int, default=0)
+    p.add_argument("--size", type=int, nargs=2, default=(16, 16), metavar=("H", "W"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--demos", type=int, default=10, help="demonstrations per positive word")
+    p.add_argument("--max-steps", type=int, default=0, help="gradient step budget per iteration")
+    p.add_argument("--out", default="runs", help="where the run's database and report go")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("oracle", help="the scripted demonstrator for a running job")
+    p.add_argument("--url", required=True)
+    p.add_argument("--token", required=True)
+    p.add_argument("--job", required=True)
+    p.add_argument("--task", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--name", default=None, help="demonstrator name (one open lease each)")
+    p.add_argument("--retry-for", type=float, default=120.0,
+                   help="seconds to keep retrying while the server is away")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_oracle)
+
+    p = sub.add_parser("jobs", help="monitor jobs over REST")
+    p.add_argument("action", nargs="?", choices=["show", "watch"])
+    p.add_argument("job_id", nargs="?")
+    p.add_argument("--url", default=os.environ.get("ATIG_URL", "http://127.0.0.1:8000"))
+    p.add_argument("--token", default=None, help="admin or demonstrator token (or ATIG_TOKEN)")
+    p.set_defaults(func=cmd_jobs)
+
+    p = sub.add_parser("reproduce", help="the paper's table: 3 tasks x 3 methods x unseen maps")
+    try:
+        _reproduce_module().add_arguments(p)
+        p.set_defaults(func=lambda a: _reproduce_module().main(a))
+    except ImportError:  # pragma: no cover
+        p.set_defaults(func=lambda a: (console.print("[red]reproduce is not available[/]"), 2)[1])
+
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
