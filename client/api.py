@@ -23,6 +23,7 @@ class ApiError(RuntimeError):
 @dataclass
 class Lease:
     id: str
+    seq: int
     kind: str
     word: tuple[int, ...] | None
     demonstrations_wanted: int
@@ -147,7 +148,7 @@ class AtigClient:
         if r.status_code != 200:
             raise ApiError(r.status_code, _detail(r))
         d = r.json()
-        return Lease(d["id"], d["kind"], None if d["word"] is None else tuple(d["word"]),
+        return Lease(d["id"], d["seq"], d["kind"], None if d["word"] is None else tuple(d["word"]),
                      d["demonstrations_wanted"], d["lease_expires_at"], d["purpose"],
                      d.get("reason"))
 

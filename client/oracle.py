@@ -51,7 +51,7 @@ class ScriptedOracle:
         demo = self._world()
         n = max(lease.demonstrations_wanted, 1)
         if lease.kind == "demonstrate":
-            demos = demo.demonstrate(n)
+            demos = demo.demonstrate(n, key=lease.seq)
             body = {"accepted": True, "demonstrations": [demo_json(d) for d in demos]}
         else:
             ans, demos = demo.answer(lease.word or (), n)

@@ -15,6 +15,7 @@ from fastapi.staticfiles import StaticFiles
 
 from .api import jobs, maps, queries
 from .api.auth import ensure_admin_token
+from .api.limits import BodyLimit
 from .db.session import Database
 from .jobs.runner import JobRunner
 from .settings import Settings, get_settings
@@ -50,11 +51,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(
         title="ATIG-DIRL",
         summary="Active task-inference-guided deep inverse reinforcement learning, as a service",
-        version="0.1.0", lifespan=lifespan, max_body_size=settings.max_body_bytes,
+        version="0.1.0", lifespan=lifespan,
     )
     app.state.settings = settings
     app.state.db = db
     app.state.runner = None
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "POST"], allow_headers=["Authorization",

@@ -246,20 +246,14 @@ def evaluate(job_id: str, body: EvaluationIn, request: Request,
                          "the source job's learned DFA", results=results, mean=mean)
 
 
-@router.get("/{job_id}/events", summary="Server-Sent Events of the job's progress",
-            response_class=EventSourceResponse)
-async def events(job_id: str, request: Request, who: Principal = Depends(principal),
+def _events_from(job_id: str, request: Request, who: Principal = Depends(principal),
                  last_event_id: str | None = Header(None, alias="Last-Event-ID"),
                  after: int | None = Query(None, ge=0, description="resume after this event id"),
-                 ) -> EventSourceResponse:
+                 ) -> int:
+    """Checks made before the stream starts (so they can still answer 4xx)."""
     who.require_job(job_id)
-    db = db_of(request)
-
-    def head() -> None:
-        with db.session() as s:
-            get_job(s, job_id)
-
-    await run_in_threadpool(head)
+    with db_of(request).session() as s:
+        get_job(s, job_id)
     start = after or 0
     if last_event_id is not None:
         try:
@@ -267,6 +261,18 @@ async def events(job_id: str, request: Request, who: Principal = Depends(princip
         except ValueError:
             raise HTTPException(status.HTTP_400_BAD_REQUEST,
                                 "Last-Event-ID must be an event id") from None
+    return start
+
+
+@router.get("/{job_id}/events", summary="Server-Sent Events of the job's progress",
+            response_class=EventSourceResponse,
+            description="Every change to the job as an event (status, query, answer, progress, "
+                        "hypothesis, conflict, finished), each with its id; reconnect with "
+                        "`Last-Event-ID` (or `?after=`) to resume. The stream ends after the job "
+                        "has ended and every event was sent.")
+async def events(job_id: str, request: Request,
+                 start: int = Depends(_events_from)) -> AsyncIterator[ServerSentEvent]:
+    db = db_of(request)
 
     def fetch(since: int) -> tuple[list[JobEvent], bool]:
         with db.session() as s:
@@ -276,20 +282,17 @@ async def events(job_id: str, request: Request, who: Principal = Depends(princip
             job = s.get(Job, job_id)
             return rows, job is not None and job.status not in UNFINISHED
 
-    async def stream() -> AsyncIterator[ServerSentEvent]:
-        since = start
-        while True:
-            rows, ended = await run_in_threadpool(fetch, since)
-            for r in rows:
-                since = r.id
-                yield ServerSentEvent(id=str(r.id), event=r.kind, data=r.data)
-            if ended and not rows:
-                return
-            if await request.is_disconnected():
-                return
-            await asyncio.sleep(0.3)
-
-    return EventSourceResponse(stream())
+    since = start
+    while True:
+        rows, ended = await run_in_threadpool(fetch, since)
+        for r in rows:
+            since = r.id
+            yield ServerSentEvent(id=str(r.id), event=r.kind, data=r.data)
+        if ended and not rows:
+            return
+        if await request.is_disconnected():
+            return
+        await asyncio.sleep(0.3)
 
 
 def job_map(s, job: Job) -> MapRow:

@@ -54,7 +54,8 @@ def _lease_once(db, job_id: str, holder: str, ttl: float) -> LeaseOut | None:
 
 
 def _lease_out(q: QueryRow) -> LeaseOut:
-    return LeaseOut(id=q.id, kind=q.kind, word=q.word, demonstrations_wanted=q.demonstrations_wanted,
+    return LeaseOut(id=q.id, seq=q.seq, kind=q.kind, word=q.word,
+                    demonstrations_wanted=q.demonstrations_wanted,
                     lease_expires_at=q.lease_expires_at, purpose=q.purpose, reason=q.reason)
 
 

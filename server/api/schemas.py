@@ -111,6 +111,8 @@ class JobCreated(JobOut):
 # -- queries -------------------------------------------------------------------------------------
 class LeaseOut(BaseModel):
     id: str
+    #: the query's number within its job (1, 2, ...), in the order the job asked
+    seq: int
     kind: Literal["membership", "demonstrate", "confirm"]
     word: list[int] | None
     demonstrations_wanted: int

@@ -23,11 +23,12 @@ class ScriptedDemonstrator:
         self.world = world
         self.task = task
         self.n = demonstrations_per_word
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
         self.questions = 0
         self.free_demonstrations = 0
 
-    def answer(self, word: Sequence[int], n: int | None = None) -> tuple[Answer, list[Demonstration]]:
+    def answer(self, word: Sequence[int],
+               n: int | None = None) -> tuple[Answer, list[Demonstration]]:
         """The truthful answer to ``word`` and, when it completes the task, demonstrations."""
         self.questions += 1
         w = tuple(int(a) for a in word)
@@ -37,27 +38,38 @@ class ScriptedDemonstrator:
         demos = self.demonstrations(w, self.n if n is None else n)
         return Answer(w, True, completed_at=k), demos
 
+    def _rng(self, *key: int) -> np.random.Generator:
+        # a function of the question, not of the order questions come in: a run interrupted
+        # and resumed sees the same demonstrations as an uninterrupted one
+        return np.random.default_rng([self.seed, *key])
+
     def demonstrations(self, word: Word, n: int) -> list[Demonstration]:
         """``n`` shortest demonstrations of ``word`` from random start cells."""
         out: list[Demonstration] = []
-        cells = self.rng.permutation(self.world.n_cells)
+        rng = self._rng(1, len(word), *word)
+        cells = rng.permutation(self.world.n_cells)
         for c in cells:
             if len(out) >= n:
                 break
-            found = plan(self.world, word, start=self.world.cell(int(c)), rng=self.rng)
+            found = plan(self.world, word, start=self.world.cell(int(c)), rng=rng)
             if found is not None:
                 out.append(Demonstration.of(found[0], found[1]))
         return out
 
-    def demonstrate(self, n: int | None = None) -> list[Demonstration]:
-        """Free demonstrations: the task done by a shortest route from random start cells."""
+    def demonstrate(self, n: int | None = None, key: int | None = None) -> list[Demonstration]:
+        """Free demonstrations: the task done by a shortest route from random start cells.
+
+        ``key`` names the request (the same key, the same demonstrations); by default the
+        k-th call is request k.
+        """
         self.free_demonstrations += 1
         n = self.n if n is None else n
         out: list[Demonstration] = []
-        for c in self.rng.permutation(self.world.n_cells):
+        rng = self._rng(2, self.free_demonstrations if key is None else key)
+        for c in rng.permutation(self.world.n_cells):
             if len(out) >= n:
                 break
-            path = shortest_completion(self.world, self.task, self.world.cell(int(c)), self.rng)
+            path = shortest_completion(self.world, self.task, self.world.cell(int(c)), rng)
             if path is not None:
                 out.append(Demonstration.of(self.world.cell(int(c)), path))
         return out

@@ -1,0 +1,1 @@
+"""Experiments that measure the learning core against the paper (no web or database layers)."""

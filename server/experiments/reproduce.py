@@ -1,0 +1,602 @@
+"""``atig reproduce``: the paper's experiment, measured by our own software.
+
+For each task: ATIG-DIRL on a training map with the scripted demonstrator (L* task
+inference + deep MaxEnt IRL on the product MDP), then the two baselines of the paper —
+memoryless deep MaxEnt IRL and IRL with four "visited" bits (IRL-IB) — trained on exactly the
+demonstrations ATIG-DIRL used, with the same training budget (gradient steps, learning rate,
+stopping rule, rollouts). This is repeated on several training maps, each with its own
+demonstrations from the scripted demonstrator (one training map is a noisy estimate of a
+method). Every learned reward is then planned with (soft value iteration) on freshly generated
+unseen test maps and its success ratio measured by Monte Carlo rollouts, judged by the *true*
+task on the rollout's subgoal word (completion is permanent). The baselines have no notion
+of task completion, so their episodes run to the horizon.
+
+Writes ``results.md``, ``results.json``, training-curve figures (``results-training-*.png``),
+a test-success figure (``results-test.png``) and the learned DFAs (``dfa-*.png``).
+
+Run: ``python -m server.experiments.reproduce [--tasks task1,task2,task3] [--test-maps 10]
+[--seed S] [--quick] [--out docs]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from server.learning.atig import AtigParams, memory_for, run_atig
+from server.learning.demonstrator import ScriptedDemonstrator
+from server.learning.dfa import DFA, load_task
+from server.learning.evaluate import rollout, success_ratio, task_judge
+from server.learning.mapgen import generate_map
+from server.learning.product import Memory
+from server.learning.reward_net import RewardNet
+from server.learning.training import Trainer, TrainingParams, build_net, plan_policy
+from server.learning.world import GridMap
+
+METHODS: tuple[str, ...] = ("atig-dirl", "irl-ib", "memoryless")
+METHOD_LABELS = {"atig-dirl": "ATIG-DIRL", "irl-ib": "IRL-IB", "memoryless": "Memoryless IRL"}
+TASKS: tuple[str, ...] = ("task1", "task2", "task3")
+
+#: The paper's table: mean and standard deviation of the success ratio on 10 test maps.
+PAPER: dict[str, dict[str, tuple[float, float]]] = {
+    "task1": {"atig-dirl": (0.95, 0.02), "irl-ib": (0.93, 0.02), "memoryless": (0.002, 0.004)},
+    "task2": {"atig-dirl": (0.95, 0.03), "irl-ib": (0.89, 0.04), "memoryless": (0.02, 0.03)},
+    "task3": {"atig-dirl": (0.96, 0.02), "irl-ib": (0.11, 0.06), "memoryless": (0.003, 0.006)},
+}
+
+#: Test map seeds start here (plus seed * 1000): disjoint from the training maps' seeds.
+TEST_SEED_OFFSET = 500
+MAX_MAPS = 500
+
+
+# -- budgets ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Budget:
+    """Everything that sizes the experiment; the same training budget for every method."""
+
+    training: TrainingParams
+    training_maps: int = 3
+    test_maps: int = 10
+    test_rollouts: int = 1000
+    demonstrations_per_word: int = 10
+    map_size: int = 16
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def full_budget(test_maps: int = 10, training_maps: int = 3) -> Budget:
+    # min_steps 50: the stopping rule alone stops ATIG-DIRL at step 30 with a success ratio
+    # of 1.00 on the training map, before the reward has grown the scale that makes the
+    # soft policy decisive on unseen maps; 50 steps is where the prototype transferred.
+    # 500 rollouts per evaluation keep the Monte Carlo noise of the stopping rule
+    # (|change| < epsilon) well below the typical change between evaluations.
+    tp = TrainingParams(gamma=0.95, learning_rate=5e-3, max_steps=150, min_steps=50,
+                        eval_every=10, epsilon=0.01, rollouts=500)
+    return Budget(tp, training_maps=training_maps, test_maps=test_maps, test_rollouts=1000)
+
+
+def quick_budget(test_maps: int = 1, training_maps: int = 1) -> Budget:
+    tp = TrainingParams(gamma=0.95, learning_rate=5e-3, max_steps=30, min_steps=20,
+                        eval_every=10, epsilon=0.01, rollouts=100)
+    return Budget(tp, training_maps=training_maps, test_maps=test_maps, test_rollouts=200,
+                  demonstrations_per_word=5)
+
+
+def map_seeds(seed: int, training_maps: int, test_maps: int) -> tuple[list[int], list[int]]:
+    """Training map seeds ``seed*1000 + k`` and test map seeds ``seed*1000 + 500 + j``."""
+    if not (1 <= training_maps <= MAX_MAPS and 1 <= test_maps <= MAX_MAPS):
+        raise ValueError(f"between 1 and {MAX_MAPS} training and test maps")
+    base = seed * 1000
+    train = [base + k for k in range(training_maps)]
+    test = [base + TEST_SEED_OFFSET + j for j in range(test_maps)]
+    assert not set(train) & set(test)
+    return train, test
+
+
+# -- progress -----------------------------------------------------------------------------------
+class Bars:
+    """Progress bars (rich) for the long parts; silent when disabled."""
+
+    def __init__(self, enabled: bool, total_runs: int) -> None:
+        self.enabled = enabled
+        self._progress = None
+        if enabled:
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+            )
+
+            self._progress = Progress(
+                TextColumn("{task.description:<44}"), BarColumn(), MofNCompleteColumn(),
+                TimeElapsedColumn(), console=Console(stderr=True), transient=False)
+            self._runs = self._progress.add_task("training runs", total=total_runs)
+            self._steps = self._progress.add_task("gradient steps", total=1)
+            self._maps = self._progress.add_task("test maps", total=1, visible=False)
+
+    def __enter__(self) -> Bars:
+        if self._progress is not None:
+            self._progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+    def run_started(self, description: str, max_steps: int) -> None:
+        if self._progress is not None:
+            self._progress.update(self._steps, description=description, total=max_steps,
+                                  completed=0)
+
+    def step(self, step: int, success: float) -> None:
+        if self._progress is not None:
+            self._progress.update(self._steps, completed=step)
+
+    def note(self, description: str) -> None:
+        if self._progress is not None:
+            self._progress.update(self._steps, description=description)
+
+    def run_done(self) -> None:
+        if self._progress is not None:
+            self._progress.advance(self._runs)
+
+    def maps_started(self, description: str, total: int) -> None:
+        if self._progress is not None:
+            self._progress.update(self._maps, description=description, total=total,
+                                  completed=0, visible=True)
+
+    def map_done(self) -> None:
+        if self._progress is not None:
+            self._progress.advance(self._maps)
+
+    def log(self, message: str) -> None:
+        if self._progress is not None:
+            self._progress.console.print(message)
+
+
+# -- one method on one training map -------------------------------------------------------------
+@dataclass
+class Model:
+    """A learned reward and the memory it was trained with."""
+
+    net: RewardNet
+    memory: Memory
+
+
+@dataclass
+class Run:
+    method: str
+    map_seed: int
+    model: Model
+    #: training success ratio curve of the (final) training run, as (step, ratio)
+    curve: list[tuple[int, float]]
+    gradient_steps: int  # of the final run
+    total_gradient_steps: int  # all training runs (ATIG-DIRL trains once per iteration)
+    demonstrations: int
+    wall_s: float
+    iterations: int | None = None
+    questions: int | None = None
+    free_demonstrations: int | None = None
+    dfa: DFA | None = None
+    dfa_exact: bool | None = None
+    counterexamples: list[dict[str, Any]] = field(default_factory=list)
+    train: float = 0.0
+    test: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "map_seed": self.map_seed,
+            "train": self.train,
+            "test": self.test,
+            "test_mean": float(np.mean(self.test)) if self.test else None,
+            "test_std": float(np.std(self.test)) if self.test else None,
+            "gradient_steps": self.gradient_steps,
+            "total_gradient_steps": self.total_gradient_steps,
+            "demonstrations": self.demonstrations,
+            "curve": [[int(s), float(b)] for s, b in self.curve],
+            "wall_s": round(self.wall_s, 2),
+        }
+        if self.method == "atig-dirl":
+            d.update({
+                "iterations": self.iterations, "questions": self.questions,
+                "free_demonstrations": self.free_demonstrations,
+                "dfa_exact": self.dfa_exact,
+                "dfa_states": self.dfa.n_states if self.dfa is not None else None,
+                "counterexamples": self.counterexamples,
+                "dfa": self.dfa.to_json() if self.dfa is not None else None,
+            })
+        return d
+
+
+def success_on_map(model: Model, world: GridMap, task: DFA, gamma: float, n: int,
+                   seed: Sequence[int]) -> float:
+    """Plan with the learned reward on ``world`` (soft VI) and measure the true task's success."""
+    mdp, policy = plan_policy(model.net, world, model.memory, gamma)
+    rng = np.random.default_rng(list(seed))
+    ro = rollout(mdp, policy.numpy(), n, rng)
+    return success_ratio(ro.words, task_judge(task))
+
+
+def run_atig_dirl(world: GridMap, task: DFA, map_seed: int, budget: Budget, bars: Bars,
+                  label: str) -> tuple[Run, list]:
+    t0 = time.perf_counter()
+    demonstrator = ScriptedDemonstrator(world, task, budget.demonstrations_per_word,
+                                        seed=map_seed + 10_000)
+    params = AtigParams(demonstrations_per_word=budget.demonstrations_per_word,
+                        training=replace(budget.training, seed=map_seed), seed=map_seed)
+    bars.run_started(f"{label} ATIG-DIRL: task inference", budget.training.max_steps)
+
+    def on_progress(kind: str, info: dict[str, Any]) -> None:
+        if kind == "train":
+            bars.run_started(f"{label} ATIG-DIRL iteration {info['iteration'] + 1}",
+                             budget.training.max_steps)
+        elif kind == "step":
+            bars.step(info["step"], info["success"])
+        elif kind == "questions":
+            bars.note(f"{label} ATIG-DIRL: {info['purpose']}")
+
+    result = run_atig(world, demonstrator, params, on_progress=on_progress)
+    assert result.training is not None and result.memory is not None
+    net = build_net(result.memory, params.training.seed)
+    net.load_state_dict(result.training.net_state)
+    last = result.iterations[-1]
+    run = Run(
+        method="atig-dirl", map_seed=map_seed, model=Model(net, result.memory),
+        curve=[(int(s), float(b)) for s, b in last["success_curve"]],
+        gradient_steps=int(last["training_steps"]),
+        total_gradient_steps=sum(int(it["training_steps"]) for it in result.iterations),
+        demonstrations=len(result.demonstrations), wall_s=time.perf_counter() - t0,
+        iterations=len(result.iterations), questions=result.questions,
+        free_demonstrations=result.free_demonstrations, dfa=result.dfa,
+        dfa_exact=result.dfa is not None and result.dfa.equivalent(task),
+        counterexamples=[{"word": list(c.word), "source": c.source, "iteration": c.iteration}
+                         for c in result.counterexamples],
+    )
+    bars.run_done()
+    return run, result.demonstrations
+
+
+def run_baseline(method: str, world: GridMap, task: DFA, demos: list, map_seed: int,
+                 budget: Budget, bars: Bars, label: str) -> Run:
+    t0 = time.perf_counter()
+    memory = memory_for(method, None)
+    params = replace(budget.training, seed=map_seed)
+    bars.run_started(f"{label} {METHOD_LABELS[method]}", params.max_steps)
+    trainer = Trainer(world, memory, demos, params, task_judge(task))
+    state = trainer.run(on_step=bars.step)
+    run = Run(method=method, map_seed=map_seed, model=Model(trainer.net, memory),
+              curve=[(int(s), float(b)) for s, b in state.curve], gradient_steps=state.step,
+              total_gradient_steps=state.step, demonstrations=len(demos),
+              wall_s=time.perf_counter() - t0)
+    bars.run_done()
+    return run
+
+
+# -- the experiment -----------------------------------------------------------------------------
+def reproduce_task(task_name: str, train_worlds: dict[int, GridMap],
+                   test_worlds: dict[int, GridMap], budget: Budget, bars: Bars) -> dict[str, Any]:
+    task = load_task(task_name)
+    t0 = time.perf_counter()
+    runs: dict[str, list[Run]] = {m: [] for m in METHODS}
+    gamma = budget.training.gamma
+    for k, (map_seed, world) in enumerate(train_worlds.items()):
+        label = f"{task_name} map {k + 1}/{len(train_worlds)}"
+        atig, demos = run_atig_dirl(world, task, map_seed, budget, bars, label)
+        runs["atig-dirl"].append(atig)
+        for method in ("irl-ib", "memoryless"):
+            runs[method].append(run_baseline(method, world, task, demos, map_seed, budget,
+                                             bars, label))
+        bars.maps_started(f"{label}: test maps", len(test_worlds) * len(METHODS))
+        for method in METHODS:
+            run = runs[method][-1]
+            run.train = success_on_map(run.model, world, task, gamma, budget.test_rollouts,
+                                       (map_seed, 1))
+            for test_seed, test_world in test_worlds.items():
+                run.test.append(success_on_map(run.model, test_world, task, gamma,
+                                               budget.test_rollouts, (test_seed, 2)))
+                bars.map_done()
+        bars.log(f"{label}: " + ", ".join(
+            f"{METHOD_LABELS[m]} train {runs[m][-1].train:.3f} test "
+            f"{np.mean(runs[m][-1].test):.3f}" for m in METHODS))
+    wall = time.perf_counter() - t0
+    out: dict[str, Any] = {}
+    for method in METHODS:
+        rs = runs[method]
+        pooled = np.array([r.test for r in rs], dtype=np.float64)  # (training maps, test maps)
+        entry: dict[str, Any] = {
+            "test_mean": float(pooled.mean()),
+            "test_std": float(pooled.std()),
+            "train": float(np.mean([r.train for r in rs])),
+            "iterations": None, "questions": None, "dfa_exact": None,
+            "demonstrations": float(np.mean([r.demonstrations for r in rs])),
+            "gradient_steps": float(np.mean([r.gradient_steps for r in rs])),
+            "test_per_map": pooled.mean(axis=0).tolist(),
+            "paper_test_mean": PAPER.get(task_name, {}).get(method, (None, None))[0],
+            "paper_test_std": PAPER.get(task_name, {}).get(method, (None, None))[1],
+            "per_training_map": [r.summary() for r in rs],
+        }
+        if method == "atig-dirl":
+            entry.update({
+                "iterations": max(r.iterations or 0 for r in rs),
+                "questions": float(np.mean([r.questions or 0 for r in rs])),
+                "dfa_exact": all(bool(r.dfa_exact) for r in rs),
+                "total_gradient_steps": float(np.mean([r.total_gradient_steps for r in rs])),
+            })
+        out[method] = entry
+    out["wall_time_s"] = round(wall, 1)
+    out["_dfa"] = runs["atig-dirl"][0].dfa  # for the figure; dropped before JSON
+    return out
+
+
+def reproduce(tasks: Sequence[str], seed: int, budget: Budget, out_dir: Path,
+              progress: bool = True) -> dict[str, Any]:
+    """Run the experiment and write every output into ``out_dir``; returns results.json's dict."""
+    from server.experiments import plots
+
+    for t in tasks:
+        load_task(t)  # fail early on a bad task name
+    out_dir.mkdir(parents=True, exist_ok=True)
+    train_seeds, test_seeds = map_seeds(seed, budget.training_maps, budget.test_maps)
+    size = budget.map_size
+    train_worlds = {s: generate_map(size, size, seed=s) for s in train_seeds}
+    test_worlds = {s: generate_map(size, size, seed=s) for s in test_seeds}
+    t0 = time.perf_counter()
+    results: dict[str, Any] = {}
+    dfas: dict[str, DFA] = {}
+    runs_per_task = budget.training_maps * len(METHODS)
+    with Bars(progress, runs_per_task * len(tasks)) as bars:
+        for t in tasks:
+            r = reproduce_task(t, train_worlds, test_worlds, budget, bars)
+            dfa = r.pop("_dfa")
+            if dfa is not None:
+                dfas[t] = dfa
+            results[t] = r
+    wall = time.perf_counter() - t0
+    results["meta"] = {
+        "seed": seed,
+        "training_map_seeds": train_seeds,
+        "test_map_seeds": test_seeds,
+        "budget": budget.to_dict(),
+        "wall_time_s": round(wall, 1),
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+    }
+    figures = {
+        "training": plots.training_curves(results, tasks, out_dir),
+        "test": plots.test_bars(results, tasks, PAPER, out_dir),
+        "dfa": {t: plots.draw_dfa(d, out_dir / f"dfa-{plots.slug(t)}.png",
+                                  title=f"{t}: learned DFA") for t, d in dfas.items()},
+    }
+    results["meta"]["figures"] = {
+        "training": {t: p.name for t, p in figures["training"].items()},
+        "test": figures["test"].name,
+        "dfa": {t: {"file": p.name, "renderer": how} for t, (p, how) in figures["dfa"].items()},
+    }
+    (out_dir / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    (out_dir / "results.md").write_text(markdown(results, tasks))
+    return results
+
+
+# -- the report ---------------------------------------------------------------------------------
+def _f(x: float | None, nd: int = 2) -> str:
+    return "–" if x is None else f"{x:.{nd}f}"
+
+
+def _mmss(s: float) -> str:
+    m, sec = divmod(round(s), 60)
+    return f"{m} min {sec:02d} s"
+
+
+def markdown(results: dict[str, Any], tasks: Sequence[str]) -> str:
+    meta = results["meta"]
+    b = meta["budget"]
+    tp = b["training"]
+    n_train, n_test = b["training_maps"], b["test_maps"]
+    lines: list[str] = []
+    add = lines.append
+    add("# Reproduction: ATIG-DIRL against memoryless IRL and IRL-IB")
+    add("")
+    add("Generated by `atig reproduce` (`python -m server.experiments.reproduce`); every number "
+        "below was measured by this code, with the seeds listed at the end.")
+    add("")
+    add("**Protocol.** For each task, ATIG-DIRL runs on a 16x16 training map with the scripted "
+        "demonstrator (L* task inference, then deep MaxEnt IRL on the product MDP; "
+        "counterexamples from rollouts of the trained policy). The two baselines are trained on "
+        "exactly the demonstrations ATIG-DIRL used on that map, with the same training budget. "
+        f"This is repeated on {n_train} training map(s), each with its own demonstrations from "
+        "the scripted demonstrator. Every learned reward is then planned with (soft value "
+        f"iteration, gamma {tp['gamma']}) on {n_test} freshly generated unseen test maps "
+        f"(the same maps for every task and method) and its success ratio measured from "
+        f"{b['test_rollouts']} Monte Carlo rollouts per map from random unlabelled start cells, "
+        "judged by the true task on the rollout's subgoal word (completion is permanent). "
+        "ATIG-DIRL's episodes end when its DFA accepts; the baselines have no notion of task "
+        "completion, so theirs run to the horizon (4(H+W)+50 steps).")
+    add("")
+    add(f"## Test success ratio (mean and std over {n_train} training map(s) x {n_test} test "
+        "maps)")
+    add("")
+    add("| task | method | ours: test mean | ours: test std | paper: mean | paper: std | "
+        "ours: training map | DFA iterations | questions | demonstrations | gradient steps |")
+    add("|---|---|---|---|---|---|---|---|---|---|---|")
+    for t in tasks:
+        r = results[t]
+        for m in METHODS:
+            e = r[m]
+            it = "–" if e["iterations"] is None else str(e["iterations"])
+            if e["dfa_exact"] is not None:
+                it += " (exact)" if e["dfa_exact"] else " (NOT exact)"
+            q = "–" if e["questions"] is None else f"{e['questions']:.0f}"
+            steps = f"{e['gradient_steps']:.0f}"
+            if m == "atig-dirl" and e.get("total_gradient_steps", 0) > e["gradient_steps"]:
+                steps += f" ({e['total_gradient_steps']:.0f} over all iterations)"
+            add(f"| {t} | {METHOD_LABELS[m]} | **{_f(e['test_mean'], 3)}** | "
+                f"{_f(e['test_std'], 3)} | {_f(e['paper_test_mean'], 3)} | "
+                f"{_f(e['paper_test_std'], 3)} | {_f(e['train'], 3)} | {it} | {q} | "
+                f"{e['demonstrations']:.0f} | {steps} |")
+    add("")
+    add("Questions: membership queries put to the demonstrator (mean over training maps; the "
+        "server answers non-executable words itself, and words with an accepted prefix need no "
+        "question). Demonstrations: all demonstrations used for training (free demonstrations "
+        "plus those handed in with positive answers); the baselines get the same ones. Gradient "
+        "steps: of the final training run (mean over training maps), stopped by the rule below. "
+        "DFA iterations: the most over the training maps.")
+    add("")
+    add("## Per training map")
+    add("")
+    add("| task | training map seed | " + " | ".join(
+        f"{METHOD_LABELS[m]} train / test mean ± std" for m in METHODS)
+        + " | ATIG-DIRL iterations, questions, demonstrations |")
+    add("|---|---|" + "---|" * len(METHODS) + "---|")
+    for t in tasks:
+        r = results[t]
+        for k in range(n_train):
+            cells = []
+            for m in METHODS:
+                p = r[m]["per_training_map"][k]
+                cells.append(f"{p['train']:.3f} / {p['test_mean']:.3f} ± {p['test_std']:.3f}")
+            a = r["atig-dirl"]["per_training_map"][k]
+            exact = "exact" if a["dfa_exact"] else "NOT exact"
+            add(f"| {t} | {a['map_seed']} | " + " | ".join(cells)
+                + f" | {a['iterations']} ({exact}), {a['questions']}, {a['demonstrations']} |")
+    add("")
+    add("## Wall time")
+    add("")
+    add("| task | wall time |")
+    add("|---|---|")
+    for t in tasks:
+        add(f"| {t} | {_mmss(results[t]['wall_time_s'])} |")
+    add(f"| all (incl. figures: no) | {_mmss(meta['wall_time_s'])} |")
+    add("")
+    add(f"One process, {meta['torch_threads']} torch thread(s), Python {meta['python']}, "
+        f"torch {meta['torch']}, {meta['machine']}; the machine's 2 cores were shared with "
+        "other work, so times are indicative.")
+    add("")
+    add("## Figures")
+    add("")
+    figs = meta.get("figures", {})
+    for t in tasks:
+        f = figs.get("training", {}).get(t)
+        if f:
+            add(f"![training success ratio, {t}]({f})")
+    if figs.get("test"):
+        add("")
+        add(f"![test success ratio]({figs['test']})")
+    add("")
+    add("Training curves: the success ratio on the training map measured during training "
+        f"({tp['rollouts']} rollouts every {tp['eval_every']} gradient steps) for each training "
+        "map (thin lines) and their mean (thick; a stopped run holds its last value). "
+        "ATIG-DIRL's curve is its final iteration's training run (the paper reports the last "
+        "call to the IRL module).")
+    add("")
+    for t in tasks:
+        d = figs.get("dfa", {}).get(t)
+        if d:
+            add(f"![{t} learned DFA]({d['file']}) ")
+    add("")
+    add("Learned DFAs (from the first training map; rendered with "
+        + ", ".join(sorted({d["renderer"] for d in figs.get("dfa", {}).values()}) or ["–"])
+        + "). Double circles accept; `R0` building, `R1` tree, `R2` barrel, `R3` rock.")
+    add("")
+    add("## Budget")
+    add("")
+    add(f"- Training (every method, every run): Adam, learning rate {tp['learning_rate']}, "
+        f"gamma {tp['gamma']}, at most {tp['max_steps']} gradient steps; every "
+        f"{tp['eval_every']} steps the success ratio is measured from {tp['rollouts']} "
+        f"rollouts, and training stops once it changes by less than {tp['epsilon']} after at "
+        f"least {tp['min_steps']} steps. Soft VI tolerance {tp['vi_tol']}.")
+    add(f"- Demonstrations per positive word / free demonstration: {b['demonstrations_per_word']}"
+        "; ATIG-DIRL kappa 0.95, at most 8 iterations (the library's defaults).")
+    add(f"- Maps {b['map_size']}x{b['map_size']}; training map seeds "
+        f"{meta['training_map_seeds']}, test map seeds {meta['test_map_seeds']}; "
+        f"experiment seed {meta['seed']}.")
+    add("")
+    add(discussion(results, tasks))
+    return "\n".join(lines) + "\n"
+
+
+def discussion(results: dict[str, Any], tasks: Sequence[str]) -> str:
+    """What the numbers say against the paper, computed from them."""
+    lines = ["## Against the paper", ""]
+    for t in tasks:
+        r = results[t]
+        bits = []
+        for m in METHODS:
+            ours, paper = r[m]["test_mean"], r[m]["paper_test_mean"]
+            if paper is None:
+                continue
+            diff = ours - paper
+            word = "above" if diff > 0.03 else "below" if diff < -0.03 else "close to"
+            bits.append(f"{METHOD_LABELS[m]} {ours:.3f} ({word} the paper's {paper:.3f})")
+        a = r["atig-dirl"]
+        exact = "an exact DFA" if a["dfa_exact"] else "a DFA that is NOT exact"
+        lines.append(f"- **{t}**: " + "; ".join(bits) + f". ATIG-DIRL inferred {exact} in at "
+                     f"most {a['iterations']} iteration(s).")
+    lines.append("")
+    return "\n".join(lines)
+
+
+# -- command line -------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tasks", default=",".join(TASKS),
+                        help="comma-separated task names or task files (default: %(default)s)")
+    parser.add_argument("--test-maps", type=int, default=None,
+                        help="unseen test maps (default: 10, or 1 with --quick)")
+    parser.add_argument("--training-maps", type=int, default=None,
+                        help="training maps per task (default: 3, or 1 with --quick)")
+    parser.add_argument("--seed", type=int, default=0, help="experiment seed (default: 0)")
+    parser.add_argument("--quick", action="store_true",
+                        help="short budgets and one test map (a smoke test, not a result)")
+    parser.add_argument("--out", type=Path, default=Path("docs"),
+                        help="output folder (default: %(default)s)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def main(args: argparse.Namespace) -> int:
+    torch.set_num_threads(1)
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    if not tasks:
+        print("no tasks given", file=sys.stderr)
+        return 2
+    if args.quick:
+        budget = quick_budget(args.test_maps or 1, args.training_maps or 1)
+    else:
+        budget = full_budget(args.test_maps or 10, args.training_maps or 3)
+    try:
+        map_seeds(args.seed, budget.training_maps, budget.test_maps)
+        for t in tasks:
+            load_task(t)
+    except ValueError as e:
+        print(f"atig reproduce: {e}", file=sys.stderr)
+        return 2
+    results = reproduce(tasks, args.seed, budget, args.out, progress=not args.no_progress)
+    print(f"wrote {args.out / 'results.md'} and {args.out / 'results.json'} "
+          f"({results['meta']['wall_time_s']:.0f} s)")
+    for t in tasks:
+        r = results[t]
+        print(f"{t}: " + ", ".join(
+            f"{METHOD_LABELS[m]} {r[m]['test_mean']:.3f} ± {r[m]['test_std']:.3f}"
+            for m in METHODS) + f"; DFA exact: {r['atig-dirl']['dfa_exact']}, "
+            f"iterations: {r['atig-dirl']['iterations']}")
+    return 0
+
+
+if __name__ == "__main__":
+    _parser = argparse.ArgumentParser(prog="atig reproduce", description=__doc__.split("\n\n")[0])
+    add_arguments(_parser)
+    sys.exit(main(_parser.parse_args()))

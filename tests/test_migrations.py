@@ -1,0 +1,24 @@
+"""Alembic: upgrade -> downgrade -> upgrade on an empty database; models match migrations."""
+
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from sqlalchemy import create_engine, inspect
+
+from server.db.models import Base
+from server.db.session import downgrade, upgrade
+
+
+def test_upgrade_downgrade_upgrade_and_models_match(tmp_path):
+    url = f"sqlite:///{tmp_path / 'm.db'}"
+    upgrade(url)
+    engine = create_engine(url)
+    tables = set(inspect(engine).get_table_names())
+    assert {"maps", "jobs", "queries", "answers", "demonstrations", "hypotheses", "models",
+            "job_events", "secrets"} <= tables
+    downgrade(url)
+    assert set(inspect(engine).get_table_names()) <= {"alembic_version"}
+    upgrade(url)
+    with engine.connect() as conn:
+        diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}),
+                                Base.metadata)
+    assert diff == []
