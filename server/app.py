@@ -11,7 +11,10 @@ from fastapi import FastAPI, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from .api import jobs, maps, queries
 from .api.auth import ensure_admin_token
@@ -71,6 +74,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                            "type": e.get("type", "")})
         return JSONResponse(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
                             content={"detail": errors})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = dict(exc.headers or {})
+        if exc.status_code == status.HTTP_405_METHOD_NOT_ALLOWED:
+            # every method the path takes, not only those of the first route that matched
+            allowed: set[str] = set()
+            for route in app.routes:
+                if isinstance(route, APIRoute):
+                    match, _ = route.matches(request.scope)
+                    if match in (Match.FULL, Match.PARTIAL):
+                        allowed |= route.methods or set()
+            headers["Allow"] = ", ".join(sorted(allowed))
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
 
     app.include_router(maps.router)
     app.include_router(jobs.router)

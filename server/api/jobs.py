@@ -35,6 +35,8 @@ from ..learning.training import TrainingState, build_net, plan_policy
 from .auth import Principal, digest, new_token, principal
 from .deps import db_of, get_job, get_map, runner_of, world_of
 from .schemas import (
+    ERRORS,
+    ERRORS_AS_JSON,
     DemonstrationOut,
     EvaluationIn,
     EvaluationOut,
@@ -45,7 +47,7 @@ from .schemas import (
     QueryOut,
 )
 
-router = APIRouter(prefix="/api/jobs", tags=["jobs"])
+router = APIRouter(prefix="/api/jobs", tags=["jobs"], responses=ERRORS)
 
 
 def job_out(s, job: Job) -> JobOut:
@@ -164,7 +166,8 @@ def list_hypotheses(job_id: str, request: Request,
 
 
 @router.get("/{job_id}/hypotheses/{iteration}.svg", summary="One hypothesis drawn as SVG",
-            response_class=Response, responses={200: {"content": {"image/svg+xml": {}}}})
+            response_class=Response,
+            responses={200: {"content": {"image/svg+xml": {}}}, **ERRORS_AS_JSON})
 def hypothesis_svg(job_id: str, iteration: int, request: Request,
                    who: Principal = Depends(principal)) -> Response:
     who.require_job(job_id)
@@ -265,7 +268,7 @@ def _events_from(job_id: str, request: Request, who: Principal = Depends(princip
 
 
 @router.get("/{job_id}/events", summary="Server-Sent Events of the job's progress",
-            response_class=EventSourceResponse,
+            response_class=EventSourceResponse, responses=ERRORS_AS_JSON,
             description="Every change to the job as an event (status, query, answer, progress, "
                         "hypothesis, conflict, finished), each with its id; reconnect with "
                         "`Last-Event-ID` (or `?after=`) to resume. The stream ends after the job "

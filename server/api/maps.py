@@ -11,9 +11,9 @@ from ..learning.mapgen import GenerationError, generate_map
 from ..learning.world import OBJECTS, REGION_NAMES, GridMap
 from .auth import Principal, principal
 from .deps import db_of, get_map
-from .schemas import MapCreate, MapOut
+from .schemas import ERRORS, MapCreate, MapOut
 
-router = APIRouter(prefix="/api/maps", tags=["maps"])
+router = APIRouter(prefix="/api/maps", tags=["maps"], responses=ERRORS)
 
 
 def map_out(m: MapRow) -> MapOut:

@@ -18,9 +18,9 @@ from ..jobs.runner import UNFINISHED
 from ..learning.world import ReplayError, check_demonstration, parse_action
 from .auth import Principal, principal
 from .deps import db_of, get_job, get_map, runner_of, world_of
-from .schemas import AnswerIn, AnswerOut, LeaseOut
+from .schemas import ERRORS, AnswerIn, AnswerOut, LeaseOut
 
-router = APIRouter(prefix="/api", tags=["queries"])
+router = APIRouter(prefix="/api", tags=["queries"], responses=ERRORS)
 
 
 def _lease_once(db, job_id: str, holder: str, ttl: float) -> LeaseOut | None:
@@ -170,8 +170,6 @@ def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str
 
 
 @router.post("/queries/{query_id}/answer", response_model=AnswerOut,
-             responses={409: {"description": "answered differently before, or closed"},
-                        422: {"description": "a demonstration does not realise the word"}},
              summary="Answer a query (idempotent for the same answer)")
 def answer(query_id: str, body: AnswerIn, request: Request, who: Principal = Depends(principal),
            demonstrator: str | None = Query(None, min_length=1, max_length=100)) -> AnswerOut:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -17,6 +17,29 @@ class StrictModel(BaseModel):
     model_config = ConfigDict(strict=True, extra="forbid")
 
 
+class ErrorOut(BaseModel):
+    """Every error: ``detail`` says what was wrong (a message, a list of field errors, or for a
+    demonstration that does not replay, ``{"demonstration", "step", "reason", "message"}``)."""
+
+    detail: Any
+
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorOut, "description": text} for code, text in (
+        (400, "malformed request"), (401, "missing or unknown token"),
+        (403, "the token does not reach this"), (404, "no such thing"),
+        (409, "conflicts with the current state"), (413, "request body over the limit"),
+        (422, "invalid input"))
+}
+
+
+#: the same, spelled out as JSON for routes whose success response is not JSON (SSE, SVG)
+ERRORS_AS_JSON: dict[int | str, dict[str, Any]] = {
+    code: {"description": v["description"], "content": {"application/json": {
+        "schema": {"$ref": "#/components/schemas/ErrorOut"}}}} for code, v in ERRORS.items()
+}
+
+
 # -- maps ----------------------------------------------------------------------------------------
 class GenerateSpec(StrictModel):
     height: int = Field(16, ge=MIN_SIZE, le=MAX_SIZE)
@@ -24,9 +47,14 @@ class GenerateSpec(StrictModel):
     seed: int = Field(0, ge=0, le=2**31 - 1)
 
 
+Row = Annotated[list[Annotated[int, Field(ge=0, le=5)]], Field(min_length=1, max_length=MAX_SIZE)]
+
+
 class MapCreate(StrictModel):
+    """Exactly one of ``generate`` and ``grid`` (rows of equal length, object ids 0..5)."""
+
     generate: GenerateSpec | None = None
-    grid: list[list[int]] | None = Field(None, max_length=MAX_SIZE)
+    grid: list[Row] | None = Field(None, min_length=1, max_length=MAX_SIZE)
     slip: float = Field(0.0, ge=0.0, lt=1.0)
 
     @model_validator(mode="after")
