@@ -21,10 +21,11 @@ def free_port() -> int:
 
 
 class EmbeddedServer:
-    def __init__(self, data_dir: Path, admin_token: str, port: int | None = None) -> None:
+    def __init__(self, data_dir: Path, admin_token: str, port: int | None = None,
+                 run_jobs: bool = True) -> None:
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        settings = Settings(data_dir=data_dir, admin_token=admin_token)
+        settings = Settings(data_dir=data_dir, admin_token=admin_token, run_jobs=run_jobs)
         self.app = create_app(settings)
         config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
                                 lifespan="on")

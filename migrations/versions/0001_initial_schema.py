@@ -129,7 +129,7 @@ def upgrade() -> None:
         sa.UniqueConstraint("job_id", "key", name="uq_queries_job_key"),
     )
     with op.batch_alter_table("queries", schema=None) as batch_op:
-        batch_op.create_index("ix_queries_job_status", ["job_id", "status"], unique=False)
+        batch_op.create_index("ix_queries_job_status", ["job_id", "status", "seq"], unique=False)
 
     op.create_table(
         "answers",

@@ -88,7 +88,7 @@ class Query(Base):
     __tablename__ = "queries"
     __table_args__ = (
         UniqueConstraint("job_id", "key", name="uq_queries_job_key"),
-        Index("ix_queries_job_status", "job_id", "status"),
+        Index("ix_queries_job_status", "job_id", "status", "seq"),
     )
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"))
