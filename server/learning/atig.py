@@ -166,6 +166,7 @@ class AtigSession:
         #: a task model to judge success by where no answer is known and there is no
         #: hypothesis of our own (a baseline trained on another job's demonstrations)
         self.reference: DFA | None = None
+        self._check_cache: dict[int, tuple[list[Word], list[tuple[Word, str]]]] = {}
         self._finished: Finished | None = None
 
     # -- feeding --------------------------------------------------------------------------
@@ -312,6 +313,9 @@ class AtigSession:
         shorter before longer.
         """
         assert it.training is not None and it.hypothesis is not None
+        cached = self._check_cache.get(it.index)
+        if cached is not None:
+            return cached
         trainer = Trainer(self.world, dfa_memory(it.hypothesis), [], self.params.training,
                           judge=lambda w: False, state=it.training)
         pol = trainer.policy().numpy()
@@ -327,7 +331,8 @@ class AtigSession:
                            (hot, "exploration (hot policy)")):
             for w in sorted(set(words), key=lambda x: (len(x), x)):
                 seen.setdefault(w, src)
-        return own, list(seen.items())
+        self._check_cache[it.index] = (own, list(seen.items()))
+        return self._check_cache[it.index]
 
     def _check(self, it: Iteration) -> Step | None:
         own, candidates = self.check_words(it)
