@@ -3,8 +3,8 @@
 import pytest
 
 from server.learning.atig import AtigParams, AtigSession, run_atig
-from server.learning.dfa import load_task
 from server.learning.demonstrator import ScriptedDemonstrator
+from server.learning.dfa import load_task
 from server.learning.evaluate import task_judge
 from server.learning.mapgen import generate_map
 from server.learning.training import Trainer, TrainingParams
