@@ -22,6 +22,7 @@ console = Console()
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from server.api.auth import ensure_admin_token
     from server.app import create_app
     from server.settings import Settings
 
@@ -30,14 +31,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
         overrides["database_url"] = args.database_url
     settings = Settings(**overrides)
     app = create_app(settings)
-
-    @app.on_event("startup")
-    async def _announce() -> None:  # pragma: no cover - printed for the operator
-        token = app.state.generated_admin_token
-        if token:
-            console.print(f"[bold]admin token[/] (generated, stored hashed; shown once): {token}")
-        console.print(f"ATIG-DIRL on http://{args.host}:{args.port}  (API docs at /docs)")
-
+    # migrate and settle the admin token before serving, so the operator sees it here
+    db = app.state.db
+    db.migrate()
+    token = ensure_admin_token(db, settings.admin_token)
+    if token:
+        console.print(f"[bold]admin token[/] (generated now, stored hashed, shown once): {token}")
+    elif not settings.admin_token:
+        console.print("admin token: the one generated at first start (set ATIG_ADMIN_TOKEN to replace it)")
+    console.print(f"ATIG-DIRL on http://{args.host}:{args.port}  (API docs at /docs)")
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
     return 0
 
