@@ -32,7 +32,8 @@ class ScriptedOracle:
         self.seed = seed
         self.stop = stop or threading.Event()
         self.on_answer = on_answer
-        self.answered = 0
+        self.answered = 0  # answers the server took
+        self.refused = 0  # 409s: the query closed meanwhile (or was answered before a restart)
         self._demonstrator: ScriptedDemonstrator | None = None
 
     def _world(self) -> ScriptedDemonstrator:
@@ -60,10 +61,11 @@ class ScriptedOracle:
         try:
             self.client.answer(lease.id, body["accepted"], body.get("completed_at"),
                                body["demonstrations"])
+            self.answered += 1
         except ApiError as exc:
-            if exc.status != 409:  # 409: closed meanwhile, or answered by us before a restart
+            if exc.status != 409:
                 raise
-        self.answered += 1
+            self.refused += 1
         if self.on_answer:
             self.on_answer(lease.kind, lease.word, body["accepted"])
         return True

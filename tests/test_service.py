@@ -57,7 +57,7 @@ def test_eight_racing_oracles_answer_every_query_exactly_once(live_server, admin
                              .where(Query.status == "answered")).scalar()
     assert all(n == 1 for _, n in per_query)
     assert len(per_query) == answered == final["questions_answered"]
-    assert sum(o.answered for o in oracles) >= answered
+    assert sum(o.answered for o in oracles) == answered  # each answer taken once, by one oracle
     assert sum(1 for o in oracles if o.answered) >= 2  # they really raced
 
 

@@ -35,6 +35,8 @@ def _lease_once(db, job_id: str, holder: str, ttl: float) -> LeaseOut | None:
             QueryRow.lease_holder == holder, QueryRow.lease_expires_at > now)
             .order_by(QueryRow.seq).limit(1))
         if mine is not None:
+            mine.lease_expires_at = expires  # asking again renews the lease
+            s.flush()
             return _lease_out(mine)
         free = or_(QueryRow.lease_expires_at.is_(None), QueryRow.lease_expires_at <= now)
         for _ in range(5):
@@ -161,7 +163,14 @@ def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str
                                    actions=[a for a in demo.actions if parse_action(a) >= 0],
                                    word=list(rep.word)))
         q.status = "answered"
-        job.questions_answered = (job.questions_answered or 0) + 1
+        # count the answer only while the job still runs, in one statement: a job that the
+        # runner finished meanwhile refuses the answer instead of gaining it after the end
+        res = s.execute(update(Job).where(Job.id == job.id, Job.status.in_(UNFINISHED))
+                        .values(questions_answered=Job.questions_answered + 1))
+        if res.rowcount != 1:
+            s.rollback()
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                "this query is closed: the job has ended")
         s.add(JobEvent(job_id=q.job_id, kind="answer",
                        data={"query_id": q.id, "kind": q.kind, "word": q.word,
                              "accepted": body.accepted, "demonstrations": n}))

@@ -5,12 +5,20 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
 
 ActionName = Literal["up", "down", "left", "right"]
 MethodName = Literal["atig-dirl", "memoryless", "irl-ib"]
+
+
+def _utc(v: dt.datetime) -> dt.datetime:
+    return v.replace(tzinfo=dt.UTC) if v.tzinfo is None else v
+
+
+#: stored naive in UTC; sent with the offset so clients don't read them as local time
+UTCDatetime = Annotated[dt.datetime, AfterValidator(_utc)]
 
 
 class StrictModel(BaseModel):
@@ -127,8 +135,8 @@ class JobOut(BaseModel):
     error: str | None
     params: dict[str, Any]
     demonstrations_from: str | None
-    created_at: dt.datetime
-    updated_at: dt.datetime
+    created_at: UTCDatetime
+    updated_at: UTCDatetime
 
 
 class JobCreated(JobOut):
@@ -144,7 +152,7 @@ class LeaseOut(BaseModel):
     kind: Literal["membership", "demonstrate", "confirm"]
     word: list[int] | None
     demonstrations_wanted: int
-    lease_expires_at: dt.datetime
+    lease_expires_at: UTCDatetime
     purpose: str
     reason: str | None = None
 
@@ -176,7 +184,7 @@ class QueryOut(BaseModel):
     purpose: str
     demonstrations_wanted: int
     lease_holder: str | None
-    lease_expires_at: dt.datetime | None
+    lease_expires_at: UTCDatetime | None
     accepted: bool | None = None
 
 

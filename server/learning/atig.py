@@ -347,12 +347,12 @@ class AtigSession:
             return self._ask(batch, "conjecture check")
         hyp = it.hypothesis
         assert hyp is not None
+        it.success_ratio = success_ratio(own, self.judge(hyp))
         for w, src in candidates:
             v = self.knowledge.lookup(w)
             if v is not None and v != accepts_permanently(hyp, w):
                 self._add_counterexample(w, src)
                 return None
-        it.success_ratio = success_ratio(own, self.judge(hyp))
         return None
 
     def _search(self, hyp: DFA, it: Iteration) -> Step | None:

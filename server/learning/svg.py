@@ -3,6 +3,7 @@ states as double circles, parallel edges merged into one label, self-loops as ar
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import deque
 from html import escape
@@ -34,8 +35,10 @@ def _layers(dfa: DFA) -> dict[int, tuple[int, int]]:
     return pos
 
 
-def dfa_svg(dfa: DFA, symbol_names: list[str] | None = None) -> str:
+def dfa_svg(dfa: DFA, symbol_names: list[str] | None = None, id_prefix: str | None = None) -> str:
+    """``id_prefix`` keeps element ids unique when several drawings share a page."""
     names = symbol_names or [f"R{a}" for a in range(dfa.n_symbols)]
+    mid = f"{id_prefix or 'dfa-' + hashlib.sha1(dfa.dumps().encode()).hexdigest()[:8]}-arrow"
     pos = _layers(dfa)
     height_rows = max(r for _, r in pos.values()) + 1
     width = (max(d for d, _ in pos.values()) + 1) * DX + 80
@@ -48,12 +51,12 @@ def dfa_svg(dfa: DFA, symbol_names: list[str] | None = None) -> str:
     parts = [f'<svg xmlns="http://www.w3.org/2000/svg" class="dfa" width="{width}" '
              f'height="{height}" viewBox="0 0 {width} {height}" font-family="sans-serif" '
              f'font-size="12">',
-             '<defs><marker id="arrow" viewBox="0 0 10 10" refX="10" refY="5" markerWidth="7" '
+             f'<defs><marker id="{mid}" viewBox="0 0 10 10" refX="10" refY="5" markerWidth="7" '
              'markerHeight="7" orient="auto-start-reverse"><path d="M0,0 L10,5 L0,10 z"/>'
              '</marker></defs>']
     x0, y0 = xy(dfa.initial)
     parts.append(f'<line x1="{x0 - R - 28}" y1="{y0}" x2="{x0 - R}" y2="{y0}" stroke="black" '
-                 'marker-end="url(#arrow)"/>')
+                 f'marker-end="url(#{mid})"/>')
     for q in range(dfa.n_states):
         groups: dict[int, list[int]] = {}
         for a in range(dfa.n_symbols):
@@ -64,7 +67,7 @@ def dfa_svg(dfa: DFA, symbol_names: list[str] | None = None) -> str:
             if r == q:
                 parts.append(f'<path class="edge" d="M{x1 - 10},{y1 - R + 2} C{x1 - 25},{y1 - R - 35} '
                              f'{x1 + 25},{y1 - R - 35} {x1 + 10},{y1 - R + 2}" fill="none" '
-                             'stroke="black" marker-end="url(#arrow)"/>')
+                             f'stroke="black" marker-end="url(#{mid})"/>')
                 parts.append(f'<text x="{x1}" y="{y1 - R - 30}" text-anchor="middle">{label}</text>')
                 continue
             x2, y2 = xy(r)
@@ -76,7 +79,7 @@ def dfa_svg(dfa: DFA, symbol_names: list[str] | None = None) -> str:
             mx, my = (sx + ex) / 2 - bend * math.sin(ang), (sy + ey) / 2 + bend * math.cos(ang)
             parts.append(f'<path class="edge" d="M{sx:.1f},{sy:.1f} Q{mx:.1f},{my:.1f} '
                          f'{ex:.1f},{ey:.1f}" fill="none" stroke="black" '
-                         'marker-end="url(#arrow)"/>')
+                         f'marker-end="url(#{mid})"/>')
             parts.append(f'<text x="{mx:.1f}" y="{my - 4:.1f}" text-anchor="middle">{label}</text>')
     for q in range(dfa.n_states):
         x, y = xy(q)

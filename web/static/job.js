@@ -1,0 +1,474 @@
+// One job, live: progress over Server-Sent Events, the success-ratio curve, the hypothesis DFA,
+// demonstrations replayed on the map, and the demonstrator link.
+import {
+  Api, ApiError, adminToken, answerLinks, answerUrlFor, el, fmtRatio, tokenFromFragment,
+} from "./api.js";
+import { MapView, REGIONS, legend, replay, wordChips } from "./map.js";
+
+const $ = (id) => document.getElementById(id);
+const jobId = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop());
+const tokenKey = `atig.token.${jobId}`;
+const FINISHED = ["succeeded", "failed", "cancelled"];
+const SERIES = ["#3b5bdb", "#c2255c", "#2b8a3e", "#e8590c", "#5f3dc4", "#0b7285", "#862e9c", "#5c940d"];
+
+let api = null;
+let token = null;
+let job = null;
+let map = null;
+let demoView = null;
+let demos = [];
+let hypotheses = [];
+let pinned = null;                 // an iteration the user picked (else: follow the newest)
+let shownIteration = null;
+const curves = new Map();          // iteration -> Map(step -> ratio)
+const states = new Map();          // iteration -> number of DFA states
+let refreshTimer = null;
+let animTimer = null;
+
+async function main() {
+  $("job-id").textContent = jobId;
+  document.title = `Job ${jobId} · ATIG-DIRL`;
+  const fromLink = tokenFromFragment();
+  if (fromLink) {
+    if (isDemonstratorToken(fromLink)) sessionStorage.setItem(tokenKey, fromLink);
+    else adminToken.set(fromLink);
+  }
+  const t = fromLink || sessionStorage.getItem(tokenKey) || adminToken.get();
+  if (!t) { askToken(); return; }
+  await begin(t);
+}
+
+function askToken(message) {
+  $("auth-card").hidden = false;
+  const err = $("auth-error");
+  err.hidden = !message;
+  err.textContent = message || "";
+  $("auth-form").onsubmit = async (ev) => {
+    ev.preventDefault();
+    const t = $("auth-token").value.trim();
+    if (!t) return;
+    if (t.startsWith(`${jobId}.`)) sessionStorage.setItem(tokenKey, t); else adminToken.set(t);
+    await begin(t);
+  };
+  $("auth-token").focus();
+}
+
+const isDemonstratorToken = (t) => t.startsWith(`${jobId}.`);
+
+async function begin(t) {
+  token = t;
+  api = new Api(t);
+  try {
+    job = await api.get(`/api/jobs/${encodeURIComponent(jobId)}`);
+  } catch (err) {
+    if (err instanceof ApiError && (err.status === 401 || err.status === 403 || err.status === 404)) {
+      if (isDemonstratorToken(t)) sessionStorage.removeItem(tokenKey); else if (err.status !== 404) adminToken.clear();
+      askToken(err.status === 404 ? `There is no job ${jobId}.` : `That token does not open this job (${err.message}).`);
+      return;
+    }
+    throw err;
+  }
+  $("auth-card").hidden = true;
+  for (const id of ["summary-card", "curve-card", "dfa-card", "demo-card", "link-card", "history-card", "events-card"]) {
+    $(id).hidden = false;
+  }
+  map = await api.get(`/api/maps/${encodeURIComponent(job.map_id)}`);
+  demoView = new MapView($("demo-map"), map, { maxCell: 28, minCell: 3 });
+  $("demo-legend").append(legend());
+  $("dfa-legend").append(legend());
+  setupLink();
+  setupControls();
+  absorbHistory(job.history);
+  renderJob();
+  await Promise.all([loadHypotheses(), loadDemonstrations()]);
+  drawCurve();
+  stream();
+}
+
+// -- the live stream -----------------------------------------------------------------------------
+function streamState(state) {
+  const s = $("stream-state");
+  s.className = `stream ${state}`;
+  s.textContent = { live: "● live", ended: "stream ended (job finished)", reconnecting: "reconnecting…", error: "stream error" }[state] || state;
+}
+
+async function stream() {
+  try {
+    await api.events(jobId, onEvent, { after: 0, onState: streamState });
+  } catch (err) {
+    logEvent(null, "error", `The event stream failed: ${err.message}`);
+  }
+  await refreshJob();
+}
+
+function onEvent({ id, event, data }) {
+  const d = data && typeof data === "object" ? data : {};
+  switch (event) {
+    case "status":
+      if (job) { job.status = d.status || job.status; job.phase = d.phase || job.phase; renderJob(); }
+      logEvent(id, "status", `${d.status}: ${d.phase}`);
+      break;
+    case "query":
+      logEvent(id, "query", d.kind === "demonstrate" ? "asks for a free demonstration" : "asks", d.word);
+      scheduleRefresh();
+      break;
+    case "answer":
+      logEvent(id, "answer", d.accepted ? `answered yes (${d.demonstrations} demonstration${d.demonstrations === 1 ? "" : "s"})` : "answered no",
+        d.kind === "demonstrate" ? null : d.word);
+      scheduleRefresh(true);
+      break;
+    case "progress": {
+      const it = d.iteration;
+      if (!curves.has(it)) curves.set(it, new Map());
+      curves.get(it).set(d.step, d.success_ratio);
+      if (job) { job.success_ratio = d.success_ratio; renderJob(); }
+      drawCurve();
+      logEvent(id, "progress", `iteration ${it}, step ${d.step}: success ratio ${fmtRatio(d.success_ratio)}`);
+      break;
+    }
+    case "hypothesis":
+      states.set(d.iteration, d.states);
+      logEvent(id, "hypothesis", `hypothesis ${d.iteration}: ${d.states} states`);
+      loadHypotheses();
+      break;
+    case "finished":
+      logEvent(id, "finished", `finished: ${d.status}${d.reason ? ` (${d.reason})` : ""}${d.error ? ` (${d.error})` : ""}`);
+      scheduleRefresh(true);
+      break;
+    case "conflict":
+      logEvent(id, "conflict", `conflicting answers: ${d.reason}`);
+      break;
+    default:
+      logEvent(id, event, typeof data === "string" ? data : JSON.stringify(data));
+  }
+}
+
+function logEvent(id, kind, text, word) {
+  const list = $("events");
+  const item = el("li", { class: `ev-${kind}` },
+    el("span", { class: `tag tag-${kind}`, text: kind }), " ", text, word ? " " : "", word ? wordChips(word, "word small") : null);
+  if (id != null) item.dataset.eventId = String(id);
+  list.prepend(item);
+  while (list.children.length > 80) list.lastChild.remove();
+}
+
+function scheduleRefresh(withDemos = false) {
+  if (withDemos) scheduleRefresh.demos = true;
+  clearTimeout(refreshTimer);
+  refreshTimer = setTimeout(async () => {
+    const d = scheduleRefresh.demos;
+    scheduleRefresh.demos = false;
+    await refreshJob();
+    if (d) await loadDemonstrations();
+  }, 400);
+}
+
+async function refreshJob() {
+  try {
+    job = await api.get(`/api/jobs/${encodeURIComponent(jobId)}`);
+    absorbHistory(job.history);
+    renderJob();
+    drawCurve();
+  } catch { /* the next event retries */ }
+}
+
+function absorbHistory(history) {
+  for (const h of history || []) {
+    if (!curves.has(h.iteration)) curves.set(h.iteration, new Map());
+    const c = curves.get(h.iteration);
+    for (const [stepN, ratio] of h.success_curve || []) c.set(stepN, ratio);
+    if (h.states != null) states.set(h.iteration, h.states);
+  }
+  renderHistory(history || []);
+}
+
+// -- summary -------------------------------------------------------------------------------------
+function renderJob() {
+  if (!job) return;
+  const st = $("st-status");
+  st.textContent = "";
+  st.append(el("span", { class: `badge status-${job.status}`, text: job.status }));
+  $("st-method").textContent = job.method;
+  $("st-iteration").textContent = String(job.iteration);
+  $("st-ratio").textContent = fmtRatio(job.success_ratio);
+  $("st-questions").textContent = `${job.questions_answered} answered of ${job.questions_asked} asked`;
+  $("st-demos").textContent = String(demos.length);
+  $("st-phase").textContent = job.phase;
+  const err = $("st-error");
+  err.hidden = !job.error;
+  err.textContent = job.error || "";
+  $("cancel-btn").hidden = isDemonstratorToken(token) || FINISHED.includes(job.status);
+  $("summary-card").dataset.status = job.status;
+}
+
+function renderHistory(history) {
+  const body = $("history-body");
+  body.textContent = "";
+  if (!history.length) {
+    body.append(el("tr", {}, el("td", { colspan: "5", class: "muted", text: "No iteration yet." })));
+    return;
+  }
+  for (const h of history) {
+    body.append(el("tr", {},
+      el("td", { class: "num", text: String(h.iteration) }),
+      el("td", { class: "num", text: h.states == null ? "—" : String(h.states) }),
+      el("td", { class: "num", text: String(h.training_steps ?? 0) }),
+      el("td", { class: "num", text: fmtRatio(h.success_ratio) }),
+      el("td", {}, h.counterexample ? wordChips(h.counterexample, "word small") : el("span", { class: "muted", text: "none" }),
+        h.counterexample_source ? el("span", { class: "muted small", text: ` from ${h.counterexample_source}` }) : null),
+    ));
+  }
+}
+
+// -- the success-ratio curve ---------------------------------------------------------------------
+function drawCurve() {
+  const box = $("curve");
+  const W = 640, H = 260, L = 44, R = 16, T = 14, B = 36;
+  const its = [...curves.keys()].filter((k) => curves.get(k).size).sort((a, b) => a - b);
+  let maxStep = 1;
+  let total = 0;
+  for (const k of its) for (const s of curves.get(k).keys()) { maxStep = Math.max(maxStep, s); total++; }
+  const x = (s) => L + (s / maxStep) * (W - L - R);
+  const y = (v) => T + (1 - v) * (H - T - B);
+  const ns = "http://www.w3.org/2000/svg";
+  const svg = document.createElementNS(ns, "svg");
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
+  svg.setAttribute("class", "curve-svg");
+  svg.dataset.points = String(total);
+  svg.dataset.iterations = String(its.length);
+  const add = (tag, attrs, text) => {
+    const n = document.createElementNS(ns, tag);
+    for (const [k, v] of Object.entries(attrs)) n.setAttribute(k, String(v));
+    if (text != null) n.textContent = text;
+    svg.append(n);
+    return n;
+  };
+  for (const v of [0, 0.25, 0.5, 0.75, 1]) {
+    add("line", { x1: L, x2: W - R, y1: y(v), y2: y(v), class: "gridline" });
+    add("text", { x: L - 8, y: y(v) + 4, "text-anchor": "end", class: "axis-label" }, `${Math.round(v * 100)}%`);
+  }
+  const ticks = niceTicks(maxStep);
+  for (const s of ticks) {
+    add("line", { x1: x(s), x2: x(s), y1: H - B, y2: H - B + 4, class: "axis" });
+    add("text", { x: x(s), y: H - B + 17, "text-anchor": "middle", class: "axis-label" }, String(s));
+  }
+  add("line", { x1: L, x2: W - R, y1: H - B, y2: H - B, class: "axis" });
+  add("text", { x: (L + W - R) / 2, y: H - 4, "text-anchor": "middle", class: "axis-title" }, "training step");
+  const kappa = job && job.params && job.params.kappa != null ? job.params.kappa : null;
+  if (kappa != null) {
+    add("line", { x1: L, x2: W - R, y1: y(kappa), y2: y(kappa), class: "kappa" });
+    add("text", { x: L + 6, y: y(kappa) + 14, "text-anchor": "start", class: "kappa-label" }, `κ = ${kappa} (target)`);
+  }
+  const leg = $("curve-legend");
+  leg.textContent = "";
+  // the newest iteration first, older ones (dashed) over it, so identical curves stay visible
+  [...its.entries()].reverse().forEach(([i, k]) => {
+    const color = SERIES[i % SERIES.length];
+    const pts = [...curves.get(k).entries()].sort((a, b) => a[0] - b[0]);
+    const line = add("polyline", { points: pts.map(([s, v]) => `${x(s).toFixed(1)},${y(v).toFixed(1)}`).join(" "), class: "series" });
+    line.style.stroke = color;
+    if (i < its.length - 1) line.classList.add("older");
+    line.dataset.iteration = String(k);
+    for (const [s, v] of pts) {
+      const c = add("circle", { cx: x(s).toFixed(1), cy: y(v).toFixed(1), r: 3.2, class: "dot" });
+      c.style.fill = color;
+      const title = document.createElementNS(ns, "title");
+      title.textContent = `iteration ${k}, step ${s}: ${fmtRatio(v)}`;
+      c.append(title);
+    }
+  });
+  its.forEach((k, i) => {
+    const sw = el("span", { class: `swatch line${i < its.length - 1 ? " older" : ""}` });
+    sw.style.setProperty("--c", SERIES[i % SERIES.length]);
+    const n = states.get(k);
+    leg.append(el("span", { class: "legend-item" }, sw, `iteration ${k}${n ? ` · ${n}-state DFA` : ""}`));
+  });
+  if (!its.length) add("text", { x: (L + W - R) / 2, y: (T + H - B) / 2, "text-anchor": "middle", class: "empty" }, "No training yet");
+  box.textContent = "";
+  box.append(svg);
+  $("curve-note").textContent = total ? `${total} measurement${total === 1 ? "" : "s"}` : "";
+  box.setAttribute("aria-label", its.length
+    ? `Success ratio per training step; latest ${fmtRatio(job && job.success_ratio)}`
+    : "No training yet");
+}
+
+function niceTicks(max) {
+  const raw = max / 5;
+  const mag = 10 ** Math.floor(Math.log10(Math.max(raw, 1)));
+  const stepN = [1, 2, 5, 10].map((m) => m * mag).find((s) => s >= raw) || mag;
+  const out = [];
+  for (let s = 0; s <= max + 1e-9; s += stepN) out.push(Math.round(s));
+  return out;
+}
+
+// -- hypotheses ----------------------------------------------------------------------------------
+async function loadHypotheses() {
+  try {
+    hypotheses = await api.get(`/api/jobs/${encodeURIComponent(jobId)}/hypotheses`);
+  } catch { return; }
+  const sel = $("dfa-select");
+  const prev = sel.value;
+  sel.textContent = "";
+  for (const h of hypotheses) {
+    const n = h.dfa.states ? h.dfa.states.length : "?";
+    sel.append(el("option", { value: String(h.iteration), text: `${h.iteration} · ${n} states${h === hypotheses[hypotheses.length - 1] ? " (current)" : ""}` }));
+  }
+  sel.disabled = !hypotheses.length;
+  if (!hypotheses.length) return;
+  const want = pinned != null ? pinned : hypotheses[hypotheses.length - 1].iteration;
+  sel.value = String(want);
+  if (sel.value !== prev || shownIteration !== want) await showHypothesis(want);
+}
+
+async function showHypothesis(iteration) {
+  const h = hypotheses.find((x) => x.iteration === iteration);
+  if (!h) return;
+  shownIteration = iteration;
+  let text;
+  try {
+    text = await api.text(`/api/jobs/${encodeURIComponent(jobId)}/hypotheses/${iteration}.svg`);
+  } catch (err) {
+    $("dfa").textContent = `Could not draw hypothesis ${iteration}: ${err.message}`;
+    return;
+  }
+  if (shownIteration !== iteration) return;
+  const doc = new DOMParser().parseFromString(text, "image/svg+xml");
+  const svg = doc.documentElement;
+  if (svg.nodeName !== "svg") { $("dfa").textContent = "The server sent no drawing."; return; }
+  // inline it safely: no scripts, no event handlers, no external references
+  svg.querySelectorAll("script, foreignObject").forEach((n) => n.remove());
+  for (const n of [svg, ...svg.querySelectorAll("*")]) {
+    for (const a of [...n.attributes]) {
+      if (/^on/i.test(a.name) || (/href$/i.test(a.name) && !a.value.startsWith("#"))) n.removeAttribute(a.name);
+    }
+  }
+  const dfa = h.dfa;
+  svg.querySelectorAll("g.state").forEach((g) => {
+    const name = g.getAttribute("data-state");
+    if (name === dfa.initial) g.classList.add("initial");
+    const acc = g.classList.contains("accepting");
+    const title = doc.createElementNS("http://www.w3.org/2000/svg", "title");
+    title.textContent = `state ${name}${acc ? " (accepting: task complete)" : ""}${name === dfa.initial ? " (initial)" : ""}`;
+    g.prepend(title);
+  });
+  // colour the edge labels by region type
+  svg.querySelectorAll("text").forEach((t) => {
+    if (t.closest("g.state")) return;
+    const parts = t.textContent.split(",");
+    if (!parts.every((p) => /^R\d$/.test(p))) return;
+    t.textContent = "";
+    parts.forEach((p, i) => {
+      const span = doc.createElementNS("http://www.w3.org/2000/svg", "tspan");
+      span.textContent = (i ? "," : "") + p;
+      const k = Number(p.slice(1));
+      if (REGIONS[k]) span.setAttribute("fill", REGIONS[k].color);
+      span.setAttribute("font-weight", "600");
+      t.append(span);
+    });
+  });
+  svg.removeAttribute("width");
+  svg.removeAttribute("height");
+  svg.setAttribute("role", "img");
+  svg.setAttribute("aria-label", `Hypothesis ${iteration}: ${dfa.states.length} states, initial ${dfa.initial}, accepting ${dfa.accepting.join(", ") || "none"}`);
+  const box = $("dfa");
+  box.textContent = "";
+  box.append(document.importNode(svg, true));
+  box.dataset.iteration = String(iteration);
+  const it = (job.history || []).find((x) => x.iteration === iteration);
+  $("dfa-info").textContent = `${dfa.states.length} states · accepting: ${dfa.accepting.join(", ") || "none"}` +
+    (it && it.success_ratio != null ? ` · success ratio ${fmtRatio(it.success_ratio)}` : "");
+}
+
+// -- demonstrations ------------------------------------------------------------------------------
+async function loadDemonstrations() {
+  try {
+    demos = await api.get(`/api/jobs/${encodeURIComponent(jobId)}/demonstrations`);
+  } catch { return; }
+  const sel = $("demo-select");
+  const prev = sel.value;
+  sel.textContent = "";
+  demos.forEach((d, i) => {
+    sel.append(el("option", { value: String(i), text: `${i + 1}. from (${d.start[0]}, ${d.start[1]}), ${d.actions.length} steps: ${d.word.map((k) => REGIONS[k] ? REGIONS[k].key : k).join(" ") || "ε"}` }));
+  });
+  sel.disabled = !demos.length;
+  $("demo-play").disabled = !demos.length;
+  $("st-demos").textContent = String(demos.length);
+  if (!demos.length) {
+    $("demo-word").textContent = "No demonstrations yet.";
+    return;
+  }
+  sel.value = prev && Number(prev) < demos.length ? prev : "0";
+  showDemo(Number(sel.value), false);
+}
+
+function showDemo(i, animate) {
+  const d = demos[i];
+  if (!d) return;
+  clearInterval(animTimer);
+  const rp = replay(map, d.start, d.actions);
+  const box = $("demo-word");
+  box.textContent = "";
+  box.append(el("span", { class: "muted small", text: `Demonstration ${i + 1} produced ` }), wordChips(d.word, "word"));
+  if (!animate) {
+    demoView.set({ path: rp.states, agent: rp.states[rp.states.length - 1] });
+    return;
+  }
+  let t = 0;
+  const delay = Math.max(40, Math.min(180, 4000 / Math.max(rp.states.length, 1)));
+  animTimer = setInterval(() => {
+    t++;
+    demoView.set({ path: rp.states.slice(0, t + 1), agent: rp.states[Math.min(t, rp.states.length - 1)] });
+    if (t >= rp.states.length - 1) clearInterval(animTimer);
+  }, delay);
+  demoView.set({ path: rp.states.slice(0, 1), agent: rp.states[0] });
+}
+
+// -- controls and the demonstrator link ----------------------------------------------------------
+function setupControls() {
+  $("dfa-select").onchange = () => {
+    const it = Number($("dfa-select").value);
+    const newest = hypotheses.length ? hypotheses[hypotheses.length - 1].iteration : null;
+    pinned = it === newest ? null : it;
+    showHypothesis(it);
+  };
+  $("demo-select").onchange = () => showDemo(Number($("demo-select").value), true);
+  $("demo-play").onclick = () => showDemo(Number($("demo-select").value), true);
+  $("cancel-btn").onclick = async () => {
+    if (!confirm(`Cancel job ${jobId}?`)) return;
+    try { job = await api.post(`/api/jobs/${encodeURIComponent(jobId)}/cancel`); renderJob(); }
+    catch (err) { $("st-error").hidden = false; $("st-error").textContent = `Could not cancel: ${err.message}`; }
+  };
+}
+
+function setupLink() {
+  const known = answerLinks.get(jobId) || (isDemonstratorToken(token) ? answerUrlFor(jobId, token) : null);
+  if (known) showLink(known);
+  $("link-form").onsubmit = (ev) => {
+    ev.preventDefault();
+    const t = $("link-token").value.trim();
+    const err = $("link-error");
+    if (!isDemonstratorToken(t)) {
+      err.hidden = false;
+      err.textContent = `A demonstrator token for this job starts with “${jobId}.”.`;
+      return;
+    }
+    err.hidden = true;
+    const url = answerUrlFor(jobId, t);
+    answerLinks.set(jobId, url);
+    showLink(url);
+    $("link-token").value = "";
+  };
+  $("link-copy").onclick = async () => {
+    try { await navigator.clipboard.writeText($("link-url").value); } catch { $("link-url").select(); document.execCommand("copy"); }
+    $("link-copy").textContent = "Copied";
+    setTimeout(() => { $("link-copy").textContent = "Copy"; }, 1500);
+  };
+}
+
+function showLink(url) {
+  $("link-known").hidden = false;
+  $("link-url").value = url;
+  $("link-open").href = url;
+}
+
+main();

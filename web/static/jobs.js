@@ -1,0 +1,207 @@
+// The jobs list and the "start a job" form.
+import { Api, ApiError, adminToken, answerLinks, el, fmtRatio, fmtTime, tokenFromFragment } from "./api.js";
+import { MapView, legend } from "./map.js";
+
+const $ = (id) => document.getElementById(id);
+let api = null;
+let maps = [];
+let chosen = null;   // the map the new job will use
+let preview = null;
+let timer = null;
+
+async function main() {
+  const fromLink = tokenFromFragment();
+  if (fromLink) adminToken.set(fromLink);
+  const token = adminToken.get();
+  if (!token) { askToken(); return; }
+  await begin(token);
+}
+
+function askToken(message) {
+  $("auth-card").hidden = false;
+  $("jobs-card").hidden = true;
+  $("new-card").hidden = true;
+  $("sign-out").hidden = true;
+  const err = $("auth-error");
+  err.hidden = !message;
+  err.textContent = message || "";
+  $("auth-form").onsubmit = async (ev) => {
+    ev.preventDefault();
+    const t = $("auth-token").value.trim();
+    if (!t) return;
+    adminToken.set(t);
+    await begin(t);
+  };
+  $("auth-token").focus();
+}
+
+async function begin(token) {
+  api = new Api(token);
+  try {
+    await refresh();
+  } catch (err) {
+    if (err instanceof ApiError && (err.status === 401 || err.status === 403)) {
+      adminToken.clear();
+      askToken(`That token was not accepted (${err.message}).`);
+      return;
+    }
+    throw err;
+  }
+  $("auth-card").hidden = true;
+  $("jobs-card").hidden = false;
+  $("new-card").hidden = false;
+  $("sign-out").hidden = false;
+  $("sign-out").onclick = () => { adminToken.clear(); clearInterval(timer); askToken(); };
+  setupForm();
+  clearInterval(timer);
+  timer = setInterval(() => refresh().catch(() => {}), 3000);
+}
+
+async function refresh() {
+  const jobs = await api.get("/api/jobs");
+  $("jobs-updated").textContent = `${jobs.length} job${jobs.length === 1 ? "" : "s"} · updated ${new Date().toLocaleTimeString()}`;
+  const key = JSON.stringify(jobs.map((j) => [j.id, j.status, j.phase, j.iteration, j.success_ratio, j.questions_asked, j.questions_answered]));
+  if (key === refresh.last) return;  // unchanged: keep the rows (and the keyboard focus in them)
+  refresh.last = key;
+  const body = $("jobs-body");
+  body.textContent = "";
+  for (const j of jobs) {
+    const url = `/jobs/${encodeURIComponent(j.id)}`;
+    body.append(el("tr", { dataset: { jobId: j.id } },
+      el("td", {}, el("a", { href: url, class: "job-link" }, el("code", { text: j.id }))),
+      el("td", { text: j.method }),
+      el("td", {}, el("span", { class: `badge status-${j.status}`, text: j.status })),
+      el("td", { class: "phase", text: j.phase }),
+      el("td", { class: "num", text: String(j.iteration) }),
+      el("td", { class: "num" }, ratioBar(j.success_ratio)),
+      el("td", { class: "num", text: `${j.questions_asked} / ${j.questions_answered}` }),
+      el("td", { class: "muted small", text: fmtTime(j.created_at.endsWith("Z") ? j.created_at : `${j.created_at}Z`) }),
+    ));
+  }
+  $("jobs-empty").hidden = jobs.length > 0;
+  $("jobs-table").hidden = jobs.length === 0;
+}
+
+function ratioBar(x) {
+  const box = el("span", { class: "ratio" });
+  if (x != null) {
+    const bar = el("span", { class: "ratio-bar", "aria-hidden": "true" });
+    bar.style.setProperty("--v", String(Math.max(0, Math.min(1, x))));
+    box.append(bar);
+  }
+  box.append(el("span", { text: fmtRatio(x) }));
+  return box;
+}
+
+// -- the new-job form ----------------------------------------------------------------------------
+let formReady = false;
+
+function setupForm() {
+  if (formReady) return;
+  formReady = true;
+  $("preview-wrap").after(legend());
+  for (const r of document.querySelectorAll('input[name="map-source"]')) {
+    r.addEventListener("change", () => sourceChanged());
+  }
+  $("gen-btn").onclick = () => generate();
+  $("map-select").onchange = () => {
+    const m = maps.find((x) => x.id === $("map-select").value);
+    if (m) showMap(m);
+  };
+  $("new-form").onsubmit = (ev) => { ev.preventDefault(); startJob(); };
+  $("copy-btn").onclick = async () => {
+    const input = $("created-url");
+    try { await navigator.clipboard.writeText(input.value); $("copy-btn").textContent = "Copied"; }
+    catch { input.select(); document.execCommand("copy"); $("copy-btn").textContent = "Copied"; }
+    setTimeout(() => { $("copy-btn").textContent = "Copy"; }, 1500);
+  };
+}
+
+async function sourceChanged() {
+  const existing = document.querySelector('input[name="map-source"]:checked').value === "existing";
+  $("gen-fields").hidden = existing;
+  $("existing-fields").hidden = !existing;
+  if (existing) {
+    maps = await api.get("/api/maps");
+    const sel = $("map-select");
+    sel.textContent = "";
+    if (!maps.length) sel.append(el("option", { value: "", text: "no maps yet" }));
+    for (const m of maps.slice().reverse()) {
+      sel.append(el("option", { value: m.id, text: `${m.id} · ${m.height}×${m.width}${m.seed != null ? ` · seed ${m.seed}` : ""}` }));
+    }
+    const m = maps.find((x) => x.id === sel.value);
+    if (m) showMap(m);
+  }
+}
+
+function formError(msg) {
+  const e = $("new-error");
+  e.hidden = !msg;
+  e.textContent = msg || "";
+}
+
+async function generate() {
+  formError(null);
+  const spec = { height: Number($("gen-h").value), width: Number($("gen-w").value), seed: Number($("gen-seed").value) };
+  $("gen-btn").disabled = true;
+  $("preview-info").textContent = "Generating…";
+  try {
+    const m = await api.post("/api/maps", { generate: spec });
+    showMap(m);
+    return m;
+  } catch (err) {
+    formError(`Could not generate the map: ${err.message}`);
+    $("preview-info").textContent = "No map.";
+    return null;
+  } finally {
+    $("gen-btn").disabled = false;
+  }
+}
+
+function showMap(m) {
+  chosen = m;
+  if (preview) preview.destroy();
+  preview = new MapView($("preview"), m, { maxCell: 22, minCell: 2 });
+  const counts = [0, 0, 0, 0];
+  for (const row of m.labels) for (const k of row) if (k != null) counts[k]++;
+  $("preview").setAttribute("aria-label", `Preview of map ${m.id}, ${m.height} by ${m.width}`);
+  $("preview-info").textContent = `Map ${m.id}: ${m.height}×${m.width}${m.seed != null ? `, seed ${m.seed}` : ""}; ` +
+    `region centres R0 ${counts[0]}, R1 ${counts[1]}, R2 ${counts[2]}, R3 ${counts[3]}.`;
+}
+
+async function startJob() {
+  formError(null);
+  let m = chosen;
+  const existing = document.querySelector('input[name="map-source"]:checked').value === "existing";
+  if (existing) m = maps.find((x) => x.id === $("map-select").value) || null;
+  else if (!m || m.height !== Number($("gen-h").value) || m.width !== Number($("gen-w").value) ||
+           m.seed !== Number($("gen-seed").value)) m = await generate();
+  if (!m) { formError(formErrorText()); return; }
+  const num = (id) => Number($(id).value);
+  const params = {
+    demonstrations_per_word: num("p-demos"), max_steps: num("p-steps"), seed: num("p-seed"),
+    kappa: num("p-kappa"), rollouts: num("p-rollouts"), eval_every: num("p-eval"), max_iterations: num("p-iters"),
+  };
+  if (params.min_steps === undefined && params.max_steps < 30) params.min_steps = params.max_steps;
+  $("start-btn").disabled = true;
+  try {
+    const job = await api.post("/api/jobs", { map_id: m.id, method: $("method").value, params });
+    answerLinks.set(job.id, job.answer_url);
+    $("created").hidden = false;
+    $("created-url").value = job.answer_url;
+    $("created-open").href = job.answer_url;
+    $("created-watch").href = `/jobs/${encodeURIComponent(job.id)}`;
+    $("created-watch").textContent = `Watch job ${job.id} →`;
+    await refresh();
+    $("created-url").focus();
+    $("created-url").select();
+  } catch (err) {
+    formError(`Could not start the job: ${err.message}`);
+  } finally {
+    $("start-btn").disabled = false;
+  }
+}
+
+function formErrorText() { return "Choose or generate a map first."; }
+
+main();
