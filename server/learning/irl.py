@@ -11,6 +11,27 @@ which is the paper's dQ/dtheta fixed point contracted with the demonstrations: r
 signed discounted occupancy of "demonstrated action minus policy" pushed forward through
 the dynamics. One forward propagation gives rho, one backward pass through the reward
 network gives the gradient; dQ/dtheta itself is never formed.
+
+How the solvers are laid out (this is what makes a step cheap):
+
+* They work on the *live* product states only. Terminal states are whole memory states
+  (accepting DFA states), so the live ones are the blocks ``m * S .. m * S + S - 1`` of the
+  non-terminal memory states: V is 0 at a terminal state, no flow ever sits there, the
+  reward there never matters and the network does not evaluate it. A successor that is
+  terminal points at one extra slot that holds 0.
+* Tensors are action-major, ``(A, L)``: a logsumexp or softmax over the 4 actions is then a
+  few vectorised passes over L instead of a reduction over rows of 4.
+* Soft VI iterates V (L numbers), not Q, and is warm-started from the previous gradient
+  step, extrapolated along the last two steps' change (with a correction for the change of
+  the mean reward, which moves every value by about mean(dR) / (1 - gamma)).
+* The occupancy propagation stops when the flow still moving is ``occ_tol`` of the initial
+  signed mass, and the entries of rho that together hold at most ``occ_tol`` of its L1 mass
+  are dropped before the backward pass, which then recomputes the network only where rho is
+  not zero (see :mod:`.reward_net`).
+
+The tolerances are what they say they are (sup norm of successive V for soft VI; relative
+L1 mass for the occupancy), except that the VI tolerance is never taken below what the
+dtype can resolve at the values' scale, so a float32 solve with large rewards still stops.
 """
 
 from __future__ import annotations
@@ -21,6 +42,7 @@ import numpy as np
 import torch
 
 from .product import ProductMDP
+from .reward_net import map_from_patches
 
 
 @dataclass
@@ -42,7 +64,27 @@ class Dynamics:
         self.deterministic = mdp.deterministic
         self.p = torch.from_numpy(mdp.direction_probs).to(dtype)  # (A, D)
         self.n_states = mdp.n_states
+        self.n_actions = int(self.p.shape[0])
+        # -- the live, action-major layout the solvers use
+        s, n_dirs = mdp.n_cells, mdp.next_state.shape[1]
+        live_memory = np.flatnonzero(~np.asarray(mdp.memory.terminal, dtype=bool))
+        live_z = (live_memory[:, None] * s + np.arange(s)[None, :]).reshape(-1)
+        n_live = len(live_z)
+        compact = np.full(mdp.n_states, n_live, dtype=np.int64)  # terminal -> the zero slot
+        compact[live_z] = np.arange(n_live)
+        idx_dtype = np.int32 if (n_live + 1) * n_dirs < 2**31 else np.int64
+        self.n_cells = s
+        self.n_live = n_live
+        self.live_memory = torch.from_numpy(live_memory.astype(np.int64))
+        self.live_states = torch.from_numpy(live_z.astype(np.int64))  # (L,)
+        #: live index of every product state, -1 at terminal states
+        self.live_index = torch.from_numpy(np.where(compact < n_live, compact, -1))
+        #: successor (live index, n_live for a terminal one) per direction: (D * L,), d-major
+        self.next_live = torch.from_numpy(
+            np.ascontiguousarray(compact[mdp.next_state[live_z]].T).reshape(-1).astype(idx_dtype))
+        self.p_t = self.p.T.contiguous()  # (D, A)
 
+    # -- full (Z, A) layout: the public, reference form
     def expected_next(self, v: torch.Tensor) -> torch.Tensor:
         """E[V(z') | z, a] for all (z, a): (Z, A)."""
         vn = v[self.next]  # (Z, D)
@@ -52,31 +94,140 @@ class Dynamics:
 
     def push(self, flow: torch.Tensor) -> torch.Tensor:
         """State mass after one step: sum_{z,a} flow(z,a) P(z'|z,a), zero at terminal z'."""
-        if self.deterministic:
-            by_dir = flow
-        else:
-            by_dir = flow @ self.p  # (Z, D): mass moving in direction d
+        by_dir = flow if self.deterministic else flow @ self.p  # (Z, D): mass per direction
         mass = torch.zeros(self.n_states, dtype=flow.dtype)
         mass.index_add_(0, self.next.reshape(-1), by_dir.reshape(-1))
         return mass * self.live
+
+    # -- live (A, L) layout
+    def expected_next_live(self, v_ext: torch.Tensor) -> torch.Tensor:
+        """E[V(z') | z, a] on live states, (A, L); ``v_ext`` is (L + 1,) with a trailing 0."""
+        vn = torch.index_select(v_ext, 0, self.next_live).view(-1, self.n_live)  # (D, L)
+        if self.deterministic:
+            return vn
+        return self.p.to(v_ext.dtype) @ vn
+
+    def push_live(self, flow: torch.Tensor) -> torch.Tensor:
+        """Live state mass after one step from a live (A, L) flow: (L,)."""
+        by_dir = flow if self.deterministic else self.p_t.to(flow.dtype) @ flow  # (D, L)
+        mass = torch.zeros(self.n_live + 1, dtype=flow.dtype)
+        mass.index_add_(0, self.next_live, by_dir.reshape(-1))
+        return mass[: self.n_live]
+
+    def to_live(self, x: torch.Tensor) -> torch.Tensor:
+        """A (Z, A) table as live (A, L)."""
+        return x[self.live_states].T.contiguous()
+
+    def from_live(self, x: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
+        """A live (A, L) table as (Z, A), ``fill`` at terminal states."""
+        out = torch.full((self.n_states, x.shape[0]), fill, dtype=x.dtype)
+        m, s = len(self.live_memory), self.n_cells
+        out.view(-1, s, x.shape[0])[self.live_memory] = x.view(-1, m, s).permute(1, 2, 0)
+        return out
+
+
+def _logsumexp0(t: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """logsumexp over dim 0 of an (A, L) tensor, consuming ``t``."""
+    m = t.amax(0)
+    t.sub_(m).exp_()
+    s = t.sum(0)
+    out = torch.log(s, out=out)
+    return out.add_(m)
+
+
+#: Anderson acceleration depth of soft VI (0: plain iteration)
+ANDERSON_DEPTH = 4
+
+
+def _soft_vi_live(
+    dyn: Dynamics, r: torch.Tensor, gamma: float, v0: torch.Tensor | None, tol: float,
+    max_iter: int, depth: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Soft VI on live states: r (A, L) -> Q (A, L), V (L,), iterations.
+
+    Iterates V <- T(V) = logsumexp_a(r + gamma E[V']) with Anderson acceleration (the next
+    point is the combination of the last ``depth`` + 1 images T(V_i) whose residuals
+    T(V_i) - V_i combine to the least-squares smallest; reset whenever the residual grows),
+    and stops when a residual ||T(V) - V||_inf is below ``tol``, returning T(V). That is the
+    same test as plain VI's ||V_k+1 - V_k|| < tol, so the same error bound
+    ||T(V) - V*|| <= gamma / (1 - gamma) tol holds, with several times fewer iterations.
+    """
+    n = dyn.n_live
+    depth = ANDERSON_DEPTH if depth is None else depth
+    x = torch.zeros(n + 1, dtype=r.dtype)  # the point T is applied to, with the zero slot
+    if n == 0:
+        return r.clone(), x[:0], 0
+    if v0 is None:
+        _logsumexp0(r.clone(), out=x[:n])
+    else:
+        x[:n] = v0
+    eps = torch.finfo(r.dtype).eps
+    scale = max(float(r.abs().max()) / (1.0 - gamma), float(x.abs().max()))
+    tol = max(tol, 4.0 * eps * scale)
+    t = torch.empty_like(r)
+    dg = torch.empty((depth, n), dtype=r.dtype)  # differences of images
+    df = torch.empty((depth, n), dtype=r.dtype)  # differences of residuals
+    g_prev = f_prev = None
+    k = 0  # history length
+    head = 0
+    res_prev = float("inf")
+    it = 0
+    g = torch.empty(n, dtype=r.dtype)
+    for it in range(1, max_iter + 1):  # noqa: B007
+        if dyn.deterministic:
+            vn = torch.index_select(x, 0, dyn.next_live).view(-1, n)
+            torch.add(r, vn, alpha=gamma, out=t)
+        else:
+            torch.add(r, dyn.expected_next_live(x), alpha=gamma, out=t)
+        g = _logsumexp0(t, out=torch.empty(n, dtype=r.dtype))
+        f = g - x[:n]
+        res = float(f.abs().max())
+        if res < tol:
+            break
+        if depth == 0:
+            x[:n] = g
+            continue
+        if g_prev is not None and res < 2.0 * res_prev:
+            torch.sub(g, g_prev, out=dg[head])
+            torch.sub(f, f_prev, out=df[head])
+            head = (head + 1) % depth
+            k = min(k + 1, depth)
+        else:
+            k = 0  # first step, or the residual grew: plain step, fresh history
+        g_prev, f_prev, res_prev = g, f, res
+        if k == 0:
+            x[:n] = g
+            continue
+        dfk = df[:k]
+        gram = (dfk @ dfk.T).double().numpy()
+        rhs = (dfk @ f).double().numpy()
+        gram[np.diag_indices(k)] += 1e-10 * gram.diagonal().max() + 1e-300
+        try:
+            coef = np.linalg.solve(gram, rhs)
+        except np.linalg.LinAlgError:
+            k = 0
+            x[:n] = g
+            continue
+        torch.addmv(g, dg[:k].T, torch.from_numpy(coef).to(r.dtype), alpha=-1.0, out=x[:n])
+    x[:n] = g
+    q = torch.add(r, dyn.expected_next_live(x), alpha=gamma)
+    v = _logsumexp0(q.clone())
+    return q, v, it
 
 
 def soft_value_iteration(
     dyn: Dynamics, r: torch.Tensor, gamma: float, q0: torch.Tensor | None = None,
     tol: float = 1e-6, max_iter: int = 5000,
 ) -> SoftVIResult:
-    """Soft VI to ``tol`` in the sup norm of Q, warm-started from ``q0`` when given."""
-    q = r.clone() if q0 is None else q0.clone()
-    live = dyn.live
-    it = 0
-    for it in range(1, max_iter + 1):  # noqa: B007
-        v = torch.logsumexp(q, dim=1) * live
-        q_new = r + gamma * dyn.expected_next(v)
-        delta = float((q_new - q).abs().max())
-        q = q_new
-        if delta < tol:
-            break
-    v = torch.logsumexp(q, dim=1) * live
+    """Soft VI until successive V differ by less than ``tol`` (sup norm), warm-started from
+    ``q0`` (its soft values) when given. r, q0 and the result's q are (Z, A); at terminal
+    states q is r and v is 0 (the episode is over there)."""
+    v0 = None if q0 is None else torch.logsumexp(q0[dyn.live_states], dim=1)
+    q_l, v_l, it = _soft_vi_live(dyn, dyn.to_live(r), gamma, v0, tol, max_iter)
+    q = r.clone()
+    q[dyn.live_states] = q_l.T
+    v = torch.zeros(dyn.n_states, dtype=r.dtype)
+    v[dyn.live_states] = v_l
     return SoftVIResult(q, v, it)
 
 
@@ -84,25 +235,62 @@ def policy_from_q(q: torch.Tensor) -> torch.Tensor:
     return torch.softmax(q, dim=1)
 
 
+def _signed_occupancy_live(
+    dyn: Dynamics, pi: torch.Tensor, demo_l: torch.Tensor, demo_a: torch.Tensor, gamma: float,
+    tol: float, max_iter: int,
+) -> torch.Tensor:
+    """rho on live states, (A, L), from a live policy (A, L) and live demo indices."""
+    s0 = torch.zeros_like(pi)
+    ones = torch.ones(len(demo_l), dtype=pi.dtype)
+    s0.index_put_((demo_a, demo_l), ones, accumulate=True)
+    counts = torch.zeros(pi.shape[1], dtype=pi.dtype).index_add_(0, demo_l, ones)
+    s0 -= counts[None, :] * pi
+    rho = s0.clone()
+    stop = tol * max(float(s0.abs().sum()), 1e-300)
+    flow = s0
+    for _ in range(max_iter):
+        mass = dyn.push_live(flow).mul_(gamma)
+        flow = torch.mul(mass[None, :], pi)
+        rho += flow
+        if float(mass.abs().sum()) < stop:
+            break
+    return rho
+
+
 def signed_occupancy(
     dyn: Dynamics, pi: torch.Tensor, demo_z: torch.Tensor, demo_a: torch.Tensor, gamma: float,
     tol: float = 1e-8, max_iter: int = 5000,
 ) -> torch.Tensor:
-    """rho = s0 (I - gamma P_pi)^-1 by forward propagation until the flow is below ``tol``."""
-    s0 = torch.zeros_like(pi)
-    ones = torch.ones(len(demo_z), dtype=pi.dtype)
-    s0.index_put_((demo_z, demo_a), ones, accumulate=True)
-    counts = torch.zeros(pi.shape[0], dtype=pi.dtype).index_add_(0, demo_z, ones)
-    s0 -= counts[:, None] * pi
-    rho = s0.clone()
-    flow = s0
-    for _ in range(max_iter):
-        mass = gamma * dyn.push(flow)
-        flow = mass[:, None] * pi
-        rho += flow
-        if float(mass.abs().sum()) < tol:
-            break
-    return rho
+    """rho = s0 (I - gamma P_pi)^-1 (Z, A), by forward propagation until the flow still
+    moving is below ``tol`` times the L1 mass of s0. Demonstrated pairs at terminal states
+    carry nothing (the episode is over there) and are left out."""
+    li = dyn.live_index[demo_z]
+    keep = li >= 0
+    rho_l = _signed_occupancy_live(dyn, dyn.to_live(pi), li[keep], demo_a[keep], gamma, tol,
+                                   max_iter)
+    return dyn.from_live(rho_l)
+
+
+def drop_small(x: torch.Tensor, rel: float) -> torch.Tensor:
+    """``x`` with its smallest entries zeroed, at most ``rel`` of its L1 mass in all.
+
+    Entries are grouped by binary exponent (one pass, no sort); whole groups are dropped from
+    the smallest up while their total stays within the budget.
+    """
+    if rel <= 0.0 or x.numel() == 0:
+        return x
+    a = x.abs().reshape(-1)
+    total = float(a.sum())
+    if total == 0.0:
+        return x
+    _, e = torch.frexp(a)
+    lo = int(e.min())
+    mass = torch.bincount(e - lo, weights=a.to(torch.float64))
+    cum = torch.cumsum(mass, 0)
+    k = int((cum <= rel * total).sum())  # groups 0..k-1 fit in the budget
+    if k == 0:
+        return x
+    return torch.where((e >= lo + k).view(x.shape), x, torch.zeros((), dtype=x.dtype))
 
 
 def log_likelihood(q: torch.Tensor, demo_z: torch.Tensor, demo_a: torch.Tensor) -> float:
@@ -110,12 +298,30 @@ def log_likelihood(q: torch.Tensor, demo_z: torch.Tensor, demo_a: torch.Tensor) 
     return float(logp[demo_z, demo_a].sum())
 
 
-@dataclass
 class GradientStep:
-    log_likelihood: float
-    vi_iterations: int
-    q: torch.Tensor
-    policy: torch.Tensor
+    """What one gradient step saw: the log-likelihood, soft VI's iterations, and Q and the
+    policy as (Z, A) tables (built on first use; uniform policy at terminal states)."""
+
+    def __init__(self, log_likelihood: float, vi_iterations: int, dyn: Dynamics,
+                 q_live: torch.Tensor, v_live: torch.Tensor) -> None:
+        self.log_likelihood = log_likelihood
+        self.vi_iterations = vi_iterations
+        self._dyn, self._q_live, self._v_live = dyn, q_live, v_live
+        self._q: torch.Tensor | None = None
+        self._pi: torch.Tensor | None = None
+
+    @property
+    def q(self) -> torch.Tensor:
+        if self._q is None:
+            self._q = self._dyn.from_live(self._q_live)
+        return self._q
+
+    @property
+    def policy(self) -> torch.Tensor:
+        if self._pi is None:
+            pi = torch.exp(self._q_live - self._v_live[None, :])
+            self._pi = self._dyn.from_live(pi, fill=1.0 / max(pi.shape[0], 1))
+        return self._pi
 
 
 @dataclass
@@ -135,7 +341,13 @@ class DemoPairs:
 
 @dataclass
 class IRLObjective:
-    """Computes the likelihood gradient for a reward network on one product MDP."""
+    """Computes the likelihood gradient for a reward network on one product MDP.
+
+    Soft VI is warm-started from the previous call (see the module docstring). ``_q``, the
+    last Q as a (Z, A) table (zero at terminal states), is the warm start a checkpoint keeps:
+    reading it or assigning it restarts the warm start from exactly that table, so a run
+    resumed from a checkpoint computes what the uninterrupted run computes.
+    """
 
     dyn: Dynamics
     patches: torch.Tensor
@@ -143,34 +355,92 @@ class IRLObjective:
     demos: DemoPairs
     gamma: float = 0.95
     vi_tol: float = 1e-4
-    occ_tol: float = 1e-6
-    _q: torch.Tensor | None = field(default=None, repr=False)
+    occ_tol: float = 1e-4
+    _warm: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        li = self.dyn.live_index[self.demos.z]
+        keep = li >= 0
+        self._demo_l, self._demo_a = li[keep], self.demos.a[keep]
+        self._live_features = self.memory_features[self.dyn.live_memory]
+        self._onehot_map = map_from_patches(self.patches)
+
+    # -- warm start state: v (L,), the previous v, and the mean reward of each
+    @property
+    def _q(self) -> torch.Tensor | None:
+        w = self._warm
+        if "q" not in w:
+            return None
+        q = self.dyn.from_live(w["q"])
+        self._q = q  # restart from exactly what is handed out
+        return q
+
+    @_q.setter
+    def _q(self, q: torch.Tensor | None) -> None:
+        self._warm = {}
+        if q is None or q.shape != (self.dyn.n_states, self.dyn.n_actions):
+            return
+        q_l = self.dyn.to_live(q.to(self.dyn.dtype))
+        self._warm = {"q": q_l, "v": _logsumexp0(q_l.clone())}
+
+    def _start(self, r: torch.Tensor) -> tuple[torch.Tensor | None, float]:
+        w, rmean = self._warm, float(r.mean()) if r.numel() else 0.0
+        v = w.get("v")
+        if v is None or v.shape != (self.dyn.n_live,):
+            return None, rmean
+        k = 1.0 / (1.0 - self.gamma)
+        if "rmean" not in w:
+            return v, rmean
+        if "v_prev" not in w:
+            return v + (rmean - w["rmean"]) * k, rmean
+        dm = (rmean - w["rmean"]) - (w["rmean"] - w["rmean_prev"])
+        return torch.add(v, v - w["v_prev"]).add_(dm * k), rmean
+
+    def _solve(self, r: torch.Tensor, tol: float) -> tuple[torch.Tensor, torch.Tensor, int]:
+        w = self._warm
+        if "r" in w and w["r"].shape == r.shape and torch.equal(w["r"], r):
+            # the same reward again (a policy asked for between steps): restart from its
+            # solution, keep the step history for the next extrapolation
+            q, v, it = _soft_vi_live(self.dyn, r, self.gamma, w["v"], tol, 5000)
+            w.update(q=q, v=v)
+            return q, v, it
+        v0, rmean = self._start(r)
+        q, v, it = _soft_vi_live(self.dyn, r, self.gamma, v0, tol, 5000)
+        new = {"q": q, "v": v, "rmean": rmean, "r": r.detach().clone()}
+        if "rmean" in w:
+            new["v_prev"], new["rmean_prev"] = w["v"], w["rmean"]
+        self._warm = new
+        return q, v, it
+
+    def live_reward(self, net) -> torch.Tensor:
+        """R on live states as (A, L), differentiable."""
+        r = net.action_major_table(self.patches, self._live_features,
+                                   onehot_map=self._onehot_map)  # (A, M_live, S)
+        return r.reshape(r.shape[0], -1)
 
     def reward_table(self, net) -> torch.Tensor:
         """R as (Z, A) with z = m * S + s."""
-        r = net.table(self.patches, self.memory_features)  # (M, S, A)
+        r = net.table(self.patches, self.memory_features,
+                      onehot_map=self._onehot_map)  # (M, S, A)
         return r.reshape(-1, r.shape[-1])
 
     def accumulate_gradient(self, net) -> GradientStep:
         """Set ``param.grad`` to -dL/dtheta (for a minimising optimiser)."""
-        r = self.reward_table(net)
+        r = self.live_reward(net)
         with torch.no_grad():
-            rd = r.detach()
-            warm = self._q if self._q is not None and self._q.shape == rd.shape else None
-            vi = soft_value_iteration(self.dyn, rd, self.gamma, q0=warm, tol=self.vi_tol)
-            self._q = vi.q
-            pi = policy_from_q(vi.q)
-            rho = signed_occupancy(self.dyn, pi, self.demos.z, self.demos.a, self.gamma,
-                                   tol=self.occ_tol)
-            ll = log_likelihood(vi.q, self.demos.z, self.demos.a)
-        r.backward(-rho.to(r.dtype))
-        return GradientStep(ll, vi.iterations, vi.q, pi)
+            q, v, it = self._solve(r.detach(), self.vi_tol)
+            if self.dyn.n_live == 0:
+                return GradientStep(0.0, it, self.dyn, q, v)
+            pi = torch.exp(q - v[None, :])
+            rho = _signed_occupancy_live(self.dyn, pi, self._demo_l, self._demo_a, self.gamma,
+                                         self.occ_tol, 5000)
+            ll = float((q[self._demo_a, self._demo_l] - v[self._demo_l]).sum())
+            g = drop_small(rho, self.occ_tol).neg_()
+        r.backward(g.to(r.dtype))
+        return GradientStep(ll, it, self.dyn, q, v)
 
     def policy(self, net, tol: float | None = None) -> torch.Tensor:
         with torch.no_grad():
-            r = self.reward_table(net)
-            warm = self._q if self._q is not None and self._q.shape == r.shape else None
-            vi = soft_value_iteration(self.dyn, r, self.gamma, q0=warm,
-                                      tol=self.vi_tol if tol is None else tol)
-            self._q = vi.q
-            return policy_from_q(vi.q)
+            r = self.live_reward(net)
+            q, v, it = self._solve(r, self.vi_tol if tol is None else tol)
+            return GradientStep(0.0, it, self.dyn, q, v).policy

@@ -9,8 +9,17 @@ baseline; 4 visited bits for IRL-IB) and the action one-hot (4) -> FC 214 -> ReL
 :meth:`RewardNet.table` evaluates the whole product at once without repeating work: the
 convolutions run once per cell, and the first fully connected layer is split into its
 cell, memory and action blocks, so its cell part is one (S x 200) @ (200 x 214) product and
-the memory and action parts are a (M x A x 214) bias. Only the 214 -> 50 -> 1 tail runs per
-(cell, memory, action), in chunks so the hidden activations stay small.
+the memory and action parts are a (A x M x 214) bias. Only the 214 -> 50 -> 1 tail runs per
+(action, memory, cell), in a custom autograd function (:class:`_Tail`) that keeps none of
+the (A*M*S x 214) hidden activations: the forward pass streams them chunk by chunk through
+the cache, and the backward pass recomputes them chunk by chunk, only for the rows whose
+incoming gradient is non-zero (the IRL gradient is the signed occupancy measure, which is
+concentrated on a few per cent of the product once the policy is decent).
+
+On a CPU with bfloat16 matrix units (AVX-512 BF16 / AMX) the forward pass of a float32
+network may run its 214 -> 50 product in bfloat16 (``fast_matmul``); the inputs are rounded
+to 8 mantissa bits and the products accumulated in float32, a relative error of about 1e-3
+on R. The backward pass and every float64 network stay in the parameters' dtype.
 """
 
 from __future__ import annotations
@@ -18,12 +27,26 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from .world import N_ACTIONS, N_OBJECTS, GridMap
 
 PATCH = 7
 CONV_OUT = 8 * (PATCH - 2) * (PATCH - 2)  # 200
 HIDDEN1, HIDDEN2 = 214, 50
+#: rows (action, memory, cell) per chunk of the tail: chunk x 214 floats stay cache-sized
+TAIL_CHUNK = 1 << 13
+
+
+def _bf16_matmul_available() -> bool:
+    cpu = getattr(torch, "cpu", None)
+    try:
+        return bool(cpu._is_avx512_bf16_supported() or cpu._is_amx_tile_supported())
+    except AttributeError:  # pragma: no cover - older torch
+        return False
+
+
+BF16_AVAILABLE = _bf16_matmul_available()
 
 
 def neighbourhoods(world: GridMap, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -41,7 +64,130 @@ def neighbourhoods(world: GridMap, dtype: torch.dtype = torch.float32) -> torch.
     return torch.from_numpy(patches).to(dtype)
 
 
+def map_from_patches(patches: torch.Tensor) -> torch.Tensor | None:
+    """The zero-padded one-hot map (6, H + 6, W + 6) whose :func:`neighbourhoods` are
+    ``patches`` (row-major cells), or None when they are not the windows of one map."""
+    if patches.ndim != 4 or tuple(patches.shape[1:]) != (N_OBJECTS, PATCH, PATCH):
+        return None
+    s, r = patches.shape[0], PATCH // 2
+    if s == 0:
+        return None
+    above = torch.nonzero(patches[:, :, r - 1, r].sum(1) > 0)
+    w = int(above[0]) if len(above) else s
+    if w == 0 or s % w:
+        return None
+    h = s // w
+    padded = torch.zeros((N_OBJECTS, h + 2 * r, w + 2 * r), dtype=patches.dtype)
+    padded[:, r : r + h, r : r + w] = patches[:, :, r, r].T.reshape(N_OBJECTS, h, w)
+    rebuilt = padded.unfold(1, PATCH, 1).unfold(2, PATCH, 1).permute(1, 2, 0, 3, 4)
+    if not torch.equal(rebuilt.reshape(s, N_OBJECTS, PATCH, PATCH), patches):
+        return None
+    return padded
+
+
+class _Tail(torch.autograd.Function):
+    """R[a, m, s] = w3 . relu(W2 relu(u[s] W1c^T + b1 + bias[a, m]) + b2) + b3, keeping no
+    activations.
+
+    Inputs: u (S, 200) (the flattened conv features of each cell), W1c (H1, 200) and b1 (the
+    cell block of FC 1 and its bias), bias (A, M, H1) (its action and memory blocks), W2
+    (H2, H1), b2 (H2), w3 (1, H2), b3 (1). Output (A, M, S).
+
+    Forward uses relu(c + b) = max(c, -b) + b, so each chunk is one elementwise pass
+    (max(c, -b)) and one matrix product; the constant b W2^T + b2 is added per (a, m).
+    Backward recomputes the activations only for the rows with a non-zero incoming
+    gradient and only the cells those rows touch.
+    """
+
+    @staticmethod
+    def forward(ctx, u, w1c, b1, bias, w2, b2, w3, b3, chunk: int, fast: bool):
+        ctx.save_for_backward(u, w1c, b1, bias, w2, b2, w3, b3)
+        ctx.chunk = chunk
+        a, m, h1 = bias.shape
+        s, dt = u.shape[0], u.dtype
+        out = torch.empty((a, m, s), dtype=dt)
+        if s == 0 or a * m == 0:
+            return out
+        cell = torch.addmm(b1, u, w1c.T)  # (S, H1)
+        neg = -bias[:, :, None, :]  # (A, M, 1, H1)
+        const = (torch.matmul(bias, w2.T) + b2)[:, :, None, :]  # (A, M, 1, H2)
+        lo = torch.bfloat16 if fast else dt
+        # contiguous: a broadcast over a transposed weight block leaves odd strides, and
+        # torch.maximum over them runs several times slower
+        cell = cell.to(lo).contiguous()
+        neg = neg.to(lo).contiguous(memory_format=torch.contiguous_format)
+        const = const.contiguous()
+        w2t = w2.T.contiguous().to(lo)
+        step = max(1, chunk // (a * m))
+        buf = torch.empty(a * m * min(step, s) * h1, dtype=lo)
+        w3v = w3.reshape(-1)
+        for i in range(0, s, step):
+            n = min(step, s - i)
+            x = buf[: a * m * n * h1].view(a, m, n, h1)
+            torch.maximum(neg, cell[None, None, i : i + n], out=x)
+            h2 = torch.mm(x.view(-1, h1), w2t).to(dt).view(a, m, n, -1).add_(const).relu_()
+            out[:, :, i : i + n] = torch.mv(h2.view(a * m * n, -1), w3v).view(a, m, n)
+        out += b3
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        u, w1c, b1, bias, w2, b2, w3, b3 = ctx.saved_tensors
+        a, m, h1 = bias.shape
+        s = u.shape[0]
+        flat = grad.reshape(-1)
+        rows = torch.nonzero(flat).reshape(-1)  # only rows that carry gradient
+        am_all = torch.div(rows, s, rounding_mode="floor")
+        c_all = rows - am_all * s
+        touched = torch.zeros(s, dtype=torch.bool)
+        touched[c_all] = True
+        cells = torch.nonzero(touched).reshape(-1)  # the cells those rows touch
+        pos_of = torch.full((s,), -1, dtype=torch.int64)
+        pos_of[cells] = torch.arange(len(cells))
+        u_sub = u[cells]
+        cell = torch.addmm(b1, u_sub, w1c.T)  # (n_cells, H1)
+        g_cell = torch.zeros_like(cell)
+        g_bias = torch.zeros((a * m, h1), dtype=bias.dtype)
+        g_w2 = torch.zeros_like(w2)
+        g_b2 = torch.zeros_like(b2)
+        g_w3 = torch.zeros_like(w3).reshape(-1)
+        w3v = w3.reshape(-1)
+        bias2 = bias.reshape(a * m, h1)
+        step = max(1, ctx.chunk)
+        # rows come sorted by (action, memory): handle each (a, m) block with its bias row
+        bounds = torch.searchsorted(am_all, torch.arange(a * m + 1)).tolist()
+        for k in range(a * m):
+            for i in range(bounds[k], bounds[k + 1], step):
+                j = min(i + step, bounds[k + 1])
+                g = flat[rows[i:j]]
+                pc = pos_of[c_all[i:j]]
+                x = torch.index_select(cell, 0, pc).add_(bias2[k]).relu_()  # (n, H1)
+                h2 = torch.addmm(b2, x, w2.T).relu_()  # (n, H2)
+                g_w3 += g @ h2
+                g2 = g[:, None] * w3v[None, :]
+                g2 *= h2 > 0
+                g_w2.addmm_(g2.T, x)
+                g_b2 += g2.sum(0)
+                g1 = g2 @ w2
+                g1 *= x > 0
+                g_cell.index_add_(0, pc, g1)
+                g_bias[k] += g1.sum(0)
+        g_w1c = g_cell.T @ u_sub
+        g_b1 = g_cell.sum(0)
+        g_u = None
+        if ctx.needs_input_grad[0]:
+            g_u = torch.zeros_like(u)
+            g_u[cells] = g_cell @ w1c
+        g_b3 = flat.sum().reshape(b3.shape)
+        return (g_u, g_w1c, g_b1, g_bias.reshape(a, m, h1), g_w2, g_b2,
+                g_w3.reshape(w3.shape), g_b3, None, None)
+
+
 class RewardNet(nn.Module):
+    #: run the forward 214 -> 50 product of a float32 network in bfloat16 where the CPU has
+    #: bfloat16 matrix units (see the module docstring)
+    fast_matmul: bool = BF16_AVAILABLE
+
     def __init__(self, memory_dim: int, n_actions: int = N_ACTIONS) -> None:
         super().__init__()
         self.memory_dim = memory_dim
@@ -60,23 +206,39 @@ class RewardNet(nn.Module):
         x = torch.cat([self.conv(patch), memory, action], dim=1)
         return self.out(torch.relu(self.fc2(torch.relu(self.fc1(x))))).squeeze(1)
 
-    def table(self, patches: torch.Tensor, memory_features: torch.Tensor,
-              chunk: int = 1 << 15) -> torch.Tensor:
-        """R for every (memory state, cell, action): (M, S, A), differentiable."""
-        cell = self.conv(patches)  # (S, 200)
+    def cell_features(self, patches: torch.Tensor,
+                      onehot_map: torch.Tensor | None = None) -> torch.Tensor:
+        """The flattened conv output of every cell, (S, 200).
+
+        With the padded one-hot map (:func:`map_from_patches`) the convolutions run once over
+        the map instead of once per overlapping patch (the same numbers: a patch is a window
+        of the map, zeros off it included) and each cell's 8 x 5 x 5 block is a window of the
+        result.
+        """
+        if onehot_map is None:
+            return self.conv(patches)
+        x = self.conv[:4](onehot_map[None].to(self.fc1.weight.dtype))  # (1, 8, H+4, W+4)
+        return F.unfold(x, PATCH - 2)[0].T  # (S, 200), flattened as nn.Flatten does
+
+    def action_major_table(self, patches: torch.Tensor, memory_features: torch.Tensor,
+                           chunk: int = TAIL_CHUNK,
+                           onehot_map: torch.Tensor | None = None) -> torch.Tensor:
+        """R for every (action, memory state, cell): (A, M, S), differentiable.
+
+        The layout the IRL solvers use (action-major: z = m * S + s is contiguous per action).
+        """
+        u = self.cell_features(patches, onehot_map)
         w1 = self.fc1.weight
         c, f = CONV_OUT, self.memory_dim
-        cell_part = cell @ w1[:, :c].T + self.fc1.bias  # (S, 214)
         mem_part = memory_features.to(w1.dtype) @ w1[:, c : c + f].T  # (M, 214)
         act_part = w1[:, c + f :].T  # (A, 214)
-        bias = mem_part[:, None, :] + act_part[None, :, :]  # (M, A, 214)
-        m, s, a = bias.shape[0], cell_part.shape[0], self.n_actions
-        out = []
-        # chunk over cells so (chunk, M, A, 214) activations stay modest
-        step = max(1, chunk // (m * a))
-        for i in range(0, s, step):
-            h1 = torch.relu(cell_part[i : i + step, None, None, :] + bias[None])  # (c, M, A, 214)
-            h2 = torch.relu(self.fc2(h1))
-            out.append(self.out(h2).squeeze(-1))  # (c, M, A)
-        r = torch.cat(out, dim=0)  # (S, M, A)
-        return r.permute(1, 0, 2)
+        bias = act_part[:, None, :] + mem_part[None, :, :]  # (A, M, 214)
+        fast = self.fast_matmul and w1.dtype == torch.float32
+        return _Tail.apply(u, w1[:, :c], self.fc1.bias, bias, self.fc2.weight, self.fc2.bias,
+                           self.out.weight, self.out.bias, chunk, fast)
+
+    def table(self, patches: torch.Tensor, memory_features: torch.Tensor,
+              chunk: int = TAIL_CHUNK, onehot_map: torch.Tensor | None = None) -> torch.Tensor:
+        """R for every (memory state, cell, action): (M, S, A), differentiable."""
+        return self.action_major_table(patches, memory_features, chunk,
+                                       onehot_map).permute(1, 2, 0)

@@ -1,0 +1,287 @@
+"""Seconds per IRL gradient step and peak memory: our implementation against imitation's MCE IRL.
+
+    python -m benchmarks.irl_step [--json] [--sizes 20 40 80 160] [--task task1]
+                                  [--impl ours imitation] [--imitation-python PATH]
+
+One gradient step = soft value iteration + likelihood gradient + backward pass through the
+reward network + optimiser step (Adam), on the product of an N x N map and a 7-state task DFA
+(task1 or task3), with 30 shortest demonstrations of the task from random start cells.
+
+* ours: :class:`server.learning.irl.IRLObjective` with the paper's CNN reward network, as
+  the trainer runs it (gamma 0.95, vi_tol from :class:`TrainingParams`, Adam lr 5e-3). Steps
+  are timed after warm-up steps, because in training soft VI is warm-started from the
+  previous step; the figure is the median over the timed steps.
+* imitation: imitation 1.0.1's tabular MCE IRL (``imitation.algorithms.mce_irl.MCEIRL``, one
+  ``_train_step`` = ``mce_occupancy_measures`` (finite-horizon soft VI + forward pass of the
+  occupancy, horizon 100) + backward + Adam step) on a ``seals`` ``TabularModelPOMDP`` of the
+  same product MDP: a dense float64 transition tensor |Z| x |A| x |Z| (terminal product
+  states made absorbing, which is how a finite-horizon tabular MDP ends an episode), each
+  state observed as the same features our network sees (the flattened 7x7x6 one-hot patch and
+  the DFA one-hot), imitation's default ``BasicRewardNet`` (state only, as MCE IRL requires),
+  the same trajectories and discount. A size whose dense tensors are estimated above
+  ``--max-dense-gib`` is reported as "can't allocate" and not attempted.
+
+Each (size, implementation) runs in a fresh subprocess, so one size's peak memory does not
+hide another's. ``peak_mib`` is the growth of the process's peak resident set (``ru_maxrss``)
+from just after the imports to the end of the timed steps, i.e. what the problem and the
+steps themselves needed; ``rss_peak_mib`` is the whole process's peak.
+
+Maps: ``mapgen.generate_map(N, N, seed)``; the generator stops at 128 cells a side, so a 160
+map is 2 x 2 generated 80 x 80 maps side by side.
+
+Threads: every process runs torch (and its BLAS/OpenMP) on one thread. This machine has 2
+cores shared with other jobs; with 2 threads a step is a little faster while the other core
+is idle and many times slower whenever it is busy (the OpenMP team waits on a thread that has
+no core), so one thread is the figure that means something. ``--threads`` is there to check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMOS = 30
+WORDS = {"task1": (0, 2, 1), "task3": (0, 1, 2, 3, 0)}
+GAMMA = 0.95
+HORIZON = 100
+LR = 5e-3
+
+
+def _peak_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+# -- the problem, shared by both implementations -------------------------------------------
+
+def build_world(size: int, seed: int):
+    import numpy as np
+
+    from server.learning.mapgen import MAX_SIZE, generate_map
+    from server.learning.world import GridMap
+
+    if size <= MAX_SIZE:
+        return generate_map(size, size, seed=seed)
+    sides = (size // 2, size - size // 2)
+    tiles = [generate_map(sides[i], sides[j], seed=seed + 2 * i + j).grid
+             for i in range(2) for j in range(2)]
+    return GridMap(np.block([[tiles[0], tiles[1]], [tiles[2], tiles[3]]]))
+
+
+def build_problem(size: int, task: str, seed: int):
+    """Map, product MDP and 30 demonstrations as product (z, a) pairs."""
+    import numpy as np
+
+    from server.learning.dfa import load_task
+    from server.learning.planner import plan
+    from server.learning.product import ProductMDP, dfa_memory
+    from server.learning.world import parse_action
+
+    world = build_world(size, seed)
+    memory = dfa_memory(load_task(task))
+    mdp = ProductMDP(world, memory)
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for _ in range(100 * DEMOS):
+        if len(pairs) == DEMOS:
+            break
+        start = (int(rng.integers(world.height)), int(rng.integers(world.width)))
+        found = plan(world, WORDS[task], start=start, rng=rng)
+        if found is None:
+            continue
+        z, a = mdp.project(found[0], [parse_action(x) for x in found[1]])
+        if len(z):
+            pairs.append((z, a))
+    if len(pairs) < DEMOS:
+        raise RuntimeError(f"only {len(pairs)} demonstrations of {task} on a {size} map")
+    return world, memory, mdp, pairs
+
+
+def imitation_bytes(size: int, n_memory: int, n_actions: int = 4) -> int:
+    """Estimated bytes of imitation's dense tensors: T (Z x A x Z float64) plus the
+    finite-horizon Q and pi (H x Z x A) and V and D (H x Z), all float64."""
+    z = size * size * n_memory
+    return 8 * (z * n_actions * z + 2 * HORIZON * z * n_actions + 2 * (HORIZON + 1) * z)
+
+
+# -- workers (one configuration each, in a fresh process) ----------------------------------
+
+def run_ours(size: int, task: str, seed: int, warmup: int, steps: int) -> dict:
+    import torch
+
+    from server.learning.irl import DemoPairs, Dynamics, IRLObjective
+    from server.learning.reward_net import RewardNet, neighbourhoods
+    from server.learning.training import TrainingParams
+
+    base = _peak_mib()
+    world, memory, mdp, pairs = build_problem(size, task, seed)
+    params = TrainingParams()
+    torch.manual_seed(seed)
+    net = RewardNet(memory.feature_dim)
+    obj = IRLObjective(Dynamics(mdp), neighbourhoods(world), torch.from_numpy(memory.features),
+                       DemoPairs.from_arrays(pairs), gamma=params.gamma, vi_tol=params.vi_tol)
+    opt = torch.optim.Adam(net.parameters(), lr=params.learning_rate)
+    times, iters = [], []
+    for i in range(warmup + steps):
+        t0 = time.perf_counter()
+        opt.zero_grad()
+        g = obj.accumulate_gradient(net)
+        opt.step()
+        dt = time.perf_counter() - t0
+        if i >= warmup:
+            times.append(dt)
+            iters.append(g.vi_iterations)
+    return {"seconds_per_step": statistics.median(times), "times": times,
+            "vi_iterations": statistics.median(iters), "states": mdp.n_states,
+            "peak_mib": _peak_mib() - base, "rss_peak_mib": _peak_mib()}
+
+
+def run_imitation(size: int, task: str, seed: int, warmup: int, steps: int) -> dict:
+    import numpy as np
+    import torch
+    from imitation.algorithms.mce_irl import MCEIRL
+    from imitation.data import types
+    from imitation.rewards.reward_nets import BasicRewardNet
+    from seals.base_envs import TabularModelPOMDP
+
+    from server.learning.reward_net import neighbourhoods
+
+    base = _peak_mib()
+    world, memory, mdp, pairs = build_problem(size, task, seed)
+    z_n, a_n, s_n = mdp.n_states, 4, mdp.n_cells
+    # dense transitions; terminal (accepting) product states absorbing
+    trans = np.zeros((z_n, a_n, z_n), dtype=np.float64)
+    zi = np.arange(z_n)
+    nxt, probs = mdp.next_state, mdp.direction_probs
+    for a in range(a_n):
+        for d in range(nxt.shape[1]):
+            if probs[a, d] > 0:
+                np.add.at(trans, (zi, a, nxt[:, d]), probs[a, d])
+    term = np.flatnonzero(mdp.terminal)
+    trans[term] = 0.0
+    trans[term, :, term] = 1.0
+    patches = neighbourhoods(world).reshape(s_n, -1).numpy()
+    feats = np.concatenate([np.tile(patches, (memory.n_states, 1)),
+                            np.repeat(memory.features, s_n, axis=0)], axis=1).astype(np.float32)
+    init = np.zeros(z_n)
+    init[mdp.initial_states(np.arange(s_n))] += 1.0
+    init /= init.sum()
+    env = TabularModelPOMDP(transition_matrix=trans, observation_matrix=feats,
+                            reward_matrix=np.zeros(z_n), horizon=HORIZON,
+                            initial_state_dist=init)
+    trajs = []
+    for z, a in pairs:
+        last = int(nxt[z[-1], a[-1]])
+        trajs.append(types.Trajectory(obs=np.append(z, last), acts=a, infos=None,
+                                      terminal=True))
+    torch.manual_seed(seed)
+    reward_net = BasicRewardNet(env.observation_space, env.action_space, use_action=False,
+                                use_next_state=False, use_done=False)
+    algo = MCEIRL(trajs, env, reward_net, rng=np.random.default_rng(seed), discount=GAMMA,
+                  optimizer_kwargs={"lr": LR}, log_interval=None)
+    obs = torch.as_tensor(env.observation_matrix, dtype=reward_net.dtype)
+    times = []
+    for i in range(warmup + steps):
+        t0 = time.perf_counter()
+        algo._train_step(obs)  # one MCE IRL step: occupancy measures, backward, Adam
+        dt = time.perf_counter() - t0
+        if i >= warmup:
+            times.append(dt)
+    return {"seconds_per_step": statistics.median(times), "times": times, "states": z_n,
+            "peak_mib": _peak_mib() - base, "rss_peak_mib": _peak_mib()}
+
+
+def worker(args: argparse.Namespace) -> None:
+    import torch
+
+    torch.set_num_threads(args.threads)  # one thread: see "Threads" in the module docstring
+    fn = run_ours if args.worker == "ours" else run_imitation
+    out = fn(args.size, args.task, args.seed, args.warmup, args.steps)
+    print(json.dumps(out))
+
+
+# -- driver ---------------------------------------------------------------------------------
+
+def measure(impl: str, size: int, args: argparse.Namespace) -> dict:
+    from server.learning.dfa import load_task
+
+    n_memory = load_task(args.task).n_states
+    row = {"size": size, "dfa_states": n_memory, "impl": impl, "seconds_per_step": None,
+           "peak_mib": None}
+    python = sys.executable
+    if impl == "imitation":
+        need = imitation_bytes(size, n_memory)
+        if need > args.max_dense_gib * 2**30:
+            row["skipped"] = (f"can't allocate: dense tensors ~{need / 2**30:.0f} GiB "
+                              f"(> {args.max_dense_gib:g} GiB)")
+            return row
+        python = args.imitation_python
+        warmup, steps = args.imitation_warmup, args.imitation_steps
+    else:
+        warmup, steps = args.warmup, args.steps
+    cmd = [python, str(Path(__file__).resolve()), "--worker", impl, "--size", str(size),
+           "--task", args.task, "--seed", str(args.seed), "--warmup", str(warmup),
+           "--steps", str(steps), "--threads", str(args.threads)]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+    if proc.returncode != 0:
+        row["skipped"] = "failed: " + (proc.stderr.strip().splitlines() or ["?"])[-1][:200]
+        return row
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    row.update(seconds_per_step=round(res["seconds_per_step"], 4),
+               peak_mib=round(res["peak_mib"], 1), rss_peak_mib=round(res["rss_peak_mib"], 1),
+               states=res["states"], timed_steps=len(res["times"]))
+    if "vi_iterations" in res:
+        row["vi_iterations"] = res["vi_iterations"]
+    return row
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", action="store_true", help="one JSON object a line")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[20, 40, 80, 160])
+    ap.add_argument("--task", choices=sorted(WORDS), default="task1")
+    ap.add_argument("--impl", nargs="+", choices=["ours", "imitation"],
+                    default=["ours", "imitation"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--warmup", type=int, default=10, help="untimed steps first (ours)")
+    ap.add_argument("--steps", type=int, default=10, help="timed steps (ours)")
+    ap.add_argument("--imitation-warmup", type=int, default=1)
+    ap.add_argument("--imitation-steps", type=int, default=3)
+    ap.add_argument("--imitation-python", default=sys.executable,
+                    help="interpreter with imitation 1.0.1 installed (default: this one)")
+    ap.add_argument("--max-dense-gib", type=float, default=8.0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    ap.add_argument("--worker", choices=["ours", "imitation"], help=argparse.SUPPRESS)
+    ap.add_argument("--size", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        worker(args)
+        return
+    rows = []
+    for size in args.sizes:
+        for impl in args.impl:
+            row = measure(impl, size, args)
+            rows.append(row)
+            if args.json:
+                print(json.dumps(row), flush=True)
+    if not args.json:
+        print(f"{'size':>5} {'|Z|':>7} {'impl':>10} {'s/step':>9} {'peak MiB':>9}  note")
+        for r in rows:
+            sec = "-" if r["seconds_per_step"] is None else f"{r['seconds_per_step']:.4f}"
+            mib = "-" if r["peak_mib"] is None else f"{r['peak_mib']:.0f}"
+            z = r.get("states", r["size"] ** 2 * r["dfa_states"])
+            print(f"{r['size']:>5} {z:>7} {r['impl']:>10} {sec:>9} {mib:>9}  "
+                  f"{r.get('skipped', '')}")
+
+
+if __name__ == "__main__":
+    main()
