@@ -9,7 +9,7 @@ import json
 import time
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import and_, func, or_, select, update
 from starlette.concurrency import run_in_threadpool
 
 from ..db.models import AnswerRow, DemonstrationRow, Job, JobEvent, utcnow
@@ -23,13 +23,19 @@ from .schemas import ERRORS, AnswerIn, AnswerOut, LeaseOut
 router = APIRouter(prefix="/api", tags=["queries"], responses=ERRORS)
 
 
-def _lease_once(db, job_id: str, holder: str, ttl: float) -> LeaseOut | None:
+def _lease_once(db, job_id: str, holder: str, ttl: float, gated: bool) -> LeaseOut | None:
     now = utcnow()
     expires = now + dt.timedelta(seconds=ttl)
     with db.session() as s:
         job = get_job(s, job_id)
         if job.status not in UNFINISHED:
             return None
+        if gated:
+            # Hand out nothing while the runner has answers it hasn't acted on: a query open
+            # now may be implied or no longer needed once it has.
+            newest = s.scalar(select(func.max(AnswerRow.id)).where(AnswerRow.job_id == job_id))
+            if newest is not None and newest > job.answers_seen:
+                return None
         mine = s.scalar(select(QueryRow).where(
             QueryRow.job_id == job_id, QueryRow.status == "open",
             QueryRow.lease_holder == holder, QueryRow.lease_expires_at > now)
@@ -77,7 +83,8 @@ async def lease(job_id: str, request: Request, who: Principal = Depends(principa
     deadline = time.monotonic() + min(wait, settings.max_long_poll_seconds)
     while True:
         ev = runner.queries_event(job_id) if runner is not None else None
-        got = await run_in_threadpool(_lease_once, db, job_id, holder, settings.lease_ttl_seconds)
+        got = await run_in_threadpool(_lease_once, db, job_id, holder, settings.lease_ttl_seconds,
+                                      runner is not None)
         if got is not None:
             return got
         left = deadline - time.monotonic()

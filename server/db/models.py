@@ -75,6 +75,9 @@ class Job(Base):
     hypothesis_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     questions_asked: Mapped[int] = mapped_column(Integer, default=0)
     questions_answered: Mapped[int] = mapped_column(Integer, default=0)
+    #: the newest answer id the runner has acted on (queries updated to match); leases wait
+    #: for it to catch up, so a demonstrator never gets a query the job no longer needs
+    answers_seen: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     #: the learning session's own decisions (AtigSession.export_ledger)
     ledger: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)

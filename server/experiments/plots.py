@@ -65,7 +65,7 @@ def training_curves(results: Mapping[str, Any], tasks: Sequence[str], out_dir: P
         ax.set_ylim(-0.03, 1.03)
         ax.set_title(f"Training performance, {t}")
         ax.grid(alpha=0.3)
-        ax.legend(loc="center right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
         fig.tight_layout()
         path = out_dir / f"results-training-{slug(t)}.png"
         fig.savefig(path)

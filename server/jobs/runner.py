@@ -146,14 +146,13 @@ class JobRunner:
                     return
                 step = await asyncio.to_thread(ctx.session.next)
                 await asyncio.to_thread(self._persist, ctx, step)
+                await asyncio.to_thread(self._sync_queries, ctx, step)
+                self._queries_changed(job_id)  # new queries, or answers acted on: wake leases
                 if isinstance(step, Finished):
                     return
                 if isinstance(step, Train):
                     await self._train(ctx, step)
                     continue
-                changed = await asyncio.to_thread(self._ensure_queries, ctx, step)
-                if changed:
-                    self._queries_changed(job_id)
                 await self._wait_for_answers(ctx)
         except asyncio.CancelledError:
             raise
@@ -255,7 +254,7 @@ class JobRunner:
             session.reference = DFA.from_json(src.ledger["finished"]["dfa"])
 
     def _feed(self, ctx: JobContext) -> bool:
-        """Feed answers not yet seen into the session; True if any were fed."""
+        """Feed answers not yet seen into the session; True if there were any."""
         with self.db.session() as s:
             rows = s.execute(
                 select(AnswerRow, Query).join(Query, Query.id == AnswerRow.query_id)
@@ -277,14 +276,12 @@ class JobRunner:
                 if a.id in ctx.fed and q.kind == "confirm":
                     rounds.setdefault(q.key.split(":")[1], []).append(
                         Answer(tuple(q.word or ()), a.accepted, a.completed_at))
-            fed_any = False
             for a, q in new:
                 ctx.fed.add(a.id)
                 item = self._as_event(a, q, demos.get(a.id, []), rounds, sizes)
                 if item is None:
-                    continue
+                    continue  # a confirmation whose round is not complete yet
                 kind, payload = item
-                fed_any = True
                 if kind == "free":
                     ctx.session.receive_free_demonstrations(payload)
                 elif kind == "answer":
@@ -295,9 +292,11 @@ class JobRunner:
                 else:
                     ctx.session.receive_confirmation(payload)
                     ctx.confirm_round += 1
-            return fed_any
+            return True
 
-    def _ensure_queries(self, ctx: JobContext, step) -> bool:
+    def _sync_queries(self, ctx: JobContext, step) -> bool:
+        """Make the open queries exactly what ``step`` asks (none for training or the end),
+        and mark every answer fed so far as acted on — in one transaction."""
         job_id = ctx.job_id
         wanted: list[tuple[str, str, list[int] | None, str, str | None, int]] = []
         if isinstance(step, AskDemonstration):
@@ -316,7 +315,7 @@ class JobRunner:
                                step.conflict.reason, ctx.params.demonstrations_per_word))
             phase = "waiting for a confirmation"
         else:
-            raise TypeError(step)
+            phase = None  # training or finished: nothing to ask
         changed = False
         with self.db.session() as s:
             existing = {q.key: q for q in s.scalars(select(Query).where(Query.job_id == job_id))}
@@ -343,9 +342,11 @@ class JobRunner:
                     q.status = "obsolete"
                     changed = True
             job = s.get(Job, job_id)
-            job.status = "waiting"
-            job.phase = phase
-            add_event(s, job_id, "status", {"status": "waiting", "phase": phase})
+            job.answers_seen = max(ctx.fed, default=0)
+            if phase is not None:
+                job.status = "waiting"
+                job.phase = phase
+                add_event(s, job_id, "status", {"status": "waiting", "phase": phase})
         return changed
 
     def _persist(self, ctx: JobContext, step) -> None:

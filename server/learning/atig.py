@@ -120,6 +120,9 @@ class Iteration:
     check_questions: int = 0
     questions_before: int = 0  # demonstrator questions asked before this iteration's training
     closed: bool = False
+    #: the words the conjecture check handed out; all are waited for before judging, so the
+    #: outcome does not depend on how many answers had arrived when the session looked
+    check_asked: list[Word] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -161,6 +164,7 @@ class AtigSession:
         self.conflicts: list[Conflict] = []
         self.questions = 0  # membership answers received from the demonstrator
         self.searched = False
+        self.search_asked: list[Word] = []
         #: why each word was put to the demonstrator (the source of a counterexample it yields)
         self.asked_for: dict[Word, str] = {}
         #: a task model to judge success by where no answer is known and there is no
@@ -336,11 +340,15 @@ class AtigSession:
 
     def _check(self, it: Iteration) -> Step | None:
         own, candidates = self.check_words(it)
+        pending = [w for w in it.check_asked if self.knowledge.lookup(w) is None]
+        if pending:
+            return self._ask(tuple(pending), "conjecture check")
         budget = self.params.max_check_questions - it.check_questions
         unknown = [w for w, _ in candidates if self.knowledge.lookup(w) is None]
         if unknown and budget > 0:
             batch = tuple(unknown[:budget])
             it.check_questions += len(batch)
+            it.check_asked.extend(batch)
             sources = dict(candidates)
             for w in batch:
                 self.asked_for.setdefault(w, f"conjecture check: {sources[w]}")
@@ -357,8 +365,11 @@ class AtigSession:
 
     def _search(self, hyp: DFA, it: Iteration) -> Step | None:
         """Bounded search: one-symbol edits of the positive words, asked where unknown."""
+        pending = [w for w in self.search_asked if self.knowledge.lookup(w) is None]
+        if pending:
+            return self._ask(tuple(pending), "counterexample search")
         if self.searched:
-            return None
+            return self._search_outcome(hyp)
         cands: dict[Word, None] = {}
         for w in self.free_words + [a.word for a in self.knowledge.answers.values() if a.accepted]:
             for i in range(len(w) + 1):
@@ -378,7 +389,16 @@ class AtigSession:
         self.searched = True
         if unknown:
             batch = tuple(unknown[: self.params.search_questions])
+            self.search_asked.extend(batch)
             return self._ask(batch, "counterexample search")
+        return None
+
+    def _search_outcome(self, hyp: DFA) -> None:
+        for w in sorted(self.search_asked, key=lambda x: (len(x), x)):
+            v = self.knowledge.lookup(w)
+            if v is not None and v != accepts_permanently(hyp, w):
+                self._add_counterexample(w, "counterexample search")
+                return None
         return None
 
     def _ask(self, words: tuple[Word, ...], purpose: str) -> AskMembership:
@@ -403,6 +423,7 @@ class AtigSession:
         return {
             "free_requested": self.free_requested,
             "searched": self.searched,
+            "search_asked": [list(w) for w in self.search_asked],
             "questions": self.questions,
             "counterexamples": [
                 {"word": list(c.word), "source": c.source, "iteration": c.iteration}
@@ -415,6 +436,7 @@ class AtigSession:
                  {"word": list(it.counterexample.word), "source": it.counterexample.source,
                   "iteration": it.counterexample.iteration},
                  "check_questions": it.check_questions,
+                 "check_asked": [list(w) for w in it.check_asked],
                  "questions_before": it.questions_before, "closed": it.closed}
                 for it in self.iterations],
             "asked_for": [[list(w), p] for w, p in self.asked_for.items()],
@@ -444,6 +466,7 @@ class AtigSession:
             return s
         s.free_requested = max(s.free_requested, int(ledger.get("free_requested", 0)))
         s.searched = bool(ledger.get("searched", False))
+        s.search_asked = [tuple(w) for w in ledger.get("search_asked", [])]
         s.questions = int(ledger.get("questions", s.questions))
         s.counterexamples = [Counterexample(tuple(c["word"]), c["source"], c["iteration"])
                              for c in ledger.get("counterexamples", [])]
@@ -456,7 +479,8 @@ class AtigSession:
                 d["index"], DFA.from_json(d["hypothesis"]) if d["hypothesis"] else None,
                 training.get(d["index"]), d.get("success_ratio"),
                 Counterexample(tuple(cx["word"]), cx["source"], cx["iteration"]) if cx else None,
-                d.get("check_questions", 0), d.get("questions_before", 0), d.get("closed", False))
+                d.get("check_questions", 0), d.get("questions_before", 0), d.get("closed", False),
+                [tuple(w) for w in d.get("check_asked", [])])
             s.iterations.append(it)
         fin = ledger.get("finished")
         if fin:
