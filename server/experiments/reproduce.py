@@ -11,6 +11,10 @@ unseen test maps and its success ratio measured by Monte Carlo rollouts, judged 
 task on the rollout's subgoal word (completion is permanent). The baselines have no notion
 of task completion, so their episodes run to the horizon.
 
+The full run also repeats everything at a second discount (``--compare-gamma``, default the
+core's 0.95; the headline uses 0.995, see results.md for why) and runs ATIG-DIRL alone on six
+further training maps as a check of its headline number (``--robustness-maps``).
+
 Writes ``results.md``, ``results.json``, training-curve figures (``results-training-*.png``),
 a test-success figure (``results-test.png``) and the learned DFAs (``dfa-*.png``).
 
@@ -606,11 +610,19 @@ def markdown(results: dict[str, Any], tasks: Sequence[str]) -> str:
     add("")
     add("## Wall time")
     add("")
-    add("| task | wall time |")
-    add("|---|---|")
+    gammas = list(results[tasks[0]].get("wall_time_by_gamma", {})) if tasks else []
+    robust = bool(meta.get("robustness_map_seeds"))
+    head = [f"gamma {g} (all methods)" for g in gammas] + (
+        ["robustness (ATIG-DIRL)"] if robust else [])
+    add("| task | " + " | ".join([*head, "total"]) + " |")
+    add("|---|" + "---|" * (len(head) + 1))
     for t in tasks:
-        add(f"| {t} | {_mmss(results[t]['wall_time_s'])} |")
-    add(f"| all tasks | {_mmss(meta['wall_time_s'])} |")
+        r = results[t]
+        cells = [_mmss(r["wall_time_by_gamma"][g]) for g in gammas]
+        if robust:
+            cells.append(_mmss(r["atig-dirl"]["robustness"]["wall_time_s"]))
+        add(f"| {t} | " + " | ".join([*cells, _mmss(r["wall_time_s"])]) + " |")
+    add("| all tasks |" + " |" * len(head) + f" {_mmss(meta['wall_time_s'])} |")
     add("")
     add(f"One process, {meta['torch_threads']} torch thread(s), Python {meta['python']}, "
         f"torch {meta['torch']}, {meta['machine']}; the machine's 2 cores were shared with "
@@ -672,6 +684,28 @@ def markdown(results: dict[str, Any], tasks: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _drops(results: dict[str, Any], tasks: Sequence[str], by: float = 0.3) -> str:
+    """How many baseline training runs ended ``by`` or more below their best success ratio."""
+    out = []
+    for key in (None, "comparison"):
+        n = worse = 0
+        g = None
+        for t in tasks:
+            for m in ("irl-ib", "memoryless"):
+                e = results[t][m] if key is None else results[t][m].get(key)
+                if e is None:
+                    continue
+                g = results["meta"]["budget"]["training"]["gamma"] if key is None else e["gamma"]
+                for r in e["per_training_map"]:
+                    ys = [c[1] for c in r["curve"]]
+                    n += 1
+                    worse += bool(ys) and max(ys) - ys[-1] >= by
+        if g is not None:
+            out.append(f"at gamma {g:g}, {worse} of {n} baseline runs ended {by} or more below "
+                       "their best training-map success")
+    return "; ".join(out) or "no baseline runs"
+
+
 def robustness(results: dict[str, Any], tasks: Sequence[str]) -> str:
     """ATIG-DIRL on the further training maps."""
     rows = [(t, results[t]["atig-dirl"].get("robustness")) for t in tasks]
@@ -730,8 +764,8 @@ def comparison(results: dict[str, Any], tasks: Sequence[str]) -> str:
               "(an effective horizon of about 20 steps) staying for ever in a patch of slightly "
               "better reward costs about as much as walking to a goal 15 steps away, and the "
               "reward learned on one training map carries such patches to other maps: features "
-              "that merely sat near the goal region there (in training map 0 each rock region "
-              "lies one row from a building region, and with gamma 0.95 the task-2 reward "
+              "that merely sat near the goal region there (in training map 0 a rock region lies "
+              "one row from two building regions, and with gamma 0.95 the task-2 reward "
               "for 'rock next' we inspected was highest near buildings on test map 504). On "
               "an unseen map the soft policy can settle in such a patch and run out of time. "
               "With gamma 0.995 staying costs 200 times the per-step "
@@ -743,7 +777,10 @@ def comparison(results: dict[str, Any], tasks: Sequence[str]) -> str:
               "it re-enter) until the horizon, counted as 'unfinished'. The baselines have "
               "no terminal state (their episodes don't end at completion), so the larger "
               "discount gives them no such pull; it only scales their values by 1/(1-gamma), "
-              "which makes their training slower and noisier (see the training-map columns).",
+              "which makes their training slower and noisier (see the training-map columns "
+              f"and the curves; {_drops(results, tasks)}). "
+              "At either discount IRL-IB stays far below the paper's figures on tasks 1 and 2, "
+              "so the discount is not what separates it from ATIG-DIRL.",
               ""]
     a = [results[t]["atig-dirl"] for t in tasks]
     viol = float(np.mean([e["test_violated"] for e in a]))
@@ -751,6 +788,24 @@ def comparison(results: dict[str, Any], tasks: Sequence[str]) -> str:
     lines += [f"At gamma {g1:g}, {viol:.4f} of ATIG-DIRL's test rollouts violated the task and "
               f"{unf:.4f} were unfinished (means over the tasks).", ""]
     return "\n".join(lines)
+
+
+def ib_breakdown(results: dict[str, Any], tasks: Sequence[str]) -> str:
+    """IRL-IB's failed test rollouts: how many were task violations, per task and discount."""
+    g1 = results["meta"]["budget"]["training"]["gamma"]
+    parts = []
+    for t in tasks:
+        e = results[t]["irl-ib"]
+        cells = []
+        for g, x in ((g1, e), (e.get("comparison", {}).get("gamma"), e.get("comparison"))):
+            if x is None or g is None:
+                continue
+            failed = x["test_violated"] + x["test_unfinished"]
+            share = x["test_violated"] / failed if failed > 0 else 0.0
+            cells.append(f"{share:.0%} at gamma {g:g}")
+        parts.append(f"{t} " + ", ".join(cells))
+    return "Share of IRL-IB's failed test rollouts that were task violations: " + \
+        "; ".join(parts) + "."
 
 
 def discussion(results: dict[str, Any], tasks: Sequence[str]) -> str:
@@ -784,8 +839,9 @@ def discussion(results: dict[str, Any], tasks: Sequence[str]) -> str:
         "makes it; it avoids wrong regions only where the training map's demonstrations "
         "happened to steer around them. On unseen maps, where the generator packs at least "
         "two regions of every type into 16x16 cells and short routes often pass a wrong "
-        "region, most of its failures are task violations (column 'violated'), and its "
-        "training-map success is far above its test success. ATIG-DIRL's DFA sends every "
+        "region, its training-map success is above its test success, and its failures are "
+        "task violations (column 'violated') and runs that never finish: with no terminal "
+        "state it has no reason to stop (the shares are below). ATIG-DIRL's DFA sends every "
         "mistake to one absorbing failure state, which the likelihood gradient makes "
         "unattractive whenever the policy strays there in training, wherever that is; its "
         "policy routes around wrong regions on maps it never saw. We can't tell what made "
@@ -794,6 +850,8 @@ def discussion(results: dict[str, Any], tasks: Sequence[str]) -> str:
         "whether IRL-IB's episodes ended at completion (ours don't: the baselines have no "
         "notion of completion, so they also get no termination pull; see the discount "
         "section).",
+        "",
+        ib_breakdown(results, tasks),
         "",
         "**Task 3 trains on ten demonstrations.** Every method's task-3 demonstrations are "
         "the single free demonstration's: L*'s membership questions about task 3 are "

@@ -1,0 +1,81 @@
+"""`atig reproduce --quick`: the experiment end to end on short budgets, in a tmp folder."""
+
+import argparse
+import json
+
+import pytest
+import torch
+
+from server.experiments import plots, reproduce
+from server.learning.dfa import load_task
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    parser = argparse.ArgumentParser()
+    reproduce.add_arguments(parser)
+    args = parser.parse_args(["--quick", "--out", str(out), "--no-progress"])
+    assert reproduce.main(args) == 0
+    return out
+
+
+def test_quick_run_writes_results_of_the_right_shape(quick_run):
+    data = json.loads((quick_run / "results.json").read_text())
+    for task in reproduce.TASKS:
+        assert set(reproduce.METHODS) <= set(data[task])
+        for method in reproduce.METHODS:
+            e = data[task][method]
+            for key in ("test_mean", "test_std", "train", "iterations", "questions",
+                        "dfa_exact"):
+                assert key in e
+            assert 0.0 <= e["test_mean"] <= 1.0 and e["test_std"] >= 0.0
+            assert 0.0 <= e["train"] <= 1.0
+            assert len(e["per_training_map"]) == 1 and len(e["per_training_map"][0]["test"]) == 1
+            assert e["per_training_map"][0]["curve"], "a training curve"
+        atig = data[task]["atig-dirl"]
+        # the task DFA is inferred exactly, in at most three iterations
+        assert atig["dfa_exact"] is True
+        assert 1 <= atig["iterations"] <= 3
+        assert atig["questions"] > 0
+        learned = atig["per_training_map"][0]["dfa"]
+        assert learned["states"] and load_task(task).n_states == len(learned["states"])
+        # the baselines trained on the very demonstrations ATIG-DIRL used
+        for method in ("irl-ib", "memoryless"):
+            assert data[task][method]["demonstrations"] == atig["demonstrations"]
+            assert data[task][method]["iterations"] is None
+        assert data[task]["wall_time_s"] > 0
+    meta = data["meta"]
+    assert not set(meta["training_map_seeds"]) & set(meta["test_map_seeds"])
+
+
+def test_quick_run_writes_report_and_small_figures(quick_run):
+    md = (quick_run / "results.md").read_text()
+    assert "ATIG-DIRL" in md and "IRL-IB" in md and "paper" in md
+    for task in reproduce.TASKS:
+        for name in (f"results-training-{task}.png", f"dfa-{task}.png"):
+            assert name in md
+            png = quick_run / name
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+            assert png.stat().st_size < 300_000
+    assert (quick_run / "results-test.png").stat().st_size < 300_000
+
+
+def test_dfa_drawing_falls_back_to_matplotlib_without_dot(tmp_path, monkeypatch):
+    monkeypatch.setattr(plots.shutil, "which", lambda name: None)
+    path, how = plots.draw_dfa(load_task("task1"), tmp_path / "dfa.png", title="task 1")
+    assert how == "matplotlib"
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_map_seeds_are_disjoint_and_arguments_are_checked():
+    train, test, robust = reproduce.map_seeds(3, 3, 10, 6)
+    assert len(set(train)) == 3 and len(set(test)) == 10 and len(set(robust)) == 6
+    assert not set(train) & set(test) and not set(robust) & (set(train) | set(test))
+    with pytest.raises(ValueError):
+        reproduce.map_seeds(0, 0, 10)
+    parser = argparse.ArgumentParser()
+    reproduce.add_arguments(parser)
+    assert reproduce.main(parser.parse_args(["--tasks", "nope", "--no-progress"])) == 2
