@@ -193,15 +193,24 @@ class JobRunner:
             add_event(s, job_id, "status", {"status": "running", "phase": job.phase})
         return JobContext(job_id, world, params, session, fed, rounds)
 
-    def _events(self, s, job_id: str):
-        rows = s.execute(
+    @staticmethod
+    def _answers(s, job_id: str) -> list[tuple[AnswerRow, Query]]:
+        return list(s.execute(
             select(AnswerRow, Query).join(Query, Query.id == AnswerRow.query_id)
-            .where(AnswerRow.job_id == job_id).order_by(AnswerRow.id)).all()
+            .where(AnswerRow.job_id == job_id).order_by(AnswerRow.id)).all())
+
+    @staticmethod
+    def _demonstrations(s, condition) -> dict[int, list[Demonstration]]:
+        """Stored demonstrations by answer id, in the order they were given."""
         demos: dict[int, list[Demonstration]] = {}
-        for d in s.scalars(select(DemonstrationRow).where(DemonstrationRow.job_id == job_id)
-                           .order_by(DemonstrationRow.id)):
+        for d in s.scalars(select(DemonstrationRow).where(condition).order_by(DemonstrationRow.id)):
             demos.setdefault(d.answer_id, []).append(
                 Demonstration.of((d.start_row, d.start_col), d.actions))
+        return demos
+
+    def _events(self, s, job_id: str):
+        rows = self._answers(s, job_id)
+        demos = self._demonstrations(s, DemonstrationRow.job_id == job_id)
         events: list[tuple[str, Any]] = []
         fed: set[int] = set()
         rounds: dict[str, list[Answer]] = {}
@@ -256,19 +265,11 @@ class JobRunner:
     def _feed(self, ctx: JobContext) -> bool:
         """Feed answers not yet seen into the session; True if there were any."""
         with self.db.session() as s:
-            rows = s.execute(
-                select(AnswerRow, Query).join(Query, Query.id == AnswerRow.query_id)
-                .where(AnswerRow.job_id == ctx.job_id).order_by(AnswerRow.id)).all()
+            rows = self._answers(s, ctx.job_id)
             new = [(a, q) for a, q in rows if a.id not in ctx.fed]
             if not new:
                 return False
-            demo_rows = s.scalars(select(DemonstrationRow).where(
-                DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
-                .order_by(DemonstrationRow.id)).all()
-            demos: dict[int, list[Demonstration]] = {}
-            for d in demo_rows:
-                demos.setdefault(d.answer_id, []).append(
-                    Demonstration.of((d.start_row, d.start_col), d.actions))
+            demos = self._demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
             sizes = self._round_sizes(s, ctx.job_id)
             rounds: dict[str, list[Answer]] = {}
             # confirm answers already fed belong to their rounds too
