@@ -21,7 +21,6 @@ from ..db.models import (
     HypothesisRow,
     Job,
     JobEvent,
-    MapRow,
     ModelRow,
 )
 from ..db.models import Query as QueryRow
@@ -74,8 +73,6 @@ def create_job(body: JobCreate, request: Request, who: Principal = Depends(princ
             if src.map_id != body.map_id:
                 raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
                                     "demonstrations_from must be a job on the same map")
-        elif body.method != "atig-dirl":
-            pass  # the baseline asks for free demonstrations itself
         job = Job(map_id=body.map_id, method=body.method, params=body.params.model_dump(),
                   demonstrations_from=body.demonstrations_from, token_hash="", history=[])
         s.add(job)
@@ -297,6 +294,3 @@ async def events(job_id: str, request: Request,
             return
         await asyncio.sleep(0.3)
 
-
-def job_map(s, job: Job) -> MapRow:
-    return get_map(s, job.map_id)

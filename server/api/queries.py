@@ -15,7 +15,7 @@ from starlette.concurrency import run_in_threadpool
 from ..db.models import AnswerRow, DemonstrationRow, Job, JobEvent, utcnow
 from ..db.models import Query as QueryRow
 from ..jobs.runner import UNFINISHED
-from ..learning.world import ReplayError, check_demonstration, parse_action
+from ..learning.world import ReplayError, check_demonstration
 from .auth import Principal, principal
 from .deps import db_of, get_job, get_map, runner_of, world_of
 from .schemas import ERRORS, AnswerIn, AnswerOut, LeaseOut
@@ -167,7 +167,7 @@ def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str
         for demo, rep in zip(body.demonstrations, replays, strict=True):
             s.add(DemonstrationRow(job_id=q.job_id, answer_id=ans.id, start_row=demo.start[0],
                                    start_col=demo.start[1],
-                                   actions=[a for a in demo.actions if parse_action(a) >= 0],
+                                   actions=list(demo.actions),
                                    word=list(rep.word)))
         q.status = "answered"
         # count the answer only while the job still runs, in one statement: a job that the

@@ -32,7 +32,7 @@ from .evaluate import Word, rollout, success_ratio
 from .knowledge import Answer, Conflict, Knowledge
 from .lstar import Conjecture, LStar, Questions
 from .planner import executable
-from .product import Memory, ProductMDP, dfa_memory, memoryless, visited_bits
+from .product import Memory, dfa_memory, memoryless, visited_bits
 from .training import Demonstration, Trainer, TrainingParams, TrainingState
 from .world import N_SYMBOLS, GridMap, replay
 
@@ -554,7 +554,3 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
                 memory_for(p.method, step.dfa) if (step.dfa is not None or p.method != "atig-dirl")
                 else None)
 
-
-def demonstrations_to_product(world: GridMap, memory: Memory, demos: Sequence[Demonstration]):
-    mdp = ProductMDP(world, memory)
-    return [mdp.project(d.start, list(d.actions)) for d in demos]

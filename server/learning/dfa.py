@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .world import N_SYMBOLS, REGION_NAMES
+from .world import N_SYMBOLS
 
 Word = tuple[int, ...]
 
@@ -339,10 +339,6 @@ def load_task(name_or_path: str | Path) -> DFA:
         raise DFAFormatError(
             f"{name_or_path!r} is neither a built-in task ({', '.join(BUILTIN_TASKS)}) nor a file")
     return DFA.load(path)
-
-
-def region_symbol_names() -> list[str]:
-    return [f"R{k} {REGION_NAMES[k]}" for k in range(N_SYMBOLS)]
 
 
 def random_dfa(n_states: int, n_symbols: int, rng: np.random.Generator,

@@ -73,9 +73,6 @@ class Knowledge:
         hit = self._explain(w)
         return None if hit is None else hit[0]
 
-    def implied_without_asking(self, word: Sequence[int]) -> bool:
-        return self.lookup(word) is not None
-
     def is_executable(self, word: Word) -> bool:
         if self.executable is None:
             return True
