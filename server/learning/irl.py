@@ -36,6 +36,9 @@ dtype can resolve at the values' scale, so a float32 solve with large rewards st
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +46,30 @@ import torch
 
 from .product import ProductMDP
 from .reward_net import map_from_patches
+
+# The occupancy push is a CSR matrix-vector product. torch warns once a process that CSR
+# tensors are a beta feature; that once is spent here, silenced, instead of in a user's log.
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    torch.sparse_csr_tensor(torch.zeros(2, dtype=torch.int64), torch.zeros(0, dtype=torch.int64),
+                            torch.zeros(0), (1, 1), check_invariants=False)
+
+
+@contextmanager
+def no_subnormals() -> Iterator[None]:
+    """Flush subnormal floats to zero on this thread while the block runs.
+
+    The signed occupancy decays geometrically and is multiplied by small probabilities, so
+    its last iterations are full of subnormal numbers, which the CPU handles many times
+    slower than normal ones; flushed, they are zero, which changes no result above 1e-38
+    (float32) or 1e-308 (float64). The setting is per thread; on leaving, it is set back to
+    torch's default (off).
+    """
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
 
 
 @dataclass
@@ -83,6 +110,34 @@ class Dynamics:
         self.next_live = torch.from_numpy(
             np.ascontiguousarray(compact[mdp.next_state[live_z]].T).reshape(-1).astype(idx_dtype))
         self.p_t = self.p.T.contiguous()  # (D, A)
+        # -- the push as a CSR matrix (L x L), row z' holding an entry for every (direction,
+        # source) whose successor is z': its values are per-step weights, its shape is fixed
+        flat_next = compact[mdp.next_state[live_z]].T.reshape(-1)  # (D * L,), d-major
+        entries = np.flatnonzero(flat_next < n_live)
+        sources = entries % max(n_live, 1)
+        order = np.lexsort((sources, flat_next[entries]))
+        csr_idx = np.int32 if len(entries) < 2**31 else np.int64
+        crow = np.zeros(n_live + 1, dtype=np.int64)
+        np.cumsum(np.bincount(flat_next[entries], minlength=n_live), out=crow[1:])
+        self._push_entries = torch.from_numpy(entries[order].astype(np.int64))
+        self._push_cols = torch.from_numpy(sources[order].astype(csr_idx))
+        self._push_crow = torch.from_numpy(crow.astype(csr_idx))
+        # -- soft VI sweeps the live states in two halves, Gauss-Seidel: the cells of one
+        # colour of the checkerboard, then the other. A move lands on the other colour (or
+        # stays put), so the second half already sees every new value of the first, and a
+        # sweep contracts the error about as much as two Jacobi iterations.
+        width = mdp.world.width
+        cell = live_z % s
+        colour = (cell // width + cell % width) % 2
+        sweep = np.argsort(colour, kind="stable")
+        position = np.full(n_live + 1, n_live, dtype=np.int64)
+        position[sweep] = np.arange(n_live)
+        succ = position[compact[mdp.next_state[live_z[sweep]]]]  # (L, D) in sweep positions
+        self.sweep_order = torch.from_numpy(sweep.astype(np.int64))  # live index per position
+        self.sweep_split = int((colour == 0).sum())
+        self.sweep_next = tuple(
+            torch.from_numpy(np.ascontiguousarray(part.T).reshape(-1).astype(idx_dtype))
+            for part in (succ[: self.sweep_split], succ[self.sweep_split:]))
 
     # -- full (Z, A) layout: the public, reference form
     def expected_next(self, v: torch.Tensor) -> torch.Tensor:
@@ -114,6 +169,16 @@ class Dynamics:
         mass.index_add_(0, self.next_live, by_dir.reshape(-1))
         return mass[: self.n_live]
 
+    def push_matrix(self, flow: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+        """The push of a live (A, L) per-unit-mass flow as a sparse (L, L) matrix M, so that
+        ``M @ mu`` is :meth:`push_live` of ``flow * mu`` (times ``scale``)."""
+        by_dir = flow if self.deterministic else self.p_t.to(flow.dtype) @ flow  # (D, L)
+        values = torch.index_select(by_dir.reshape(-1), 0, self._push_entries)
+        if scale != 1.0:
+            values.mul_(scale)
+        return torch.sparse_csr_tensor(self._push_crow, self._push_cols, values,
+                                       (self.n_live, self.n_live), check_invariants=False)
+
     def to_live(self, x: torch.Tensor) -> torch.Tensor:
         """A (Z, A) table as live (A, L)."""
         return x[self.live_states].T.contiguous()
@@ -126,10 +191,23 @@ class Dynamics:
         return out
 
 
+#: exponents are clamped from below here before exp: exp of a float below about -87 (float32)
+#: is a subnormal number, which CPUs compute a hundred times slower than a normal one, and
+#: a policy that has learned anything has many actions that far below the best. Clamped,
+#: such a term is e^-80 ~ 2e-35 of the largest one instead of less: below float64's
+#: resolution, so no sum, logsumexp or probability changes.
+EXP_FLOOR = -80.0
+
+
+def _exp_shifted(t: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """exp(t - shift) in place with the exponent clamped at :data:`EXP_FLOOR`; returns ``t``."""
+    return t.sub_(shift).clamp_min_(EXP_FLOOR).exp_()
+
+
 def _logsumexp0(t: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """logsumexp over dim 0 of an (A, L) tensor, consuming ``t``."""
     m = t.amax(0)
-    t.sub_(m).exp_()
+    _exp_shifted(t, m)
     s = t.sum(0)
     out = torch.log(s, out=out)
     return out.add_(m)
@@ -137,34 +215,78 @@ def _logsumexp0(t: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tenso
 
 #: Anderson acceleration depth of soft VI (0: plain iteration)
 ANDERSON_DEPTH = 4
+#: below this residual a backup is shifted by the previous values instead of the maximum
+#: over actions (one pass less); a backup whose own residual comes out above SHIFT_CHECK is
+#: redone with the maximum (see :func:`_backup`)
+SHIFT_BELOW, SHIFT_CHECK = 20.0, 30.0
+
+
+def _sup_norm(x: torch.Tensor) -> float:
+    """max |x| (nan if x holds one) in one pass (torch's inf-norm takes several times longer)."""
+    lo, hi = torch.aminmax(x)
+    return max(-float(lo), float(hi))
+
+
+class _Half:
+    """One half of a Gauss-Seidel sweep: its rewards, successors and scratch space."""
+
+    def __init__(self, dyn: Dynamics, r: torch.Tensor, succ: torch.Tensor, part: slice) -> None:
+        self.r, self.succ, self.part = r, succ, part
+        self.p = None if dyn.deterministic else dyn.p.to(r.dtype)
+        self.vn = torch.empty((succ.numel() // max(r.shape[1], 1), r.shape[1]), dtype=r.dtype)
+        self.t = torch.empty_like(r)
+
+    def backup(self, x: torch.Tensor, gamma: float, out: torch.Tensor,
+               shift: torch.Tensor | None) -> None:
+        """out = logsumexp_a(r + gamma E[x(z')]) for this half's states.
+
+        With ``shift`` (the previous values of these states) the exponents are taken relative
+        to it instead of to the maximum over actions. That is exact while every residual is
+        below SHIFT_CHECK - ln(A) in size (no exponent overflows, the largest is not clamped);
+        the caller checks the residual and redoes the backup without a shift otherwise.
+        """
+        torch.index_select(x, 0, self.succ, out=self.vn.view(-1))
+        if self.p is None:
+            torch.add(self.r, self.vn, alpha=gamma, out=self.t)
+        else:
+            torch.addmm(self.r, self.p, self.vn, alpha=gamma, out=self.t)
+        m = self.t.amax(0) if shift is None else shift
+        _exp_shifted(self.t, m)
+        torch.sum(self.t, 0, out=out)
+        out.log_().add_(m)
 
 
 def _soft_vi_live(
     dyn: Dynamics, r: torch.Tensor, gamma: float, v0: torch.Tensor | None, tol: float,
     max_iter: int, depth: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """Soft VI on live states: r (A, L) -> Q (A, L), V (L,), iterations.
+    """Soft VI on live states: r (A, L) -> Q (A, L), V (L,), sweeps.
 
-    Iterates V <- T(V) = logsumexp_a(r + gamma E[V']) with Anderson acceleration (the next
-    point is the combination of the last ``depth`` + 1 images T(V_i) whose residuals
-    T(V_i) - V_i combine to the least-squares smallest; reset whenever the residual grows),
-    and stops when a residual ||T(V) - V||_inf is below ``tol``, returning T(V). That is the
-    same test as plain VI's ||V_k+1 - V_k|| < tol, so the same error bound
-    ||T(V) - V*|| <= gamma / (1 - gamma) tol holds, with several times fewer iterations.
+    Iterates V <- G(V), one red-black Gauss-Seidel sweep of the soft Bellman backup
+    logsumexp_a(r + gamma E[V']) (see :class:`Dynamics`), with Anderson acceleration (the next
+    point is the combination of the last ``depth`` + 1 images G(V_i) whose residuals
+    G(V_i) - V_i combine to the least-squares smallest; reset whenever the residual grows),
+    and stops when a residual ||G(V) - V||_inf is below ``tol``. G is a gamma-contraction in
+    the sup norm with the same fixed point as the Jacobi backup T, so plain VI's bound
+    ||V - V*|| <= gamma / (1 - gamma) tol holds for the V returned, with several times
+    fewer sweeps. Q and V are then one Jacobi backup of it.
     """
     n = dyn.n_live
     depth = ANDERSON_DEPTH if depth is None else depth
-    x = torch.zeros(n + 1, dtype=r.dtype)  # the point T is applied to, with the zero slot
     if n == 0:
-        return r.clone(), x[:0], 0
+        return r.clone(), torch.zeros(0, dtype=r.dtype), 0
+    order, n1 = dyn.sweep_order, dyn.sweep_split
+    rs = r.index_select(1, order)  # (A, L) in sweep positions
+    halves = [_Half(dyn, rs[:, :n1].contiguous(), dyn.sweep_next[0], slice(0, n1)),
+              _Half(dyn, rs[:, n1:].contiguous(), dyn.sweep_next[1], slice(n1, n))]
+    x = torch.zeros(n + 1, dtype=r.dtype)  # the point G is applied to, with the zero slot
     if v0 is None:
-        _logsumexp0(r.clone(), out=x[:n])
+        _logsumexp0(rs.clone(), out=x[:n])
     else:
-        x[:n] = v0
+        torch.index_select(v0.to(r.dtype), 0, order, out=x[:n])
     eps = torch.finfo(r.dtype).eps
     scale = max(float(r.abs().max()) / (1.0 - gamma), float(x.abs().max()))
     tol = max(tol, 4.0 * eps * scale)
-    t = torch.empty_like(r)
     dg = torch.empty((depth, n), dtype=r.dtype)  # differences of images
     df = torch.empty((depth, n), dtype=r.dtype)  # differences of residuals
     g_prev = f_prev = None
@@ -172,20 +294,29 @@ def _soft_vi_live(
     head = 0
     res_prev = float("inf")
     it = 0
-    g = torch.empty(n, dtype=r.dtype)
+    g = x[:n].clone()
     for it in range(1, max_iter + 1):  # noqa: B007
-        if dyn.deterministic:
-            vn = torch.index_select(x, 0, dyn.next_live).view(-1, n)
-            torch.add(r, vn, alpha=gamma, out=t)
-        else:
-            torch.add(r, dyn.expected_next_live(x), alpha=gamma, out=t)
-        g = _logsumexp0(t, out=torch.empty(n, dtype=r.dtype))
-        f = g - x[:n]
-        res = float(f.abs().max())
+        g = torch.empty(n, dtype=r.dtype)
+        f = torch.empty(n, dtype=r.dtype)
+        res = 0.0
+        for i, half in enumerate(halves):
+            p = half.part
+            shift = x[p] if res_prev < SHIFT_BELOW else None
+            half.backup(x, gamma, g[p], shift)
+            torch.sub(g[p], x[p], out=f[p])
+            res_h = _sup_norm(f[p])
+            if shift is not None and not res_h < SHIFT_CHECK:
+                half.backup(x, gamma, g[p], None)
+                torch.sub(g[p], x[p], out=f[p])
+                res_h = _sup_norm(f[p])
+            res = max(res, res_h)
+            if i == 0:
+                x[p] = g[p]  # Gauss-Seidel: the second half sees the new values
         if res < tol:
             break
         if depth == 0:
             x[:n] = g
+            res_prev = res
             continue
         if g_prev is not None and res < 2.0 * res_prev:
             torch.sub(g, g_prev, out=dg[head])
@@ -193,7 +324,7 @@ def _soft_vi_live(
             head = (head + 1) % depth
             k = min(k + 1, depth)
         else:
-            k = 0  # first step, or the residual grew: plain step, fresh history
+            k = 0  # first sweep, or the residual grew: plain step, fresh history
         g_prev, f_prev, res_prev = g, f, res
         if k == 0:
             x[:n] = g
@@ -209,8 +340,9 @@ def _soft_vi_live(
             x[:n] = g
             continue
         torch.addmv(g, dg[:k].T, torch.from_numpy(coef).to(r.dtype), alpha=-1.0, out=x[:n])
-    x[:n] = g
-    q = torch.add(r, dyn.expected_next_live(x), alpha=gamma)
+    v_ext = torch.zeros(n + 1, dtype=r.dtype)
+    v_ext[order] = g
+    q = torch.add(r, dyn.expected_next_live(v_ext), alpha=gamma)
     v = _logsumexp0(q.clone())
     return q, v, it
 
@@ -239,22 +371,29 @@ def _signed_occupancy_live(
     dyn: Dynamics, pi: torch.Tensor, demo_l: torch.Tensor, demo_a: torch.Tensor, gamma: float,
     tol: float, max_iter: int,
 ) -> torch.Tensor:
-    """rho on live states, (A, L), from a live policy (A, L) and live demo indices."""
+    """rho on live states, (A, L), from a live policy (A, L) and live demo indices.
+
+    rho = s0 + pi * mu, where mu (L,) is the discounted signed mass arriving at each state:
+    mu = gamma push(s0) + gamma P_pi^T mu, summed term by term. Iterating on state masses
+    (one sparse matrix-vector product a term) instead of state-action flows moves a quarter
+    of the numbers and no scatter.
+    """
     s0 = torch.zeros_like(pi)
     ones = torch.ones(len(demo_l), dtype=pi.dtype)
     s0.index_put_((demo_a, demo_l), ones, accumulate=True)
     counts = torch.zeros(pi.shape[1], dtype=pi.dtype).index_add_(0, demo_l, ones)
     s0 -= counts[None, :] * pi
-    rho = s0.clone()
     stop = tol * max(float(s0.abs().sum()), 1e-300)
-    flow = s0
-    for _ in range(max_iter):
-        mass = dyn.push_live(flow).mul_(gamma)
-        flow = torch.mul(mass[None, :], pi)
-        rho += flow
-        if float(mass.abs().sum()) < stop:
-            break
-    return rho
+    term = dyn.push_live(s0).mul_(gamma)  # the mass arriving after one step
+    mu = term.clone()
+    if max_iter > 0 and float(term.abs().sum()) >= stop:
+        step = dyn.push_matrix(pi, gamma)
+        for _ in range(max_iter - 1):
+            term = step @ term
+            mu += term
+            if float(term.abs().sum()) < stop:
+                break
+    return s0.addcmul_(pi, mu[None, :])
 
 
 def signed_occupancy(
@@ -319,7 +458,7 @@ class GradientStep:
     @property
     def policy(self) -> torch.Tensor:
         if self._pi is None:
-            pi = torch.exp(self._q_live - self._v_live[None, :])
+            pi = _exp_shifted(self._q_live.clone(), self._v_live[None, :])
             self._pi = self._dyn.from_live(pi, fill=1.0 / max(pi.shape[0], 1))
         return self._pi
 
@@ -426,21 +565,22 @@ class IRLObjective:
 
     def accumulate_gradient(self, net) -> GradientStep:
         """Set ``param.grad`` to -dL/dtheta (for a minimising optimiser)."""
-        r = self.live_reward(net)
-        with torch.no_grad():
-            q, v, it = self._solve(r.detach(), self.vi_tol)
-            if self.dyn.n_live == 0:
-                return GradientStep(0.0, it, self.dyn, q, v)
-            pi = torch.exp(q - v[None, :])
-            rho = _signed_occupancy_live(self.dyn, pi, self._demo_l, self._demo_a, self.gamma,
-                                         self.occ_tol, 5000)
-            ll = float((q[self._demo_a, self._demo_l] - v[self._demo_l]).sum())
-            g = drop_small(rho, self.occ_tol).neg_()
-        r.backward(g.to(r.dtype))
+        with no_subnormals():
+            r = self.live_reward(net)
+            with torch.no_grad():
+                q, v, it = self._solve(r.detach(), self.vi_tol)
+                if self.dyn.n_live == 0:
+                    return GradientStep(0.0, it, self.dyn, q, v)
+                pi = _exp_shifted(q.clone(), v[None, :])
+                rho = _signed_occupancy_live(self.dyn, pi, self._demo_l, self._demo_a,
+                                             self.gamma, self.occ_tol, 5000)
+                ll = float((q[self._demo_a, self._demo_l] - v[self._demo_l]).sum())
+                g = drop_small(rho, self.occ_tol).neg_()
+            r.backward(g.to(r.dtype))
         return GradientStep(ll, it, self.dyn, q, v)
 
     def policy(self, net, tol: float | None = None) -> torch.Tensor:
-        with torch.no_grad():
+        with torch.no_grad(), no_subnormals():
             r = self.live_reward(net)
             q, v, it = self._solve(r, self.vi_tol if tol is None else tol)
             return GradientStep(0.0, it, self.dyn, q, v).policy
