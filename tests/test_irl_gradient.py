@@ -85,3 +85,31 @@ def test_neighbourhood_is_one_hot_and_zero_off_map():
     assert float(patches[0, :, :3, :].sum()) == 0.0
     assert float(patches[0, :, :, :3].sum()) == 0.0
     assert torch.all(patches.sum(1) <= 1)
+
+
+@pytest.mark.parametrize("chunk", [64, 1 << 13])
+def test_table_backward_equals_autograd_of_per_sample_network(chunk):
+    """The tail's hand-written backward (recomputing chunk by chunk, only rows with a
+    gradient) against autograd through the plain network, for a sparse incoming gradient."""
+    torch.manual_seed(1)
+    world = generate_map(10, 10, seed=4)
+    mem = dfa_memory(task2())
+    net = RewardNet(mem.feature_dim).double()
+    patches = neighbourhoods(world, torch.float64)
+    feats = torch.from_numpy(mem.features).double()
+    gen = torch.Generator().manual_seed(2)
+    shape = (4, mem.n_states, world.n_cells)
+    weight = torch.randn(shape, generator=gen, dtype=torch.float64)
+    weight *= torch.rand(shape, generator=gen, dtype=torch.float64) < 0.2
+
+    net.zero_grad()
+    (net.action_major_table(patches, feats, chunk=chunk) * weight).sum().backward()
+    ours = _flat_grad(net)
+
+    net.zero_grad()
+    a_idx, m_idx, s_idx = (torch.from_numpy(x.reshape(-1)) for x in np.meshgrid(
+        np.arange(4), np.arange(mem.n_states), np.arange(world.n_cells), indexing="ij"))
+    direct = net(patches[s_idx], feats[m_idx], torch.eye(4, dtype=torch.float64)[a_idx])
+    (direct * weight.reshape(-1)).sum().backward()
+    reference = _flat_grad(net)
+    assert float((ours - reference).abs().max()) < 1e-10

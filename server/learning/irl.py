@@ -213,44 +213,49 @@ def _logsumexp0(t: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tenso
     return out.add_(m)
 
 
-#: Anderson acceleration depth of soft VI (0: plain iteration)
-ANDERSON_DEPTH = 4
-#: below this residual a backup is shifted by the previous values instead of the maximum
-#: over actions (one pass less); a backup whose own residual comes out above SHIFT_CHECK is
-#: redone with the maximum (see :func:`_backup`)
+#: Anderson acceleration depth of soft VI (0: plain sweeps). With Gauss-Seidel sweeps two
+#: suffice: deeper histories cut few sweeps and cost more per sweep than they save.
+ANDERSON_DEPTH = 2
+#: below this residual a sweep shifts each backup by the previous values instead of by the
+#: maximum over actions (one pass less); a shifted sweep whose residual comes out at or above
+#: SHIFT_CHECK is redone with the maximum (see :meth:`_Half.backup`)
 SHIFT_BELOW, SHIFT_CHECK = 20.0, 30.0
 
 
 def _sup_norm(x: torch.Tensor) -> float:
-    """max |x| (nan if x holds one) in one pass (torch's inf-norm takes several times longer)."""
+    """max |x| in one pass (torch's inf-norm takes several times longer); inf if x holds a nan."""
     lo, hi = torch.aminmax(x)
-    return max(-float(lo), float(hi))
+    out = max(-float(lo), float(hi))
+    return out if out == out else float("inf")
 
 
 class _Half:
     """One half of a Gauss-Seidel sweep: its rewards, successors and scratch space."""
 
-    def __init__(self, dyn: Dynamics, r: torch.Tensor, succ: torch.Tensor, part: slice) -> None:
+    def __init__(self, dyn: Dynamics, r: torch.Tensor, succ: torch.Tensor, part: slice,
+                 x: torch.Tensor) -> None:
         self.r, self.succ, self.part = r, succ, part
+        self.x = x[part]  # this half's values in the sweep's point (a view)
         self.p = None if dyn.deterministic else dyn.p.to(r.dtype)
         self.vn = torch.empty((succ.numel() // max(r.shape[1], 1), r.shape[1]), dtype=r.dtype)
+        self.vn_flat = self.vn.view(-1)
         self.t = torch.empty_like(r)
 
-    def backup(self, x: torch.Tensor, gamma: float, out: torch.Tensor,
-               shift: torch.Tensor | None) -> None:
+    def backup(self, x: torch.Tensor, gamma: float, out: torch.Tensor, shifted: bool) -> None:
         """out = logsumexp_a(r + gamma E[x(z')]) for this half's states.
 
-        With ``shift`` (the previous values of these states) the exponents are taken relative
-        to it instead of to the maximum over actions. That is exact while every residual is
-        below SHIFT_CHECK - ln(A) in size (no exponent overflows, the largest is not clamped);
-        the caller checks the residual and redoes the backup without a shift otherwise.
+        ``shifted`` takes the exponents relative to this half's previous values instead of to
+        the maximum over actions. That is exact while the result is within SHIFT_CHECK of the
+        previous value (no exponent overflows, the largest is far above the clamp); past it
+        the residual shows it (inf, or at least 80 - ln A in size), and the caller redoes the
+        sweep unshifted.
         """
-        torch.index_select(x, 0, self.succ, out=self.vn.view(-1))
+        torch.index_select(x, 0, self.succ, out=self.vn_flat)
         if self.p is None:
             torch.add(self.r, self.vn, alpha=gamma, out=self.t)
         else:
             torch.addmm(self.r, self.p, self.vn, alpha=gamma, out=self.t)
-        m = self.t.amax(0) if shift is None else shift
+        m = self.x if shifted else self.t.amax(0)
         _exp_shifted(self.t, m)
         torch.sum(self.t, 0, out=out)
         out.log_().add_(m)
@@ -275,11 +280,14 @@ def _soft_vi_live(
     depth = ANDERSON_DEPTH if depth is None else depth
     if n == 0:
         return r.clone(), torch.zeros(0, dtype=r.dtype), 0
+    if not bool(torch.isfinite(r).all()):
+        raise FloatingPointError("soft value iteration: the reward is not finite everywhere")
     order, n1 = dyn.sweep_order, dyn.sweep_split
     rs = r.index_select(1, order)  # (A, L) in sweep positions
-    halves = [_Half(dyn, rs[:, :n1].contiguous(), dyn.sweep_next[0], slice(0, n1)),
-              _Half(dyn, rs[:, n1:].contiguous(), dyn.sweep_next[1], slice(n1, n))]
     x = torch.zeros(n + 1, dtype=r.dtype)  # the point G is applied to, with the zero slot
+    halves = (_Half(dyn, rs[:, :n1].contiguous(), dyn.sweep_next[0], slice(0, n1), x),
+              _Half(dyn, rs[:, n1:].contiguous(), dyn.sweep_next[1], slice(n1, n), x))
+    first = halves[0].part
     if v0 is None:
         _logsumexp0(rs.clone(), out=x[:n])
     else:
@@ -287,59 +295,67 @@ def _soft_vi_live(
     eps = torch.finfo(r.dtype).eps
     scale = max(float(r.abs().max()) / (1.0 - gamma), float(x.abs().max()))
     tol = max(tol, 4.0 * eps * scale)
+    # images and residuals of this sweep and the last, swapped every sweep
+    g, f = torch.empty(n, dtype=r.dtype), torch.empty(n, dtype=r.dtype)
+    g_prev, f_prev = torch.empty_like(g), torch.empty_like(f)
+    saved = torch.empty(n1, dtype=r.dtype)  # the first half's point, while a sweep is shifted
     dg = torch.empty((depth, n), dtype=r.dtype)  # differences of images
     df = torch.empty((depth, n), dtype=r.dtype)  # differences of residuals
-    g_prev = f_prev = None
+    have_prev = False
     k = 0  # history length
     head = 0
     res_prev = float("inf")
     it = 0
-    g = x[:n].clone()
     for it in range(1, max_iter + 1):  # noqa: B007
-        g = torch.empty(n, dtype=r.dtype)
-        f = torch.empty(n, dtype=r.dtype)
-        res = 0.0
-        for i, half in enumerate(halves):
+        shifted = res_prev < SHIFT_BELOW
+        if shifted:
+            saved.copy_(x[first])
+        for half in halves:
             p = half.part
-            shift = x[p] if res_prev < SHIFT_BELOW else None
-            half.backup(x, gamma, g[p], shift)
-            torch.sub(g[p], x[p], out=f[p])
-            res_h = _sup_norm(f[p])
-            if shift is not None and not res_h < SHIFT_CHECK:
-                half.backup(x, gamma, g[p], None)
-                torch.sub(g[p], x[p], out=f[p])
-                res_h = _sup_norm(f[p])
-            res = max(res, res_h)
-            if i == 0:
-                x[p] = g[p]  # Gauss-Seidel: the second half sees the new values
+            half.backup(x, gamma, g[p], shifted)
+            torch.sub(g[p], half.x, out=f[p])
+            if p is first:
+                half.x.copy_(g[p])  # Gauss-Seidel: the second half sees the new values
+        res = _sup_norm(f)
+        if shifted and not res < SHIFT_CHECK:
+            x[first] = saved  # back to the sweep's point, then the sweep unshifted
+            for half in halves:
+                p = half.part
+                half.backup(x, gamma, g[p], False)
+                torch.sub(g[p], half.x, out=f[p])
+                if p is first:
+                    half.x.copy_(g[p])
+            res = _sup_norm(f)
         if res < tol:
             break
-        if depth == 0:
-            x[:n] = g
-            res_prev = res
-            continue
-        if g_prev is not None and res < 2.0 * res_prev:
+        if depth > 0 and have_prev and res < 2.0 * res_prev:
             torch.sub(g, g_prev, out=dg[head])
             torch.sub(f, f_prev, out=df[head])
             head = (head + 1) % depth
             k = min(k + 1, depth)
         else:
             k = 0  # first sweep, or the residual grew: plain step, fresh history
-        g_prev, f_prev, res_prev = g, f, res
+        res_prev = res
         if k == 0:
             x[:n] = g
-            continue
-        dfk = df[:k]
-        gram = (dfk @ dfk.T).double().numpy()
-        rhs = (dfk @ f).double().numpy()
-        gram[np.diag_indices(k)] += 1e-10 * gram.diagonal().max() + 1e-300
-        try:
-            coef = np.linalg.solve(gram, rhs)
-        except np.linalg.LinAlgError:
-            k = 0
-            x[:n] = g
-            continue
-        torch.addmv(g, dg[:k].T, torch.from_numpy(coef).to(r.dtype), alpha=-1.0, out=x[:n])
+        else:
+            dfk = df[:k]
+            gram = (dfk @ dfk.T).numpy().astype(np.float64)
+            rhs = (dfk @ f).numpy().astype(np.float64)
+            gram[np.diag_indices(k)] += 1e-10 * gram.diagonal().max() + 1e-300
+            try:
+                coef = np.linalg.solve(gram, rhs)
+            except np.linalg.LinAlgError:
+                k = 0
+                x[:n] = g
+            else:
+                torch.addmv(g, dg[:k].T, torch.from_numpy(coef).to(r.dtype), alpha=-1.0,
+                            out=x[:n])
+        have_prev = depth > 0
+        g, g_prev = g_prev, g
+        f, f_prev = f_prev, f
+    else:
+        g, g_prev = g_prev, g  # the last sweep's image
     v_ext = torch.zeros(n + 1, dtype=r.dtype)
     v_ext[order] = g
     q = torch.add(r, dyn.expected_next_live(v_ext), alpha=gamma)

@@ -102,19 +102,19 @@ class _Tail(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, w1c, b1, bias, w2, b2, w3, b3, chunk: int, fast: bool):
         ctx.save_for_backward(u, w1c, b1, bias, w2, b2, w3, b3)
-        ctx.chunk = chunk
+        ctx.backward_chunk = max(1, chunk // 8)  # the backward holds more per row
         a, m, h1 = bias.shape
         s, dt = u.shape[0], u.dtype
         out = torch.empty((a, m, s), dtype=dt)
         if s == 0 or a * m == 0:
             return out
-        cell = torch.addmm(b1, u, w1c.T)  # (S, H1)
+        lo = torch.bfloat16 if fast else dt
+        cell = torch.addmm(b1.to(lo), u.to(lo), w1c.T.to(lo))  # (S, H1)
         neg = -bias[:, :, None, :]  # (A, M, 1, H1)
         const = (torch.matmul(bias, w2.T) + b2)[:, :, None, :]  # (A, M, 1, H2)
-        lo = torch.bfloat16 if fast else dt
         # contiguous: a broadcast over a transposed weight block leaves odd strides, and
         # torch.maximum over them runs several times slower
-        cell = cell.to(lo).contiguous()
+        cell = cell.contiguous()
         neg = neg.to(lo).contiguous(memory_format=torch.contiguous_format)
         const = const.contiguous()
         w2t = w2.T.contiguous().to(lo)
@@ -134,50 +134,43 @@ class _Tail(torch.autograd.Function):
     def backward(ctx, grad):
         u, w1c, b1, bias, w2, b2, w3, b3 = ctx.saved_tensors
         a, m, h1 = bias.shape
-        s = u.shape[0]
+        s, dt = u.shape[0], u.dtype
         flat = grad.reshape(-1)
         rows = torch.nonzero(flat).reshape(-1)  # only rows that carry gradient
         am_all = torch.div(rows, s, rounding_mode="floor")
         c_all = rows - am_all * s
-        touched = torch.zeros(s, dtype=torch.bool)
-        touched[c_all] = True
+        touched = torch.bincount(c_all, minlength=s) > 0
         cells = torch.nonzero(touched).reshape(-1)  # the cells those rows touch
-        pos_of = torch.full((s,), -1, dtype=torch.int64)
-        pos_of[cells] = torch.arange(len(cells))
+        pos_all = torch.cumsum(touched, 0).sub_(1)[c_all]  # each row's position among cells
         u_sub = u[cells]
         cell = torch.addmm(b1, u_sub, w1c.T)  # (n_cells, H1)
-        g_cell = torch.zeros_like(cell)
-        g_bias = torch.zeros((a * m, h1), dtype=bias.dtype)
+        bias2 = bias.reshape(a * m, h1)
+        w3v = w3.reshape(-1)
+        g_cell = torch.zeros((len(cells), h1), dtype=dt)
+        g_bias = torch.zeros((a * m, h1), dtype=dt)
         g_w2 = torch.zeros_like(w2)
         g_b2 = torch.zeros_like(b2)
-        g_w3 = torch.zeros_like(w3).reshape(-1)
-        w3v = w3.reshape(-1)
-        bias2 = bias.reshape(a * m, h1)
-        step = max(1, ctx.chunk)
-        # rows come sorted by (action, memory): handle each (a, m) block with its bias row
-        bounds = torch.searchsorted(am_all, torch.arange(a * m + 1)).tolist()
-        for k in range(a * m):
-            for i in range(bounds[k], bounds[k + 1], step):
-                j = min(i + step, bounds[k + 1])
-                g = flat[rows[i:j]]
-                pc = pos_of[c_all[i:j]]
-                x = torch.index_select(cell, 0, pc).add_(bias2[k]).relu_()  # (n, H1)
-                h2 = torch.addmm(b2, x, w2.T).relu_()  # (n, H2)
-                g_w3 += g @ h2
-                g2 = g[:, None] * w3v[None, :]
-                g2 *= h2 > 0
-                g_w2.addmm_(g2.T, x)
-                g_b2 += g2.sum(0)
-                g1 = g2 @ w2
-                g1 *= x > 0
-                g_cell.index_add_(0, pc, g1)
-                g_bias[k] += g1.sum(0)
+        g_w3 = torch.zeros_like(w3v)
+        step = max(1, ctx.backward_chunk)
+        for i in range(0, len(rows), step):
+            g = flat[rows[i : i + step]]
+            pc, am = pos_all[i : i + step], am_all[i : i + step]
+            x = torch.index_select(cell, 0, pc).add_(torch.index_select(bias2, 0, am)).relu_()
+            h2 = torch.addmm(b2, x, w2.T).relu_()  # (n, H2)
+            g_w3.addmv_(h2.T, g)
+            # activations are relu outputs, so sign() is the relu derivative (0 or 1)
+            g2 = torch.sign(h2).mul_(w3v).mul_(g[:, None])  # d out / d (W2 x + b2)
+            g_b2 += g2.sum(0)
+            g_w2.addmm_(g2.T, x)
+            g1 = torch.mm(g2, w2).mul_(torch.sign(x))  # d out / d (first layer)
+            g_cell.index_add_(0, pc, g1)
+            g_bias.index_add_(0, am, g1)
         g_w1c = g_cell.T @ u_sub
         g_b1 = g_cell.sum(0)
         g_u = None
         if ctx.needs_input_grad[0]:
             g_u = torch.zeros_like(u)
-            g_u[cells] = g_cell @ w1c
+            g_u.index_copy_(0, cells, g_cell @ w1c)
         g_b3 = flat.sum().reshape(b3.shape)
         return (g_u, g_w1c, g_b1, g_bias.reshape(a, m, h1), g_w2, g_b2,
                 g_w3.reshape(w3.shape), g_b3, None, None)
