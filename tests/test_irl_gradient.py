@@ -10,7 +10,7 @@ from server.learning.irl import DemoPairs, Dynamics, IRLObjective
 from server.learning.mapgen import generate_map
 from server.learning.planner import plan
 from server.learning.product import ProductMDP, dfa_memory, visited_bits
-from server.learning.reward_net import RewardNet, neighbourhoods
+from server.learning.reward_net import RewardNet, map_from_patches, neighbourhoods
 from server.learning.world import GridMap, parse_action
 
 
@@ -87,12 +87,14 @@ def test_neighbourhood_is_one_hot_and_zero_off_map():
     assert torch.all(patches.sum(1) <= 1)
 
 
-@pytest.mark.parametrize("chunk", [64, 1 << 13])
-def test_table_backward_equals_autograd_of_per_sample_network(chunk):
+@pytest.mark.parametrize("from_map", [False, True], ids=["patches", "map"])
+@pytest.mark.parametrize(("chunk", "shape"), [(64, (8, 12)), (1 << 13, (10, 10))])
+def test_table_backward_equals_autograd_of_per_sample_network(chunk, shape, from_map):
     """The tail's hand-written backward (recomputing chunk by chunk, only rows with a
-    gradient) against autograd through the plain network, for a sparse incoming gradient."""
+    gradient) against autograd through the plain network, for a sparse incoming gradient;
+    from the cells' patches and from the whole map (cell block as a convolution)."""
     torch.manual_seed(1)
-    world = generate_map(10, 10, seed=4)
+    world = generate_map(*shape, seed=4)
     mem = dfa_memory(task2())
     net = RewardNet(mem.feature_dim).double()
     patches = neighbourhoods(world, torch.float64)
@@ -102,8 +104,11 @@ def test_table_backward_equals_autograd_of_per_sample_network(chunk):
     weight = torch.randn(shape, generator=gen, dtype=torch.float64)
     weight *= torch.rand(shape, generator=gen, dtype=torch.float64) < 0.2
 
+    onehot_map = map_from_patches(patches) if from_map else None
+    assert not from_map or onehot_map is not None
     net.zero_grad()
-    (net.action_major_table(patches, feats, chunk=chunk) * weight).sum().backward()
+    table = net.action_major_table(patches, feats, chunk=chunk, onehot_map=onehot_map)
+    (table * weight).sum().backward()
     ours = _flat_grad(net)
 
     net.zero_grad()
@@ -112,4 +117,32 @@ def test_table_backward_equals_autograd_of_per_sample_network(chunk):
     direct = net(patches[s_idx], feats[m_idx], torch.eye(4, dtype=torch.float64)[a_idx])
     (direct * weight.reshape(-1)).sum().backward()
     reference = _flat_grad(net)
+    assert torch.allclose(table.reshape(-1), direct, atol=1e-12)
     assert float((ours - reference).abs().max()) < 1e-10
+
+
+def test_bfloat16_tail_stays_close_to_float64():
+    """The float32 network's bfloat16 products (used where the CPU has bfloat16 matrix
+    units) change the table and its gradient by well under a per cent."""
+    torch.manual_seed(2)
+    world = generate_map(16, 16, seed=5)
+    mem = dfa_memory(task2())
+    net = RewardNet(mem.feature_dim)
+    patches = neighbourhoods(world)
+    onehot_map = map_from_patches(patches)
+    feats = torch.from_numpy(mem.features)
+    gen = torch.Generator().manual_seed(3)
+    weight = torch.randn((4, mem.n_states, world.n_cells), generator=gen, dtype=torch.float64)
+
+    def table_and_grad(model, dtype, fast):
+        model.fast_matmul = fast
+        model.zero_grad()
+        t = model.action_major_table(patches.to(dtype), feats.to(dtype),
+                                     onehot_map=onehot_map.to(dtype))
+        (t * weight.to(dtype)).sum().backward()
+        return t.detach().double(), _flat_grad(model).double()
+
+    fast_t, fast_g = table_and_grad(net, torch.float32, True)
+    ref_t, ref_g = table_and_grad(net.double(), torch.float64, False)
+    assert float((fast_t - ref_t).abs().max()) < 1e-2 * float(ref_t.abs().max())
+    assert float((fast_g - ref_g).norm()) < 1e-2 * float(ref_g.norm())

@@ -85,13 +85,47 @@ def map_from_patches(patches: torch.Tensor) -> torch.Tensor | None:
     return padded
 
 
+WINDOW = PATCH - 2  # a cell's window of the conv output: 5 x 5
+
+
+def _n_cells(u: torch.Tensor, from_map: bool) -> int:
+    return (u.shape[2] - WINDOW + 1) * (u.shape[3] - WINDOW + 1) if from_map else u.shape[0]
+
+
+def _cell_block(u: torch.Tensor, w1c: torch.Tensor, b1: torch.Tensor, dtype: torch.dtype,
+                from_map: bool) -> torch.Tensor:
+    """u W1c^T + b1 for every cell, (S, H1), in ``dtype``."""
+    if not from_map:
+        return torch.addmm(b1.to(dtype), u.to(dtype), w1c.T.to(dtype))
+    last = torch.channels_last
+    weight = w1c.reshape(w1c.shape[0], u.shape[1], WINDOW, WINDOW)
+    out = F.conv2d(u.to(dtype).contiguous(memory_format=last),
+                   weight.to(dtype).contiguous(memory_format=last), b1.to(dtype))
+    return out.permute(0, 2, 3, 1).reshape(-1, out.shape[1])  # channels last: (H, W, H1)
+
+
+def _window_index(u: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """Flat indices into the map's conv output ``u`` (1, C, H + 4, W + 4) of the windows of
+    ``cells`` (row-major cell indices): (n, C * 25), ordered as nn.Flatten orders a patch."""
+    _, c, hp, wp = u.shape
+    width = wp - WINDOW + 1
+    base = torch.div(cells, width, rounding_mode="floor") * wp + cells % width
+    k = torch.arange(WINDOW)
+    offsets = (torch.arange(c)[:, None, None] * (hp * wp) + k[None, :, None] * wp
+               + k[None, None, :]).reshape(-1)
+    return base[:, None] + offsets[None, :]
+
+
 class _Tail(torch.autograd.Function):
     """R[a, m, s] = w3 . relu(W2 relu(u[s] W1c^T + b1 + bias[a, m]) + b2) + b3, keeping no
     activations.
 
-    Inputs: u (S, 200) (the flattened conv features of each cell), W1c (H1, 200) and b1 (the
-    cell block of FC 1 and its bias), bias (A, M, H1) (its action and memory blocks), W2
-    (H2, H1), b2 (H2), w3 (1, H2), b3 (1). Output (A, M, S).
+    Inputs: u, the conv features of the cells: either (S, 200), one flattened row per cell,
+    or, with ``from_map``, the conv output over the whole map (1, 8, H + 4, W + 4), whose 5x5
+    windows are the cells' rows (then the cell block of FC 1 is itself a convolution, run
+    channels-last, which is several times faster than unfolding the windows and multiplying);
+    W1c (H1, 200) and b1 (the cell block of FC 1 and its bias), bias (A, M, H1) (its action
+    and memory blocks), W2 (H2, H1), b2 (H2), w3 (1, H2), b3 (1). Output (A, M, S).
 
     Forward uses relu(c + b) = max(c, -b) + b, so each chunk is one elementwise pass
     (max(c, -b)) and one matrix product; the constant b W2^T + b2 is added per (a, m).
@@ -100,16 +134,18 @@ class _Tail(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, u, w1c, b1, bias, w2, b2, w3, b3, chunk: int, fast: bool):
+    def forward(ctx, u, w1c, b1, bias, w2, b2, w3, b3, chunk: int, fast: bool,
+                from_map: bool = False):
         ctx.save_for_backward(u, w1c, b1, bias, w2, b2, w3, b3)
         ctx.backward_chunk = max(1, chunk // 8)  # the backward holds more per row
+        ctx.from_map = from_map
         a, m, h1 = bias.shape
-        s, dt = u.shape[0], u.dtype
+        s, dt = _n_cells(u, from_map), u.dtype
         out = torch.empty((a, m, s), dtype=dt)
         if s == 0 or a * m == 0:
             return out
         lo = torch.bfloat16 if fast else dt
-        cell = torch.addmm(b1.to(lo), u.to(lo), w1c.T.to(lo))  # (S, H1)
+        cell = _cell_block(u, w1c, b1, lo, from_map)  # (S, H1)
         neg = -bias[:, :, None, :]  # (A, M, 1, H1)
         const = (torch.matmul(bias, w2.T) + b2)[:, :, None, :]  # (A, M, 1, H2)
         # contiguous: a broadcast over a transposed weight block leaves odd strides, and
@@ -134,7 +170,7 @@ class _Tail(torch.autograd.Function):
     def backward(ctx, grad):
         u, w1c, b1, bias, w2, b2, w3, b3 = ctx.saved_tensors
         a, m, h1 = bias.shape
-        s, dt = u.shape[0], u.dtype
+        s, dt = _n_cells(u, ctx.from_map), u.dtype
         flat = grad.reshape(-1)
         rows = torch.nonzero(flat).reshape(-1)  # only rows that carry gradient
         am_all = torch.div(rows, s, rounding_mode="floor")
@@ -142,7 +178,8 @@ class _Tail(torch.autograd.Function):
         touched = torch.bincount(c_all, minlength=s) > 0
         cells = torch.nonzero(touched).reshape(-1)  # the cells those rows touch
         pos_all = torch.cumsum(touched, 0).sub_(1)[c_all]  # each row's position among cells
-        u_sub = u[cells]
+        windows = _window_index(u, cells) if ctx.from_map else None
+        u_sub = u[cells] if windows is None else torch.take(u, windows)  # (n_cells, 200)
         cell = torch.addmm(b1, u_sub, w1c.T)  # (n_cells, H1)
         bias2 = bias.reshape(a * m, h1)
         w3v = w3.reshape(-1)
@@ -170,10 +207,13 @@ class _Tail(torch.autograd.Function):
         g_u = None
         if ctx.needs_input_grad[0]:
             g_u = torch.zeros_like(u)
-            g_u.index_copy_(0, cells, g_cell @ w1c)
+            if windows is None:
+                g_u.index_copy_(0, cells, g_cell @ w1c)
+            else:  # windows overlap: add up what each cell's window passes back
+                g_u.view(-1).index_add_(0, windows.reshape(-1), (g_cell @ w1c).reshape(-1))
         g_b3 = flat.sum().reshape(b3.shape)
         return (g_u, g_w1c, g_b1, g_bias.reshape(a, m, h1), g_w2, g_b2,
-                g_w3.reshape(w3.shape), g_b3, None, None)
+                g_w3.reshape(w3.shape), g_b3, None, None, None)
 
 
 class RewardNet(nn.Module):
@@ -220,15 +260,17 @@ class RewardNet(nn.Module):
 
         The layout the IRL solvers use (action-major: z = m * S + s is contiguous per action).
         """
-        u = self.cell_features(patches, onehot_map)
         w1 = self.fc1.weight
+        from_map = onehot_map is not None
+        u = (self.conv[:4](onehot_map[None].to(w1.dtype)) if from_map
+             else self.conv(patches))
         c, f = CONV_OUT, self.memory_dim
         mem_part = memory_features.to(w1.dtype) @ w1[:, c : c + f].T  # (M, 214)
         act_part = w1[:, c + f :].T  # (A, 214)
         bias = act_part[:, None, :] + mem_part[None, :, :]  # (A, M, 214)
         fast = self.fast_matmul and w1.dtype == torch.float32
         return _Tail.apply(u, w1[:, :c], self.fc1.bias, bias, self.fc2.weight, self.fc2.bias,
-                           self.out.weight, self.out.bias, chunk, fast)
+                           self.out.weight, self.out.bias, chunk, fast, from_map)
 
     def table(self, patches: torch.Tensor, memory_features: torch.Tensor,
               chunk: int = TAIL_CHUNK, onehot_map: torch.Tensor | None = None) -> torch.Tensor:
