@@ -21,13 +21,22 @@ How the solvers are laid out (this is what makes a step cheap):
   terminal points at one extra slot that holds 0.
 * Tensors are action-major, ``(A, L)``: a logsumexp or softmax over the 4 actions is then a
   few vectorised passes over L instead of a reduction over rows of 4.
-* Soft VI iterates V (L numbers), not Q, and is warm-started from the previous gradient
-  step, extrapolated along the last two steps' change (with a correction for the change of
-  the mean reward, which moves every value by about mean(dR) / (1 - gamma)).
-* The occupancy propagation stops when the flow still moving is ``occ_tol`` of the initial
-  signed mass, and the entries of rho that together hold at most ``occ_tol`` of its L1 mass
-  are dropped before the backward pass, which then recomputes the network only where rho is
-  not zero (see :mod:`.reward_net`).
+* Soft VI iterates V (L numbers), not Q, in red-black Gauss-Seidel sweeps (the cells of
+  one checkerboard colour, then the other: a move always lands on the other colour, so a
+  sweep does the work of two Jacobi iterations) with Anderson acceleration, and is
+  warm-started from the previous gradient step, extrapolated along the last two steps'
+  change (with a correction for the change of the mean reward, which moves every value by
+  about mean(dR) / (1 - gamma)).
+* The occupancy is summed over state masses, mu = gamma push(s0) + gamma P_pi^T mu, one
+  sparse (CSR) matrix-vector product a term, and rho = s0 + pi mu; it stops when the mass
+  still moving is ``occ_tol`` of the initial signed mass. The entries of rho that together
+  hold at most ``occ_tol`` of its L1 mass are dropped before the backward pass, which then
+  recomputes the network only where rho is not zero (see :mod:`.reward_net`).
+* Two CPU effects cost more than the arithmetic and are avoided: exp of an exponent below
+  about -87 (a subnormal result) is ~100x slower, so exponents are clamped at -80 (no
+  result changes: such a term is below float64's resolution next to the largest), and
+  the decaying occupancy fills with subnormal numbers, so a gradient step flushes them to
+  zero (:func:`no_subnormals`).
 
 The tolerances are what they say they are (sup norm of successive V for soft VI; relative
 L1 mass for the occupancy), except that the VI tolerance is never taken below what the
@@ -106,13 +115,12 @@ class Dynamics:
         self.live_states = torch.from_numpy(live_z.astype(np.int64))  # (L,)
         #: live index of every product state, -1 at terminal states
         self.live_index = torch.from_numpy(np.where(compact < n_live, compact, -1))
+        flat_next = np.ascontiguousarray(compact[mdp.next_state[live_z]].T).reshape(-1)
         #: successor (live index, n_live for a terminal one) per direction: (D * L,), d-major
-        self.next_live = torch.from_numpy(
-            np.ascontiguousarray(compact[mdp.next_state[live_z]].T).reshape(-1).astype(idx_dtype))
+        self.next_live = torch.from_numpy(flat_next.astype(idx_dtype))
         self.p_t = self.p.T.contiguous()  # (D, A)
         # -- the push as a CSR matrix (L x L), row z' holding an entry for every (direction,
         # source) whose successor is z': its values are per-step weights, its shape is fixed
-        flat_next = compact[mdp.next_state[live_z]].T.reshape(-1)  # (D * L,), d-major
         entries = np.flatnonzero(flat_next < n_live)
         sources = entries % max(n_live, 1)
         order = np.lexsort((sources, flat_next[entries]))
