@@ -269,6 +269,20 @@ class _Half:
         out.log_().add_(m)
 
 
+def _sweep(halves: tuple[_Half, _Half], x: torch.Tensor, gamma: float, g: torch.Tensor,
+           f: torch.Tensor, shifted: bool) -> float:
+    """One Gauss-Seidel sweep from the point ``x``: its image into ``g``, the residual
+    g - x into ``f``; the first half of ``x`` is left holding its image (the second half
+    reads it). Returns the residual's sup norm."""
+    for i, half in enumerate(halves):
+        p = half.part
+        half.backup(x, gamma, g[p], shifted)
+        torch.sub(g[p], half.x, out=f[p])
+        if i == 0:
+            half.x.copy_(g[p])
+    return _sup_norm(f)
+
+
 def _soft_vi_live(
     dyn: Dynamics, r: torch.Tensor, gamma: float, v0: torch.Tensor | None, tol: float,
     max_iter: int, depth: int | None = None,
@@ -318,22 +332,10 @@ def _soft_vi_live(
         shifted = res_prev < SHIFT_BELOW
         if shifted:
             saved.copy_(x[first])
-        for half in halves:
-            p = half.part
-            half.backup(x, gamma, g[p], shifted)
-            torch.sub(g[p], half.x, out=f[p])
-            if p is first:
-                half.x.copy_(g[p])  # Gauss-Seidel: the second half sees the new values
-        res = _sup_norm(f)
+        res = _sweep(halves, x, gamma, g, f, shifted)
         if shifted and not res < SHIFT_CHECK:
             x[first] = saved  # back to the sweep's point, then the sweep unshifted
-            for half in halves:
-                p = half.part
-                half.backup(x, gamma, g[p], False)
-                torch.sub(g[p], half.x, out=f[p])
-                if p is first:
-                    half.x.copy_(g[p])
-            res = _sup_norm(f)
+            res = _sweep(halves, x, gamma, g, f, False)
         if res < tol:
             break
         if depth > 0 and have_prev and res < 2.0 * res_prev:
