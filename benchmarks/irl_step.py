@@ -22,9 +22,10 @@ reward network + optimiser step (Adam), on the product of an N x N map and a 7-s
   ``--max-dense-gib`` is reported as "can't allocate" and not attempted.
 
 Each (size, implementation) runs in a fresh subprocess, so one size's peak memory does not
-hide another's. ``peak_mib`` is the growth of the process's peak resident set (``ru_maxrss``)
-from just after the imports to the end of the timed steps, i.e. what the problem and the
-steps themselves needed; ``rss_peak_mib`` is the whole process's peak.
+hide another's; all of ours run before any of imitation's. ``peak_mib`` is the growth of
+the process's peak resident set (``ru_maxrss``) from just after the imports to the end of
+the timed steps, i.e. what the problem and the steps themselves needed; ``rss_peak_mib`` is
+the whole process's peak.
 
 Maps: ``mapgen.generate_map(N, N, seed)``; the generator stops at 128 cells a side, so a 160
 map is 2 x 2 generated 80 x 80 maps side by side.
@@ -53,6 +54,23 @@ WORDS = {"task1": (0, 2, 1), "task3": (0, 1, 2, 3, 0)}
 GAMMA = 0.95
 HORIZON = 100
 LR = 5e-3
+
+
+def machine_reference_ms() -> float:
+    """A fixed one-thread torch workload (512 x 512 products and exps over 4 MiB), in ms:
+    printed next to our figures so a reader can tell a slow step from a slow moment (this
+    machine's 2 cores are shared; on a quiet machine it measured about 50 ms)."""
+    import torch
+
+    a, b, x = torch.randn(512, 512), torch.randn(512, 512), torch.randn(1 << 20)
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(20):
+            a @ b
+            torch.exp(x)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
 
 
 def _peak_mib() -> float:
@@ -120,6 +138,7 @@ def run_ours(size: int, task: str, seed: int, warmup: int, steps: int) -> dict:
     from server.learning.reward_net import RewardNet, neighbourhoods
     from server.learning.training import TrainingParams
 
+    reference = [machine_reference_ms()]
     base = _peak_mib()
     world, memory, mdp, pairs = build_problem(size, task, seed)
     params = TrainingParams()
@@ -138,9 +157,12 @@ def run_ours(size: int, task: str, seed: int, warmup: int, steps: int) -> dict:
         if i >= warmup:
             times.append(dt)
             iters.append(g.vi_iterations)
+    peak = _peak_mib()
+    reference.append(machine_reference_ms())
     return {"seconds_per_step": statistics.median(times), "times": times,
             "vi_iterations": statistics.median(iters), "states": mdp.n_states,
-            "peak_mib": _peak_mib() - base, "rss_peak_mib": _peak_mib()}
+            "peak_mib": peak - base, "rss_peak_mib": peak,
+            "machine_ref_ms": statistics.mean(reference)}
 
 
 def run_imitation(size: int, task: str, seed: int, warmup: int, steps: int) -> dict:
@@ -239,8 +261,9 @@ def measure(impl: str, size: int, args: argparse.Namespace) -> dict:
     row.update(seconds_per_step=round(res["seconds_per_step"], 4),
                peak_mib=round(res["peak_mib"], 1), rss_peak_mib=round(res["rss_peak_mib"], 1),
                states=res["states"], timed_steps=len(res["times"]))
-    if "vi_iterations" in res:
-        row["vi_iterations"] = res["vi_iterations"]
+    for key in ("vi_iterations", "machine_ref_ms"):
+        if key in res:
+            row[key] = round(res[key], 1)
     return row
 
 
@@ -267,20 +290,27 @@ def main(argv: list[str] | None = None) -> None:
         worker(args)
         return
     rows = []
-    for size in args.sizes:
-        for impl in args.impl:
+    # every size of one implementation, then the next (ours first): after imitation's dense
+    # runs (gigabytes) this machine ran our steps up to 1.5x slower for a minute or so
+    for impl in sorted(args.impl, key=lambda i: i != "ours"):
+        for size in args.sizes:
             row = measure(impl, size, args)
             rows.append(row)
             if args.json:
                 print(json.dumps(row), flush=True)
+    rows.sort(key=lambda r: (args.sizes.index(r["size"]), r["impl"] != "ours"))
     if not args.json:
-        print(f"{'size':>5} {'|Z|':>7} {'impl':>10} {'s/step':>9} {'peak MiB':>9}  note")
+        print(f"{'size':>5} {'|Z|':>7} {'impl':>10} {'s/step':>9} {'peak MiB':>9} "
+              f"{'machine ms':>10}  note")
         for r in rows:
             sec = "-" if r["seconds_per_step"] is None else f"{r['seconds_per_step']:.4f}"
             mib = "-" if r["peak_mib"] is None else f"{r['peak_mib']:.0f}"
+            ref = f"{r['machine_ref_ms']:.0f}" if "machine_ref_ms" in r else "-"
             z = r.get("states", r["size"] ** 2 * r["dfa_states"])
-            print(f"{r['size']:>5} {z:>7} {r['impl']:>10} {sec:>9} {mib:>9}  "
+            print(f"{r['size']:>5} {z:>7} {r['impl']:>10} {sec:>9} {mib:>9} {ref:>10}  "
                   f"{r.get('skipped', '')}")
+        print("machine ms: a fixed one-thread workload timed before and after our steps "
+              "(about 50 on a quiet machine; more means the shared cores were busy)")
 
 
 if __name__ == "__main__":
