@@ -23,7 +23,7 @@ reward network + optimiser step (Adam), on the product of an N x N map and a 7-s
 
 Each (size, implementation) runs in a fresh subprocess, so one size's peak memory does not
 hide another's; all of ours run before any of imitation's. ``peak_mib`` is the growth of
-the process's peak resident set (``ru_maxrss``) from just after the imports to the end of
+the process's peak resident set (VmHWM) from just after the imports to the end of
 the timed steps, i.e. what the problem and the steps themselves needed; ``rss_peak_mib`` is
 the whole process's peak.
 
@@ -74,6 +74,16 @@ def machine_reference_ms() -> float:
 
 
 def _peak_mib() -> float:
+    """This process's peak resident set. Linux keeps ``ru_maxrss`` across fork and exec (a
+    worker would start at its parent's peak), so its own address space's VmHWM is read
+    where there is one."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
@@ -138,7 +148,6 @@ def run_ours(size: int, task: str, seed: int, warmup: int, steps: int) -> dict:
     from server.learning.reward_net import RewardNet, neighbourhoods
     from server.learning.training import TrainingParams
 
-    reference = [machine_reference_ms()]
     base = _peak_mib()
     world, memory, mdp, pairs = build_problem(size, task, seed)
     params = TrainingParams()
@@ -158,11 +167,11 @@ def run_ours(size: int, task: str, seed: int, warmup: int, steps: int) -> dict:
             times.append(dt)
             iters.append(g.vi_iterations)
     peak = _peak_mib()
-    reference.append(machine_reference_ms())
+    reference = machine_reference_ms()  # after the peak is read: it must not count there
     return {"seconds_per_step": statistics.median(times), "times": times,
             "vi_iterations": statistics.median(iters), "states": mdp.n_states,
             "peak_mib": peak - base, "rss_peak_mib": peak,
-            "machine_ref_ms": statistics.mean(reference)}
+            "machine_ref_ms": reference}
 
 
 def run_imitation(size: int, task: str, seed: int, warmup: int, steps: int) -> dict:
@@ -253,6 +262,7 @@ def measure(impl: str, size: int, args: argparse.Namespace) -> dict:
            "--steps", str(steps), "--threads", str(args.threads)]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    before = machine_reference_ms() if impl == "ours" else None
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     if proc.returncode != 0:
         row["skipped"] = "failed: " + (proc.stderr.strip().splitlines() or ["?"])[-1][:200]
@@ -261,13 +271,17 @@ def measure(impl: str, size: int, args: argparse.Namespace) -> dict:
     row.update(seconds_per_step=round(res["seconds_per_step"], 4),
                peak_mib=round(res["peak_mib"], 1), rss_peak_mib=round(res["rss_peak_mib"], 1),
                states=res["states"], timed_steps=len(res["times"]))
-    for key in ("vi_iterations", "machine_ref_ms"):
-        if key in res:
-            row[key] = round(res[key], 1)
+    if "vi_iterations" in res:
+        row["vi_iterations"] = res["vi_iterations"]
+    if before is not None:  # this process just before, the worker just after
+        row["machine_ref_ms"] = round((before + res["machine_ref_ms"]) / 2, 1)
     return row
 
 
 def main(argv: list[str] | None = None) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # the machine reference runs in this process too
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="one JSON object a line")
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 40, 80, 160])
