@@ -344,7 +344,7 @@ def _soft_vi_live(
             head = (head + 1) % depth
             k = min(k + 1, depth)
         else:
-            k = 0  # first sweep, or the residual grew: plain step, fresh history
+            k = head = 0  # first sweep, or the residual grew: plain step, fresh history
         res_prev = res
         if k == 0:
             x[:n] = g
@@ -356,7 +356,7 @@ def _soft_vi_live(
             try:
                 coef = np.linalg.solve(gram, rhs)
             except np.linalg.LinAlgError:
-                k = 0
+                k = head = 0
                 x[:n] = g
             else:
                 torch.addmv(g, dg[:k].T, torch.from_numpy(coef).to(r.dtype), alpha=-1.0,
