@@ -33,7 +33,7 @@ import numpy as np
 
 from .dfa import DFA
 from .knowledge import Knowledge
-from .steps import Need, Offer, Word
+from .steps import Need, Offer, Word, rivest_schapire
 
 Outcome = tuple[bool, ...]
 Step = Generator[Need | Offer, Word | None, None]
@@ -185,23 +185,10 @@ class KV:
     def _split(self, hyp: DFA, w: Word) -> Generator[Need, None, None]:
         """Rivest–Schapire: find the wrong transition, split its target leaf, re-sift."""
 
-        def alpha_word(i: int) -> Word:
-            return self.access[hyp.run(w[:i])] + w[i:]
-
-        lo, hi = 0, len(w)
-        a_lo = self._m(w)
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            word = alpha_word(mid)
-            if self.knowledge.lookup(word) is None:
-                yield Need((word,), sequential=True)
-            if self._m(word) == a_lo:
-                lo = mid
-            else:
-                hi = mid
+        lo = yield from rivest_schapire(self.knowledge, lambda u: self.access[hyp.run(u)], w)
         p = hyp.run(w[:lo])
         a = w[lo]
-        v = w[hi:]
+        v = w[lo + 1:]
         if self.prefix_informative and not self.knowledge.task_like:
             # General languages: w's labels after v cost nothing more and split far more
             # states (with task-like answers everything after completion is True: no gain).

@@ -33,7 +33,7 @@ import numpy as np
 from .dfa import DFA
 from .knowledge import Answer, Knowledge
 from .kv import KV
-from .steps import Need, Offer
+from .steps import Need, Offer, rivest_schapire
 
 Word = tuple[int, ...]
 
@@ -227,22 +227,8 @@ class _TableLStar:
 
     def _rivest_schapire(self, hyp: DFA, w: Word) -> Generator[Need, None, Word]:
         """The suffix w[i+1:] at a breakpoint where alpha(i) != alpha(i+1)."""
-
-        def alpha_word(i: int) -> Word:
-            return self._access(hyp, w[:i]) + w[i:]
-
-        lo, hi = 0, len(w)
-        a_lo = self._m(w)
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            word = alpha_word(mid)
-            if self.knowledge.lookup(word) is None:
-                yield Need((word,), sequential=True)
-            if self._m(word) == a_lo:
-                lo = mid
-            else:
-                hi = mid
-        return w[hi:]
+        i = yield from rivest_schapire(self.knowledge, lambda u: self._access(hyp, u), w)
+        return w[i + 1:]
 
 
 @dataclass(frozen=True)
