@@ -288,3 +288,21 @@ def test_jobs_page_lists_jobs_and_starts_one(client, page):
     assert len(stored) == 1 and stored[0]["start"] == list(start) and stored[0]["actions"] == actions
     assert task.first_acceptance(stored[0]["word"]) is not None
     client.cancel(created["id"])
+
+
+def test_job_page_asks_for_a_token_and_takes_the_jobs_own(client, page, world_map):
+    """Without a token in the link the job page asks for one: a wrong token is refused in
+    place, the job's own demonstrator token opens the page."""
+    job = client.create_job(world_map["id"], params=PARAMS)
+    try:
+        page.goto(f"{client.http.base_url}/jobs/{job['id']}")
+        page.wait_for_selector("#auth-card:not([hidden])")
+        page.fill("#auth-token", "not-the-token")
+        page.press("#auth-token", "Enter")
+        page.wait_for_selector("#auth-error:not([hidden])")
+        page.fill("#auth-token", job["demonstrator_token"])
+        page.press("#auth-token", "Enter")
+        page.wait_for_selector("#summary-card:not([hidden])")
+        assert page.locator("#job-id").inner_text() == job["id"]
+    finally:
+        client.cancel(job["id"])

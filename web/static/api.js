@@ -42,6 +42,23 @@ export const adminToken = {
   clear: () => sessionStorage.removeItem(ADMIN_KEY),
 };
 
+/**
+ * Show the page's token form (#auth-card, #auth-error, #auth-form, #auth-token) with an
+ * optional error message; a non-empty token typed into it goes to onToken.
+ */
+export function askTokenForm(message, onToken) {
+  const byId = (id) => document.getElementById(id);
+  byId("auth-card").hidden = false;
+  const err = byId("auth-error");
+  err.hidden = !message;
+  err.textContent = message || "";
+  byId("auth-form").onsubmit = async (ev) => {
+    ev.preventDefault();
+    const t = byId("auth-token").value.trim();
+    if (t) await onToken(t);
+  };
+}
+
 const LINKS_KEY = "atig.answerUrls";
 export const answerLinks = {
   all() {

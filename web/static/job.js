@@ -1,7 +1,8 @@
 // One job, live: progress over Server-Sent Events, the success-ratio curve, the hypothesis DFA,
 // demonstrations replayed on the map, and the demonstrator link.
 import {
-  Api, ApiError, adminToken, answerLinks, answerUrlFor, el, fmtRatio, tokenFromFragment,
+  Api, ApiError, adminToken, answerLinks, answerUrlFor, askTokenForm, el, fmtRatio,
+  tokenFromFragment,
 } from "./api.js";
 import { MapView, REGIONS, legend, replay, wordChips } from "./map.js";
 
@@ -39,17 +40,10 @@ async function main() {
 }
 
 function askToken(message) {
-  $("auth-card").hidden = false;
-  const err = $("auth-error");
-  err.hidden = !message;
-  err.textContent = message || "";
-  $("auth-form").onsubmit = async (ev) => {
-    ev.preventDefault();
-    const t = $("auth-token").value.trim();
-    if (!t) return;
+  askTokenForm(message, async (t) => {
     if (t.startsWith(`${jobId}.`)) sessionStorage.setItem(tokenKey, t); else adminToken.set(t);
     await begin(t);
-  };
+  });
   $("auth-token").focus();
 }
 

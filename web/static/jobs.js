@@ -1,5 +1,7 @@
 // The jobs list and the "start a job" form.
-import { Api, ApiError, adminToken, answerLinks, el, fmtRatio, fmtTime, tokenFromFragment } from "./api.js";
+import {
+  Api, ApiError, adminToken, answerLinks, askTokenForm, el, fmtRatio, fmtTime, tokenFromFragment,
+} from "./api.js";
 import { MapView, legend } from "./map.js";
 
 const $ = (id) => document.getElementById(id);
@@ -18,20 +20,13 @@ async function main() {
 }
 
 function askToken(message) {
-  $("auth-card").hidden = false;
   $("jobs-card").hidden = true;
   $("new-card").hidden = true;
   $("sign-out").hidden = true;
-  const err = $("auth-error");
-  err.hidden = !message;
-  err.textContent = message || "";
-  $("auth-form").onsubmit = async (ev) => {
-    ev.preventDefault();
-    const t = $("auth-token").value.trim();
-    if (!t) return;
+  askTokenForm(message, async (t) => {
     adminToken.set(t);
     await begin(t);
-  };
+  });
   $("auth-token").focus();
 }
 
