@@ -47,7 +47,7 @@ def test_gauss_seidel_anderson_vi_reaches_the_jacobi_fixed_point(slip, warm):
     reference = _jacobi_vi(dyn, r, gamma)
     q0 = None
     if warm is not None:  # a warm start far off, in some states only
-        q0 = (r + gamma * dyn.expected_next(reference))[:, :] + warm * (torch.arange(
+        q0 = r + gamma * dyn.expected_next(reference) + warm * (torch.arange(
             dyn.n_states, dtype=torch.float64) % 3 == 0)[:, None]
     out = soft_value_iteration(dyn, r, gamma, q0=q0, tol=1e-12)
     assert float((out.v - reference).abs().max()) < 1e-10

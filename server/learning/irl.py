@@ -155,13 +155,6 @@ class Dynamics:
             return vn
         return vn @ self.p.T
 
-    def push(self, flow: torch.Tensor) -> torch.Tensor:
-        """State mass after one step: sum_{z,a} flow(z,a) P(z'|z,a), zero at terminal z'."""
-        by_dir = flow if self.deterministic else flow @ self.p  # (Z, D): mass per direction
-        mass = torch.zeros(self.n_states, dtype=flow.dtype)
-        mass.index_add_(0, self.next.reshape(-1), by_dir.reshape(-1))
-        return mass * self.live
-
     # -- live (A, L) layout
     def expected_next_live(self, v_ext: torch.Tensor) -> torch.Tensor:
         """E[V(z') | z, a] on live states, (A, L); ``v_ext`` is (L + 1,) with a trailing 0."""
@@ -387,10 +380,6 @@ def soft_value_iteration(
     v = torch.zeros(dyn.n_states, dtype=r.dtype)
     v[dyn.live_states] = v_l
     return SoftVIResult(q, v, it)
-
-
-def policy_from_q(q: torch.Tensor) -> torch.Tensor:
-    return torch.softmax(q, dim=1)
 
 
 def _signed_occupancy_live(
