@@ -2,7 +2,9 @@
 
 Optimality is checked against two brute forces written here from DESIGN.md's rules, with
 their own labels and moves: a plain enumeration of every action sequence up to a depth, and
-a breadth-first search over (cell, whole event word so far) that never prunes on the target.
+a breadth-first search over (cell, whole event word so far) that never prunes on the target;
+and the planner is held to the same answers as the plain BFS it replaced
+(server/learning/planner_reference.py) on random maps and words.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from server.learning import planner_reference as reference
 from server.learning.mapgen import generate_map, labelled_components
 from server.learning.planner import executable, plan
 from server.learning.world import ACTIONS, GridMap, check_demonstration, compute_labels
@@ -353,3 +356,100 @@ def test_plan_on_a_large_generated_map():
     assert_realises(world, result, word, (0, 0))
     best = plan(world, word)
     assert len(best[1]) <= len(result[1])
+
+
+# ------------------------------------------- the fast planner against the reference BFS
+
+
+@st.composite
+def walked_problems(draw):
+    """A small map and a word: the event word of a random walk from a random start (starts
+    inside regions and re-entries included), often mutated (a symbol changed, dropped or
+    added, so unexecutable words come up too), and a start cell or None."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    h, w = int(rng.integers(4, 10)), int(rng.integers(4, 10))
+    if rng.random() < 0.7:
+        world = small_world(int(rng.integers(2**32)), h, w, int(rng.integers(1, 6)))
+    else:  # unstructured: any object anywhere, regions where they happen to form
+        world = GridMap(rng.choice([0, 2, 3, 4, 1, 5], size=(h, w),
+                                   p=[0.3, 0.25, 0.1, 0.1, 0.15, 0.1]))
+    labelled = np.argwhere(world.labels != -1)
+    if len(labelled) and rng.random() < 0.5:  # start inside a region
+        start = tuple(int(x) for x in labelled[int(rng.integers(len(labelled)))])
+    else:
+        start = (int(rng.integers(h)), int(rng.integers(w)))
+    actions = rng.integers(0, 4, size=int(rng.integers(0, 60))).tolist()
+    word = list(replay_word(world, start, actions))[:5]
+    mutation = rng.random()
+    if word and mutation < 0.2:
+        word[int(rng.integers(len(word)))] = int(rng.integers(4))
+    elif word and mutation < 0.3:
+        del word[int(rng.integers(len(word)))]
+    elif mutation < 0.4:
+        word.insert(int(rng.integers(len(word) + 1)), int(rng.integers(4)))
+    given = None if rng.random() < 0.4 else (
+        start if rng.random() < 0.5 else (int(rng.integers(h)), int(rng.integers(w))))
+    return world, tuple(word), given
+
+
+def replay_word(world: GridMap, start, actions) -> tuple[int, ...]:
+    from server.learning.world import replay
+
+    return replay(world, start, actions).word
+
+
+@settings(max_examples=300, deadline=None)
+@given(walked_problems())
+def test_fast_planner_agrees_with_the_reference_bfs(problem):
+    world, word, start = problem
+    assert executable(world, word) == reference.executable(world, word)
+    ours, ref = plan(world, word, start), reference.plan(world, word, start)
+    assert (ours is None) == (ref is None)
+    if ours is not None:
+        assert len(ours[1]) == len(ref[1])
+        assert_realises(world, ours, word, start)
+    seeded = plan(world, word, start, rng=np.random.default_rng(len(word)))
+    assert (seeded is None) == (ref is None)
+    if seeded is not None:
+        assert len(seeded[1]) == len(ref[1])
+        assert_realises(world, seeded, word, start)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_fast_planner_agrees_on_every_start_of_a_generated_map(seed):
+    rng = np.random.default_rng(seed)
+    world = generate_map(int(rng.integers(8, 13)), seed=int(rng.integers(1000)))
+    words = [tuple(int(x) for x in rng.integers(0, 4, size=int(rng.integers(0, 4))))
+             for _ in range(3)]
+    for word in words:
+        assert executable(world, word) == reference.executable(world, word)
+        for c in rng.choice(world.n_cells, size=8, replace=False):
+            s = world.cell(int(c))
+            ours, ref = plan(world, word, s), reference.plan(world, word, s)
+            assert (ours is None) == (ref is None), (word, s)
+            if ours is not None:
+                assert len(ours[1]) == len(ref[1]), (word, s)
+
+
+def test_component_graph_cases():
+    """Hand-made: start inside a region, re-enter the same region (needs an unlabelled cell
+    next to it), move directly between adjacent regions of different types."""
+    world = GridMap(CLOSE_PAIR)  # R0 at (1,1), R1 at (1,3), (1,2) unlabelled between
+    for word, ok in [((0,), True), ((0, 0), True), ((0, 1, 0, 1), True), ((1, 1, 1), True),
+                     ((2,), False), ((0, 2), False), ((), True)]:
+        assert executable(world, word) is ok is reference.executable(world, word), word
+    # Regions of different types can't touch: the 3x3 windows of two neighbouring cells
+    # share 6 cells, and 7 of one object in one window and 7 of another in the other would
+    # need 8 of those 6. So a direct move between regions of different types never happens
+    # on a map; the component graph allows it all the same (regions.py).
+    grid = np.full((5, 8), 1)
+    grid[:, 0:4] = 0
+    grid[:, 4:8] = 2
+    world = GridMap(grid)
+    assert world.labels[2, 2] == 0 and world.labels[2, 5] == 1
+    assert world.labels[2, 3] == world.labels[2, 4] == -1
+    for word in [(0, 1), (1, 0), (0, 1, 0, 1, 0), (0, 0), (1, 1, 0), (0, 2)]:
+        assert executable(world, word) == reference.executable(world, word), word
+        r, o = plan(world, word), reference.plan(world, word)
+        assert (r is None) == (o is None) and (r is None or len(r[1]) == len(o[1])), word

@@ -9,6 +9,7 @@ with a different label (or starts on one).
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -109,6 +110,15 @@ class GridMap:
             out[:, a] = np.where(inside, r2 * w + c2, rows * w + cols)
         out.setflags(write=False)
         return out
+
+    @cached_property
+    def fingerprint(self) -> bytes:
+        """A digest of the grid and its shape: maps with equal grids have equal fingerprints
+        (what a per-map cache is keyed by; the slip is not part of it)."""
+        h = hashlib.blake2b(digest_size=16)
+        h.update(np.asarray(self.grid.shape, dtype=np.int64).tobytes())
+        h.update(np.ascontiguousarray(self.grid).tobytes())
+        return h.digest()
 
     @cached_property
     def flat_labels(self) -> np.ndarray:
