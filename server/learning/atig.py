@@ -34,6 +34,7 @@ from .lstar import Conjecture, LStar, Questions
 from .planner import executable
 from .product import Memory, dfa_memory, memoryless, visited_bits
 from .training import Demonstration, Trainer, TrainingParams, TrainingState
+from .votes import MAX_VOTES, Ballot
 from .world import N_SYMBOLS, GridMap, replay
 
 Method = Literal["atig-dirl", "memoryless", "irl-ib"]
@@ -43,7 +44,10 @@ METHODS: tuple[str, ...] = ("atig-dirl", "memoryless", "irl-ib")
 @dataclass(frozen=True)
 class AtigParams:
     method: Method = "atig-dirl"
-    demonstrations_per_word: int = 10
+    #: demonstrations asked with each membership `yes` (0: a click is the whole answer)
+    demonstrations_per_word: int = 0
+    #: demonstrations asked with each free-demonstration request
+    demonstrations_per_request: int = 1
     training: TrainingParams = field(default_factory=TrainingParams)
     kappa: float = 0.95
     max_iterations: int = 8
@@ -82,8 +86,14 @@ class AskMembership:
 
 
 @dataclass(frozen=True)
-class AskConfirmation:
-    conflict: Conflict
+class AskAgain:
+    """Words to put to the demonstrator once more; each answer is one more vote
+    (:mod:`server.learning.votes`). ``votes[i]`` is the number the new vote on ``words[i]``
+    will have (2 for a second answer), which keys the question."""
+
+    words: tuple[Word, ...]
+    votes: tuple[int, ...]
+    reasons: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -100,7 +110,7 @@ class Finished:
     reason: str
 
 
-Step = AskDemonstration | AskMembership | AskConfirmation | Train | Finished
+Step = AskDemonstration | AskMembership | AskAgain | Train | Finished
 
 
 @dataclass
@@ -157,11 +167,20 @@ class AtigSession:
         self.knowledge = Knowledge(task_like=True, executable=lambda w: executable(world, w))
         self.learner = LStar(N_SYMBOLS, self.knowledge)
         self.demonstrations: list[tuple[Demonstration, Word]] = []
+        #: another job's demonstrations, for a baseline trained on them
+        self.borrowed: list[Demonstration] = []
         self.free_words: list[Word] = []
         self.free_requested = 0
         self.counterexamples: list[Counterexample] = []
         self.iterations: list[Iteration] = []
-        self.conflicts: list[Conflict] = []
+        self.ballot = Ballot()
+        #: why a word is asked again (shown to the demonstrator)
+        self.check_reasons: dict[Word, str] = {}
+        #: words whose votes ran out while contradicting others: not believed
+        self.overruled: set[Word] = set()
+        self._believed: list[Answer] = []
+        #: words checked by :meth:`_audit`
+        self.audited: set[Word] = set()
         self.questions = 0  # membership answers received from the demonstrator
         self.searched = False
         self.search_asked: list[Word] = []
@@ -175,17 +194,16 @@ class AtigSession:
 
     # -- feeding --------------------------------------------------------------------------
     def receive_answer(self, answer: Answer,
-                       demos: Sequence[Demonstration] = ()) -> Conflict | None:
-        """A membership answer (and its demonstrations when it is positive)."""
-        conflict = self.knowledge.record(answer)
+                       demos: Sequence[Demonstration] = ()) -> list[Conflict]:
+        """One vote on a word (a membership answer, or the answer to asking it again) and its
+        demonstrations when it is positive. Returns the contradictions it revealed; their
+        words are asked again before anything else."""
         self.questions += 1
-        if conflict is not None:
-            self.conflicts.append(conflict)
-            return conflict
+        self.ballot.add(answer)
         if answer.accepted:
             for d in demos:
                 self.demonstrations.append((d, answer.word))
-        return None
+        return self._settle()
 
     def receive_free_demonstrations(self, demos: Sequence[Demonstration]) -> None:
         """Free demonstrations: each one's event word completes the task."""
@@ -195,16 +213,77 @@ class AtigSession:
             self.demonstrations.append((d, word))
             if word not in self.free_words:
                 self.free_words.append(word)
-            if self.knowledge.lookup(word) is None:
-                self.knowledge.record(Answer(word, True))
+        self._settle(rebuild=True)
 
-    def receive_confirmation(self, answers: Sequence[Answer]) -> None:
-        """The demonstrator's confirmed answers settle all pending conflicts; replay L*."""
-        confirmed = {a.word: a for a in answers}
-        kept = [a for a in self.knowledge.answers.values() if a.word not in confirmed]
-        self.knowledge.replace([*kept, *confirmed.values()])
-        self.conflicts = []
+    # -- what to believe ------------------------------------------------------------------
+    def _settle(self, rebuild: bool = False) -> list[Conflict]:
+        """Bring the knowledge in line with the ballot's beliefs; contradictions send their
+        words back to the demonstrator (one more vote each)."""
+        found: list[Conflict] = []
+        for _ in range(4 * MAX_VOTES):  # each round either ends or adds a vote requirement
+            beliefs = self.ballot.beliefs()
+            grown = beliefs[:len(self._believed)] == self._believed
+            if not rebuild and grown and len(beliefs) >= len(self._believed):
+                conflicts = [c for a in beliefs[len(self._believed):]
+                             if (c := self.knowledge.record(a)) is not None]
+                self._believed = beliefs
+                if not conflicts:
+                    return found
+            else:
+                conflicts = self._rebuild_knowledge(beliefs)
+                self._believed = beliefs
+            found.extend(conflicts)
+            before = dict(self.ballot.checks)
+            for c in conflicts:
+                words = [w for w in c.words if w not in self.free_words]
+                self.ballot.check(words)
+                for w in words:
+                    self.check_reasons.setdefault(w, "your answers contradict each other: " + c.reason)
+            if self.ballot.checks == before:  # nothing left to ask: the rest is overruled
+                self.overruled |= {c.answer.word for c in conflicts}
+                return found
+            rebuild = True
+        return found
+
+    def _rebuild_knowledge(self, beliefs: list[Answer]) -> list[Conflict]:
+        """Start the knowledge over: free demonstrations first, then the beliefs the ballot is
+        surest of; returns the beliefs that contradict those before them."""
+        self.knowledge.replace([Answer(w, True) for w in self.free_words])
+        margin = {a.word: abs(y - n) for a in beliefs for y, n in [self.ballot.counts(a.word)]}
+        order = sorted(range(len(beliefs)), key=lambda i: -margin[beliefs[i].word])
+        conflicts = [c for i in order if beliefs[i].word not in self.free_words
+                     and (c := self.knowledge.record(beliefs[i])) is not None]
         self.learner.rebuild()
+        return conflicts
+
+    def _audit(self) -> bool:
+        """Before a hypothesis is final, and only once this demonstrator has been seen to make
+        mistakes: check every single ``no`` to a word that contains a known way of completing
+        the task (a believed positive as a subsequence). In a task whose completions tolerate
+        extra subgoals those words are the positives a slip turns into a missing path, and no
+        other answer contradicts such a slip. True if it asked for anything."""
+        if not self.ballot.careful:
+            return False
+        positives = [*self.free_words,
+                     *(w for w, a in self.knowledge.answers.items() if a.accepted)]
+        words = [w for w, a in self.knowledge.answers.items()
+                 if not a.accepted and w not in self.audited and len(self.ballot.votes.get(w, ())) == 1
+                 and any(len(q) + 1 == len(w) and is_subsequence(q, w) for q in positives)]
+        self.audited.update(words)
+        for w in words:
+            self.check_reasons.setdefault(
+                w, "checking a no: the word contains a way of completing the task")
+        self.ballot.check(words)
+        return bool(self.ballot.unsettled())
+
+    def _reason_again(self, w: Word) -> str:
+        reason = self.check_reasons.get(w)
+        if reason is not None:
+            return reason
+        yes, no = self.ballot.counts(w)
+        if yes and no:
+            return f"your answers to this word disagree ({yes} yes, {no} no)"
+        return "a yes reaches far (every longer word completes too): please check it"
 
     def receive_training(self, iteration: int, state: TrainingState) -> None:
         self.iterations[iteration].training = state
@@ -214,12 +293,14 @@ class AtigSession:
         if self._finished is not None:
             return self._finished
         p = self.params
-        if self.conflicts:
-            return AskConfirmation(self.conflicts[0])
+        again = self.ballot.unsettled()
+        if again:
+            return AskAgain(tuple(again), tuple(len(self.ballot.votes[w]) + 1 for w in again),
+                            tuple(self._reason_again(w) for w in again))
         if p.method != "atig-dirl":
             return self._baseline_step()
         if self.free_requested == 0:
-            return AskDemonstration(0, p.demonstrations_per_word)
+            return AskDemonstration(0, p.demonstrations_per_request)
         while True:
             st = self.learner.status()
             if isinstance(st, Questions):
@@ -244,9 +325,11 @@ class AtigSession:
                 continue  # a counterexample was found; L* moves on
             assert it.success_ratio is not None
             if it.success_ratio > p.kappa:
+                if self._audit():
+                    return self.next()
                 return self._finish(hyp, it, "success ratio above kappa, no counterexample found")
             if self.free_requested < p.max_free_demonstrations:
-                return AskDemonstration(self.free_requested, p.demonstrations_per_word)
+                return AskDemonstration(self.free_requested, p.demonstrations_per_request)
             step = self._search(hyp, it)
             if step is not None:
                 return step
@@ -258,7 +341,7 @@ class AtigSession:
     def _baseline_step(self) -> Step:
         if not self.demonstrations:
             if self.free_requested == 0:
-                return AskDemonstration(0, self.params.demonstrations_per_word)
+                return AskDemonstration(0, self.params.demonstrations_per_request)
             return self._finish_without(
                 "no demonstrations to learn from")
         if not self.iterations:
@@ -401,7 +484,12 @@ class AtigSession:
                 return None
         return None
 
-    def _ask(self, words: tuple[Word, ...], purpose: str) -> AskMembership:
+    def _ask(self, words: tuple[Word, ...], purpose: str) -> AskMembership | Finished:
+        stuck = [w for w in words if w in self.ballot.votes]
+        if stuck:  # asked as often as we ask anything, and still contradicting the rest
+            return self._finish_without(
+                f"the answers to {list(stuck[0])} and the words it contradicts did not settle "
+                f"after {MAX_VOTES} votes each")
         for w in words:
             self.asked_for.setdefault(w, purpose)
         return AskMembership(words, self.params.demonstrations_per_word, purpose)
@@ -423,6 +511,9 @@ class AtigSession:
         return {
             "free_requested": self.free_requested,
             "searched": self.searched,
+            "audited": [list(w) for w in sorted(self.audited)],
+            "checks": [[list(w), n] for w, n in self.ballot.checks.items()],
+            "check_reasons": [[list(w), r] for w, r in self.check_reasons.items()],
             "search_asked": [list(w) for w in self.search_asked],
             "questions": self.questions,
             "counterexamples": [
@@ -451,8 +542,9 @@ class AtigSession:
                 training: dict[int, TrainingState]) -> AtigSession:
         """Rebuild a session from its ledger and the inputs it was fed, in their order.
 
-        ``events`` are ("free", [Demonstration, ...]), ("answer", (Answer, [Demonstration]))
-        and ("confirm", [Answer, ...]) items; ``training`` maps iteration -> state.
+        ``events`` are ("free", [Demonstration, ...]) and ("answer", (Answer, [Demonstration]))
+        items (an answer to a word asked again is one more "answer"); ``training`` maps
+        iteration -> state.
         """
         s = cls(world, params)
         for kind, payload in events:
@@ -460,12 +552,16 @@ class AtigSession:
                 s.receive_free_demonstrations(payload)
             elif kind == "answer":
                 s.receive_answer(*payload)
-            elif kind == "confirm":
-                s.receive_confirmation(payload)
         if not ledger:
             return s
         s.free_requested = max(s.free_requested, int(ledger.get("free_requested", 0)))
         s.searched = bool(ledger.get("searched", False))
+        s.audited = {tuple(w) for w in ledger.get("audited", [])}
+        for w, n in ledger.get("checks", []):
+            s.ballot.checks[tuple(w)] = max(s.ballot.checks.get(tuple(w), 0), int(n))
+        for w, r in ledger.get("check_reasons", []):
+            s.check_reasons.setdefault(tuple(w), r)
+        s._settle(rebuild=True)
         s.search_asked = [tuple(w) for w in ledger.get("search_asked", [])]
         s.questions = int(ledger.get("questions", s.questions))
         s.counterexamples = [Counterexample(tuple(c["word"]), c["source"], c["iteration"])
@@ -489,10 +585,17 @@ class AtigSession:
         return s
 
     def training_demonstrations(self) -> list[Demonstration]:
-        return [d for d, _ in self.demonstrations]
+        """Free demonstrations, and those of words still believed to complete the task."""
+        return self.borrowed + [d for d, w in self.demonstrations
+                                if w in self.free_words or self.knowledge.lookup(w) is True]
 
     def history(self) -> list[dict[str, Any]]:
         return [it.summary() for it in self.iterations]
+
+
+def is_subsequence(small: Sequence[int], big: Sequence[int]) -> bool:
+    it = iter(big)
+    return all(any(x == y for y in it) for x in small)
 
 
 def accepts_permanently(dfa: DFA, word: Sequence[int]) -> bool:
@@ -534,10 +637,11 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
             notify("questions", {"n": len(step.words), "purpose": step.purpose})
             for w in step.words:
                 if session.knowledge.lookup(w) is None:
-                    ans, demos = demonstrator.answer(w)
+                    ans, demos = demonstrator.answer(w, step.demonstrations_wanted)
                     session.receive_answer(ans, demos)
-        elif isinstance(step, AskConfirmation):
-            session.receive_confirmation([demonstrator.answer(w)[0] for w in step.conflict.words])
+        elif isinstance(step, AskAgain):
+            for w in step.words:
+                session.receive_answer(demonstrator.answer(w, 0)[0])
         elif isinstance(step, Train):
             notify("train", {"iteration": step.iteration})
             judge = train_judge or session.judge(step.hypothesis)

@@ -1,0 +1,93 @@
+"""Every answer a demonstrator gave, by word, and what to believe from them.
+
+A person makes mistakes, and asked the same word again later answers afresh. So an answer is
+a *vote*, not a fact: a word's belief is the majority of its votes, and a word is *settled*
+once its votes are enough to act on. How many are enough is one rule (:meth:`Ballot.wanted`):
+
+* a ``no`` stands alone — most answers in a needle-like task language are ``no``;
+* a ``yes`` is asked once more (twice more once the demonstrator has been seen to answer a
+  word both ways): in a task language a ``yes`` reaches furthest (completion is permanent,
+  so every extension becomes ``yes``), and positives are few;
+* a word whose votes disagree is asked until one side leads by two (at most
+  :data:`MAX_VOTES` votes; then the majority, ties to the latest vote);
+* a word someone asked to check (:meth:`Ballot.check`: it is part of a contradiction, or an
+  answer a failing or finished hypothesis rests on) needs one vote more than it has.
+
+Free demonstrations are evidence, not votes: their words are positives that no vote overturns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+from .knowledge import Answer, Word
+
+#: no word is asked more often than this
+MAX_VOTES = 5
+
+
+@dataclass
+class Ballot:
+    votes: dict[Word, list[Answer]] = field(default_factory=dict)
+    #: word -> the vote count it must reach (raised by :meth:`check`)
+    checks: dict[Word, int] = field(default_factory=dict)
+    #: votes that disagreed with the word's earlier votes (a measure of the demonstrator's care)
+    disagreements: int = 0
+    #: votes asked only to check an earlier one
+    rechecks: int = 0
+
+    def add(self, answer: Answer) -> None:
+        earlier = self.votes.setdefault(answer.word, [])
+        if earlier:
+            self.rechecks += 1
+            if any(a.accepted != answer.accepted for a in earlier):
+                self.disagreements += 1
+        earlier.append(answer)
+
+    def check(self, words: Iterable[Word]) -> None:
+        """Ask each word (that has votes) once more before believing it again."""
+        for w in words:
+            n = len(self.votes.get(w, ()))
+            if n and n < MAX_VOTES:
+                self.checks[w] = max(self.checks.get(w, 0), n + 1)
+
+    @property
+    def careful(self) -> bool:
+        """Whether this demonstrator has been seen to make a mistake (a word answered both ways)."""
+        return self.disagreements > 0
+
+    def counts(self, w: Word) -> tuple[int, int]:
+        vs = self.votes.get(w, ())
+        yes = sum(a.accepted for a in vs)
+        return yes, len(vs) - yes
+
+    def wanted(self, w: Word) -> int:
+        """How many votes ``w`` needs before it is believed."""
+        yes, no = self.counts(w)
+        n = yes + no
+        if yes and no:
+            need = n if abs(yes - no) >= 2 else n + 1
+        else:
+            need = (3 if self.careful else 2) if yes else 1
+        return min(MAX_VOTES, max(need, self.checks.get(w, 0)))
+
+    def settled(self, w: Word) -> bool:
+        return len(self.votes.get(w, ())) >= self.wanted(w)
+
+    def unsettled(self) -> list[Word]:
+        """Words that must be asked again, in the order they were first asked."""
+        return [w for w in self.votes if not self.settled(w)]
+
+    def belief(self, w: Word) -> Answer | None:
+        """The answer to believe for a settled word (the latest vote of the majority side)."""
+        vs = self.votes.get(w)
+        if not vs or not self.settled(w):
+            return None
+        yes, no = self.counts(w)
+        side = yes > no if yes != no else vs[-1].accepted
+        return next(a for a in reversed(vs) if a.accepted == side)
+
+    def beliefs(self) -> list[Answer]:
+        """Believed answers of every settled word, in the order the words were first asked."""
+        return [b for w in self.votes if (b := self.belief(w)) is not None]
