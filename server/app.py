@@ -11,15 +11,17 @@ from fastapi import FastAPI, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
-from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import Match
+from starlette.routing import Mount
 
 from .api import jobs, maps, queries
-from .api.auth import ensure_admin_token
-from .api.limits import BodyLimit
+from .api.auth import authenticate, ensure_admin_token
+from .api.limits import RequestGate
+from .api.security import SecurityHeaders
+from .api.streams import EventHub
 from .db.session import Database
+from .jobs.budget import StepBudget
 from .jobs.runner import JobRunner
 from .settings import Settings, get_settings
 
@@ -40,13 +42,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.generated_admin_token = generated
         if generated:
             log.warning("generated admin token (shown once): %s", generated)
-        runner = JobRunner(db) if settings.run_jobs else None
+        live: Settings = app.state.settings
+        budget = StepBudget(seconds=live.step_time_budget_s,
+                            memory_bytes=int(live.step_memory_budget_mb * 2**20))
+        runner = JobRunner(db, budget) if live.run_jobs else None
         app.state.runner = runner
         if runner is not None:
             await runner.start()
         try:
             yield
         finally:
+            await app.state.events.close()
             if runner is not None:
                 await runner.stop()
             db.engine.dispose()
@@ -55,11 +61,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="ATIG-DIRL",
         summary="Active task-inference-guided deep inverse reinforcement learning, as a service",
         version="0.1.0", lifespan=lifespan,
+        # the bytes that arrive are counted whatever the headers say (413 past the cap)
+        max_body_size=settings.max_body_bytes,
     )
     app.state.settings = settings
     app.state.db = db
     app.state.runner = None
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.state.events = EventHub(db, settings.event_poll_seconds)
+    app.add_middleware(RequestGate, max_bytes=settings.max_body_bytes,
+                       authenticate=lambda token: authenticate(db, token))
+    app.add_middleware(SecurityHeaders)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "POST"], allow_headers=["Authorization",
@@ -68,29 +79,30 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = []
-        for e in exc.errors():
-            errors.append({"loc": list(e.get("loc", ())), "msg": e.get("msg", ""),
-                           "type": e.get("type", "")})
-        return JSONResponse(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
-                            content={"detail": errors})
+        # the first few errors and how many there were: a large invalid body must not
+        # become a far larger answer
+        cap = app.state.settings.max_validation_errors
+        found = exc.errors()
+        errors = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", ""))[:500],
+                   "type": e.get("type", "")} for e in found[:cap]]
+        content: dict = {"detail": errors}
+        if len(found) > cap:
+            content["error_count"] = len(found)
+        return JSONResponse(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, content=content)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         headers = dict(exc.headers or {})
+        detail = exc.detail
         if exc.status_code == status.HTTP_405_METHOD_NOT_ALLOWED:
-            # every method the path takes, not only those of the first route that matched
-            allowed: set[str] = set()
-            for route in app.routes:
-                if isinstance(route, APIRoute):
-                    match, _ = route.matches(request.scope)
-                    if match in (Match.FULL, Match.PARTIAL):
-                        allowed |= route.methods or set()
-            headers["Allow"] = ", ".join(sorted(allowed))
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
+            headers["Allow"] = ", ".join(sorted(allowed_methods(app, request.url.path)))
+        elif exc.status_code == status.HTTP_413_CONTENT_TOO_LARGE:
+            detail = f"request body is over the {app.state.settings.max_body_bytes}-byte limit"
+        return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=headers)
 
     app.include_router(maps.router)
     app.include_router(jobs.router)
+    app.include_router(jobs.defaults_router)
     app.include_router(queries.router)
 
     @app.get("/api/health", tags=["meta"], summary="Liveness (no token needed)")
@@ -110,3 +122,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if (WEB / name).exists():
             app.add_api_route(route, page(name), include_in_schema=False)
     return app
+
+
+def allowed_methods(app: FastAPI, path: str) -> set[str]:
+    """Every method some route takes at ``path`` (for the ``Allow`` header of a 405)."""
+    allowed: set[str] = set()
+    for route in app.routes:
+        if isinstance(route, Mount):  # the static files
+            if path.startswith(route.path.rstrip("/") + "/"):
+                allowed |= {"GET", "HEAD"}
+        elif getattr(route, "methods", None) and route.path_regex.match(path):
+            allowed |= set(route.methods)
+    return allowed or {"GET", "HEAD"}

@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import asyncio
 import base64
 import io
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator
+from typing import Annotated
 
 import numpy as np
 import torch
-from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, status
+from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Request, status
 from fastapi.responses import Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from sqlalchemy import func, select
-from starlette.concurrency import run_in_threadpool
 
 from ..db.models import (
     AnswerRow,
@@ -24,7 +23,7 @@ from ..db.models import (
     ModelRow,
 )
 from ..db.models import Query as QueryRow
-from ..jobs.runner import UNFINISHED, cancel_job, params_from_job
+from ..jobs.runner import cancel_job, job_effort, params_from_job
 from ..learning.atig import memory_for
 from ..learning.dfa import DFA
 from ..learning.evaluate import rollout, success_ratio
@@ -32,7 +31,7 @@ from ..learning.mapgen import generate_map
 from ..learning.svg import dfa_svg
 from ..learning.training import TrainingState, build_net, plan_policy
 from .auth import Principal, digest, new_token, principal
-from .deps import db_of, get_job, get_map, runner_of, world_of
+from .deps import MAX_DB_INT, IdPath, db_of, get_job, get_map, runner_of, settings_of, world_of
 from .schemas import (
     ERRORS,
     ERRORS_AS_JSON,
@@ -43,10 +42,20 @@ from .schemas import (
     JobCreate,
     JobCreated,
     JobOut,
+    JobParams,
     QueryOut,
 )
+from .streams import EventHub, StreamLimitReached
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"], responses=ERRORS)
+#: routes about jobs in general that don't sit under /api/jobs/{job_id}
+defaults_router = APIRouter(prefix="/api", tags=["jobs"], responses=ERRORS)
+
+
+@defaults_router.get("/params", response_model=JobParams,
+                     summary="The parameters a job starts with when it names none")
+def default_params(who: Principal = Depends(principal)) -> JobParams:
+    return JobParams()
 
 
 def job_out(s, job: Job) -> JobOut:
@@ -57,7 +66,8 @@ def job_out(s, job: Job) -> JobOut:
         id=job.id, map_id=job.map_id, method=job.method, status=job.status, phase=job.phase,
         iteration=job.iteration, success_ratio=job.success_ratio, history=job.history or [],
         hypothesis_id=job.hypothesis_id, questions_asked=answered + counts.get("open", 0),
-        questions_answered=answered, error=job.error, params=job.params,
+        questions_answered=answered, effort=job_effort(s, job.id).to_dict(),
+        error=job.error, params=job.params,
         demonstrations_from=job.demonstrations_from, created_at=job.created_at,
         updated_at=job.updated_at)
 
@@ -85,9 +95,23 @@ def create_job(body: JobCreate, request: Request, who: Principal = Depends(princ
     runner = runner_of(request)
     if runner is not None:
         runner.submit(out.id)
-    base = str(request.base_url).rstrip("/")
     return JobCreated(**out.model_dump(), demonstrator_token=token,
-                      answer_url=f"{base}/answer/{out.id}#token={token}")
+                      answer_url=f"{public_base(request)}/answer/{out.id}#token={token}")
+
+
+def public_base(request: Request) -> str:
+    """Where demonstrators reach this server: the configured ``public_base_url``, else the
+    address the request arrived on (never the client-supplied ``Host`` header)."""
+    configured = settings_of(request).public_base_url
+    if configured:
+        return configured.rstrip("/")
+    server = request.scope.get("server")
+    if not server or server[1] is None:
+        return ""  # no address known: a link relative to wherever the caller is
+    host, port = server
+    host = f"[{host}]" if ":" in host else host
+    scheme = "https" if request.scope.get("scheme") == "https" else "http"
+    return f"{scheme}://{host}:{port}"
 
 
 @router.get("", response_model=list[JobOut], summary="All jobs, newest first")
@@ -98,21 +122,20 @@ def list_jobs(request: Request, who: Principal = Depends(principal)) -> list[Job
 
 
 @router.get("/{job_id}", response_model=JobOut, summary="A job's status and history")
-def read_job(job_id: str, request: Request, who: Principal = Depends(principal)) -> JobOut:
+def read_job(job_id: IdPath, request: Request, who: Principal = Depends(principal)) -> JobOut:
     who.require_job(job_id)
     with db_of(request).session() as s:
         return job_out(s, get_job(s, job_id))
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut, summary="Cancel a job at any phase")
-def cancel(job_id: str, request: Request, who: Principal = Depends(principal)) -> JobOut:
+def cancel(job_id: IdPath, request: Request, who: Principal = Depends(principal)) -> JobOut:
     who.require_admin()
     db = db_of(request)
-    with db.session() as s:
-        job = get_job(s, job_id)
-        if job.status not in UNFINISHED:
+    if not cancel_job(db, job_id):  # one conditional update: never races the runner
+        with db.session() as s:
+            job = get_job(s, job_id)
             raise HTTPException(status.HTTP_409_CONFLICT, f"the job has already {job.status}")
-    cancel_job(db, job_id)
     runner = runner_of(request)
     if runner is not None:
         runner.notify_cancel(job_id)
@@ -121,7 +144,7 @@ def cancel(job_id: str, request: Request, who: Principal = Depends(principal)) -
 
 
 @router.get("/{job_id}/queries", response_model=list[QueryOut], summary="A job's queries")
-def list_queries(job_id: str, request: Request, who: Principal = Depends(principal),
+def list_queries(job_id: IdPath, request: Request, who: Principal = Depends(principal),
                  status_: str | None = Query(None, alias="status")) -> list[QueryOut]:
     who.require_job(job_id)
     with db_of(request).session() as s:
@@ -139,7 +162,7 @@ def list_queries(job_id: str, request: Request, who: Principal = Depends(princip
 
 @router.get("/{job_id}/demonstrations", response_model=list[DemonstrationOut],
             summary="Every demonstration the job received")
-def list_demonstrations(job_id: str, request: Request,
+def list_demonstrations(job_id: IdPath, request: Request,
                         who: Principal = Depends(principal)) -> list[DemonstrationOut]:
     who.require_job(job_id)
     with db_of(request).session() as s:
@@ -152,7 +175,7 @@ def list_demonstrations(job_id: str, request: Request,
 
 @router.get("/{job_id}/hypotheses", response_model=list[HypothesisOut],
             summary="Every hypothesis DFA, by iteration (task-file JSON)")
-def list_hypotheses(job_id: str, request: Request,
+def list_hypotheses(job_id: IdPath, request: Request,
                     who: Principal = Depends(principal)) -> list[HypothesisOut]:
     who.require_job(job_id)
     with db_of(request).session() as s:
@@ -165,7 +188,8 @@ def list_hypotheses(job_id: str, request: Request,
 @router.get("/{job_id}/hypotheses/{iteration}.svg", summary="One hypothesis drawn as SVG",
             response_class=Response,
             responses={200: {"content": {"image/svg+xml": {}}}, **ERRORS_AS_JSON})
-def hypothesis_svg(job_id: str, iteration: int, request: Request,
+def hypothesis_svg(job_id: IdPath, iteration: Annotated[int, Path(ge=0, le=MAX_DB_INT)],
+                   request: Request,
                    who: Principal = Depends(principal)) -> Response:
     who.require_job(job_id)
     with db_of(request).session() as s:
@@ -191,7 +215,7 @@ def _final_model(s, job: Job) -> tuple[ModelRow, DFA | None]:
 
 
 @router.get("/{job_id}/model", summary="The trained reward network and its DFA")
-def read_model(job_id: str, request: Request, who: Principal = Depends(principal)) -> dict:
+def read_model(job_id: IdPath, request: Request, who: Principal = Depends(principal)) -> dict:
     who.require_job(job_id)
     with db_of(request).session() as s:
         job = get_job(s, job_id)
@@ -212,7 +236,7 @@ def read_model(job_id: str, request: Request, who: Principal = Depends(principal
 
 @router.post("/{job_id}/evaluations", response_model=EvaluationOut,
              summary="Success ratio of the job's policy on other maps")
-def evaluate(job_id: str, body: EvaluationIn, request: Request,
+def evaluate(job_id: IdPath, body: EvaluationIn, request: Request,
              who: Principal = Depends(principal)) -> EvaluationOut:
     who.require_admin()
     with db_of(request).session() as s:
@@ -246,51 +270,51 @@ def evaluate(job_id: str, body: EvaluationIn, request: Request,
                          "the source job's learned DFA", results=results, mean=mean)
 
 
-def _events_from(job_id: str, request: Request, who: Principal = Depends(principal),
+def _events_from(job_id: IdPath, request: Request, who: Principal = Depends(principal),
                  last_event_id: str | None = Header(None, alias="Last-Event-ID"),
-                 after: int | None = Query(None, ge=0, description="resume after this event id"),
-                 ) -> int:
-    """Checks made before the stream starts (so they can still answer 4xx)."""
+                 after: int | None = Query(None, ge=0, le=MAX_DB_INT,
+                                           description="resume after this event id"),
+                 ) -> Iterator[int]:
+    """Checks made before the stream starts (so they can still answer 4xx), and one of the
+    token's stream slots, held until the stream ends."""
     who.require_job(job_id)
     with db_of(request).session() as s:
         get_job(s, job_id)
     start = after or 0
     if last_event_id is not None:
-        try:
-            start = max(start, int(last_event_id))
-        except ValueError:
+        text = last_event_id.strip()
+        if not text.isdigit() or int(text) > MAX_DB_INT:
             raise HTTPException(status.HTTP_400_BAD_REQUEST,
-                                "Last-Event-ID must be an event id") from None
-    return start
+                                "Last-Event-ID must be an event id (an integer from 0 to "
+                                f"{MAX_DB_INT})")
+        start = max(start, int(text))
+    hub: EventHub = request.app.state.events
+    limit = settings_of(request).max_streams_per_token
+    try:
+        hub.acquire(who.name, limit)
+    except StreamLimitReached:
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
+                            f"this token already holds {limit} open event streams (the limit); "
+                            "close one first", headers={"Retry-After": "5"}) from None
+    try:
+        yield start
+    finally:
+        hub.release(who.name)
 
 
 @router.get("/{job_id}/events", summary="Server-Sent Events of the job's progress",
-            response_class=EventSourceResponse, responses=ERRORS_AS_JSON,
+            response_class=EventSourceResponse,
+            responses={**ERRORS_AS_JSON, 429: {
+                "description": "the token holds its quota of open streams",
+                "content": {"application/json": {
+                    "schema": {"$ref": "#/components/schemas/ErrorOut"}}}}},
             description="Every change to the job as an event (status, query, answer, progress, "
                         "hypothesis, conflict, finished), each with its id; reconnect with "
                         "`Last-Event-ID` (or `?after=`) to resume. The stream ends after the job "
-                        "has ended and every event was sent.")
-async def events(job_id: str, request: Request,
+                        "has ended and every event was sent. A token may hold a few streams "
+                        "open at once (setting `max_streams_per_token`); more get 429.")
+async def events(job_id: IdPath, request: Request,
                  start: int = Depends(_events_from)) -> AsyncIterator[ServerSentEvent]:
-    db = db_of(request)
-
-    def fetch(since: int) -> tuple[list[JobEvent], bool]:
-        with db.session() as s:
-            rows = list(s.scalars(select(JobEvent).where(JobEvent.job_id == job_id,
-                                                         JobEvent.id > since)
-                                  .order_by(JobEvent.id).limit(500)))
-            job = s.get(Job, job_id)
-            return rows, job is not None and job.status not in UNFINISHED
-
-    since = start
-    while True:
-        rows, ended = await run_in_threadpool(fetch, since)
-        for r in rows:
-            since = r.id
-            yield ServerSentEvent(id=str(r.id), event=r.kind, data=r.data)
-        if ended and not rows:
-            return
-        if await request.is_disconnected():
-            return
-        await asyncio.sleep(0.3)
-
+    hub: EventHub = request.app.state.events
+    async for event_id, kind, data in hub.follow(job_id, start):
+        yield ServerSentEvent(id=str(event_id), event=kind, data=data)

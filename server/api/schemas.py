@@ -7,7 +7,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
+from ..learning.atig import AtigParams
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
+from ..learning.training import TrainingParams
 
 ActionName = Literal["up", "down", "left", "right"]
 MethodName = Literal["atig-dirl", "memoryless", "irl-ib"]
@@ -93,21 +95,49 @@ class MapOut(BaseModel):
 
 
 # -- jobs ----------------------------------------------------------------------------------------
+_S = AtigParams()
+_T = TrainingParams()
+
+
 class JobParams(StrictModel):
-    demonstrations_per_word: int = Field(10, ge=1, le=50)
-    gamma: float = Field(0.95, gt=0.0, lt=1.0)
-    learning_rate: float = Field(5e-3, gt=0.0, le=1.0)
-    max_steps: int = Field(150, ge=1, le=5000)
-    min_steps: int = Field(30, ge=0, le=5000)
-    eval_every: int = Field(10, ge=1, le=1000)
-    epsilon: float = Field(0.01, ge=0.0, le=1.0)
-    rollouts: int = Field(200, ge=10, le=5000)
-    horizon: int | None = Field(None, ge=1, le=100_000)
-    kappa: float = Field(0.95, ge=0.0, le=1.0)
-    max_iterations: int = Field(8, ge=1, le=50)
-    max_check_questions: int = Field(30, ge=0, le=1000)
-    max_free_demonstrations: int = Field(3, ge=1, le=20)
-    seed: int = Field(0, ge=0, le=2**31 - 1)
+    """A job's parameters. The defaults are the learning core's own (``AtigParams`` and
+    ``TrainingParams``): every entry point — this API, the browser form (which reads them
+    from ``GET /api/params``), ``atig run`` and the experiments — starts from them."""
+
+    demonstrations_per_word: int = Field(_S.demonstrations_per_word, ge=0, le=50, description=(
+        "demonstrations asked with each membership yes (0: a click is the whole answer)"))
+    demonstrations_per_request: int = Field(_S.demonstrations_per_request, ge=1, le=50,
+                                            description="demonstrations asked per free request")
+    max_free_demonstrations: int = Field(_S.max_free_demonstrations, ge=1, le=20)
+    kappa: float = Field(_S.kappa, ge=0.0, le=1.0,
+                         description="a job succeeds only with a final success ratio above it")
+    max_iterations: int = Field(_S.max_iterations, ge=1, le=50)
+    check_rollouts: int = Field(_S.check_rollouts, ge=1, le=5000)
+    explore_rollouts: int = Field(_S.explore_rollouts, ge=0, le=5000)
+    explore_temperature: float = Field(_S.explore_temperature, gt=0.0, le=100.0)
+    max_check_questions: int = Field(_S.max_check_questions, ge=0, le=1000)
+    search_questions: int = Field(_S.search_questions, ge=0, le=1000)
+    gamma: float = Field(_T.gamma, gt=0.0, lt=1.0)
+    learning_rate: float = Field(_T.learning_rate, gt=0.0, le=1.0)
+    max_steps: int = Field(_T.max_steps, ge=1, le=5000)
+    min_steps: int = Field(_T.min_steps, ge=0, le=5000)
+    eval_every: int = Field(_T.eval_every, ge=1, le=1000)
+    epsilon: float = Field(_T.epsilon, ge=0.0, le=1.0)
+    rollouts: int = Field(_T.rollouts, ge=10, le=5000)
+    horizon: int | None = Field(_T.horizon, ge=1, le=100_000)
+    vi_tol: float = Field(_T.vi_tol, gt=0.0, le=1.0)
+    checkpoint_every: int = Field(_T.checkpoint_every, ge=1, le=1000)
+    seed: int = Field(_S.seed, ge=0, le=2**31 - 1,
+                      description="seeds the trainer, the conjecture check and the evaluations")
+
+
+class EffortOut(BaseModel):
+    """What the job has cost its demonstrator so far (see ``server.learning.effort``)."""
+
+    answers: int
+    demonstrations: int
+    actions: int
+    minutes_estimate: float
 
 
 class JobCreate(StrictModel):
@@ -132,6 +162,7 @@ class JobOut(BaseModel):
     hypothesis_id: int | None
     questions_asked: int
     questions_answered: int
+    effort: EffortOut
     error: str | None
     params: dict[str, Any]
     demonstrations_from: str | None
@@ -164,8 +195,12 @@ class DemonstrationIn(StrictModel):
 
 class AnswerIn(StrictModel):
     accepted: bool
-    completed_at: int | None = Field(None, ge=0)
+    completed_at: int | None = Field(None, ge=0, le=2**31 - 1)
     demonstrations: list[DemonstrationIn] = Field(default_factory=list, max_length=200)
+    #: a yes to the empty word ("complete before any subgoal") is taken only when confirmed
+    confirmed: bool = Field(False, description="true confirms an answer the server asks to "
+                            "confirm: a yes to the empty word (the task complete before any "
+                            "subgoal, so every word completes it) gets 422 without it")
 
 
 class AnswerOut(BaseModel):

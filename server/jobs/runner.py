@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import logging
 import threading
+import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -35,7 +36,7 @@ from ..db.models import (
 )
 from ..db.session import Database
 from ..learning.atig import (
-    AskConfirmation,
+    AskAgain,
     AskDemonstration,
     AskMembership,
     AtigParams,
@@ -44,12 +45,38 @@ from ..learning.atig import (
     Train,
 )
 from ..learning.dfa import DFA
+from ..learning.effort import Effort
 from ..learning.knowledge import Answer
-from ..learning.training import Demonstration, Trainer, TrainingParams, TrainingState
+from ..learning.training import Demonstration, Trainer, TrainingState
 from ..learning.world import GridMap
+from .budget import BudgetExceeded, StepBudget, StepCancelled, StepGuard
 
 log = logging.getLogger("atig.runner")
 UNFINISHED = ("queued", "running", "waiting")
+#: no step budget given: generous enough never to stop a real job
+UNBOUNDED = StepBudget(seconds=24 * 3600.0, memory_bytes=1 << 40)
+
+
+class JobEnded(Exception):
+    """The job was finished (cancelled, most likely) by someone else; stop driving it."""
+
+
+def transition(s, job_id: str, **values: Any) -> bool:
+    """Update the job only while it is unfinished (one conditional UPDATE, so a cancel is
+    never overwritten); False if it had already ended."""
+    res = s.execute(update(Job).where(Job.id == job_id, Job.status.in_(UNFINISHED))
+                    .values(updated_at=utcnow(), **values))
+    return res.rowcount == 1
+
+
+def job_effort(s, job_id: str) -> Effort:
+    """What the job has cost its demonstrator, from the stored answers and demonstrations."""
+    answers = s.scalar(select(func.count()).select_from(AnswerRow)
+                       .where(AnswerRow.job_id == job_id)) or 0
+    actions = list(s.scalars(select(DemonstrationRow.actions)
+                             .where(DemonstrationRow.job_id == job_id)))
+    return Effort(answers=answers, demonstrations=len(actions),
+                  actions=sum(len(a) for a in actions))
 
 
 def word_key(word) -> str:
@@ -57,10 +84,7 @@ def word_key(word) -> str:
 
 
 def params_from_job(job: Job) -> AtigParams:
-    p = dict(job.params)
-    training = {k: p.pop(k) for k in list(p) if k in TrainingParams.__dataclass_fields__}
-    keep = {k: v for k, v in p.items() if k in AtigParams.__dataclass_fields__}
-    return AtigParams(method=job.method, training=TrainingParams(**training), **keep)
+    return AtigParams.from_flat(job.method, dict(job.params))
 
 
 def add_event(s, job_id: str, kind: str, data: dict[str, Any]) -> None:
@@ -74,12 +98,12 @@ class JobContext:
     params: AtigParams
     session: AtigSession
     fed: set[int] = field(default_factory=set)
-    confirm_round: int = 0
 
 
 class JobRunner:
-    def __init__(self, db: Database) -> None:
+    def __init__(self, db: Database, budget: StepBudget = UNBOUNDED) -> None:
         self.db = db
+        self.guard = StepGuard(budget)
         self.loop: asyncio.AbstractEventLoop | None = None
         self.tasks: dict[str, asyncio.Task] = {}
         self._wake: dict[str, asyncio.Event] = {}
@@ -103,6 +127,7 @@ class JobRunner:
             t.cancel()
         await asyncio.gather(*self.tasks.values(), return_exceptions=True)
         self.train_pool.shutdown(wait=True, cancel_futures=True)
+        self.guard.stop()
 
     def _spawn(self, job_id: str) -> None:
         if job_id in self.tasks and not self.tasks[job_id].done():
@@ -136,15 +161,21 @@ class JobRunner:
             ev.set()
 
     # -- the job loop -----------------------------------------------------------------------
+    def _guarded(self, job_id: str, label: str, fn):
+        """``fn`` under the step budget, interrupted within a tick when the job is cancelled."""
+        return self.guard.call(fn, label, self._cancel[job_id])
+
     async def _run(self, job_id: str) -> None:
         try:
-            ctx = await asyncio.to_thread(self._load, job_id)
+            ctx = await asyncio.to_thread(self._guarded, job_id, "restoring the job",
+                                          lambda: self._load(job_id))
             if ctx is None:
                 return
             while True:
                 if self._cancel[job_id].is_set():
                     return
-                step = await asyncio.to_thread(ctx.session.next)
+                step = await asyncio.to_thread(self._guarded, job_id, "a learning step",
+                                               ctx.session.next)
                 await asyncio.to_thread(self._persist, ctx, step)
                 await asyncio.to_thread(self._sync_queries, ctx, step)
                 self._queries_changed(job_id)  # new queries, or answers acted on: wake leases
@@ -156,9 +187,17 @@ class JobRunner:
                 await self._wait_for_answers(ctx)
         except asyncio.CancelledError:
             raise
-        except Exception as exc:  # a bug or a broken stored state: fail the job, keep serving
-            log.exception("job %s failed", job_id)
-            await asyncio.to_thread(self._fail, job_id, f"{type(exc).__name__}: {exc}")
+        except (StepCancelled, JobEnded):
+            return  # cancelled (or ended elsewhere): its stored status already says so
+        except BudgetExceeded as exc:
+            log.warning("job %s failed: %s", job_id, exc)
+            await asyncio.to_thread(self._fail, job_id, str(exc))
+        except Exception:  # a bug or a broken stored state: fail the job, keep serving
+            incident = uuid.uuid4().hex[:8]
+            log.exception("job %s failed (incident %s)", job_id, incident)
+            # the details stay in the server log: job.error is read by demonstrators too
+            await asyncio.to_thread(self._fail, job_id, "the job stopped on an internal error "
+                                    f"(incident {incident}; the server log has the details)")
 
     async def _wait_for_answers(self, ctx: JobContext) -> None:
         ev = self._wake_event(ctx.job_id)
@@ -180,7 +219,7 @@ class JobRunner:
             m = s.get(MapRow, job.map_id)
             world = GridMap(np.asarray(m.grid), slip=m.slip)
             params = params_from_job(job)
-            events, fed, rounds = self._events(s, job_id)
+            events, fed = self._events(s, job_id)
             training = {
                 r.iteration: TrainingState.from_bytes(r.state)
                 for r in s.scalars(select(ModelRow).where(ModelRow.job_id == job_id))
@@ -188,10 +227,11 @@ class JobRunner:
             session = AtigSession.restore(world, params, job.ledger, events, training)
             if job.demonstrations_from:
                 self._borrow(s, session, job.demonstrations_from)
-            job.status = "running"
-            job.phase = "resuming" if job.ledger else "starting"
-            add_event(s, job_id, "status", {"status": "running", "phase": job.phase})
-        return JobContext(job_id, world, params, session, fed, rounds)
+            phase = "resuming" if job.ledger else "starting"
+            if not transition(s, job_id, status="running", phase=phase):
+                return None  # cancelled meanwhile
+            add_event(s, job_id, "status", {"status": "running", "phase": phase})
+        return JobContext(job_id, world, params, session, fed)
 
     @staticmethod
     def _answers(s, job_id: str) -> list[tuple[AnswerRow, Query]]:
@@ -208,57 +248,32 @@ class JobRunner:
                 Demonstration.of((d.start_row, d.start_col), d.actions))
         return demos
 
-    def _events(self, s, job_id: str):
+    def _events(self, s, job_id: str) -> tuple[list[tuple[str, Any]], set[int]]:
         rows = self._answers(s, job_id)
         demos = self._demonstrations(s, DemonstrationRow.job_id == job_id)
-        events: list[tuple[str, Any]] = []
-        fed: set[int] = set()
-        rounds: dict[str, list[Answer]] = {}
-        open_rounds = self._round_sizes(s, job_id)
-        for ans, q in rows:
-            fed.add(ans.id)
-            item = self._as_event(ans, q, demos.get(ans.id, []), rounds, open_rounds)
-            if item is not None:
-                events.append(item)
-        completed = sum(1 for kind, _ in events if kind == "confirm")
-        return events, fed, completed
+        events = [self._as_event(ans, q, demos.get(ans.id, [])) for ans, q in rows]
+        return events, {ans.id for ans, _ in rows}
 
     @staticmethod
-    def _round_sizes(s, job_id: str) -> dict[str, int]:
-        sizes: dict[str, int] = {}
-        keys = s.scalars(select(Query.key).where(Query.job_id == job_id, Query.kind == "confirm"))
-        for key in keys:
-            rnd = key.split(":")[1]
-            sizes[rnd] = sizes.get(rnd, 0) + 1
-        return sizes
-
-    @staticmethod
-    def _as_event(ans: AnswerRow, q: Query, demos: list[Demonstration],
-                  rounds: dict[str, list[Answer]], sizes: dict[str, int]):
+    def _as_event(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> tuple[str, Any]:
+        """A stored answer as the session's input: a free demonstration, or one more vote on
+        a word (a membership answer, or the answer to a word asked again)."""
         if q.kind == "demonstrate":
             return ("free", demos)
-        answer = Answer(tuple(q.word or ()), ans.accepted, ans.completed_at)
-        if q.kind == "membership":
-            return ("answer", (answer, demos))
-        rnd = q.key.split(":")[1]
-        rounds.setdefault(rnd, []).append(answer)
-        if len(rounds[rnd]) == sizes.get(rnd, 0):
-            return ("confirm", rounds[rnd])
-        return None
+        return ("answer", (Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), demos))
 
     def _borrow(self, s, session: AtigSession, source_id: str) -> None:
         """A baseline trained on another job's demonstrations, judged by its final DFA."""
         src = s.get(Job, source_id)
-        events, _, _ = self._events(s, source_id)
+        events, _ = self._events(s, source_id)
         for kind, payload in events:
             if kind == "free":
-                for d in payload:
-                    session.demonstrations.append((d, ()))
+                session.borrowed.extend(payload)
             elif kind == "answer":
                 answer, demos = payload
                 session.knowledge.record(answer)
                 if answer.accepted:
-                    session.demonstrations.extend((d, answer.word) for d in demos)
+                    session.borrowed.extend(demos)
         if src is not None and src.ledger and (src.ledger.get("finished") or {}).get("dfa"):
             session.reference = DFA.from_json(src.ledger["finished"]["dfa"])
 
@@ -270,29 +285,16 @@ class JobRunner:
             if not new:
                 return False
             demos = self._demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
-            sizes = self._round_sizes(s, ctx.job_id)
-            rounds: dict[str, list[Answer]] = {}
-            # confirm answers already fed belong to their rounds too
-            for a, q in rows:
-                if a.id in ctx.fed and q.kind == "confirm":
-                    rounds.setdefault(q.key.split(":")[1], []).append(
-                        Answer(tuple(q.word or ()), a.accepted, a.completed_at))
             for a, q in new:
                 ctx.fed.add(a.id)
-                item = self._as_event(a, q, demos.get(a.id, []), rounds, sizes)
-                if item is None:
-                    continue  # a confirmation whose round is not complete yet
-                kind, payload = item
+                kind, payload = self._as_event(a, q, demos.get(a.id, []))
                 if kind == "free":
                     ctx.session.receive_free_demonstrations(payload)
-                elif kind == "answer":
-                    conflict = ctx.session.receive_answer(*payload)
-                    if conflict is not None:
-                        add_event(s, ctx.job_id, "conflict", {"reason": conflict.reason,
-                                  "words": [list(w) for w in conflict.words]})
-                else:
-                    ctx.session.receive_confirmation(payload)
-                    ctx.confirm_round += 1
+                    continue
+                for conflict in ctx.session.receive_answer(*payload):
+                    add_event(s, ctx.job_id, "conflict", {"reason": conflict.reason,
+                              "words": [list(w) for w in conflict.words]})
+            add_event(s, ctx.job_id, "effort", job_effort(s, ctx.job_id).to_dict())
             return True
 
     def _sync_queries(self, ctx: JobContext, step) -> bool:
@@ -309,12 +311,11 @@ class JobRunner:
                 wanted.append((f"m:{word_key(w)}", "membership", list(w), step.purpose, None,
                                step.demonstrations_wanted))
             phase = f"waiting for answers ({step.purpose})"
-        elif isinstance(step, AskConfirmation):
-            rnd = ctx.confirm_round
-            for w in step.conflict.words:
-                wanted.append((f"c:{rnd}:{word_key(w)}", "confirm", list(w), "confirmation",
-                               step.conflict.reason, ctx.params.demonstrations_per_word))
-            phase = "waiting for a confirmation"
+        elif isinstance(step, AskAgain):
+            for w, n, reason in zip(step.words, step.votes, step.reasons, strict=True):
+                wanted.append((f"c:{n}:{word_key(w)}", "confirm", list(w), "asked again", reason,
+                               0))
+            phase = "waiting for answers (asked again)"
         else:
             phase = None  # training or finished: nothing to ask
         changed = False
@@ -339,20 +340,24 @@ class JobRunner:
                     changed = True
             # open questions the session no longer needs (implied since) go away
             for key, q in existing.items():
-                if q.status == "open" and key not in keys and q.kind != "confirm":
+                if q.status == "open" and key not in keys:
                     q.status = "obsolete"
                     changed = True
-            job = s.get(Job, job_id)
-            job.answers_seen = max(ctx.fed, default=0)
+            values: dict[str, Any] = {"answers_seen": max(ctx.fed, default=0)}
             if phase is not None:
-                job.status = "waiting"
-                job.phase = phase
+                values.update(status="waiting", phase=phase)
+            if not transition(s, job_id, **values):
+                s.rollback()  # no new queries for a job that has ended
+                raise JobEnded(job_id)
+            if phase is not None:
                 add_event(s, job_id, "status", {"status": "waiting", "phase": phase})
         return changed
 
     def _persist(self, ctx: JobContext, step) -> None:
         sess = ctx.session
         with self.db.session() as s:
+            if not transition(s, ctx.job_id):  # takes the write lock: no cancel in between
+                raise JobEnded(ctx.job_id)
             job = s.get(Job, ctx.job_id)
             job.ledger = sess.export_ledger()
             job.history = sess.history()
@@ -369,18 +374,17 @@ class JobRunner:
                     add_event(s, ctx.job_id, "hypothesis", {"iteration": it.index,
                               "id": row.id, "states": it.hypothesis.n_states})
             if isinstance(step, Finished):
-                if isinstance(step.dfa, DFA) or ctx.params.method != "atig-dirl":
-                    job.status = "succeeded"
-                else:
-                    job.status = "failed"
-                    job.error = step.reason
-                job.phase = "finished: " + step.reason
-                job.success_ratio = step.success_ratio
+                ok = step.succeeded
+                final = "succeeded" if ok else "failed"
+                transition(s, ctx.job_id, status=final,
+                           error=None if ok else step.reason, phase="finished: " + step.reason,
+                           success_ratio=step.success_ratio)
                 for q in s.scalars(select(Query).where(Query.job_id == ctx.job_id,
                                                        Query.status == "open")):
                     q.status = "obsolete"
-                add_event(s, ctx.job_id, "finished", {"status": job.status,
+                add_event(s, ctx.job_id, "finished", {"status": final,
                           "success_ratio": step.success_ratio, "reason": step.reason,
+                          "effort": job_effort(s, ctx.job_id).to_dict(),
                           "dfa": step.dfa.to_json() if step.dfa is not None else None})
             else:
                 last = sess.iterations[-1] if sess.iterations else None
@@ -393,6 +397,11 @@ class JobRunner:
                                 f"training the reward network (iteration {step.iteration})")
         cancel = self._cancel[job_id]
         state = await asyncio.to_thread(self._checkpoint, job_id, step.iteration)
+        guard = self.guard
+
+        def should_stop() -> bool:
+            guard.rearm()  # the time budget is per gradient step
+            return cancel.is_set()
 
         def work() -> TrainingState:
             judge = ctx.session.judge(step.hypothesis)
@@ -400,7 +409,7 @@ class JobRunner:
                               ctx.params.training, judge, state=state)
 
             def save(st: TrainingState) -> None:
-                with self.db.session() as s:
+                with guard.shield(), self.db.session() as s:
                     row = s.scalar(select(ModelRow).where(ModelRow.job_id == job_id,
                                                           ModelRow.iteration == step.iteration))
                     blob = st.to_bytes()
@@ -411,16 +420,17 @@ class JobRunner:
                         row.step, row.done, row.state = st.step, st.done, blob
 
             def progress(t: int, beta: float) -> None:
-                with self.db.session() as s:
-                    job = s.get(Job, job_id)
-                    job.success_ratio = beta
-                    add_event(s, job_id, "progress", {"iteration": step.iteration, "step": t,
-                                                      "success_ratio": beta})
+                with guard.shield(), self.db.session() as s:
+                    if transition(s, job_id, success_ratio=beta):
+                        add_event(s, job_id, "progress", {"iteration": step.iteration,
+                                                          "step": t, "success_ratio": beta})
 
-            return trainer.run(on_checkpoint=save, should_stop=cancel.is_set, on_step=progress)
+            return trainer.run(on_checkpoint=save, should_stop=should_stop, on_step=progress)
 
         assert self.loop is not None
-        st = await self.loop.run_in_executor(self.train_pool, work)
+        st = await self.loop.run_in_executor(
+            self.train_pool, self._guarded, job_id,
+            f"training (iteration {step.iteration})", work)
         if st.done:
             ctx.session.receive_training(step.iteration, st)
 
@@ -432,16 +442,15 @@ class JobRunner:
 
     def _set_phase(self, job_id: str, status: str, phase: str) -> None:
         with self.db.session() as s:
-            job = s.get(Job, job_id)
-            job.status, job.phase = status, phase
+            if not transition(s, job_id, status=status, phase=phase):
+                raise JobEnded(job_id)
             add_event(s, job_id, "status", {"status": status, "phase": phase})
 
     def _fail(self, job_id: str, error: str) -> None:
+        """Fail an unfinished job with ``error`` (shown to its demonstrators too)."""
         with self.db.session() as s:
-            job = s.get(Job, job_id)
-            if job is None or job.status not in UNFINISHED:
+            if not transition(s, job_id, status="failed", phase="failed", error=error):
                 return
-            job.status, job.phase, job.error = "failed", "failed", error
             s.execute(update(Query).where(Query.job_id == job_id, Query.status == "open")
                       .values(status="obsolete"))
             add_event(s, job_id, "finished", {"status": "failed", "error": error})
@@ -450,11 +459,9 @@ class JobRunner:
 def cancel_job(db: Database, job_id: str) -> bool:
     """Mark a job cancelled and close its open queries; False if it had already ended."""
     with db.session() as s:
-        job = s.get(Job, job_id)
-        if job is None or job.status not in UNFINISHED:
+        if not transition(s, job_id, status="cancelled", phase="cancelled",
+                          cancel_requested=True):
             return False
-        job.status, job.phase, job.cancel_requested = "cancelled", "cancelled", True
-        job.updated_at = utcnow()
         s.execute(update(Query).where(Query.job_id == job_id, Query.status == "open")
                   .values(status="obsolete"))
         add_event(s, job_id, "finished", {"status": "cancelled"})

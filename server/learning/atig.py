@@ -28,6 +28,7 @@ from typing import Any, Literal
 import numpy as np
 
 from .dfa import DFA
+from .effort import Effort
 from .evaluate import Word, rollout, success_ratio
 from .knowledge import Answer, Conflict, Knowledge
 from .lstar import Conjecture, LStar, Questions
@@ -67,6 +68,15 @@ class AtigParams:
         d = dict(d)
         tr = d.pop("training", None) or {}
         return cls(training=TrainingParams(**tr), **d)
+
+    @classmethod
+    def from_flat(cls, method: str, flat: dict[str, Any]) -> AtigParams:
+        """From one flat mapping (a job's ``params``): training fields go to the trainer,
+        the rest to the session; ``seed`` seeds both. Unknown keys are ignored."""
+        training = {k: v for k, v in flat.items() if k in TrainingParams.__dataclass_fields__}
+        session = {k: v for k, v in flat.items()
+                   if k in cls.__dataclass_fields__ and k not in ("method", "training")}
+        return cls(method=method, training=TrainingParams(**training), **session)  # type: ignore[arg-type]
 
 
 # -- what the session asks for ----------------------------------------------------------------
@@ -108,6 +118,9 @@ class Finished:
     dfa: DFA | None
     success_ratio: float
     reason: str
+    #: the outcome rule, in one place: a job succeeds only when its final success ratio is
+    #: above kappa (and, for ATIG-DIRL, it has a DFA); otherwise it fails, with ``reason``
+    succeeded: bool = False
 
 
 Step = AskDemonstration | AskMembership | AskAgain | Train | Finished
@@ -351,16 +364,22 @@ class AtigSession:
             return Train(0, None, memory_for(self.params.method, None))
         it.success_ratio = it.training.success_ratio
         it.closed = True
-        self._finished = Finished(None, it.success_ratio, "trained")
-        return self._finished
+        return self._outcome(None, it.success_ratio, "trained")
 
     def _finish_without(self, reason: str) -> Finished:
-        self._finished = Finished(None, 0.0, reason)
+        self._finished = Finished(None, 0.0, reason, succeeded=False)
         return self._finished
 
     def _finish(self, hyp: DFA, it: Iteration, reason: str) -> Finished:
         it.closed = True
-        self._finished = Finished(hyp, it.success_ratio or 0.0, reason)
+        return self._outcome(hyp, it.success_ratio or 0.0, reason)
+
+    def _outcome(self, dfa: DFA | None, success: float, reason: str) -> Finished:
+        kappa = self.params.kappa
+        ok = success > kappa and (dfa is not None or self.params.method != "atig-dirl")
+        if not ok and success <= kappa:
+            reason = f"success ratio {success:.3f} is not above kappa {kappa:g} ({reason})"
+        self._finished = Finished(dfa, success, reason, succeeded=ok)
         return self._finished
 
     def _iteration_for(self, hyp: DFA) -> Iteration:
@@ -533,7 +552,8 @@ class AtigSession:
             "asked_for": [[list(w), p] for w, p in self.asked_for.items()],
             "finished": None if self._finished is None else {
                 "dfa": self._finished.dfa.to_json() if self._finished.dfa is not None else None,
-                "success_ratio": self._finished.success_ratio, "reason": self._finished.reason},
+                "success_ratio": self._finished.success_ratio, "reason": self._finished.reason,
+                "succeeded": self._finished.succeeded},
         }
 
     @classmethod
@@ -581,8 +601,15 @@ class AtigSession:
         fin = ledger.get("finished")
         if fin:
             s._finished = Finished(DFA.from_json(fin["dfa"]) if fin["dfa"] else None,
-                                   fin["success_ratio"], fin["reason"])
+                                   fin["success_ratio"], fin["reason"],
+                                   bool(fin.get("succeeded", False)))
         return s
+
+    def effort(self) -> Effort:
+        """What the demonstrator gave this session (every answer, free requests included)."""
+        return Effort(answers=self.questions + self.free_requested,
+                      demonstrations=len(self.demonstrations),
+                      actions=sum(len(d.actions) for d, _ in self.demonstrations))
 
     def training_demonstrations(self) -> list[Demonstration]:
         """Free demonstrations, and those of words still believed to complete the task."""
@@ -616,6 +643,8 @@ class AtigResult:
     counterexamples: list[Counterexample]
     training: TrainingState | None
     memory: Memory | None
+    succeeded: bool = False
+    effort: Effort = field(default_factory=Effort)
 
 
 def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
@@ -656,5 +685,5 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
                 session.free_requested, session.training_demonstrations(),
                 list(session.counterexamples), last.training if last else None,
                 memory_for(p.method, step.dfa) if (step.dfa is not None or p.method != "atig-dirl")
-                else None)
+                else None, step.succeeded, session.effort())
 

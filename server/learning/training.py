@@ -24,13 +24,21 @@ from .world import GridMap, parse_action
 
 @dataclass(frozen=True)
 class TrainingParams:
-    gamma: float = 0.95
+    """The trainer's budget; these defaults are the service's (every entry point reads them).
+
+    gamma 0.995 so that a terminal goal outweighs lingering in a patch of slightly better
+    reward, and at least 100 steps so that the reward grows the scale that makes the soft
+    policy decisive on maps it never saw: with them one demonstration transfers (the stopping
+    rule alone would stop at step 30; see docs/results.md, "Budget").
+    """
+
+    gamma: float = 0.995
     learning_rate: float = 5e-3
     max_steps: int = 150
-    min_steps: int = 30
+    min_steps: int = 100
     eval_every: int = 10
     epsilon: float = 0.01
-    rollouts: int = 200
+    rollouts: int = 500
     horizon: int | None = None
     vi_tol: float = 1e-4
     checkpoint_every: int = 10
@@ -133,6 +141,10 @@ class Trainer:
         p = self.params
         st = self.state
         if len(self.demos) == 0:
+            # no state-action pair to imitate (every demonstration starts where the task is
+            # already complete): the untrained policy is the result; measure it once
+            if not st.curve:
+                st.curve.append((st.step, self.evaluate(self.policy(), st.step)))
             st.done = True
             return st
         while not st.done:

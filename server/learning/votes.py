@@ -8,8 +8,12 @@ once its votes are enough to act on. How many are enough is one rule (:meth:`Bal
 * a ``yes`` is asked once more (twice more once the demonstrator has been seen to answer a
   word both ways): in a task language a ``yes`` reaches furthest (completion is permanent,
   so every extension becomes ``yes``), and positives are few;
-* a word whose votes disagree is asked until one side leads by two (at most
-  :data:`MAX_VOTES` votes; then the majority, ties to the latest vote);
+* a word whose votes disagree is asked until one side leads by :meth:`Ballot.lead` votes (at
+  most :data:`MAX_VOTES`; then the majority, ties to the latest vote). The lead is the
+  sequential probability ratio test's: the smallest L >= 2 with (e / (1 - e))^L <= 0.003
+  for the demonstrator's estimated error rate e — 2 for a careful demonstrator, 3 for one who
+  slips one answer in ten;
+* the empty word's ``yes`` (nothing needs doing at all) needs one vote more;
 * a word someone asked to check (:meth:`Ballot.check`: it is part of a contradiction, or an
   answer a failing or finished hypothesis rests on) needs one vote more than it has.
 
@@ -24,7 +28,9 @@ from dataclasses import dataclass, field
 from .knowledge import Answer, Word
 
 #: no word is asked more often than this
-MAX_VOTES = 5
+MAX_VOTES = 7
+#: the chance of believing the wrong side of a disputed word that the lead allows
+WRONG_SIDE = 0.003
 
 
 @dataclass
@@ -57,6 +63,29 @@ class Ballot:
         """Whether this demonstrator has been seen to make a mistake (a word answered both ways)."""
         return self.disagreements > 0
 
+    @property
+    def error_rate(self) -> float:
+        """The demonstrator's estimated chance of a wrong answer, under a Beta(1, 19) prior
+        (one slip in twenty): how often a word's later votes go against its majority. The first
+        vote is left out — it is what made the word be asked again, so counting it would read
+        every slip that was caught as two."""
+        wrong = total = 0
+        for vs in self.votes.values():
+            if len(vs) > 1:
+                yes = sum(a.accepted for a in vs)
+                side = yes * 2 > len(vs) if yes * 2 != len(vs) else vs[-1].accepted
+                wrong += sum(a.accepted != side for a in vs[1:])
+                total += len(vs) - 1
+        return (wrong + 1) / (total + 20)
+
+    def lead(self) -> int:
+        e = self.error_rate
+        ratio = e / (1 - e)
+        lead = 2
+        while ratio ** lead > WRONG_SIDE and lead < MAX_VOTES:
+            lead += 1
+        return lead
+
     def counts(self, w: Word) -> tuple[int, int]:
         vs = self.votes.get(w, ())
         yes = sum(a.accepted for a in vs)
@@ -67,9 +96,12 @@ class Ballot:
         yes, no = self.counts(w)
         n = yes + no
         if yes and no:
-            need = n if abs(yes - no) >= 2 else n + 1
+            need = n if abs(yes - no) >= self.lead() else n + 1
+        elif yes:
+            need = self.lead() + 1 if self.careful else 2
+            need += not w  # the empty word: the task would need nothing at all
         else:
-            need = (3 if self.careful else 2) if yes else 1
+            need = 1
         return min(MAX_VOTES, max(need, self.checks.get(w, 0)))
 
     def settled(self, w: Word) -> bool:
