@@ -13,7 +13,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import Mount
+from starlette.routing import Match, Mount
 
 from .api import jobs, maps, queries
 from .api.auth import authenticate, ensure_admin_token
@@ -95,7 +95,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         headers = dict(exc.headers or {})
         detail = exc.detail
         if exc.status_code == status.HTTP_405_METHOD_NOT_ALLOWED:
-            headers["Allow"] = ", ".join(sorted(allowed_methods(app, request.url.path)))
+            headers["Allow"] = ", ".join(sorted(allowed_methods(app, request.scope)))
         elif exc.status_code == status.HTTP_413_CONTENT_TOO_LARGE:
             detail = f"request body is over the {app.state.settings.max_body_bytes}-byte limit"
         return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=headers)
@@ -124,13 +124,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return app
 
 
-def allowed_methods(app: FastAPI, path: str) -> set[str]:
-    """Every method some route takes at ``path`` (for the ``Allow`` header of a 405)."""
+def allowed_methods(app: FastAPI, scope) -> set[str]:
+    """Every method some route takes at the request's path (for the ``Allow`` of a 405),
+    asked of the router's own matching, so included routers and mounts count too."""
     allowed: set[str] = set()
-    for route in app.routes:
-        if isinstance(route, Mount):  # the static files
-            if path.startswith(route.path.rstrip("/") + "/"):
-                allowed |= {"GET", "HEAD"}
-        elif getattr(route, "methods", None) and route.path_regex.match(path):
-            allowed |= set(route.methods)
-    return allowed or {"GET", "HEAD"}
+    # inside a mount the scope's root_path has grown by the mount's prefix: match from the top
+    root = scope.get("app_root_path", scope.get("root_path", ""))
+    for method in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE"):
+        probe = {**scope, "method": method, "root_path": root}
+        for route in app.router.routes:
+            if route.matches(probe)[0] is Match.FULL:
+                # a mount here is the static files, which take GET and HEAD only
+                allowed |= {"GET", "HEAD"} if isinstance(route, Mount) else {method}
+                break
+    return allowed

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 from pathlib import Path
 
@@ -17,19 +18,47 @@ class Settings(BaseSettings):
     data_dir: Path = Path("atig-data")
     #: taken as the admin token when set; otherwise one is generated at first start and stored
     admin_token: str | None = None
+    #: where demonstrators reach this server, e.g. ``https://atig.example.org`` (used for the
+    #: ``answer_url`` of a new job); unset: the address the request arrived on (never the
+    #: client's ``Host`` header)
+    public_base_url: str | None = Field(None, pattern=r"^https?://[^\s/?#]+(/[^\s?#]*)?$")
     lease_ttl_seconds: float = Field(300.0, gt=0)
     max_long_poll_seconds: float = Field(60.0, ge=0)
-    max_body_bytes: int = Field(1 << 20, gt=0)
     cors_origins: list[str] = Field(default_factory=list)
     #: run the background job runner in this process
     run_jobs: bool = True
     torch_threads: int = Field(1, ge=1)
+
+    # -- limits: what one request, one demonstration and one learning step may cost ---------
+    #: request bodies over this many bytes get 413 (counted as they arrive)
+    max_body_bytes: int = Field(1 << 20, gt=0)
+    #: a 422 lists at most this many validation errors (and says how many there were)
+    max_validation_errors: int = Field(20, ge=1)
+    #: the most subgoal events one demonstration may produce (the tasks need a handful)
+    max_word_length: int = Field(32, ge=1)
+    #: the most actions one demonstration may take: this many per cell of the map ...
+    max_actions_per_cell: float = Field(4.0, gt=0)
+    #: ... but never fewer than this
+    min_max_actions: int = Field(256, ge=1)
+    #: wall-clock budget of one learning step (a session step, a job's restore, one gradient
+    #: step of training); past it the job fails with that reason
+    step_time_budget_s: float = Field(300.0, gt=0)
+    #: how much the server's resident memory may grow during one learning step
+    step_memory_budget_mb: float = Field(2048.0, gt=0)
+    #: event streams one token may hold open at once (more get 429)
+    max_streams_per_token: int = Field(8, ge=1)
+    #: how often the one shared poller looks for new job events
+    event_poll_seconds: float = Field(0.5, gt=0)
 
     def resolved_database_url(self) -> str:
         if self.database_url:
             return self.database_url
         self.data_dir.mkdir(parents=True, exist_ok=True)
         return f"sqlite:///{(self.data_dir / 'atig.db').resolve()}"
+
+    def max_actions(self, height: int, width: int) -> int:
+        """The most actions one demonstration may take on an ``height`` x ``width`` map."""
+        return max(self.min_max_actions, math.ceil(self.max_actions_per_cell * height * width))
 
 
 @lru_cache

@@ -62,13 +62,12 @@ class Principal:
             raise HTTPException(status.HTTP_403_FORBIDDEN, "this token is for another job")
 
 
-def principal(request: Request,
-              cred: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:
-    if cred is None or not cred.credentials:
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing bearer token",
-                            headers={"WWW-Authenticate": "Bearer"})
-    token = cred.credentials
-    db = request.app.state.db
+#: where the request gate leaves the principal it found (so the token is looked up once)
+PRINCIPAL_SCOPE_KEY = "atig.principal"
+
+
+def authenticate(db, token: str) -> Principal | None:
+    """The principal a bearer token stands for, or None for an unknown token."""
     given = digest(token)
     with db.session() as s:
         admin = s.get(Secret, ADMIN_SECRET)
@@ -79,5 +78,20 @@ def principal(request: Request,
             job = s.get(Job, job_id)
             if job is not None and hmac.compare_digest(job.token_hash, given):
                 return Principal(admin=False, job_id=job_id)
-    raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown token",
-                        headers={"WWW-Authenticate": "Bearer"})
+    return None
+
+
+def principal(request: Request,
+              cred: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:
+    """The caller, from the request gate's lookup (or, without the gate, looked up here)."""
+    found = request.scope.get(PRINCIPAL_SCOPE_KEY)
+    if isinstance(found, Principal):
+        return found
+    if cred is None or not cred.credentials:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing bearer token",
+                            headers={"WWW-Authenticate": "Bearer"})
+    who = authenticate(request.app.state.db, cred.credentials)
+    if who is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown token",
+                            headers={"WWW-Authenticate": "Bearer"})
+    return who

@@ -1,14 +1,27 @@
-"""Shared request helpers: the database, the runner, 404s."""
+"""Shared request helpers: the database, the runner, 404s, path and id types."""
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import numpy as np
-from fastapi import HTTPException, Request, status
+from fastapi import HTTPException, Path, Request, status
 
 from ..db.models import Job, MapRow
 from ..db.session import Database
 from ..jobs.runner import JobRunner
 from ..learning.world import GridMap
+from ..settings import Settings
+
+#: the largest integer a database column holds (ids, iterations); larger ones are refused
+MAX_DB_INT = 2**63 - 1
+ID_PATTERN = r"^[0-9A-Za-z_-]{1,64}$"
+#: a job's, a map's or a query's id as it appears in a path
+IdPath = Annotated[str, Path(min_length=1, max_length=64, pattern=ID_PATTERN)]
+
+
+def settings_of(request: Request) -> Settings:
+    return request.app.state.settings
 
 
 def db_of(request: Request) -> Database:

@@ -1,71 +1,99 @@
-"""A request body cap that answers JSON ``{"detail": ...}`` with 413 (FastAPI's own
-``max_body_size`` answers in plain text, and the API promises JSON errors).
+"""The request gate: what every HTTP request must get past before its body is read.
 
-A declared Content-Length over the cap is refused before anything is read; a body without
-one (chunked) is buffered up to the cap and refused as soon as it passes it.
+* Framing: a request with both ``Content-Length`` and ``Transfer-Encoding`` (the classic
+  request-smuggling shape, and how a body once slipped past the cap) gets 400, and so does
+  an unreadable ``Content-Length``.
+* Size: a declared ``Content-Length`` over the cap gets 413 at once. The bytes that actually
+  arrive are counted whatever the headers say, by FastAPI's own body limit
+  (``FastAPI(max_body_size=...)``), whose 413 the app's handler answers as JSON.
+* Authentication: an ``/api`` call (other than ``/api/health``) without a known bearer token
+  gets 401 before a byte of its body is read; the principal found is handed to the
+  :func:`~server.api.auth.principal` dependency, so the token is looked up once.
+
+Every refusal is JSON ``{"detail": ...}``; the server then closes the connection (the
+unread body is never drained).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.concurrency import run_in_threadpool
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from .auth import PRINCIPAL_SCOPE_KEY, Principal
+
+#: paths under /api that need no token
+OPEN_API_PATHS = frozenset({"/api/health"})
 
 
-class BodyLimit:
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+async def refuse(send: Send, code: int, detail: str,
+                 headers: list[tuple[bytes, bytes]] | None = None) -> None:
+    """Answer ``{"detail": detail}`` with ``code`` and ask the server to close the connection."""
+    body = json.dumps({"detail": detail}).encode()
+    await send({"type": "http.response.start", "status": code,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close"), *(headers or [])]})
+    await send({"type": "http.response.body", "body": body})
+
+
+class RequestGate:
+    """Pure ASGI middleware: framing, declared size and the bearer token, in that order.
+
+    ``authenticate(token)`` (blocking; run in a worker thread) returns the token's
+    :class:`Principal` or None.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int,
+                 authenticate: Callable[[str], Principal | None]) -> None:
         self.app = app
         self.max_bytes = max_bytes
-
-    async def _refuse(self, send: Send, code: int, detail: str) -> None:
-        body = json.dumps({"detail": detail}).encode()
-        await send({"type": "http.response.start", "status": code,
-                    "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode())]})
-        await send({"type": "http.response.body", "body": body})
+        self.authenticate = authenticate
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        length = next((v for k, v in scope.get("headers", ()) if k == b"content-length"), None)
-        if length is not None:
-            try:
-                size = int(length)
-            except ValueError:
-                await self._refuse(send, 400, "invalid Content-Length")
+        lengths: list[bytes] = []
+        encodings: list[bytes] = []
+        authorization: bytes | None = None
+        for k, v in scope.get("headers", ()):
+            if k == b"content-length":
+                lengths.append(v)
+            elif k == b"transfer-encoding":
+                encodings.append(v)
+            elif k == b"authorization" and authorization is None:
+                authorization = v
+        if lengths and encodings:
+            await refuse(send, 400, "a request may carry Content-Length or Transfer-Encoding, "
+                                    "not both")
+            return
+        if lengths:
+            if len(set(lengths)) != 1 or not lengths[0].isdigit():
+                await refuse(send, 400, "invalid Content-Length")
                 return
+            size = int(lengths[0])
             if size > self.max_bytes:
-                await self._refuse(send, 413, f"request body of {size} bytes is over the "
-                                   f"{self.max_bytes}-byte limit")
+                await refuse(send, 413, f"request body of {size} bytes is over the "
+                                        f"{self.max_bytes}-byte limit")
                 return
-            await self.app(scope, receive, send)
-            return
-        if scope.get("method") in ("GET", "HEAD", "OPTIONS"):
-            await self.app(scope, receive, send)
-            return
-        chunks: list[bytes] = []
-        total = 0
-        while True:
-            msg = await receive()
-            if msg["type"] == "http.disconnect":
+        path: str = scope.get("path", "")
+        if path.startswith("/api/") and path not in OPEN_API_PATHS:
+            who = await self._principal(authorization)
+            if who is None:
+                detail = "missing bearer token" if authorization is None else "unknown token"
+                await refuse(send, 401, detail, [(b"www-authenticate", b"Bearer")])
                 return
-            chunk = msg.get("body", b"")
-            total += len(chunk)
-            if total > self.max_bytes:
-                await self._refuse(send, 413, f"request body is over the {self.max_bytes}-byte limit")
-                return
-            chunks.append(chunk)
-            if not msg.get("more_body", False):
-                break
-        body = b"".join(chunks)
-        sent = False
+            scope[PRINCIPAL_SCOPE_KEY] = who
+        await self.app(scope, receive, send)
 
-        async def replay() -> Message:
-            nonlocal sent
-            if not sent:
-                sent = True
-                return {"type": "http.request", "body": body, "more_body": False}
-            return await receive()
-
-        await self.app(scope, replay, send)
+    async def _principal(self, authorization: bytes | None) -> Principal | None:
+        if authorization is None:
+            return None
+        scheme, _, token = authorization.decode("latin-1").partition(" ")
+        token = token.strip()
+        if scheme.lower() != "bearer" or not token or len(token) > 512:
+            return None
+        return await run_in_threadpool(self.authenticate, token)

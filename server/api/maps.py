@@ -10,7 +10,7 @@ from ..db.models import Job, MapRow
 from ..learning.mapgen import GenerationError, generate_map
 from ..learning.world import OBJECTS, REGION_NAMES, GridMap
 from .auth import Principal, principal
-from .deps import db_of, get_map
+from .deps import IdPath, db_of, get_map
 from .schemas import ERRORS, MapCreate, MapOut
 
 router = APIRouter(prefix="/api/maps", tags=["maps"], responses=ERRORS)
@@ -54,7 +54,7 @@ def list_maps(request: Request, who: Principal = Depends(principal)) -> list[Map
 
 
 @router.get("/{map_id}", response_model=MapOut, summary="One map with its region labels")
-def read_map(map_id: str, request: Request, who: Principal = Depends(principal)) -> MapOut:
+def read_map(map_id: IdPath, request: Request, who: Principal = Depends(principal)) -> MapOut:
     with db_of(request).session() as s:
         if not who.admin:
             job = s.get(Job, who.job_id)

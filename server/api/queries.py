@@ -16,9 +16,13 @@ from ..db.models import AnswerRow, DemonstrationRow, Job, JobEvent, utcnow
 from ..db.models import Query as QueryRow
 from ..jobs.runner import UNFINISHED
 from ..learning.world import ReplayError, check_demonstration
+from ..settings import Settings
 from .auth import Principal, principal
-from .deps import db_of, get_job, get_map, runner_of, world_of
+from .deps import IdPath, db_of, get_job, get_map, runner_of, settings_of, world_of
 from .schemas import ERRORS, AnswerIn, AnswerOut, LeaseOut
+
+#: demonstrations an answer may carry beyond those its query wants
+MORE_DEMONSTRATIONS = 10
 
 router = APIRouter(prefix="/api", tags=["queries"], responses=ERRORS)
 
@@ -70,7 +74,7 @@ def _lease_out(q: QueryRow) -> LeaseOut:
 @router.post("/jobs/{job_id}/queries/lease", response_model=LeaseOut,
              responses={204: {"description": "no open query (after waiting up to `wait` s)"}},
              summary="Lease the next open query of a job (long-poll up to `wait` seconds)")
-async def lease(job_id: str, request: Request, who: Principal = Depends(principal),
+async def lease(job_id: IdPath, request: Request, who: Principal = Depends(principal),
                 wait: float = Query(0.0, ge=0.0, le=3600.0),
                 demonstrator: str | None = Query(None, min_length=1, max_length=100,
                                                  description="who leases; one open lease each"),
@@ -100,7 +104,10 @@ async def lease(job_id: str, request: Request, who: Principal = Depends(principa
 
 
 def _digest(body: AnswerIn) -> str:
-    canon = json.dumps(body.model_dump(), sort_keys=True, separators=(",", ":"))
+    fields = body.model_dump()
+    if not fields["confirmed"]:
+        del fields["confirmed"]  # digests of answers stored before the flag existed still match
+    canon = json.dumps(fields, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canon.encode()).hexdigest()
 
 
@@ -108,7 +115,8 @@ def _unprocessable(detail) -> HTTPException:
     return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail)
 
 
-def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str | None):
+def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str | None,
+            limits: Settings):
     d = _digest(body)
     with db.session() as s:
         q = s.get(QueryRow, query_id)
@@ -143,22 +151,24 @@ def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str
                                      "word's length")
         n = len(body.demonstrations)
         if body.accepted:
-            want = max(q.demonstrations_wanted, 1)
-            if n < 1:
-                raise _unprocessable("an accepted answer needs at least one demonstration")
-            if n > want:
-                raise _unprocessable(f"at most {want} demonstrations are wanted, got {n}")
+            # the query says how many the learner needs (often none: a click is the whole
+            # answer); a demonstrator may always give more, up to a few
+            cap = max(q.demonstrations_wanted, MORE_DEMONSTRATIONS)
+            if n < q.demonstrations_wanted and q.kind == "demonstrate":
+                raise _unprocessable("a free demonstration needs at least one demonstration")
+            if n > cap:
+                raise _unprocessable(f"at most {cap} demonstrations per answer, got {n}")
         elif n:
             raise _unprocessable("a rejected word takes no demonstrations")
+        if word == () and body.accepted and not body.confirmed:
+            raise _unprocessable({
+                "reason": "confirmation needed",
+                "message": "a yes to the empty word says the task is complete before any "
+                           "subgoal is visited, so every sequence completes it; if that is "
+                           "what you mean, send the same answer with \"confirmed\": true"})
         world = world_of(get_map(s, job.map_id))
-        replays = []
-        for i, demo in enumerate(body.demonstrations):
-            try:
-                rep = check_demonstration(world, demo.start, demo.actions, word)
-            except ReplayError as exc:
-                raise _unprocessable({"demonstration": i, "step": exc.step, "reason": exc.reason,
-                                      "message": f"demonstration {i}: {exc}"}) from None
-            replays.append(rep)
+        replays = [_replay(world, i, demo, word, limits)
+                   for i, demo in enumerate(body.demonstrations)]
         ans = AnswerRow(query_id=q.id, job_id=q.job_id, accepted=body.accepted,
                         completed_at=body.completed_at, digest=d,
                         demonstrator=demonstrator or who.name)
@@ -185,11 +195,43 @@ def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str
                          demonstrations=n, status="answered"), True, q.job_id
 
 
+def _replay(world, i: int, demo, word: tuple[int, ...] | None, limits: Settings):
+    """Replay one demonstration within the limits; 422 naming the step where it went wrong."""
+    def refuse(step: int, reason: str, message: str) -> HTTPException:
+        return _unprocessable({"demonstration": i, "step": step, "reason": reason,
+                               "message": f"demonstration {i}: {message}"})
+
+    most = limits.max_actions(world.height, world.width)
+    if len(demo.actions) > most:
+        raise refuse(most, "too many actions",
+                     f"{len(demo.actions)} actions; at most {most} are taken on this "
+                     f"{world.height}x{world.width} map")
+    try:
+        rep = check_demonstration(world, demo.start, demo.actions, word)
+    except ReplayError as exc:
+        raise refuse(exc.step, exc.reason, str(exc)) from None
+    if word is None:  # a free demonstration: its word is the demonstrator's choice
+        if not rep.word:
+            raise refuse(max(len(demo.actions) - 1, -1), "no subgoal",
+                         "it visits no region, so it completes no subgoal (a free "
+                         "demonstration shows the task done)")
+        if len(rep.word) > limits.max_word_length:
+            # the step where the word passed the limit
+            step = rep.step_events.index(limits.max_word_length) \
+                if limits.max_word_length in rep.step_events else -1
+            raise refuse(step, "too many subgoals",
+                         f"it produces {len(rep.word)} subgoal events; at most "
+                         f"{limits.max_word_length} are taken")
+    return rep
+
+
 @router.post("/queries/{query_id}/answer", response_model=AnswerOut,
              summary="Answer a query (idempotent for the same answer)")
-def answer(query_id: str, body: AnswerIn, request: Request, who: Principal = Depends(principal),
+def answer(query_id: IdPath, body: AnswerIn, request: Request,
+           who: Principal = Depends(principal),
            demonstrator: str | None = Query(None, min_length=1, max_length=100)) -> AnswerOut:
-    out, new, job_id = _answer(db_of(request), query_id, body, who, demonstrator)
+    out, new, job_id = _answer(db_of(request), query_id, body, who, demonstrator,
+                               settings_of(request))
     runner = runner_of(request)
     if new and runner is not None:
         runner.notify_answer(job_id)

@@ -188,6 +188,8 @@ class Dynamics:
         """A live (A, L) table as (Z, A), ``fill`` at terminal states."""
         out = torch.full((self.n_states, x.shape[0]), fill, dtype=x.dtype)
         m, s = len(self.live_memory), self.n_cells
+        if m == 0:  # every state terminal: the task is complete before anything happens
+            return out
         out.view(-1, s, x.shape[0])[self.live_memory] = x.view(-1, m, s).permute(1, 2, 0)
         return out
 
