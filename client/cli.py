@@ -199,7 +199,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
 
 # -- reproduce -------------------------------------------------------------------------------------
 def _reproduce_module():
-    from server.experiments import reproduce
+    from experiments import reproduce
 
     return reproduce
 

@@ -2,24 +2,55 @@
 
 import argparse
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 
-from server.experiments import plots, reproduce
+from experiments import plots, reproduce
 from server.learning.dfa import load_task
 
 torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _quick(out) -> None:
+    parser = argparse.ArgumentParser()
+    reproduce.add_arguments(parser)
+    args = parser.parse_args(["--quick", "--out", str(out), "--no-progress"])
+    assert reproduce.main(args) == 0
 
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
-    parser = argparse.ArgumentParser()
-    reproduce.add_arguments(parser)
-    args = parser.parse_args(["--quick", "--out", str(out), "--no-progress"])
-    assert reproduce.main(args) == 0
+    _quick(out)
     return out
+
+
+def _without_times(x):
+    """results.json less its wall-clock figures (the only thing a rerun may change)."""
+    if isinstance(x, dict):
+        return {k: _without_times(v) for k, v in x.items()
+                if k not in ("wall_time_s", "wall_s", "wall_time_by_gamma")}
+    if isinstance(x, list):
+        return [_without_times(v) for v in x]
+    return x
+
+
+def test_a_rerun_with_the_same_seeds_gives_the_same_results(quick_run, tmp_path):
+    """Rerun in a fresh process, with another string-hash seed (set and dict orders of
+    strings change with it) and another torch thread setting in the environment."""
+    env = {**os.environ, "PYTHONHASHSEED": "12345", "OMP_NUM_THREADS": "2"}
+    subprocess.run([sys.executable, "-m", "experiments.reproduce", "--quick", "--out",
+                    str(tmp_path), "--no-progress"], check=True, env=env, cwd=ROOT,
+                   capture_output=True, timeout=300)
+    first = json.loads((quick_run / "results.json").read_text())
+    again = json.loads((tmp_path / "results.json").read_text())
+    assert _without_times(again) == _without_times(first)
 
 
 def test_quick_run_writes_results_of_the_right_shape(quick_run):
