@@ -80,13 +80,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     with EmbeddedServer(run_dir, token) as srv:
         admin = AtigClient(srv.url, token)
         m = admin.generate_map(h, w, args.map_seed)
-        params = {"seed": args.seed, "demonstrations_per_word": args.demos}
+        params: dict[str, int] = {"seed": args.seed}  # everything else: the service's defaults
+        if args.demos is not None:
+            params["demonstrations_per_word"] = args.demos
         if args.max_steps:
             params["max_steps"] = args.max_steps
         job = admin.create_job(m["id"], "atig-dirl", params)
         stop = threading.Event()
         oracle = ScriptedOracle(AtigClient(srv.url, job["demonstrator_token"]), job["id"], task,
-                                seed=args.seed, stop=stop)
+                                seed=args.seed, stop=stop, noise=args.noise)
         worker = threading.Thread(target=oracle.run, kwargs={"poll": 1.0}, daemon=True)
         worker.start()
         state = job
@@ -99,23 +101,31 @@ def cmd_run(args: argparse.Namespace) -> int:
                     f"[bold]{state['status']}[/] · {state['phase']} · iteration {state['iteration']}"
                     f" · questions {state['questions_answered']}/{state['questions_asked']}"
                     f" · success {'-' if sr is None else f'{sr:.3f}'}"
+                    f" · effort {_effort_text(state['effort'])}"
                     f" · {time.monotonic() - t0:.0f}s")
         stop.set()
         worker.join(timeout=10)
         hyps = admin.hypotheses(job["id"])
         wall = time.monotonic() - t0
-    if state["status"] != "succeeded" or not hyps:
+    effort = state["effort"]
+    if not hyps:
         console.print(f"[red]job {state['status']}[/]: {state.get('error') or state['phase']}")
         return 1
     dfa = DFA.from_json(hyps[-1]["dfa"])
     exact = dfa.equivalent(task)
     console.print(_dfa_table(dfa))
+    colour = "green" if state["status"] == "succeeded" else "red"
+    console.print(f"job [bold {colour}]{state['status']}[/]"
+                  + ("" if state["status"] == "succeeded" else f": {state.get('error')}"))
     console.print(f"success ratio on the training map: [bold]{state['success_ratio']:.3f}[/]")
+    console.print(f"demonstrator's effort: {_effort_text(effort)}")
     console.print(f"DFA equivalent to the task: [bold]{exact}[/] · iterations: {state['iteration']}"
                   f" · questions put to the demonstrator: {state['questions_answered']}"
                   f" · wall time: [bold]{wall:.1f}s[/]")
     report = {"task": args.task, "map": {"height": h, "width": w, "seed": args.map_seed},
-              "job_id": job["id"], "dfa": dfa.to_json(), "dfa_equivalent_to_task": exact,
+              "job_id": job["id"], "status": state["status"], "error": state.get("error"),
+              "effort": effort, "noise": args.noise,
+              "dfa": dfa.to_json(), "dfa_equivalent_to_task": exact,
               "success_ratio": state["success_ratio"], "iterations": state["iteration"],
               "questions": state["questions_answered"], "history": state["history"],
               "wall_seconds": round(wall, 2)}
@@ -123,7 +133,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     (run_dir / "dfa.svg").write_text(dfa_svg(dfa))
     (run_dir / "dfa.dot").write_text(dfa.to_dot())
     lines = [f"# ATIG-DIRL run: {args.task} on a {h}x{w} map (seed {args.map_seed})", "",
+             f"- job **{state['status']}**"
+             + ("" if state["status"] == "succeeded" else f": {state.get('error')}"),
              f"- DFA equivalent to the task: **{exact}** ({dfa.n_states} states)",
+             f"- demonstrator's effort: {_effort_text(effort)}",
              f"- success ratio on the training map: **{state['success_ratio']:.3f}**",
              f"- iterations: {state['iteration']}; questions: {state['questions_answered']}",
              f"- wall time: {wall:.1f} s", "", "![learned DFA](dfa.svg)", "",
@@ -136,7 +149,12 @@ def cmd_run(args: argparse.Namespace) -> int:
                      f"{cx if cx else '-'} ({it.get('counterexample_source') or '-'}) |")
     (run_dir / "report.md").write_text("\n".join(lines) + "\n")
     console.print(f"report: {run_dir / 'report.md'}")
-    return 0 if exact else 1
+    return 0 if exact and state["status"] == "succeeded" else 1
+
+
+def _effort_text(e: dict) -> str:
+    return (f"{e['answers']} answers, {e['demonstrations']} demonstrations, {e['actions']} "
+            f"actions, ~{e['minutes_estimate']:g} min for a person")
 
 
 # -- oracle ----------------------------------------------------------------------------------------
@@ -156,7 +174,7 @@ def cmd_oracle(args: argparse.Namespace) -> int:
     def show(kind, word, accepted) -> None:
         console.print(f"{kind} {list(word) if word is not None else ''} -> {accepted}")
 
-    status = ScriptedOracle(client, args.job, task, seed=args.seed,
+    status = ScriptedOracle(client, args.job, task, seed=args.seed, noise=args.noise,
                             on_answer=None if args.quiet else show).run()
     console.print(f"job {args.job}: {status}")
     return 0 if status == "succeeded" else 1
@@ -177,13 +195,17 @@ def cmd_jobs(args: argparse.Namespace) -> int:
     client = _client(args)
     if args.action is None:
         t = Table(title="jobs")
-        for col in ("id", "method", "status", "phase", "iter", "success", "questions"):
+        for col in ("id", "method", "status", "phase", "iter", "success", "questions", "effort"):
             t.add_column(col)
+        colours = {"succeeded": "green", "failed": "red", "cancelled": "yellow"}
         for j in client.jobs():
             sr = j["success_ratio"]
-            t.add_row(j["id"], j["method"], j["status"], j["phase"], str(j["iteration"]),
+            st = j["status"]
+            t.add_row(j["id"], j["method"], f"[{colours.get(st, 'default')}]{st}[/]",
+                      j.get("error") or j["phase"], str(j["iteration"]),
                       "-" if sr is None else f"{sr:.3f}",
-                      f"{j['questions_answered']}/{j['questions_asked']}")
+                      f"{j['questions_answered']}/{j['questions_asked']}",
+                      _effort_text(j["effort"]))
         console.print(t)
         return 0
     if not args.job_id:
@@ -221,7 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--map-seed", type=int, default=0)
     p.add_argument("--size", type=int, nargs=2, default=(16, 16), metavar=("H", "W"))
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--demos", type=int, default=10, help="demonstrations per positive word")
+    p.add_argument("--demos", type=int, default=None,
+                   help="demonstrations per positive word (default: the service's, none)")
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="chance that the scripted demonstrator slips on an answer")
     p.add_argument("--max-steps", type=int, default=0, help="gradient step budget per iteration")
     p.add_argument("--out", default="runs", help="where the run's database and report go")
     p.set_defaults(func=cmd_run)
@@ -236,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--retry-for", type=float, default=120.0,
                    help="seconds to keep retrying while the server is away")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="chance of a slipped answer (a stand-in for a person's mistakes)")
     p.set_defaults(func=cmd_oracle)
 
     p = sub.add_parser("jobs", help="monitor jobs over REST")

@@ -1,5 +1,6 @@
-"""The scripted demonstrator over HTTP: leases a job's queries and answers them truthfully
-from a task it holds, with shortest-path demonstrations from random start cells."""
+"""The scripted demonstrator over HTTP: leases a job's queries and answers them from a task it
+holds (truthfully, or with a seeded chance of a slip), with shortest-path demonstrations from
+random start cells, as many as each query wants."""
 
 from __future__ import annotations
 
@@ -25,11 +26,13 @@ def demo_json(d) -> dict:
 class ScriptedOracle:
     def __init__(self, client: AtigClient, job_id: str, task: DFA, seed: int = 0,
                  stop: threading.Event | None = None,
-                 on_answer: Callable[[str, tuple | None, bool], None] | None = None) -> None:
+                 on_answer: Callable[[str, tuple | None, bool], None] | None = None,
+                 noise: float = 0.0) -> None:
         self.client = client
         self.job_id = job_id
         self.task = task
         self.seed = seed
+        self.noise = noise
         self.stop = stop or threading.Event()
         self.on_answer = on_answer
         self.answered = 0  # answers the server took
@@ -41,7 +44,8 @@ class ScriptedOracle:
             job = self.client.job(self.job_id)
             m = self.client.get_map(job["map_id"])
             world = GridMap(np.asarray(m["grid"]), slip=m["slip"])
-            self._demonstrator = ScriptedDemonstrator(world, self.task, seed=self.seed)
+            self._demonstrator = ScriptedDemonstrator(world, self.task, seed=self.seed,
+                                                      noise=self.noise)
         return self._demonstrator
 
     def answer_one(self, wait: float = 5.0) -> bool:
@@ -50,9 +54,9 @@ class ScriptedOracle:
         if lease is None:
             return False
         demo = self._world()
-        n = max(lease.demonstrations_wanted, 1)
+        n = lease.demonstrations_wanted
         if lease.kind == "demonstrate":
-            demos = demo.demonstrate(n, key=lease.seq)
+            demos = demo.demonstrate(max(n, 1), key=lease.seq)
             body = {"accepted": True, "demonstrations": [demo_json(d) for d in demos]}
         else:
             ans, demos = demo.answer(lease.word or (), n)

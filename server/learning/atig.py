@@ -281,7 +281,7 @@ class AtigSession:
                      *(w for w, a in self.knowledge.answers.items() if a.accepted)]
         words = [w for w, a in self.knowledge.answers.items()
                  if not a.accepted and w not in self.audited and len(self.ballot.votes.get(w, ())) == 1
-                 and any(len(q) + 1 == len(w) and is_subsequence(q, w) for q in positives)]
+                 and any(len(q) < len(w) and is_subsequence(q, w) for q in positives)]
         self.audited.update(words)
         for w in words:
             self.check_reasons.setdefault(

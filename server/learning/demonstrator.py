@@ -1,5 +1,6 @@
-"""A scripted demonstrator that knows the task: answers membership questions truthfully and
-hands in shortest-path demonstrations from random start cells."""
+"""A scripted demonstrator that knows the task: answers membership questions (truthfully, or
+with a given chance of a slip, as a person would) and hands in shortest-path demonstrations
+from random start cells."""
 
 from __future__ import annotations
 
@@ -19,21 +20,34 @@ Word = tuple[int, ...]
 
 class ScriptedDemonstrator:
     def __init__(self, world: GridMap, task: DFA, demonstrations_per_word: int = 10,
-                 seed: int = 0) -> None:
+                 seed: int = 0, noise: float = 0.0) -> None:
+        if not 0.0 <= noise < 0.5:
+            raise ValueError(f"noise is a chance of a wrong answer below one half, not {noise}")
         self.world = world
         self.task = task
         self.n = demonstrations_per_word
         self.seed = seed
+        #: the chance that an answer is flipped (independently each time, so a word asked
+        #: again is answered afresh); demonstrations are never wrong — the map checks them
+        self.noise = noise
+        self._slips = np.random.default_rng([seed, 3])
         self.questions = 0
+        self.slips = 0
         self.free_demonstrations = 0
 
     def answer(self, word: Sequence[int],
                n: int | None = None) -> tuple[Answer, list[Demonstration]]:
-        """The truthful answer to ``word`` and, when it completes the task, demonstrations."""
+        """The answer to ``word`` and, when it is a yes, ``n`` demonstrations. With ``noise``
+        the answer is flipped now and then: a slipped yes is a bare click (no demonstrations,
+        no ``completed_at``), a slipped no is a plain no."""
         self.questions += 1
         w = tuple(int(a) for a in word)
         k = self.task.first_acceptance(w)
-        if k is None or plan(self.world, w) is None:
+        truth = k is not None and plan(self.world, w) is not None
+        if self.noise and self._slips.random() < self.noise:
+            self.slips += 1
+            return Answer(w, not truth), []
+        if not truth:
             return Answer(w, False), []
         demos = self.demonstrations(w, self.n if n is None else n)
         return Answer(w, True, completed_at=k), demos
