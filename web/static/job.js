@@ -129,6 +129,9 @@ function onEvent({ id, event, data }) {
       logEvent(id, "finished", `finished: ${d.status}${d.reason ? ` (${d.reason})` : ""}${d.error ? ` (${d.error})` : ""}`);
       scheduleRefresh(true);
       break;
+    case "effort":
+      if (job) { job.effort = d; renderJob(); }
+      break;
     case "conflict":
       logEvent(id, "conflict", `conflicting answers: ${d.reason}`);
       break;
@@ -177,6 +180,12 @@ function absorbHistory(history) {
 }
 
 // -- summary -------------------------------------------------------------------------------------
+function effortText(e) {
+  if (!e) return "-";
+  return `${e.answers} answers, ${e.demonstrations} demonstrations, ${e.actions} key presses ` +
+    `(about ${e.minutes_estimate} min for a person)`;
+}
+
 function renderJob() {
   if (!job) return;
   const st = $("st-status");
@@ -186,6 +195,7 @@ function renderJob() {
   $("st-iteration").textContent = String(job.iteration);
   $("st-ratio").textContent = fmtRatio(job.success_ratio);
   $("st-questions").textContent = `${job.questions_answered} answered of ${job.questions_asked} asked`;
+  $("st-effort").textContent = effortText(job.effort);
   $("st-demos").textContent = String(demos.length);
   $("st-phase").textContent = job.phase;
   const err = $("st-error");

@@ -30,9 +30,24 @@ function askToken(message) {
   $("auth-token").focus();
 }
 
+// The form starts from the service's own defaults (GET /api/params), so the browser, the API
+// and the command line begin every job alike.
+const FORM_PARAMS = {
+  "p-demos": "demonstrations_per_word", "p-steps": "max_steps", "p-seed": "seed", "p-kappa": "kappa",
+  "p-rollouts": "rollouts", "p-eval": "eval_every", "p-iters": "max_iterations",
+};
+
+async function loadDefaults() {
+  const defaults = await api.get("/api/params");
+  for (const [id, key] of Object.entries(FORM_PARAMS)) {
+    if (defaults[key] != null) $(id).value = String(defaults[key]);
+  }
+}
+
 async function begin(token) {
   api = new Api(token);
   try {
+    await loadDefaults();
     await refresh();
   } catch (err) {
     if (err instanceof ApiError && (err.status === 401 || err.status === 403)) {
@@ -173,11 +188,8 @@ async function startJob() {
            m.seed !== Number($("gen-seed").value)) m = await generate();
   if (!m) { formError(formErrorText()); return; }
   const num = (id) => Number($(id).value);
-  const params = {
-    demonstrations_per_word: num("p-demos"), max_steps: num("p-steps"), seed: num("p-seed"),
-    kappa: num("p-kappa"), rollouts: num("p-rollouts"), eval_every: num("p-eval"), max_iterations: num("p-iters"),
-  };
-  if (params.min_steps === undefined && params.max_steps < 30) params.min_steps = params.max_steps;
+  const params = {};
+  for (const [id, key] of Object.entries(FORM_PARAMS)) params[key] = num(id);
   $("start-btn").disabled = true;
   try {
     const job = await api.post("/api/jobs", { map_id: m.id, method: $("method").value, params });
