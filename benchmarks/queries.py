@@ -40,8 +40,8 @@ import numpy as np
 from server.learning.dfa import DFA, random_dfa, task1, task2, task3
 from server.learning.knowledge import Knowledge
 from server.learning.lstar import perfect_oracle, run_learner
+from server.learning.world import Word
 
-Word = tuple[int, ...]
 N_SYMBOLS = 4
 LEARNERS = ("ours", "aalpy-lstar-rs", "aalpy-kv", "aalpy-lsharp")
 

@@ -13,9 +13,7 @@ from .dfa import DFA
 from .knowledge import Answer
 from .planner import plan
 from .training import Demonstration
-from .world import ACTIONS, GridMap, emits
-
-Word = tuple[int, ...]
+from .world import ACTIONS, GridMap, Word, emits
 
 
 class ScriptedDemonstrator:

@@ -16,9 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .world import N_SYMBOLS
-
-Word = tuple[int, ...]
+from .world import N_SYMBOLS, Word
 
 
 class DFAFormatError(ValueError):

@@ -14,8 +14,7 @@ from dataclasses import dataclass
 
 from .dfa import DFA
 from .knowledge import Knowledge
-
-Word = tuple[int, ...]
+from .world import Word
 
 
 @dataclass(frozen=True)
