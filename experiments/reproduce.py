@@ -40,11 +40,11 @@ import torch
 from server.learning.atig import AtigParams, memory_for, run_atig
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import DFA, load_task
-from server.learning.evaluate import rollout, success_ratio, task_judge
+from server.learning.evaluate import policy_on, score, task_judge
 from server.learning.mapgen import generate_map
 from server.learning.product import Memory
 from server.learning.reward_net import RewardNet
-from server.learning.training import Trainer, TrainingParams, build_net, plan_policy
+from server.learning.training import Trainer, TrainingParams, build_net
 from server.learning.world import GridMap
 
 METHODS: tuple[str, ...] = ("atig-dirl", "irl-ib", "memoryless")
@@ -267,10 +267,9 @@ def dead_states(task: DFA) -> set[int]:
 def outcome_on_map(model: Model, world: GridMap, task: DFA, gamma: float, n: int,
                    seed: Sequence[int]) -> Outcome:
     """Plan with the learned reward on ``world`` (soft VI); judge ``n`` rollouts by the task."""
-    mdp, policy = plan_policy(model.net, world, model.memory, gamma)
-    rng = np.random.default_rng(list(seed))
-    ro = rollout(mdp, policy.numpy(), n, rng)
-    success = success_ratio(ro.words, task_judge(task))
+    mdp, policy = policy_on(world, model.memory, model.net, gamma)
+    scored = score(mdp, policy, task_judge(task), n, np.random.default_rng(list(seed)))
+    ro, success = scored.rollouts, scored.success_ratio
     dead = dead_states(task)
     failed = [w for w in ro.words if task.first_acceptance(w) is None]
     violated = sum(task.run(w) in dead for w in failed)

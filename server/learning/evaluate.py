@@ -1,24 +1,32 @@
-"""Vectorised Monte Carlo rollouts of a product-MDP policy and success ratios.
+"""A learned reward's policy on any map, vectorised Monte Carlo rollouts, success ratios.
+
+:func:`policy_on` plans with a learned reward (soft value iteration on the product MDP of any
+map) and :func:`score` measures a policy there: the one way the training loop, the conjecture
+check, the service's evaluations and the experiments plan with a reward and score it.
 
 A rollout starts at a random unlabelled cell, samples actions from the policy (optionally hotter, or
 with one forced random deviation), slips as the map says, records the subgoal events it
 emits, and ends at a terminal product state or the horizon. Success is judged on the
 rollout's event word by the *task* (a DFA, or any word -> bool judge): completion is
-permanent, so a word succeeds when some prefix completes the task.
+permanent, so a word succeeds when some prefix completes the task. A batch of rollouts has
+few distinct words; each is judged once, a DFA judge all at once (:class:`TaskJudge`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from .dfa import DFA
-from .product import ProductMDP
-from .world import N_ACTIONS, NO_LABEL
+from .irl import DemoPairs, Dynamics, IRLObjective
+from .product import Memory, ProductMDP
+from .reward_net import RewardNet, neighbourhoods
+from .world import N_ACTIONS, NO_LABEL, GridMap, Word
 
-Word = tuple[int, ...]
+Judge = Callable[[Word], bool]
 
 
 @dataclass(frozen=True)
@@ -108,20 +116,113 @@ def unlabelled_cells(mdp: ProductMDP) -> np.ndarray:
     return free if len(free) else np.arange(mdp.n_cells)
 
 
-def task_judge(task: DFA) -> Callable[[Word], bool]:
+@dataclass(frozen=True)
+class TaskJudge:
     """Success under a known task: some prefix of the word is accepted."""
-    return lambda w: task.first_acceptance(w) is not None
+
+    task: DFA
+
+    def __call__(self, word: Sequence[int]) -> bool:
+        return self.task.first_acceptance(word) is not None
+
+    def many(self, words: Sequence[Word]) -> np.ndarray:
+        """The judgement of every word at once: the DFA run over the words side by side."""
+        n = len(words)
+        longest = max((len(w) for w in words), default=0)
+        padded = np.full((n, longest), -1, dtype=np.int64)
+        for i, w in enumerate(words):
+            padded[i, : len(w)] = w
+        trans = np.asarray(self.task.transitions, dtype=np.int64)
+        accepting = self.task.accepting_mask
+        q = np.full(n, self.task.initial, dtype=np.int64)
+        done = accepting[q].copy()
+        for t in range(longest):
+            sym = padded[:, t]
+            live = sym >= 0
+            q[live] = trans[q[live], sym[live]]
+            done |= accepting[q]
+        return done
 
 
-def success_ratio(words: list[Word], judge: Callable[[Word], bool]) -> float:
+def task_judge(task: DFA) -> TaskJudge:
+    """Success under a known task: some prefix of the word is accepted."""
+    return TaskJudge(task)
+
+
+class CachedJudge:
+    """A judge that remembers its verdicts: for one that does not change its mind while it is
+    used (a session's knowledge does not change while a reward is trained)."""
+
+    def __init__(self, judge: Judge) -> None:
+        self.judge = judge
+        self.verdicts: dict[Word, bool] = {}
+
+    def __call__(self, word: Word) -> bool:
+        return bool(self.many([tuple(word)])[0])
+
+    def many(self, words: Sequence[Word]) -> np.ndarray:
+        new = [w for w in dict.fromkeys(words) if w not in self.verdicts]
+        if new:
+            self.verdicts.update(zip(new, judge_words(new, self.judge).tolist(), strict=True))
+        return np.fromiter((self.verdicts[w] for w in words), dtype=bool, count=len(words))
+
+
+def judge_words(words: Iterable[Word], judge: Judge) -> np.ndarray:
+    """``judge`` on each of ``words``: each distinct word once, all at once where the judge
+    can (a ``many(words)`` method)."""
+    words = list(words)
+    distinct = list(dict.fromkeys(words))
+    many = getattr(judge, "many", None)
+    if many is not None:
+        verdict = dict(zip(distinct, np.asarray(many(distinct), dtype=bool).tolist(), strict=True))
+    else:
+        verdict = {w: bool(judge(w)) for w in distinct}
+    return np.fromiter((verdict[w] for w in words), dtype=bool, count=len(words))
+
+
+def success_ratio(words: Sequence[Word], judge: Judge) -> float:
+    """The fraction of ``words`` that complete the task, as ``judge`` says."""
     if not words:
         return 0.0
-    cache: dict[Word, bool] = {}
-    hits = 0
-    for w in words:
-        v = cache.get(w)
-        if v is None:
-            v = bool(judge(w))
-            cache[w] = v
-        hits += v
-    return hits / len(words)
+    return float(judge_words(words, judge).mean())
+
+
+# -- planning with a learned reward and scoring the policy ------------------------------------
+def policy_on(world: GridMap, memory: Memory, reward: RewardNet | Mapping[str, torch.Tensor],
+              gamma: float, tol: float = 1e-5,
+              warm_q: torch.Tensor | None = None) -> tuple[ProductMDP, np.ndarray]:
+    """The soft-optimal policy of a learned reward on ``world``: its product MDP and the
+    (Z x A) action probabilities.
+
+    ``reward`` is the network or its state dict (what a :class:`~.training.TrainingState`
+    keeps). ``warm_q`` (a training state's ``q``) warm-starts soft VI where the reward was
+    trained; with it and the training tolerance this is the trained policy exactly.
+    """
+    net = reward if isinstance(reward, RewardNet) else _net_from_state(memory, reward)
+    mdp = ProductMDP(world, memory)
+    objective = IRLObjective(Dynamics(mdp), neighbourhoods(world),
+                             torch.from_numpy(memory.features), DemoPairs.from_arrays([]),
+                             gamma=gamma, vi_tol=tol)
+    if warm_q is not None:
+        objective._q = warm_q.clone()
+    return mdp, objective.policy(net).numpy()
+
+
+def _net_from_state(memory: Memory, state: Mapping[str, torch.Tensor]) -> RewardNet:
+    with torch.random.fork_rng(devices=[]):  # the initial weights are overwritten anyway
+        net = RewardNet(memory.feature_dim)
+    net.load_state_dict(state)
+    return net
+
+
+@dataclass(frozen=True)
+class Score:
+    success_ratio: float
+    rollouts: Rollouts
+
+
+def score(mdp: ProductMDP, policy: np.ndarray, judge: Judge, n: int, rng: np.random.Generator,
+          horizon: int | None = None) -> Score:
+    """``n`` rollouts of ``policy`` on ``mdp`` and the fraction whose words ``judge`` accepts."""
+    ro = rollout(mdp, policy, n, rng, horizon)
+    return Score(success_ratio(ro.words, judge), ro)

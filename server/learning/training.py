@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .evaluate import Word, default_horizon, rollout, success_ratio
+from .evaluate import CachedJudge, Word, default_horizon, policy_on, score
 from .irl import DemoPairs, Dynamics, IRLObjective
 from .product import Memory, ProductMDP
 from .reward_net import RewardNet, neighbourhoods
@@ -105,7 +105,8 @@ class Trainer:
         self.world = world
         self.memory = memory
         self.params = params
-        self.judge = judge
+        #: rollout words recur from one evaluation to the next: each is judged once per run
+        self.judge = CachedJudge(judge)
         self.mdp = ProductMDP(world, memory)
         pairs = [self.mdp.project(d.start, list(d.actions)) for d in demos]
         self.demos = DemoPairs.from_arrays([p for p in pairs if len(p[0])])
@@ -126,8 +127,8 @@ class Trainer:
 
     def evaluate(self, policy: torch.Tensor, step: int) -> float:
         rng = np.random.default_rng([self.params.seed, 7, step])
-        ro = rollout(self.mdp, policy.numpy(), self.params.rollouts, rng, self.horizon)
-        return success_ratio(ro.words, self.judge)
+        return score(self.mdp, policy.numpy(), self.judge, self.params.rollouts, rng,
+                     self.horizon).success_ratio
 
     def _snapshot(self) -> None:
         self.state.net_state = {k: v.clone() for k, v in self.net.state_dict().items()}
@@ -180,8 +181,7 @@ class Trainer:
 
 def plan_policy(net: RewardNet, world: GridMap, memory: Memory, gamma: float,
                 tol: float = 1e-5) -> tuple[ProductMDP, torch.Tensor]:
-    """Soft VI with a trained reward on any map: the product MDP and its policy."""
-    mdp = ProductMDP(world, memory)
-    obj = IRLObjective(Dynamics(mdp), neighbourhoods(world), torch.from_numpy(memory.features),
-                       DemoPairs.from_arrays([]), gamma=gamma, vi_tol=tol)
-    return mdp, obj.policy(net)
+    """Soft VI with a trained reward on any map: the product MDP and its policy (a tensor;
+    :func:`~.evaluate.policy_on` is the same with a numpy policy, from a state dict too)."""
+    mdp, policy = policy_on(world, memory, net, gamma, tol)
+    return mdp, torch.from_numpy(policy)

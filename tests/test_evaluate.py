@@ -1,0 +1,80 @@
+"""Tests for server/learning/evaluate.py: judges over rollout words, a learned reward's policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from server.learning.demonstrator import ScriptedDemonstrator
+from server.learning.dfa import load_task, random_dfa
+from server.learning.evaluate import (
+    CachedJudge,
+    judge_words,
+    policy_on,
+    rollout,
+    score,
+    success_ratio,
+    task_judge,
+)
+from server.learning.mapgen import generate_map
+from server.learning.product import dfa_memory
+from server.learning.training import Trainer, TrainingParams, plan_policy
+
+words = st.lists(st.lists(st.integers(0, 3), max_size=8).map(tuple), max_size=40)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 2**32 - 1), words)
+def test_the_vectorised_task_judge_agrees_with_the_dfa(seed, ws):
+    rng = np.random.default_rng(seed)
+    task = random_dfa(int(rng.integers(1, 8)), 4, rng)
+    judge = task_judge(task)
+    expected = [task.first_acceptance(w) is not None for w in ws]
+    assert judge.many(ws).tolist() == expected
+    assert [judge(w) for w in ws] == expected
+    assert judge_words(ws, judge).tolist() == expected
+    assert judge_words(ws, lambda w: task.first_acceptance(w) is not None).tolist() == expected
+    assert success_ratio(ws, judge) == (sum(expected) / len(ws) if ws else 0.0)
+
+
+def test_a_cached_judge_asks_each_word_once():
+    asked: list[tuple[int, ...]] = []
+
+    def judge(w):
+        asked.append(w)
+        return sum(w) % 2 == 0
+
+    cached = CachedJudge(judge)
+    ws = [(0,), (1,), (0,), (1, 1), (1,)]
+    assert cached.many(ws).tolist() == [True, False, True, True, False]
+    assert success_ratio([*ws, (2,)], cached) == 4 / 6
+    assert cached((1, 1)) is True
+    assert asked == [(0,), (1,), (1, 1), (2,)]
+
+
+def test_policy_on_a_trained_state_is_the_trained_policy():
+    """What the conjecture check needs: the policy from the stored state alone, exactly."""
+    torch.set_num_threads(1)
+    world = generate_map(10, 10, seed=3)
+    task = load_task("task1")
+    memory = dfa_memory(task)
+    demos = ScriptedDemonstrator(world, task, 4, seed=0).demonstrate(4)
+    params = TrainingParams(max_steps=6, min_steps=6, eval_every=3, rollouts=20)
+    trainer = Trainer(world, memory, demos, params, task_judge(task))
+    state = trainer.run()
+    expected = Trainer(world, memory, [], params, lambda w: False, state=state).policy().numpy()
+    _, policy = policy_on(world, memory, state.net_state, params.gamma, tol=params.vi_tol,
+                          warm_q=state.q)
+    assert np.array_equal(policy, expected)
+    # with the network itself, on another map: the same as plan_policy
+    other = generate_map(9, 11, seed=4)
+    mdp2, p2 = policy_on(other, memory, trainer.net, params.gamma)
+    _, p3 = plan_policy(trainer.net, other, memory, params.gamma)
+    assert np.array_equal(p2, p3.numpy())
+    # scoring: the rollouts a fresh rng gives, and their success ratio
+    got = score(mdp2, p2, task_judge(task), 30, np.random.default_rng(5))
+    ro = rollout(mdp2, p2, 30, np.random.default_rng(5))
+    assert got.rollouts.words == ro.words
+    assert got.success_ratio == success_ratio(ro.words, task_judge(task))
