@@ -1,22 +1,33 @@
 #!/usr/bin/env bash
 # Create ./.venv with the `atig` command in it. `--dev` adds the test tools (and Chromium
-# for the browser tests, through apt-get when it is missing).
+# for the browser tests, through apt-get when it is missing); `--bench` adds the comparators
+# the benchmarks run against (AALpy, imitation). They combine: `--dev --bench`; on an
+# existing .venv, `--bench` alone adds the comparators to what is there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+extras=()
+dev=0
+for arg in "$@"; do
+  case "$arg" in
+    --dev) extras+=(dev); dev=1 ;;
+    --bench) extras+=(bench) ;;
+    *) echo "usage: bash scripts/setup.sh [--dev] [--bench]" >&2; exit 2 ;;
+  esac
+done
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 # torch first, pinned: the CPU build (anything unpinned may pull a multi-GB CUDA build)
 .venv/bin/python -m pip install --quiet torch==2.13.0
-if [ "${1:-}" = "--dev" ]; then
-  .venv/bin/python -m pip install --quiet -e '.[dev]'
-  if [ ! -x /usr/bin/chromium ] && command -v apt-get >/dev/null 2>&1; then
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
-      || echo "warning: could not install chromium; browser tests will be skipped" >&2
-  fi
+if [ ${#extras[@]} -gt 0 ]; then
+  .venv/bin/python -m pip install --quiet -e ".[$(IFS=,; echo "${extras[*]}")]"
 else
   .venv/bin/python -m pip install --quiet -e .
+fi
+if [ "$dev" = 1 ] && [ ! -x /usr/bin/chromium ] && command -v apt-get >/dev/null 2>&1; then
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+    || echo "warning: could not install chromium; browser tests will be skipped" >&2
 fi
 echo "ready: $(pwd)/.venv/bin/atig"
