@@ -453,3 +453,19 @@ def test_component_graph_cases():
         assert executable(world, word) == reference.executable(world, word), word
         r, o = plan(world, word), reference.plan(world, word)
         assert (r is None) == (o is None) and (r is None or len(r[1]) == len(o[1])), word
+
+
+def test_the_structure_is_per_map_contents_and_evictions_change_no_answer():
+    from server.learning import planner as planner_module
+
+    world = generate_map(12, seed=5)
+    twin = GridMap(world.grid.copy())
+    assert twin.fingerprint == world.fingerprint
+    assert planner_module.planner_for(twin) is planner_module.planner_for(world)
+    other = GridMap(np.where(world.grid == 0, 1, world.grid))
+    assert other.fingerprint != world.fingerprint
+    word = (0, 2, 1)
+    before = plan(world, word)
+    for seed in range(planner_module._MAPS_KEPT + 2):  # push this map's structure out
+        executable(generate_map(8, seed=100 + seed), (0,))
+    assert plan(twin, word) == before

@@ -30,7 +30,7 @@ from .regions import RegionGraph
 from .world import ACTIONS, N_ACTIONS, NO_LABEL, Cell, GridMap, Word
 
 INF = 2**30  # "can't": larger than any path, and INF + 1 still fits int32
-_CACHE_BYTES = 64 * 2**20  # cost-to-go tables kept per map
+_CACHE_BYTES = 16 * 2**20  # cost-to-go tables kept per map (at most _MAPS_KEPT maps)
 _MAPS_KEPT = 8
 
 
