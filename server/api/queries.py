@@ -154,8 +154,9 @@ def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str
             # the query says how many the learner needs (often none: a click is the whole
             # answer); a demonstrator may always give more, up to a few
             cap = max(q.demonstrations_wanted, MORE_DEMONSTRATIONS)
-            if n < q.demonstrations_wanted and q.kind == "demonstrate":
-                raise _unprocessable("a free demonstration needs at least one demonstration")
+            if q.demonstrations_wanted and n < 1:
+                raise _unprocessable(f"this query asks for {q.demonstrations_wanted} "
+                                     "demonstration(s) with a yes: give at least one")
             if n > cap:
                 raise _unprocessable(f"at most {cap} demonstrations per answer, got {n}")
         elif n:

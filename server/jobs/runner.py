@@ -334,15 +334,12 @@ class JobRunner:
                                                    "purpose": purpose})
                     changed = True
                 elif q.status == "obsolete":
-                    q.status = "open"
-                    q.lease_holder = None
-                    q.lease_expires_at = None
-                    changed = True
-            # open questions the session no longer needs (implied since) go away
+                    changed |= self._move_query(s, q.id, "obsolete", "open")
+            # open questions the session no longer needs (implied since) go away; an answer
+            # may arrive meanwhile, so each move is conditional on the status read here
             for key, q in existing.items():
                 if q.status == "open" and key not in keys:
-                    q.status = "obsolete"
-                    changed = True
+                    changed |= self._move_query(s, q.id, "open", "obsolete")
             values: dict[str, Any] = {"answers_seen": max(ctx.fed, default=0)}
             if phase is not None:
                 values.update(status="waiting", phase=phase)
@@ -352,6 +349,15 @@ class JobRunner:
             if phase is not None:
                 add_event(s, job_id, "status", {"status": "waiting", "phase": phase})
         return changed
+
+    @staticmethod
+    def _move_query(s, query_id: str, old: str, new: str) -> bool:
+        """Change a query's status only if it still has ``old`` (one conditional UPDATE).
+        Its lease stays: a query closed and reopened while a demonstrator holds it is still
+        theirs, so nobody else answers it in the meantime."""
+        res = s.execute(update(Query).where(Query.id == query_id, Query.status == old)
+                        .values(status=new))
+        return res.rowcount == 1
 
     def _persist(self, ctx: JobContext, step) -> None:
         sess = ctx.session
@@ -379,9 +385,8 @@ class JobRunner:
                 transition(s, ctx.job_id, status=final,
                            error=None if ok else step.reason, phase="finished: " + step.reason,
                            success_ratio=step.success_ratio)
-                for q in s.scalars(select(Query).where(Query.job_id == ctx.job_id,
-                                                       Query.status == "open")):
-                    q.status = "obsolete"
+                s.execute(update(Query).where(Query.job_id == ctx.job_id, Query.status == "open")
+                          .values(status="obsolete"))
                 add_event(s, ctx.job_id, "finished", {"status": final,
                           "success_ratio": step.success_ratio, "reason": step.reason,
                           "effort": job_effort(s, ctx.job_id).to_dict(),
