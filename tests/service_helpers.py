@@ -171,3 +171,66 @@ def in_and_out(world, symbols: int) -> tuple[list[int], list[str]]:
                 if n != (r, c) and world.label(n) is None:
                     return [r, c], [a, back[a]] * (symbols - 1)
     raise ValueError("no region with an unlabelled neighbour on this map")
+
+
+class HealthWatch:
+    """Samples ``/api/health`` latency and the server's VmHWM every ``interval`` s from a
+    separate process (so the test's own work cannot skew the figures) until the block
+    ends, or ``max_s`` seconds at most."""
+
+    def __init__(self, srv: ServeProcess, interval: float = 0.02, max_s: float = 90.0) -> None:
+        self.args = [sys.executable, __file__, "--watch", srv.url, str(srv.pid), str(interval),
+                     str(max_s)]
+        self.latencies: list[float] = []
+        self.errors: list[str] = []
+        self.peak_kb = 0
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> HealthWatch:
+        self.proc = subprocess.Popen(self.args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True)
+        assert self.proc.stdout is not None
+        assert self.proc.stdout.readline().strip() == "started"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        assert self.proc is not None
+        out, _ = self.proc.communicate("stop\n", timeout=30)
+        import json
+
+        got = json.loads(out)
+        self.latencies, self.errors, self.peak_kb = got["latencies"], got["errors"], got["peak_kb"]
+
+    @property
+    def p99(self) -> float:
+        ordered = sorted(self.latencies)
+        return ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
+
+
+def _watch(url: str, pid: int, interval: float, max_s: float) -> None:
+    import json
+    import select as _select
+
+    latencies: list[float] = []
+    errors: list[str] = []
+    peak = 0
+    deadline = time.monotonic() + max_s
+    print("started", flush=True)
+    with httpx.Client(base_url=url, timeout=5) as c:
+        while time.monotonic() < deadline and not _select.select([sys.stdin], [], [], 0)[0]:
+            t0 = time.perf_counter()
+            try:
+                if c.get("/api/health").status_code != 200:
+                    errors.append("health not 200")
+            except httpx.HTTPError as exc:
+                errors.append(repr(exc))
+            latencies.append(time.perf_counter() - t0)
+            with open(f"/proc/{pid}/status") as f:
+                peak = max([peak] + [int(line.split()[1]) for line in f
+                                     if line.startswith("VmHWM:")])
+            time.sleep(interval)
+    print(json.dumps({"latencies": latencies, "errors": errors, "peak_kb": peak}))
+
+
+if __name__ == "__main__" and len(sys.argv) == 6 and sys.argv[1] == "--watch":
+    _watch(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5]))

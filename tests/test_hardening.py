@@ -14,14 +14,20 @@ import json
 import re
 import select
 import socket
-import threading
 import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
-from service_helpers import ServeProcess, in_and_out, raw_request, read_response, status_of
+from service_helpers import (
+    HealthWatch,
+    ServeProcess,
+    in_and_out,
+    raw_request,
+    read_response,
+    status_of,
+)
 from sqlalchemy import create_engine, text
 
 from server.learning.planner import plan
@@ -310,20 +316,27 @@ def test_a_cancel_interrupts_a_long_learning_step_within_a_second(serve):
 
 
 # -- 5. 422 amplification ---------------------------------------------------------------------
-def test_a_large_invalid_body_gets_a_short_422(shared):
-    body = json.dumps({"accepted": True, "demonstrations": [
-        {"start": [0, 0], "actions": [{}] * 99_000}]}).encode()
-    assert len(body) < 1 << 20
-    t0 = time.monotonic()
-    r = httpx.post(f"{shared.url}/api/queries/nope/answer", content=body, timeout=30,
-                   headers={"Authorization": f"Bearer {shared.token}",
-                            "Content-Type": "application/json"})
-    elapsed = time.monotonic() - t0
+def test_a_large_invalid_body_gets_a_short_quick_422(shared):
+    url = f"{shared.url}/api/queries/nope/answer"
+    auth = {"Authorization": f"Bearer {shared.token}", "Content-Type": "application/json"}
+    # 99,000 bad items of a list; 60,000 unknown fields: a few errors, not one per item
+    for body in ({"accepted": True, "demonstrations": [{"start": [0, 0], "actions": [{}] * 99_000}]},
+                 {"accepted": True, **{f"k{i}": 0 for i in range(60_000)}}):
+        raw = json.dumps(body).encode()
+        assert len(raw) < 1 << 20
+        t0 = time.monotonic()
+        r = httpx.post(url, content=raw, timeout=30, headers=auth)
+        elapsed = time.monotonic() - t0
+        assert r.status_code == 422, r.text[:300]
+        assert len(r.content) < 5_000 and len(r.json()["detail"]) <= 20, len(r.content)
+        assert elapsed < 1.0, elapsed
+    # more errors than 20 (every job parameter wrong): the first 20, and how many there were
+    params = httpx.get(f"{shared.url}/openapi.json").json()["components"]["schemas"]["JobParams"]
+    body = {"map_id": "m", "params": {k: "wrong" for k in params["properties"]}}
+    r = httpx.post(f"{shared.url}/api/jobs", json=body, headers=auth, timeout=30)
     assert r.status_code == 422
-    assert len(r.content) < 10_000, len(r.content)
     d = r.json()
-    assert len(d["detail"]) == 20 and d["error_count"] == 99_000
-    assert elapsed < 2.0, elapsed
+    assert len(d["detail"]) == 20 and d["error_count"] > 20, d
 
 
 # -- 6. the small ones ------------------------------------------------------------------------
@@ -446,46 +459,6 @@ def test_event_streams_are_limited_per_token(serve):
 
 
 # -- the bounded abuse run ----------------------------------------------------------------------
-class Watch:
-    """Samples ``/api/health`` latency and the server's VmHWM until stopped (at most 90 s)."""
-
-    def __init__(self, srv: ServeProcess) -> None:
-        self.srv = srv
-        self.latencies: list[float] = []
-        self.errors: list[str] = []
-        self.peak_kb = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        deadline = time.monotonic() + 90
-        with httpx.Client(base_url=self.srv.url, timeout=5) as c:
-            while not self._stop.is_set() and time.monotonic() < deadline:
-                t0 = time.perf_counter()
-                try:
-                    ok = c.get("/api/health").status_code == 200
-                except httpx.HTTPError as exc:
-                    ok = False
-                    self.errors.append(repr(exc))
-                self.latencies.append(time.perf_counter() - t0)
-                if not ok:
-                    self.errors.append("health not 200")
-                self.peak_kb = max(self.peak_kb, self.srv.status_kb("VmHWM"))
-                self._stop.wait(0.02)
-
-    def __enter__(self) -> Watch:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(timeout=10)
-
-    @property
-    def p99(self) -> float:
-        return float(np.percentile(self.latencies, 99))
-
-
 def test_abuse_leaves_memory_latency_and_stored_data_alone(serve, admin_token):
     srv = serve()
     admin = srv.client()
@@ -494,12 +467,18 @@ def test_abuse_leaves_memory_latency_and_stored_data_alone(serve, admin_token):
     jobs = [admin.create_job(m["id"]) for _ in range(5)]
     leases = [srv.client(j["demonstrator_token"]).lease(j["id"], wait=30) for j in jobs]
     assert all(q is not None and q.kind == "demonstrate" for q in leases)
-    time.sleep(0.5)
-    before = counts(srv)
     token = jobs[0]["demonstrator_token"]
     answer_path = f"/api/queries/{leases[0].id}/answer"
+    # warm up: each route builds its validators on first use (a one-off 0.1-0.2 s)
+    assert httpx.post(f"{srv.url}{answer_path}", json={"accepted": 1},
+                      headers={"Authorization": f"Bearer {token}"}).status_code == 422
+    with httpx.stream("GET", f"{srv.url}/api/jobs/{jobs[0]['id']}/events", timeout=5,
+                      headers={"Authorization": f"Bearer {token}"}) as r:
+        assert r.status_code == 200
+    time.sleep(0.5)
+    before = counts(srv)
     t_start = time.monotonic()
-    with Watch(srv) as watch:
+    with HealthWatch(srv) as watch:
         time.sleep(0.5)
         # oversized and mis-framed bodies (20 MiB offered each time)
         blob = chunked(b" " * (20 << 20), size=1 << 20)

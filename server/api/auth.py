@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.concurrency import run_in_threadpool
 
 from ..db.models import Job, Secret
 
@@ -81,8 +82,8 @@ def authenticate(db, token: str) -> Principal | None:
     return None
 
 
-def principal(request: Request,
-              cred: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:
+async def principal(request: Request,
+                    cred: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:
     """The caller, from the request gate's lookup (or, without the gate, looked up here)."""
     found = request.scope.get(PRINCIPAL_SCOPE_KEY)
     if isinstance(found, Principal):
@@ -90,7 +91,7 @@ def principal(request: Request,
     if cred is None or not cred.credentials:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing bearer token",
                             headers={"WWW-Authenticate": "Bearer"})
-    who = authenticate(request.app.state.db, cred.credentials)
+    who = await run_in_threadpool(authenticate, request.app.state.db, cred.credentials)
     if who is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown token",
                             headers={"WWW-Authenticate": "Bearer"})

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import base64
 import io
-from collections.abc import AsyncIterator, Iterator
+import re
+from collections.abc import AsyncIterator
 from typing import Annotated
 
 import numpy as np
@@ -13,6 +14,7 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Requ
 from fastapi.responses import Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from sqlalchemy import func, select
+from starlette.concurrency import run_in_threadpool
 
 from ..db.models import (
     AnswerRow,
@@ -48,6 +50,8 @@ from .schemas import (
 from .streams import EventHub, StreamLimitReached
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"], responses=ERRORS)
+#: what a Last-Event-ID may hold (the id of an event: its digits)
+EVENT_ID = r"^[0-9]{1,19}$"
 #: routes about jobs in general that don't sit under /api/jobs/{job_id}
 defaults_router = APIRouter(prefix="/api", tags=["jobs"], responses=ERRORS)
 
@@ -270,24 +274,25 @@ def evaluate(job_id: IdPath, body: EvaluationIn, request: Request,
                          "the source job's learned DFA", results=results, mean=mean)
 
 
-def _events_from(job_id: IdPath, request: Request, who: Principal = Depends(principal),
-                 last_event_id: str | None = Header(None, alias="Last-Event-ID"),
-                 after: int | None = Query(None, ge=0, le=MAX_DB_INT,
-                                           description="resume after this event id"),
-                 ) -> Iterator[int]:
+async def _events_from(job_id: IdPath, request: Request, who: Principal = Depends(principal),
+                       last_event_id: str = Header(
+                           "", alias="Last-Event-ID", json_schema_extra={"pattern": EVENT_ID},
+                           description="resume after this event id (what the last event "
+                                       "carried)"),
+                       after: int = Query(0, ge=0, le=MAX_DB_INT,
+                                          description="resume after this event id"),
+                       ) -> AsyncIterator[int]:
     """Checks made before the stream starts (so they can still answer 4xx), and one of the
-    token's stream slots, held until the stream ends."""
+    token's stream slots, held until the stream ends (taken first: a token over its quota
+    costs no database work)."""
     who.require_job(job_id)
-    with db_of(request).session() as s:
-        get_job(s, job_id)
-    start = after or 0
-    if last_event_id is not None:
-        text = last_event_id.strip()
-        if not text.isdigit() or int(text) > MAX_DB_INT:
+    start = after
+    if last_event_id.strip():  # empty: no id yet
+        if not re.fullmatch(EVENT_ID, last_event_id.strip()):
             raise HTTPException(status.HTTP_400_BAD_REQUEST,
-                                "Last-Event-ID must be an event id (an integer from 0 to "
-                                f"{MAX_DB_INT})")
-        start = max(start, int(text))
+                                "Last-Event-ID must be an event id (digits, at most 19)")
+        # an id past every stored one resumes after all of them
+        start = max(start, min(int(last_event_id), MAX_DB_INT))
     hub: EventHub = request.app.state.events
     limit = settings_of(request).max_streams_per_token
     try:
@@ -297,9 +302,15 @@ def _events_from(job_id: IdPath, request: Request, who: Principal = Depends(prin
                             f"this token already holds {limit} open event streams (the limit); "
                             "close one first", headers={"Retry-After": "5"}) from None
     try:
+        await run_in_threadpool(_job_exists, db_of(request), job_id)
         yield start
     finally:
         hub.release(who.name)
+
+
+def _job_exists(db, job_id: str) -> None:
+    with db.session() as s:
+        get_job(s, job_id)
 
 
 @router.get("/{job_id}/events", summary="Server-Sent Events of the job's progress",

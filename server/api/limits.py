@@ -8,7 +8,10 @@
   (``FastAPI(max_body_size=...)``), whose 413 the app's handler answers as JSON.
 * Authentication: an ``/api`` call (other than ``/api/health``) without a known bearer token
   gets 401 before a byte of its body is read; the principal found is handed to the
-  :func:`~server.api.auth.principal` dependency, so the token is looked up once.
+  :func:`~server.api.auth.principal` dependency, so the token is looked up once. Tokens
+  once found are remembered by digest (a token never changes what it stands for while the
+  process runs: the admin token is set at start, a job's at its creation), so a known
+  token costs no database query.
 
 Every refusal is JSON ``{"detail": ...}``; the server then closes the connection (the
 unread body is never drained).
@@ -22,10 +25,12 @@ from collections.abc import Callable
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from .auth import PRINCIPAL_SCOPE_KEY, Principal
+from .auth import PRINCIPAL_SCOPE_KEY, Principal, digest
 
 #: paths under /api that need no token
 OPEN_API_PATHS = frozenset({"/api/health"})
+#: how many known tokens the gate remembers (all are forgotten when it is full)
+KNOWN_TOKENS = 10_000
 
 
 async def refuse(send: Send, code: int, detail: str,
@@ -51,6 +56,7 @@ class RequestGate:
         self.app = app
         self.max_bytes = max_bytes
         self.authenticate = authenticate
+        self._known: dict[str, Principal] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -96,4 +102,12 @@ class RequestGate:
         token = token.strip()
         if scheme.lower() != "bearer" or not token or len(token) > 512:
             return None
-        return await run_in_threadpool(self.authenticate, token)
+        key = digest(token)
+        who = self._known.get(key)
+        if who is None:
+            who = await run_in_threadpool(self.authenticate, token)
+            if who is not None:
+                if len(self._known) >= KNOWN_TOKENS:
+                    self._known.clear()
+                self._known[key] = who
+        return who

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Any, Literal
+from types import UnionType
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
@@ -23,8 +24,56 @@ def _utc(v: dt.datetime) -> dt.datetime:
 UTCDatetime = Annotated[dt.datetime, AfterValidator(_utc)]
 
 
+def _int_depth(tp: Any) -> int | None:
+    """0 for an int annotation, 1 for a list of ints, 2 for a list of lists (Optional and
+    Annotated see through); None for anything else."""
+    origin = get_origin(tp)
+    if origin is Annotated:
+        return _int_depth(get_args(tp)[0])
+    if tp is int:
+        return 0
+    if origin in (Union, UnionType):
+        depths = {_int_depth(a) for a in get_args(tp) if a is not type(None)}
+        return depths.pop() if len(depths) == 1 else None
+    if origin is list:
+        inner = _int_depth(get_args(tp)[0])
+        return None if inner is None else inner + 1
+    return None
+
+
+def _integral(v: Any, depth: int) -> Any:
+    """An integral float (JSON's 135.0, an integer to JSON Schema) as an int; else as is."""
+    if depth == 0:
+        return int(v) if isinstance(v, float) and v.is_integer() and abs(v) <= 2**53 else v
+    return [_integral(x, depth - 1) for x in v] if isinstance(v, list) else v
+
+
 class StrictModel(BaseModel):
+    """A request body: strict types ("3" is no int, 0 no bool; 135.0 is JSON's 135), no
+    unknown fields, lists checked up to their first error (so a large invalid body costs one
+    error per list, not one per item)."""
+
     model_config = ConfigDict(strict=True, extra="forbid")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _json_body(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        # one error for all unknown fields, however many (not one error each)
+        known = {f.alias or name: f for name, f in cls.model_fields.items()}
+        unknown = [k for k in data if k not in known]
+        if unknown:
+            shown = ", ".join(repr(str(k)[:40]) for k in unknown[:5])
+            more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+            raise ValueError(f"unknown field(s) {shown}{more}; the fields are: "
+                             f"{', '.join(sorted(known))}")
+        out = dict(data)
+        for key, f in known.items():
+            depth = _int_depth(f.annotation)
+            if key in out and depth is not None:
+                out[key] = _integral(out[key], depth)
+        return out
 
 
 class ErrorOut(BaseModel):
@@ -57,14 +106,23 @@ class GenerateSpec(StrictModel):
     seed: int = Field(0, ge=0, le=2**31 - 1)
 
 
-Row = Annotated[list[Annotated[int, Field(ge=0, le=5)]], Field(min_length=1, max_length=MAX_SIZE)]
+Row = Annotated[list[Annotated[int, Field(ge=0, le=5)]],
+               Field(min_length=1, max_length=MAX_SIZE, fail_fast=True)]
+
+
+def _one_of(*branches: dict[str, Any]) -> dict[str, Any]:
+    return {"oneOf": list(branches)}
 
 
 class MapCreate(StrictModel):
     """Exactly one of ``generate`` and ``grid`` (rows of equal length, object ids 0..5)."""
 
+    model_config = ConfigDict(json_schema_extra=_one_of(
+        {"required": ["generate"], "properties": {"generate": {"type": "object"}}},
+        {"required": ["grid"], "properties": {"grid": {"type": "array"}}}))
+
     generate: GenerateSpec | None = None
-    grid: list[Row] | None = Field(None, min_length=1, max_length=MAX_SIZE)
+    grid: list[Row] | None = Field(None, min_length=1, max_length=MAX_SIZE, fail_fast=True)
     slip: float = Field(0.0, ge=0.0, lt=1.0)
 
     @model_validator(mode="after")
@@ -189,14 +247,15 @@ class LeaseOut(BaseModel):
 
 
 class DemonstrationIn(StrictModel):
-    start: list[int] = Field(min_length=2, max_length=2)
-    actions: list[ActionName] = Field(max_length=100_000)
+    start: list[int] = Field(min_length=2, max_length=2, fail_fast=True)
+    actions: list[ActionName] = Field(max_length=100_000, fail_fast=True)
 
 
 class AnswerIn(StrictModel):
     accepted: bool
     completed_at: int | None = Field(None, ge=0, le=2**31 - 1)
-    demonstrations: list[DemonstrationIn] = Field(default_factory=list, max_length=200)
+    demonstrations: list[DemonstrationIn] = Field(default_factory=list, max_length=200,
+                                                  fail_fast=True)
     #: a yes to the empty word ("complete before any subgoal") is taken only when confirmed
     confirmed: bool = Field(False, description="true confirms an answer the server asks to "
                             "confirm: a yes to the empty word (the task complete before any "
@@ -238,7 +297,14 @@ class DemonstrationOut(BaseModel):
 
 # -- evaluation ----------------------------------------------------------------------------------
 class EvaluationIn(StrictModel):
-    maps: list[str] = Field(default_factory=list, max_length=20)
+    """Maps by id, or ``count`` generated ones (``generate`` gives the first seed), or both."""
+
+    model_config = ConfigDict(json_schema_extra={"anyOf": [
+        {"required": ["maps"], "properties": {"maps": {"minItems": 1}}},
+        {"required": ["generate", "count"],
+         "properties": {"generate": {"type": "object"}, "count": {"minimum": 1}}}]})
+
+    maps: list[str] = Field(default_factory=list, max_length=20, fail_fast=True)
     generate: GenerateSpec | None = None
     count: int = Field(0, ge=0, le=20)
     rollouts: int = Field(200, ge=10, le=5000)

@@ -154,7 +154,8 @@ class StepGuard:
                             f"{self.budget.seconds:g} s (setting ATIG_STEP_TIME_BUDGET_S)")
                     elif rss and step.rss0 and rss - step.rss0 > limit:
                         step.error = BudgetExceeded(
-                            f"{step.label} grew the server's memory past its budget of "
+                            f"{step.label} ran past its memory budget: the server grew by "
+                            f"{(rss - step.rss0) / 2**20:.0f} MiB, more than "
                             f"{limit / 2**20:g} MiB (setting ATIG_STEP_MEMORY_BUDGET_MB)")
                     else:
                         continue
