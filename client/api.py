@@ -30,6 +30,8 @@ class Lease:
     lease_expires_at: str
     purpose: str
     reason: str | None = None
+    #: where a free demonstration should start, if the learner suggests a cell
+    start: tuple[int, int] | None = None
 
 
 class AtigClient:
@@ -150,7 +152,7 @@ class AtigClient:
         d = r.json()
         return Lease(d["id"], d["seq"], d["kind"], None if d["word"] is None else tuple(d["word"]),
                      d["demonstrations_wanted"], d["lease_expires_at"], d["purpose"],
-                     d.get("reason"))
+                     d.get("reason"), tuple(d["start"]) if d.get("start") else None)
 
     def answer(self, query_id: str, accepted: bool, completed_at: int | None = None,
                demonstrations: list[dict[str, Any]] | None = None) -> dict[str, Any]:

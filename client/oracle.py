@@ -56,7 +56,7 @@ class ScriptedOracle:
         demo = self._world()
         n = lease.demonstrations_wanted
         if lease.kind == "demonstrate":
-            demos = demo.demonstrate(max(n, 1), key=lease.seq)
+            demos = demo.demonstrate(max(n, 1), key=lease.seq, start=lease.start)
             body = {"accepted": True, "demonstrations": [demo_json(d) for d in demos]}
         else:
             ans, demos = demo.answer(lease.word or (), n)

@@ -89,8 +89,8 @@ class SlipsOn:
             return Answer(w, not ans.accepted), []
         return ans, demos
 
-    def demonstrate(self, n=None):
-        return self.truth.demonstrate(n)
+    def demonstrate(self, n=None, start=None):
+        return self.truth.demonstrate(n, start=start)
 
 
 @pytest.mark.parametrize("task_name", ["task1", "task3"])
@@ -206,3 +206,38 @@ def test_over_http_a_noisy_oracle_a_job_with_default_params_and_its_effort(live_
         assert final["error"]
     kinds = [k for _, k, _ in admin.events(job["id"])]
     assert "effort" in kinds and kinds[-1] == "finished"
+
+
+# -- demonstrations only where learning needs them -----------------------------------------------
+WEAK = AtigParams(training=TrainingParams(max_steps=6, min_steps=6, learning_rate=2e-3), seed=0)
+
+
+def test_a_failing_policy_asks_for_demonstrations_from_where_it_fails_and_retrains(world):
+    task = load_task("task3")
+    d = ScriptedDemonstrator(world, task, seed=1)
+    session = AtigSession(world, WEAK)
+    starts = []
+    original = d.demonstrate
+
+    def demonstrate(n=None, key=None, start=None):
+        starts.append(start)
+        return original(n, key, start)
+
+    d.demonstrate = demonstrate
+    result = run_atig(world, d, WEAK, session=session)
+    assert not result.succeeded  # six tiny steps can't learn it: an honest failure
+    assert result.free_demonstrations == WEAK.max_free_demonstrations
+    assert starts[0] is None and all(s is not None for s in starts[1:])
+    first = result.demonstrations[1]
+    assert tuple(first.start) == starts[1], "the demonstration starts where it was asked to"
+    used = [it["demonstrations_used"] for it in result.iterations]
+    assert used == sorted(used) and used[-1] == WEAK.max_free_demonstrations  # retrained each time
+    assert len(session.agreements) == WEAK.max_free_demonstrations - 1
+
+
+def test_no_more_demonstrations_once_the_policy_already_does_what_they_show(world):
+    task = load_task("task3")
+    params = replace(WEAK, demonstration_agreement=0.0)  # any agreement counts as "nothing new"
+    result = run_atig(world, ScriptedDemonstrator(world, task, seed=1), params)
+    assert result.free_demonstrations == 2  # the first, one more, then it stops asking
+    assert not result.succeeded

@@ -67,7 +67,7 @@ def _lease_once(db, job_id: str, holder: str, ttl: float, gated: bool) -> LeaseO
 
 def _lease_out(q: QueryRow) -> LeaseOut:
     return LeaseOut(id=q.id, seq=q.seq, kind=q.kind, word=q.word,
-                    demonstrations_wanted=q.demonstrations_wanted,
+                    demonstrations_wanted=q.demonstrations_wanted, start=q.start,
                     lease_expires_at=q.lease_expires_at, purpose=q.purpose, reason=q.reason)
 
 

@@ -167,6 +167,9 @@ class JobParams(StrictModel):
     demonstrations_per_request: int = Field(_S.demonstrations_per_request, ge=1, le=50,
                                             description="demonstrations asked per free request")
     max_free_demonstrations: int = Field(_S.max_free_demonstrations, ge=1, le=20)
+    demonstration_agreement: float = Field(_S.demonstration_agreement, ge=0.0, le=1.0, description=(
+        "no more demonstrations are asked once the policy already takes a new one's actions "
+        "with this mean probability"))
     kappa: float = Field(_S.kappa, ge=0.0, le=1.0,
                          description="a job succeeds only with a final success ratio above it")
     max_iterations: int = Field(_S.max_iterations, ge=1, le=50)
@@ -241,6 +244,8 @@ class LeaseOut(BaseModel):
     kind: Literal["membership", "demonstrate", "confirm"]
     word: list[int] | None
     demonstrations_wanted: int
+    #: a free demonstration the learner would like to start here ([row, col]); a suggestion
+    start: list[int] | None = None
     lease_expires_at: UTCDatetime
     purpose: str
     reason: str | None = None

@@ -104,6 +104,8 @@ class Query(Base):
     purpose: Mapped[str] = mapped_column(String(128), default="")
     reason: Mapped[str | None] = mapped_column(Text, nullable=True)
     demonstrations_wanted: Mapped[int] = mapped_column(Integer, default=0)
+    #: for a free demonstration: the [row, col] the learner would like it to start from
+    start: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
     #: "open" | "answered" | "obsolete"
     status: Mapped[str] = mapped_column(String(16), default="open")
     lease_holder: Mapped[str | None] = mapped_column(String(128), nullable=True)

@@ -302,8 +302,12 @@ class JobRunner:
         and mark every answer fed so far as acted on — in one transaction."""
         job_id = ctx.job_id
         wanted: list[tuple[str, str, list[int] | None, str, str | None, int]] = []
+        start = None
         if isinstance(step, AskDemonstration):
-            wanted.append((f"d:{step.index}", "demonstrate", None, "free demonstration", None,
+            start = list(step.start) if step.start is not None else None
+            reason = None if start is None else (
+                f"the policy fails from row {start[0]}, column {start[1]}: start there if you can")
+            wanted.append((f"d:{step.index}", "demonstrate", None, "free demonstration", reason,
                            step.demonstrations_wanted))
             phase = "waiting for a demonstration"
         elif isinstance(step, AskMembership):
@@ -329,7 +333,8 @@ class JobRunner:
                 if q is None:
                     seq += 1
                     s.add(Query(job_id=job_id, seq=seq, kind=kind, key=key, word=word,
-                                purpose=purpose, reason=reason, demonstrations_wanted=n))
+                                purpose=purpose, reason=reason, demonstrations_wanted=n,
+                                start=start if kind == "demonstrate" else None))
                     add_event(s, job_id, "query", {"key": key, "kind": kind, "word": word,
                                                    "purpose": purpose})
                     changed = True

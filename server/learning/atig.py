@@ -33,7 +33,7 @@ from .evaluate import Word, rollout, success_ratio
 from .knowledge import Answer, Conflict, Knowledge
 from .lstar import Conjecture, LStar, Questions
 from .planner import executable
-from .product import Memory, dfa_memory, memoryless, visited_bits
+from .product import Memory, ProductMDP, dfa_memory, memoryless, visited_bits
 from .training import Demonstration, Trainer, TrainingParams, TrainingState
 from .votes import MAX_VOTES, Ballot
 from .world import N_SYMBOLS, GridMap, replay
@@ -57,6 +57,9 @@ class AtigParams:
     explore_temperature: float = 3.0
     max_check_questions: int = 30
     max_free_demonstrations: int = 3
+    #: a requested demonstration whose actions the current policy already takes with at least
+    #: this mean probability would barely move the reward: no more are asked for
+    demonstration_agreement: float = 0.9
     search_questions: int = 20
     seed: int = 0
 
@@ -86,6 +89,8 @@ class AskDemonstration:
 
     index: int
     demonstrations_wanted: int
+    #: where the learner would like it to start (a cell from which the policy fails), or None
+    start: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -146,6 +151,8 @@ class Iteration:
     #: the words the conjecture check handed out; all are waited for before judging, so the
     #: outcome does not depend on how many answers had arrived when the session looked
     check_asked: list[Word] = field(default_factory=list)
+    #: how many demonstrations the training used (more arriving later means training again)
+    demonstrations_used: int = 0
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -159,6 +166,7 @@ class Iteration:
             "counterexample_source": self.counterexample.source if self.counterexample else None,
             "questions_before": self.questions_before,
             "check_questions": self.check_questions,
+            "demonstrations_used": self.demonstrations_used,
         }
 
 
@@ -194,6 +202,10 @@ class AtigSession:
         self._believed: list[Answer] = []
         #: words checked by :meth:`_audit`
         self.audited: set[Word] = set()
+        #: for each demonstration asked for after training: the mean probability the policy
+        #: trained before it gave its actions (how much it told the learner that was new)
+        self.agreements: list[float] = []
+        self._policies: dict[int, tuple[ProductMDP, np.ndarray, int]] = {}
         self.questions = 0  # membership answers received from the demonstrator
         self.searched = False
         self.search_asked: list[Word] = []
@@ -221,6 +233,10 @@ class AtigSession:
     def receive_free_demonstrations(self, demos: Sequence[Demonstration]) -> None:
         """Free demonstrations: each one's event word completes the task."""
         self.free_requested += 1
+        last = self.iterations[-1] if self.iterations else None
+        if self.free_requested > 1 and last is not None and last.hypothesis is not None \
+                and last.training is not None and last.training.done and demos:
+            self.agreements.append(self._agreement(last, demos))
         for d in demos:
             word = replay(self.world, d.start, list(d.actions)).word
             self.demonstrations.append((d, word))
@@ -268,6 +284,43 @@ class AtigSession:
                      and (c := self.knowledge.record(beliefs[i])) is not None]
         self.learner.rebuild()
         return conflicts
+
+    def _demonstrations_help(self) -> bool:
+        """Whether another demonstration would still change the learned reward: not once the
+        last one asked for was what the policy already does (the MaxEnt gradient is the
+        demonstrations' occupancy minus the policy's, so a demonstration the policy predicts
+        adds almost nothing to it)."""
+        return not self.agreements or self.agreements[-1] < self.params.demonstration_agreement
+
+    def _policy(self, it: Iteration) -> tuple[ProductMDP, np.ndarray, int]:
+        """The iteration's trained soft policy on the training map (cached)."""
+        hit = self._policies.get(it.index)
+        if hit is None:
+            assert it.training is not None and it.hypothesis is not None
+            trainer = Trainer(self.world, dfa_memory(it.hypothesis), [], self.params.training,
+                              judge=lambda w: False, state=it.training)
+            hit = (trainer.mdp, trainer.policy().numpy(), trainer.horizon)
+            self._policies[it.index] = hit
+        return hit
+
+    def _agreement(self, it: Iteration, demos: Sequence[Demonstration]) -> float:
+        mdp, pol, _ = self._policy(it)
+        probs = [pol[z, a] for d in demos for z, a in zip(*mdp.project(d.start, list(d.actions)),
+                                                          strict=True)]
+        return float(np.mean(probs)) if probs else 1.0
+
+    def _weak_start(self, it: Iteration) -> tuple[int, int] | None:
+        """A start cell of a failing rollout of the iteration's policy (the first one)."""
+        if it.training is None or it.hypothesis is None:
+            return None
+        mdp, pol, horizon = self._policy(it)
+        rng = np.random.default_rng([self.params.seed, 13, it.index])
+        ro = rollout(mdp, pol, self.params.check_rollouts, rng, horizon)
+        judge = self.judge(it.hypothesis)
+        for w, c in zip(ro.words, ro.starts, strict=True):
+            if not judge(w):
+                return self.world.cell(int(c))
+        return None
 
     def _audit(self) -> bool:
         """Before a hypothesis is final, and only once this demonstrator has been seen to make
@@ -330,6 +383,7 @@ class AtigSession:
             if it.training is None or not it.training.done:
                 if it.index >= p.max_iterations:
                     return self._finish(hyp, it, "iteration budget spent")
+                it.demonstrations_used = len(self.training_demonstrations())
                 return Train(it.index, hyp, dfa_memory(hyp))
             step = self._check(it)
             if step is not None:
@@ -341,8 +395,9 @@ class AtigSession:
                 if self._audit():
                     return self.next()
                 return self._finish(hyp, it, "success ratio above kappa, no counterexample found")
-            if self.free_requested < p.max_free_demonstrations:
-                return AskDemonstration(self.free_requested, p.demonstrations_per_request)
+            if self.free_requested < p.max_free_demonstrations and self._demonstrations_help():
+                return AskDemonstration(self.free_requested, p.demonstrations_per_request,
+                                        self._weak_start(it))
             step = self._search(hyp, it)
             if step is not None:
                 return step
@@ -385,7 +440,10 @@ class AtigSession:
     def _iteration_for(self, hyp: DFA) -> Iteration:
         if self.iterations and not self.iterations[-1].closed:
             last = self.iterations[-1]
-            if last.hypothesis is not None and last.hypothesis.equivalent(hyp):
+            more = len(self.training_demonstrations()) > last.demonstrations_used
+            trained = last.training is not None and last.training.done
+            if last.hypothesis is not None and last.hypothesis.equivalent(hyp) and \
+                    not (trained and more):
                 return last
             last.closed = True
         it = Iteration(len(self.iterations), hyp, questions_before=self.questions)
@@ -422,15 +480,12 @@ class AtigSession:
         cached = self._check_cache.get(it.index)
         if cached is not None:
             return cached
-        trainer = Trainer(self.world, dfa_memory(it.hypothesis), [], self.params.training,
-                          judge=lambda w: False, state=it.training)
-        pol = trainer.policy().numpy()
-        mdp = trainer.mdp
+        mdp, pol, horizon = self._policy(it)
         rng = np.random.default_rng([self.params.seed, 11, it.index])
-        own = rollout(mdp, pol, self.params.check_rollouts, rng, trainer.horizon).words
-        hot = rollout(mdp, pol, self.params.explore_rollouts, rng, trainer.horizon,
+        own = rollout(mdp, pol, self.params.check_rollouts, rng, horizon).words
+        hot = rollout(mdp, pol, self.params.explore_rollouts, rng, horizon,
                       temperature=self.params.explore_temperature).words
-        dev = rollout(mdp, pol, self.params.explore_rollouts, rng, trainer.horizon,
+        dev = rollout(mdp, pol, self.params.explore_rollouts, rng, horizon,
                       deviate=True).words
         seen: dict[Word, str] = {}
         for words, src in ((own, "policy rollout"), (dev, "exploration (forced deviation)"),
@@ -531,6 +586,7 @@ class AtigSession:
             "free_requested": self.free_requested,
             "searched": self.searched,
             "audited": [list(w) for w in sorted(self.audited)],
+            "agreements": self.agreements,
             "checks": [[list(w), n] for w, n in self.ballot.checks.items()],
             "check_reasons": [[list(w), r] for w, r in self.check_reasons.items()],
             "search_asked": [list(w) for w in self.search_asked],
@@ -547,7 +603,8 @@ class AtigSession:
                   "iteration": it.counterexample.iteration},
                  "check_questions": it.check_questions,
                  "check_asked": [list(w) for w in it.check_asked],
-                 "questions_before": it.questions_before, "closed": it.closed}
+                 "questions_before": it.questions_before, "closed": it.closed,
+                 "demonstrations_used": it.demonstrations_used}
                 for it in self.iterations],
             "asked_for": [[list(w), p] for w, p in self.asked_for.items()],
             "finished": None if self._finished is None else {
@@ -577,6 +634,7 @@ class AtigSession:
         s.free_requested = max(s.free_requested, int(ledger.get("free_requested", 0)))
         s.searched = bool(ledger.get("searched", False))
         s.audited = {tuple(w) for w in ledger.get("audited", [])}
+        s.agreements = [float(x) for x in ledger.get("agreements", [])]
         for w, n in ledger.get("checks", []):
             s.ballot.checks[tuple(w)] = max(s.ballot.checks.get(tuple(w), 0), int(n))
         for w, r in ledger.get("check_reasons", []):
@@ -596,7 +654,7 @@ class AtigSession:
                 training.get(d["index"]), d.get("success_ratio"),
                 Counterexample(tuple(cx["word"]), cx["source"], cx["iteration"]) if cx else None,
                 d.get("check_questions", 0), d.get("questions_before", 0), d.get("closed", False),
-                [tuple(w) for w in d.get("check_asked", [])])
+                [tuple(w) for w in d.get("check_asked", [])], d.get("demonstrations_used", 0))
             s.iterations.append(it)
         fin = ledger.get("finished")
         if fin:
@@ -661,7 +719,8 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
         step = session.next()
         if isinstance(step, AskDemonstration):
             notify("demonstrate", {"index": step.index})
-            session.receive_free_demonstrations(demonstrator.demonstrate(step.demonstrations_wanted))
+            session.receive_free_demonstrations(
+                demonstrator.demonstrate(step.demonstrations_wanted, start=step.start))
         elif isinstance(step, AskMembership):
             notify("questions", {"n": len(step.words), "purpose": step.purpose})
             for w in step.words:

@@ -68,8 +68,11 @@ class ScriptedDemonstrator:
                 out.append(Demonstration.of(found[0], found[1]))
         return out
 
-    def demonstrate(self, n: int | None = None, key: int | None = None) -> list[Demonstration]:
-        """Free demonstrations: the task done by a shortest route from random start cells.
+    def demonstrate(self, n: int | None = None, key: int | None = None,
+                    start: tuple[int, int] | None = None) -> list[Demonstration]:
+        """Free demonstrations: the task done by a shortest route from random start cells
+        (the first from ``start`` when the learner suggests one and the task can be done
+        from there).
 
         ``key`` names the request (the same key, the same demonstrations); by default the
         k-th call is request k.
@@ -78,7 +81,10 @@ class ScriptedDemonstrator:
         n = self.n if n is None else n
         out: list[Demonstration] = []
         rng = self._rng(2, self.free_demonstrations if key is None else key)
-        for c in rng.permutation(self.world.n_cells):
+        cells = list(rng.permutation(self.world.n_cells))
+        if start is not None and self.world.inside(start):
+            cells.insert(0, self.world.index(start))
+        for c in cells:
             if len(out) >= n:
                 break
             path = shortest_completion(self.world, self.task, self.world.cell(int(c)), rng)

@@ -173,11 +173,12 @@ function present(q) {
     : "Does visiting these regions, in this order, complete the task? Fly the agent through them to try it.";
   const reason = $("q-reason");
   reason.hidden = !q.reason;
-  reason.textContent = q.reason ? `Why this is asked again: ${q.reason}` : "";
-  const n = Math.max(q.demonstrations_wanted, 1);
+  reason.textContent = !q.reason ? "" : free ? `Hint: ${q.reason}.` : `Why this is asked again: ${q.reason}`;
+  const n = q.demonstrations_wanted;
   const until = q.lease_expires_at ? new Date(/[zZ]|[+-]\d\d:?\d\d$/.test(q.lease_expires_at) ? q.lease_expires_at : `${q.lease_expires_at}Z`) : null;
   $("q-meta").textContent = [
-    `${n} demonstration${n > 1 ? "s" : ""} wanted${n > 1 ? " (from different start cells if you can; at least one)" : ""}.`,
+    n === 0 ? "No demonstration needed: a yes or a no is the whole answer (you may still record one)."
+      : `${n} demonstration${n > 1 ? "s" : ""} wanted${n > 1 ? " (from different start cells if you can; at least one)" : ""}.`,
     until && !isNaN(until) ? `Reserved for you until ${until.toLocaleTimeString()}.` : "",
     q.purpose ? `Purpose: ${q.purpose}.` : "",
   ].filter(Boolean).join(" ");
@@ -395,7 +396,7 @@ async function answer(accepted) {
   if (accepted) {
     demos.push(...saved);
     if (rec.start) demos.push({ start: rec.start, actions: rec.actions.slice() });
-    if (!demos.length) {
+    if (!demos.length && (query.kind === "demonstrate" || query.demonstrations_wanted > 0)) {
       setError("record at least one demonstration first: pick a start cell and fly the agent through the subgoals.");
       return;
     }
@@ -409,7 +410,7 @@ async function answer(accepted) {
     await api.post(`/api/queries/${encodeURIComponent(query.id)}/answer`, body,
       { query: { demonstrator: demonstratorName() } });
     const what = query.kind === "demonstrate" ? "Demonstration sent"
-      : accepted ? `Answered “completes the task” with ${demos.length} demonstration${demos.length > 1 ? "s" : ""}`
+      : accepted ? `Answered “completes the task”${demos.length ? ` with ${demos.length} demonstration${demos.length > 1 ? "s" : ""}` : ""}`
         : "Answered “does not complete the task”";
     log(`${what}.`, "sent");
     setStatus(`${what}. Thank you!`);
