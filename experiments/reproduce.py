@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -500,6 +501,13 @@ def reproduce(tasks: Sequence[str], seed: int, budget: Budget, out_dir: Path,
         "python": platform.python_version(),
         "torch": torch.__version__,
         "machine": platform.machine(),
+        # what the figures depend on besides the seeds: the code, and whether the reward
+        # network's forward pass ran its 214 -> 50 product in bfloat16 (CPUs with AVX-512
+        # BF16 / AMX do; the figures of a CPU without differ in the last digits and can
+        # differ in a decision, a question asked or a stopping step)
+        "code": _git_commit(),
+        "bf16_matmul": bool(RewardNet.fast_matmul),
+        "cpu": _cpu_model(),
     }
     figures = {
         "training": plots.training_curves(results, tasks, out_dir),
@@ -515,6 +523,30 @@ def reproduce(tasks: Sequence[str], seed: int, budget: Budget, out_dir: Path,
     (out_dir / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     (out_dir / "results.md").write_text(markdown(results, tasks))
     return results
+
+
+def _git_commit() -> str | None:
+    """The checkout's commit (with "+changes" when the tree differs from it), if there is one."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                              text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=root, capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+changes" if dirty.strip() else "")
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 # -- the report ---------------------------------------------------------------------------------
@@ -626,6 +658,11 @@ def markdown(results: dict[str, Any], tasks: Sequence[str]) -> str:
     add(f"One process, {meta['torch_threads']} torch thread(s), Python {meta['python']}, "
         f"torch {meta['torch']}, {meta['machine']}; the machine's 2 cores were shared with "
         "other work, so times are indicative.")
+    add("")
+    add(f"Code: {meta.get('code') or 'not a git checkout'}; CPU: {meta.get('cpu', '?')}, "
+        f"bfloat16 forward product: {'yes' if meta.get('bf16_matmul') else 'no'}. The same "
+        "code and seeds give the same figures on the same kind of CPU (run twice, compared); "
+        "other code, or a CPU with or without bfloat16 matrix units, gives others.")
     add("")
     add("## Figures")
     add("")
