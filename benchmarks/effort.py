@@ -83,8 +83,10 @@ def summarise(rows: list[dict]) -> list[dict]:
                 "answers_vs_noise_free": None if not base_answers else round(answers / base_answers, 2),
                 "actions_max": max(r["actions"] for r in rs),
                 "test_mean": round(float(np.mean([r["test_mean"] for r in rs])), 3),
-                "succeeded_at_or_below_kappa": sum(r["succeeded"] and r["test_mean"] <= 0.95
-                                                   for r in rs),
+                # the service can't see the test maps: a success it reports rests on the
+                # training map, judged by what it believes; this counts where they part
+                "succeeded_but_test_at_or_below_kappa": sum(r["succeeded"] and r["test_mean"] <= 0.95
+                                                            for r in rs),
             })
     return out
 

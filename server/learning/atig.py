@@ -200,8 +200,6 @@ class AtigSession:
         #: words whose votes ran out while contradicting others: not believed
         self.overruled: set[Word] = set()
         self._believed: list[Answer] = []
-        #: words checked by :meth:`_audit`
-        self.audited: set[Word] = set()
         #: for each demonstration asked for after training: the mean probability the policy
         #: trained before it gave its actions (how much it told the learner that was new)
         self.agreements: list[float] = []
@@ -323,23 +321,23 @@ class AtigSession:
         return None
 
     def _audit(self) -> bool:
-        """Before a hypothesis is final, and only once this demonstrator has been seen to make
-        mistakes: check every single ``no`` to a word that contains a known way of completing
-        the task (a believed positive as a subsequence). In a task whose completions tolerate
-        extra subgoals those words are the positives a slip turns into a missing path, and no
-        other answer contradicts such a slip. True if it asked for anything."""
-        if not self.ballot.careful:
-            return False
+        """Before a hypothesis is final: audit the ``no`` answers to words that contain a known
+        way of completing the task (a believed positive as a subsequence) — with one subgoal
+        more always, with any number more once this demonstrator has been seen to slip. In a
+        task whose completions tolerate extra subgoals those words are the positives a slip
+        turns into a missing path (a ``no`` makes every prefix ``no`` too), and no other
+        answer contradicts such a slip. True if it asked for anything."""
         positives = [*self.free_words,
                      *(w for w, a in self.knowledge.answers.items() if a.accepted)]
+        # one extra subgoal always; any number once the demonstrator has been seen to slip
+        extra = len(max(self.knowledge.answers, key=len, default=())) if self.ballot.careful else 1
         words = [w for w, a in self.knowledge.answers.items()
-                 if not a.accepted and w not in self.audited and len(self.ballot.votes.get(w, ())) == 1
-                 and any(len(q) < len(w) and is_subsequence(q, w) for q in positives)]
-        self.audited.update(words)
+                 if not a.accepted and w not in self.ballot.audited
+                 and any(0 < len(w) - len(q) <= extra and is_subsequence(q, w) for q in positives)]
+        self.ballot.audit(words)
         for w in words:
             self.check_reasons.setdefault(
                 w, "checking a no: the word contains a way of completing the task")
-        self.ballot.check(words)
         return bool(self.ballot.unsettled())
 
     def _reason_again(self, w: Word) -> str:
@@ -585,7 +583,7 @@ class AtigSession:
         return {
             "free_requested": self.free_requested,
             "searched": self.searched,
-            "audited": [list(w) for w in sorted(self.audited)],
+            "audited": [list(w) for w in sorted(self.ballot.audited)],
             "agreements": self.agreements,
             "checks": [[list(w), n] for w, n in self.ballot.checks.items()],
             "check_reasons": [[list(w), r] for w, r in self.check_reasons.items()],
@@ -633,7 +631,7 @@ class AtigSession:
             return s
         s.free_requested = max(s.free_requested, int(ledger.get("free_requested", 0)))
         s.searched = bool(ledger.get("searched", False))
-        s.audited = {tuple(w) for w in ledger.get("audited", [])}
+        s.ballot.audit(tuple(w) for w in ledger.get("audited", []))
         s.agreements = [float(x) for x in ledger.get("agreements", [])]
         for w, n in ledger.get("checks", []):
             s.ballot.checks[tuple(w)] = max(s.ballot.checks.get(tuple(w), 0), int(n))

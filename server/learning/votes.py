@@ -14,8 +14,10 @@ once its votes are enough to act on. How many are enough is one rule (:meth:`Bal
   for the demonstrator's estimated error rate e — 2 for a careful demonstrator, 3 for one who
   slips one answer in ten;
 * the empty word's ``yes`` (nothing needs doing at all) needs one vote more;
-* a word someone asked to check (:meth:`Ballot.check`: it is part of a contradiction, or an
-  answer a failing or finished hypothesis rests on) needs one vote more than it has.
+* a word put under audit (:meth:`Ballot.audit`: an answer a hypothesis rests on that one
+  slip would turn) needs as many agreeing votes as the lead;
+* a word someone asked to check (:meth:`Ballot.check`: it is part of a contradiction) needs
+  one vote more than it has.
 
 Free demonstrations are evidence, not votes: their words are positives that no vote overturns.
 """
@@ -28,7 +30,7 @@ from dataclasses import dataclass, field
 from .knowledge import Answer, Word
 
 #: no word is asked more often than this
-MAX_VOTES = 7
+MAX_VOTES = 9
 #: the chance of believing the wrong side of a disputed word that the lead allows
 WRONG_SIDE = 0.003
 
@@ -42,6 +44,8 @@ class Ballot:
     disagreements: int = 0
     #: votes asked only to check an earlier one
     rechecks: int = 0
+    #: words under audit
+    audited: set[Word] = field(default_factory=set)
 
     def add(self, answer: Answer) -> None:
         earlier = self.votes.setdefault(answer.word, [])
@@ -86,6 +90,9 @@ class Ballot:
             lead += 1
         return lead
 
+    def audit(self, words: Iterable[Word]) -> None:
+        self.audited.update(words)
+
     def counts(self, w: Word) -> tuple[int, int]:
         vs = self.votes.get(w, ())
         yes = sum(a.accepted for a in vs)
@@ -101,7 +108,7 @@ class Ballot:
             need = self.lead() + 1 if self.careful else 2
             need += not w  # the empty word: the task would need nothing at all
         else:
-            need = 1
+            need = self.lead() if w in self.audited else 1
         return min(MAX_VOTES, max(need, self.checks.get(w, 0)))
 
     def settled(self, w: Word) -> bool:
