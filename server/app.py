@@ -61,13 +61,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="ATIG-DIRL",
         summary="Active task-inference-guided deep inverse reinforcement learning, as a service",
         version="0.1.0", lifespan=lifespan,
-        # the bytes that arrive are counted whatever the headers say (413 past the cap)
-        max_body_size=settings.max_body_bytes,
     )
     app.state.settings = settings
     app.state.db = db
     app.state.runner = None
     app.state.events = EventHub(db, settings.event_poll_seconds)
+    # framing, size (the bytes that arrive, counted) and the token, before a body is read
     app.add_middleware(RequestGate, max_bytes=settings.max_body_bytes,
                        authenticate=lambda token: authenticate(db, token))
     app.add_middleware(SecurityHeaders)

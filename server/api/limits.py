@@ -3,9 +3,11 @@
 * Framing: a request with both ``Content-Length`` and ``Transfer-Encoding`` (the classic
   request-smuggling shape, and how a body once slipped past the cap) gets 400, and so does
   an unreadable ``Content-Length``.
-* Size: a declared ``Content-Length`` over the cap gets 413 at once. The bytes that actually
-  arrive are counted whatever the headers say, by FastAPI's own body limit
-  (``FastAPI(max_body_size=...)``), whose 413 the app's handler answers as JSON.
+* Size: a declared ``Content-Length`` over the cap gets 413 at once, and the bytes that
+  actually arrive are counted whatever the headers say: past the cap, reading the body
+  raises a 413 that the app's handler answers as JSON. (FastAPI's own
+  ``max_body_size`` counts too, but replaces any answer to an over-long declared body with
+  a plain-text 413, and the API promises JSON errors.)
 * Authentication: an ``/api`` call (other than ``/api/health``) without a known bearer token
   gets 401 before a byte of its body is read; the principal found is handed to the
   :func:`~server.api.auth.principal` dependency, so the token is looked up once. Tokens
@@ -22,8 +24,9 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 
+from fastapi import HTTPException
 from starlette.concurrency import run_in_threadpool
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .auth import PRINCIPAL_SCOPE_KEY, Principal, digest
 
@@ -93,7 +96,19 @@ class RequestGate:
                 await refuse(send, 401, detail, [(b"www-authenticate", b"Bearer")])
                 return
             scope[PRINCIPAL_SCOPE_KEY] = who
-        await self.app(scope, receive, send)
+        total = 0
+
+        async def counted() -> Message:
+            nonlocal total
+            message = await receive()
+            if message["type"] == "http.request":
+                total += len(message.get("body", b""))
+                if total > self.max_bytes:
+                    raise HTTPException(413, f"request body is over the {self.max_bytes}-byte "
+                                             "limit")
+            return message
+
+        await self.app(scope, counted, send)
 
     async def _principal(self, authorization: bytes | None) -> Principal | None:
         if authorization is None:
