@@ -153,8 +153,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _effort_text(e: dict) -> str:
-    return (f"{e['answers']} answers, {e['demonstrations']} demonstrations, {e['actions']} "
-            f"actions, ~{e['minutes_estimate']:g} min for a person")
+    def n(k: int, word: str) -> str:
+        return f"{k} {word}{'' if k == 1 else 's'}"
+
+    return (f"{n(e['answers'], 'answer')}, {n(e['demonstrations'], 'demonstration')}, "
+            f"{n(e['actions'], 'action')}, ~{e['minutes_estimate']:g} min for a person")
 
 
 # -- oracle ----------------------------------------------------------------------------------------
