@@ -419,6 +419,42 @@ def test_pages_carry_security_headers_and_no_inline_code(shared):
         assert not re.search(r"\son[a-z]+=", html), page.name  # inline handlers
 
 
+@pytest.mark.browser
+def test_pages_run_under_the_policy_in_a_real_browser(shared):
+    """No policy violation (an inline script or style, a foreign source) on any page."""
+    chromium = "/usr/bin/chromium"
+    if not Path(chromium).exists():
+        pytest.skip(f"{chromium} is missing")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    admin = shared.client()
+    m = admin.generate_map(12, 12, 8)
+    job = admin.create_job(m["id"])
+    pages = [f"/#token={shared.token}", f"/jobs/{job['id']}#token={shared.token}",
+             f"/answer/{job['id']}#token={job['demonstrator_token']}"]
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium,
+                                     args=["--headless", "--no-sandbox", "--disable-gpu"])
+        try:
+            for path in pages:
+                page = browser.new_page()
+                violations: list[str] = []
+                page.on("console", lambda msg, v=violations: v.append(msg.text)
+                        if "Content Security Policy" in msg.text else None)
+                page.add_init_script("window.__csp = []; document.addEventListener("
+                                     "'securitypolicyviolation', e => window.__csp.push("
+                                     "e.violatedDirective + ' ' + e.blockedURI));")
+                page.goto(f"{shared.url}{path}")
+                page.wait_for_load_state("load")
+                page.wait_for_timeout(2000)  # the page's scripts fetch and draw meanwhile
+                violations += page.evaluate("window.__csp")
+                assert page.evaluate("document.querySelectorAll('script[src]').length") >= 1
+                page.close()
+                assert not violations, (path, violations)
+        finally:
+            browser.close()
+    admin.cancel(job["id"])
+
+
 def test_event_streams_are_limited_per_token(serve):
     srv = serve({"ATIG_MAX_STREAMS_PER_TOKEN": "3"})
     admin = srv.client()

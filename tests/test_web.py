@@ -186,8 +186,8 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     runner.start()
     try:
         # the first points and the first hypothesis arrive without a reload
-        page.wait_for_function(
-            "Number(document.querySelector('#curve svg')?.dataset.points || 0) > 0", timeout=45_000)
+        # (selectors, not wait_for_function: the pages' CSP forbids the eval it relies on)
+        page.wait_for_selector("#curve svg[data-points]:not([data-points='0'])", timeout=45_000)
         page.wait_for_selector("#dfa svg g.state", timeout=45_000)
         page.wait_for_selector("#summary-card[data-status='succeeded']", timeout=60_000)
         page.wait_for_selector("#stream-state.ended")
@@ -197,13 +197,12 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     final = client.job(job["id"])
     hyps = client.hypotheses(job["id"])
     latest = hyps[-1]
-    page.wait_for_function(
-        f"document.querySelector('#dfa')?.dataset.iteration === '{latest['iteration']}'")
+    page.wait_for_selector(f"#dfa[data-iteration='{latest['iteration']}']", state="attached")
     assert page.locator("#dfa svg g.state").count() == len(latest["dfa"]["states"])
     assert page.locator("#dfa svg g.state.accepting").count() == len(latest["dfa"]["accepting"]) >= 1
     assert page.locator("#dfa svg g.state.initial").count() == 1
     points = sum(len(h["success_curve"]) for h in final["history"])
-    page.wait_for_function(f"document.querySelector('#curve svg').dataset.points === '{points}'")
+    page.wait_for_selector(f"#curve svg[data-points='{points}']", state="attached")
     assert page.locator("#curve svg polyline.series").count() == len(
         [h for h in final["history"] if h["success_curve"]])
     assert page.locator("#demo-select option").count() == len(client.demonstrations(job["id"]))
@@ -213,12 +212,10 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     if len(hyps) > 1:
         first = hyps[0]
         page.select_option("#dfa-select", str(first["iteration"]))
-        page.wait_for_function(
-            f"document.querySelector('#dfa')?.dataset.iteration === '{first['iteration']}'")
+        page.wait_for_selector(f"#dfa[data-iteration='{first['iteration']}']", state="attached")
         assert page.locator("#dfa svg g.state").count() == len(first["dfa"]["states"])
         page.select_option("#dfa-select", str(latest["iteration"]))
-        page.wait_for_function(
-            f"document.querySelector('#dfa')?.dataset.iteration === '{latest['iteration']}'")
+        page.wait_for_selector(f"#dfa[data-iteration='{latest['iteration']}']", state="attached")
     page.click("#demo-play")
     page.wait_for_timeout(600)
     screenshot(page, "screenshot-job.png")
