@@ -270,6 +270,28 @@ def test_empty_words_are_refused_or_confirmed_and_an_empty_task_does_not_crash(s
     assert j["error"] is None
 
 
+def test_training_on_an_already_complete_task_does_not_crash():
+    """The learning core alone: a hypothesis that accepts the empty word makes every product
+    state terminal, so demonstrations have no state-action pairs; training ends at once with
+    a measured success ratio and a (uniform) policy instead of a RuntimeError."""
+    from server.learning.dfa import DFA
+    from server.learning.mapgen import generate_map
+    from server.learning.product import dfa_memory
+    from server.learning.training import Demonstration, Trainer, TrainingParams
+
+    world = generate_map(8, 8, 1)
+    everything = DFA.from_json({"states": ["q0"], "initial": "q0", "accepting": ["q0"],
+                                "transitions": {"q0": {str(a): "q0" for a in range(4)}}})
+    cell, there, back = unlabelled_pair(world)
+    trainer = Trainer(world, dfa_memory(everything),
+                      [Demonstration.of(cell, []), Demonstration.of(cell, [there, back])],
+                      TrainingParams(max_steps=5, min_steps=1, rollouts=20), judge=lambda w: True)
+    st = trainer.run()
+    assert st.done and st.curve and st.success_ratio == 1.0
+    policy = trainer.policy()
+    assert policy.shape[1] == 4 and bool(((policy - 0.25).abs() < 1e-9).all())
+
+
 # -- 4. cancel ------------------------------------------------------------------------------
 def test_a_cancel_sticks_through_the_runner_and_a_restart(serve):
     srv = serve()
