@@ -57,16 +57,19 @@ def test_no_word_is_asked_more_than_max_votes():
     assert b.settled((1,)) and b.belief((1,)) is not None
 
 
-def test_the_error_rate_estimate_follows_the_slips():
+def test_a_yes_needs_more_votes_from_a_sloppy_demonstrator_in_a_task_where_yes_is_rare():
     careful, sloppy = Ballot(), Ballot()
-    for k in range(30):
-        careful.add(Answer((k,), True))
-        careful.add(Answer((k,), True))
-        sloppy.add(Answer((k,), True))
-        sloppy.add(Answer((k,), True))
-        sloppy.add(Answer((k,), k % 4 != 0))
-    assert careful.error_rate < 0.03 and careful.lead() == 2
-    assert sloppy.error_rate > 0.08 and sloppy.lead() >= 3
+    for k in range(40):
+        careful.add(Answer((k,), False))
+        sloppy.add(Answer((k,), False))
+    for k in range(40, 50):  # a slip caught, then another slip among the checks
+        for v in (False, True, False, False):
+            sloppy.add(Answer((k,), v))
+    assert careful.error_rate < 0.06 < 0.15 < sloppy.error_rate
+    careful.add(Answer((99,), True))
+    sloppy.add(Answer((99,), True))
+    assert careful.wanted((99,)) == 2
+    assert sloppy.wanted((99,)) > 3
 
 
 # -- the session with slips --------------------------------------------------------------------

@@ -2,20 +2,24 @@
 
 A person makes mistakes, and asked the same word again later answers afresh. So an answer is
 a *vote*, not a fact: a word's belief is the majority of its votes, and a word is *settled*
-once its votes are enough to act on. How many are enough is one rule (:meth:`Ballot.wanted`):
+once its votes are enough to act on. How many are enough is one rule (:meth:`Ballot.wanted`),
+a sequential probability ratio test with the task's own base rate as the prior: a side is
+believed once
 
-* a ``no`` stands alone — most answers in a needle-like task language are ``no``;
-* a ``yes`` is asked once more (twice more once the demonstrator has been seen to answer a
-  word both ways): in a task language a ``yes`` reaches furthest (completion is permanent,
-  so every extension becomes ``yes``), and positives are few;
-* a word whose votes disagree is asked until one side leads by :meth:`Ballot.lead` votes (at
-  most :data:`MAX_VOTES`; then the majority, ties to the latest vote). The lead is the
-  sequential probability ratio test's: the smallest L >= 2 with (e / (1 - e))^L <= 0.003
-  for the demonstrator's estimated error rate e — 2 for a careful demonstrator, 3 for one who
-  slips one answer in ten;
+    prior odds of that side  x  ((1 - e) / e) ** (its lead in votes)  >=  1 / WRONG_SIDE
+
+where e is the demonstrator's estimated error rate (:attr:`Ballot.error_rate`) and the prior
+odds are the share of yes and no among the words already settled. What follows:
+
+* a ``no`` usually stands alone — most answers in a needle-like task language are ``no``;
+* a ``yes`` is asked once more (more often once the demonstrator has been seen to answer a
+  word both ways, the more the rarer a yes is in this task): a ``yes`` reaches furthest
+  (completion is permanent, so every extension becomes ``yes``);
+* a word whose votes disagree is asked until one side leads by enough (at least two; at most
+  :data:`MAX_VOTES` votes, then the majority, ties to the latest vote);
 * the empty word's ``yes`` (nothing needs doing at all) needs one vote more;
-* a word put under audit (:meth:`Ballot.audit`: an answer a hypothesis rests on that one
-  slip would turn) needs as many agreeing votes as the lead;
+* a word put under audit (:meth:`Ballot.audit`: a ``no`` a hypothesis rests on that one slip
+  would turn) needs at least two agreeing votes, more where a ``no`` is not the rule;
 * a word someone asked to check (:meth:`Ballot.check`: it is part of a contradiction) needs
   one vote more than it has.
 
@@ -24,6 +28,7 @@ Free demonstrations are evidence, not votes: their words are positives that no v
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -31,8 +36,26 @@ from .knowledge import Answer, Word
 
 #: no word is asked more often than this
 MAX_VOTES = 9
-#: the chance of believing the wrong side of a disputed word that the lead allows
+#: the chance of believing the wrong side of a word that the rule accepts
 WRONG_SIDE = 0.003
+
+
+@dataclass(frozen=True)
+class _Odds:
+    """What the rule needs to know about the ballot as a whole, computed once per look."""
+
+    careful: bool
+    #: log of (1 - e) / e: what one vote of lead is worth
+    vote: float
+    #: log prior odds of a yes, and of a no, among settled words
+    yes: float
+    no: float
+
+    def lead(self, side: bool) -> int:
+        """Votes of lead that make ``side`` believable (at least one)."""
+        prior = self.yes if side else self.no
+        need = math.log(1 / WRONG_SIDE) - prior
+        return max(1, min(MAX_VOTES, math.ceil(need / self.vote - 1e-9)))
 
 
 @dataclass
@@ -62,6 +85,9 @@ class Ballot:
             if n and n < MAX_VOTES:
                 self.checks[w] = max(self.checks.get(w, 0), n + 1)
 
+    def audit(self, words: Iterable[Word]) -> None:
+        self.audited.update(words)
+
     @property
     def careful(self) -> bool:
         """Whether this demonstrator has been seen to make a mistake (a word answered both ways)."""
@@ -76,57 +102,63 @@ class Ballot:
         wrong = total = 0
         for vs in self.votes.values():
             if len(vs) > 1:
-                yes = sum(a.accepted for a in vs)
-                side = yes * 2 > len(vs) if yes * 2 != len(vs) else vs[-1].accepted
+                side = self._majority(vs)
                 wrong += sum(a.accepted != side for a in vs[1:])
                 total += len(vs) - 1
         return (wrong + 1) / (total + 20)
 
-    def lead(self) -> int:
+    def odds(self) -> _Odds:
         e = self.error_rate
-        ratio = e / (1 - e)
-        lead = 2
-        while ratio ** lead > WRONG_SIDE and lead < MAX_VOTES:
-            lead += 1
-        return lead
-
-    def audit(self, words: Iterable[Word]) -> None:
-        self.audited.update(words)
+        yes = no = 1  # Beta(1, 1) on the share of yes among the words a learner asks
+        for vs in self.votes.values():
+            if self._majority(vs):
+                yes += 1
+            else:
+                no += 1
+        return _Odds(self.careful, math.log((1 - e) / e), math.log(yes / no), math.log(no / yes))
 
     def counts(self, w: Word) -> tuple[int, int]:
         vs = self.votes.get(w, ())
         yes = sum(a.accepted for a in vs)
         return yes, len(vs) - yes
 
-    def wanted(self, w: Word) -> int:
+    def wanted(self, w: Word, odds: _Odds | None = None) -> int:
         """How many votes ``w`` needs before it is believed."""
+        o = odds or self.odds()
         yes, no = self.counts(w)
         n = yes + no
         if yes and no:
-            need = n if abs(yes - no) >= self.lead() else n + 1
+            side = yes > no
+            need = n if abs(yes - no) >= max(2, o.lead(side)) else n + 1
         elif yes:
-            need = self.lead() + 1 if self.careful else 2
+            need = max(2, o.lead(True)) if o.careful else 2
             need += not w  # the empty word: the task would need nothing at all
         else:
-            need = self.lead() if w in self.audited else 1
+            need = max(2, o.lead(False)) if w in self.audited else 1
         return min(MAX_VOTES, max(need, self.checks.get(w, 0)))
 
-    def settled(self, w: Word) -> bool:
-        return len(self.votes.get(w, ())) >= self.wanted(w)
+    def settled(self, w: Word, odds: _Odds | None = None) -> bool:
+        return len(self.votes.get(w, ())) >= self.wanted(w, odds)
 
     def unsettled(self) -> list[Word]:
         """Words that must be asked again, in the order they were first asked."""
-        return [w for w in self.votes if not self.settled(w)]
+        o = self.odds()
+        return [w for w in self.votes if not self.settled(w, o)]
 
-    def belief(self, w: Word) -> Answer | None:
+    def belief(self, w: Word, odds: _Odds | None = None) -> Answer | None:
         """The answer to believe for a settled word (the latest vote of the majority side)."""
         vs = self.votes.get(w)
-        if not vs or not self.settled(w):
+        if not vs or not self.settled(w, odds):
             return None
-        yes, no = self.counts(w)
-        side = yes > no if yes != no else vs[-1].accepted
+        side = self._majority(vs)
         return next(a for a in reversed(vs) if a.accepted == side)
 
     def beliefs(self) -> list[Answer]:
         """Believed answers of every settled word, in the order the words were first asked."""
-        return [b for w in self.votes if (b := self.belief(w)) is not None]
+        o = self.odds()
+        return [b for w in self.votes if (b := self.belief(w, o)) is not None]
+
+    @staticmethod
+    def _majority(vs: list[Answer]) -> bool:
+        yes = sum(a.accepted for a in vs)
+        return yes * 2 > len(vs) if yes * 2 != len(vs) else vs[-1].accepted
