@@ -151,8 +151,11 @@ class Iteration:
     #: the words the conjecture check handed out; all are waited for before judging, so the
     #: outcome does not depend on how many answers had arrived when the session looked
     check_asked: list[Word] = field(default_factory=list)
-    #: how many demonstrations the training used (more arriving later means training again)
+    #: how many demonstrations the training used
     demonstrations_used: int = 0
+    #: free-demonstration requests answered before it trained (an answer to one asked for
+    #: after it means training again; demonstrations that merely come with a yes do not)
+    requests_used: int = 0
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -382,6 +385,7 @@ class AtigSession:
                 if it.index >= p.max_iterations:
                     return self._finish(hyp, it, "iteration budget spent")
                 it.demonstrations_used = len(self.training_demonstrations())
+                it.requests_used = self.free_requested
                 return Train(it.index, hyp, dfa_memory(hyp))
             step = self._check(it)
             if step is not None:
@@ -438,7 +442,7 @@ class AtigSession:
     def _iteration_for(self, hyp: DFA) -> Iteration:
         if self.iterations and not self.iterations[-1].closed:
             last = self.iterations[-1]
-            more = len(self.training_demonstrations()) > last.demonstrations_used
+            more = self.free_requested > last.requests_used
             trained = last.training is not None and last.training.done
             if last.hypothesis is not None and last.hypothesis.equivalent(hyp) and \
                     not (trained and more):
@@ -602,7 +606,8 @@ class AtigSession:
                  "check_questions": it.check_questions,
                  "check_asked": [list(w) for w in it.check_asked],
                  "questions_before": it.questions_before, "closed": it.closed,
-                 "demonstrations_used": it.demonstrations_used}
+                 "demonstrations_used": it.demonstrations_used,
+                 "requests_used": it.requests_used}
                 for it in self.iterations],
             "asked_for": [[list(w), p] for w, p in self.asked_for.items()],
             "finished": None if self._finished is None else {
@@ -652,7 +657,8 @@ class AtigSession:
                 training.get(d["index"]), d.get("success_ratio"),
                 Counterexample(tuple(cx["word"]), cx["source"], cx["iteration"]) if cx else None,
                 d.get("check_questions", 0), d.get("questions_before", 0), d.get("closed", False),
-                [tuple(w) for w in d.get("check_asked", [])], d.get("demonstrations_used", 0))
+                [tuple(w) for w in d.get("check_asked", [])], d.get("demonstrations_used", 0),
+                d.get("requests_used", 0))
             s.iterations.append(it)
         fin = ledger.get("finished")
         if fin:
