@@ -40,7 +40,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     elif not settings.admin_token:
         console.print("admin token: the one generated at first start (set ATIG_ADMIN_TOKEN to replace it)")
     console.print(f"ATIG-DIRL on http://{args.host}:{args.port}  (API docs at /docs)")
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
+    # open event streams would otherwise hold a SIGTERM off for as long as they stay open
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
+                timeout_graceful_shutdown=5)
     return 0
 
 

@@ -389,7 +389,7 @@ function render() {
 }
 
 // -- answering -----------------------------------------------------------------------------------
-async function answer(accepted) {
+async function answer(accepted, confirmed = false) {
   if (!query || busy) return;
   if (!accepted && query.kind === "demonstrate") return;
   const demos = [];
@@ -402,6 +402,7 @@ async function answer(accepted) {
     }
   }
   const body = { accepted, demonstrations: demos.map((d) => ({ start: [d.start[0], d.start[1]], actions: d.actions })) };
+  if (confirmed) body.confirmed = true;
   busy = true;
   setError(null);
   setStatus("Sending…", true);
@@ -419,7 +420,14 @@ async function answer(accepted) {
     nextQuery();
   } catch (err) {
     busy = false;
-    if (err instanceof ApiError && err.status === 422) {
+    if (err instanceof ApiError && err.status === 422 && err.detail && err.detail.reason === "confirmation needed") {
+      // a yes to the empty word says the task needs nothing at all: the server wants it confirmed
+      if (window.confirm(`${err.detail.message.split("; if that")[0]}. Is that really what you mean?`)) {
+        render();
+        return answer(accepted, true);
+      }
+      setStatus("Not sent: answer again when you are sure.");
+    } else if (err instanceof ApiError && err.status === 422) {
       showRejection(err.detail, demos);
     } else if (err instanceof ApiError && err.status === 409) {
       setError(`${err.message}. Moving on to the next question.`);
