@@ -323,15 +323,16 @@ class AtigSession:
                 return self.world.cell(int(c))
         return None
 
-    def _audit(self) -> bool:
+    def _audit(self, hyp: DFA) -> bool:
         """Before a hypothesis is final: audit the ``no`` answers to words that contain a known
         way of completing the task (a believed positive as a subsequence) — with one subgoal
         more always, with any number more once this demonstrator has been seen to slip. In a
         task whose completions tolerate extra subgoals those words are the positives a slip
         turns into a missing path (a ``no`` makes every prefix ``no`` too), and no other
         answer contradicts such a slip. True if it asked for anything."""
-        positives = [*self.free_words,
-                     *(w for w, a in self.knowledge.answers.items() if a.accepted)]
+        known = [*self.free_words, *(w for w, a in self.knowledge.answers.items() if a.accepted)]
+        # each as the hypothesis completes it (a yes to a longer word shows the shorter way)
+        positives = {w[:k] if (k := hyp.first_acceptance(w)) is not None else w for w in known}
         # one extra subgoal always; any number once the demonstrator has been seen to slip
         extra = len(max(self.knowledge.answers, key=len, default=())) if self.ballot.careful else 1
         words = [w for w, a in self.knowledge.answers.items()
@@ -394,7 +395,7 @@ class AtigSession:
                 continue  # a counterexample was found; L* moves on
             assert it.success_ratio is not None
             if it.success_ratio > p.kappa:
-                if self._audit():
+                if self._audit(hyp):
                     return self.next()
                 return self._finish(hyp, it, "success ratio above kappa, no counterexample found")
             if self.free_requested < p.max_free_demonstrations and self._demonstrations_help():

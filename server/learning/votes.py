@@ -37,7 +37,7 @@ from .knowledge import Answer, Word
 #: no word is asked more often than this
 MAX_VOTES = 9
 #: the chance of believing the wrong side of a word that the rule accepts
-WRONG_SIDE = 0.003
+WRONG_SIDE = 0.002
 
 
 @dataclass(frozen=True)
