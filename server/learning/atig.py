@@ -29,14 +29,14 @@ import numpy as np
 
 from .dfa import DFA
 from .effort import Effort
-from .evaluate import Word, rollout, success_ratio
+from .evaluate import default_horizon, policy_on, rollout, success_ratio
 from .knowledge import Answer, Conflict, Knowledge
 from .lstar import Conjecture, LStar, Questions
 from .planner import executable
 from .product import Memory, ProductMDP, dfa_memory, memoryless, visited_bits
 from .training import Demonstration, Trainer, TrainingParams, TrainingState
 from .votes import MAX_VOTES, Ballot
-from .world import N_SYMBOLS, GridMap, replay
+from .world import N_SYMBOLS, GridMap, Word, replay
 
 Method = Literal["atig-dirl", "memoryless", "irl-ib"]
 METHODS: tuple[str, ...] = ("atig-dirl", "memoryless", "irl-ib")
@@ -298,9 +298,10 @@ class AtigSession:
         hit = self._policies.get(it.index)
         if hit is None:
             assert it.training is not None and it.hypothesis is not None
-            trainer = Trainer(self.world, dfa_memory(it.hypothesis), [], self.params.training,
-                              judge=lambda w: False, state=it.training)
-            hit = (trainer.mdp, trainer.policy().numpy(), trainer.horizon)
+            tp = self.params.training
+            mdp, pol = policy_on(self.world, dfa_memory(it.hypothesis), it.training.net_state,
+                                 tp.gamma, tol=tp.vi_tol, warm_q=it.training.q)
+            hit = (mdp, pol, tp.horizon or default_horizon(mdp))
             self._policies[it.index] = hit
         return hit
 

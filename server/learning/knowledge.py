@@ -22,7 +22,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
-Word = tuple[int, ...]
+from .world import Word
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,8 @@ import numpy as np
 
 from .dfa import DFA
 from .knowledge import Knowledge
-from .steps import Need, Offer, Word, rivest_schapire
+from .steps import Need, Offer, rivest_schapire
+from .world import Word
 
 Outcome = tuple[bool, ...]
 Step = Generator[Need | Offer, Word | None, None]

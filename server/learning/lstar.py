@@ -34,8 +34,7 @@ from .dfa import DFA
 from .knowledge import Answer, Knowledge
 from .kv import KV
 from .steps import Need, Offer, rivest_schapire
-
-Word = tuple[int, ...]
+from .world import Word
 
 
 @dataclass(frozen=True)

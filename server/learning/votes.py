@@ -32,7 +32,8 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from .knowledge import Answer, Word
+from .knowledge import Answer
+from .world import Word
 
 #: no word is asked more often than this
 MAX_VOTES = 9
