@@ -28,10 +28,10 @@ from ..db.models import Query as QueryRow
 from ..jobs.runner import cancel_job, job_effort, params_from_job
 from ..learning.atig import memory_for
 from ..learning.dfa import DFA
-from ..learning.evaluate import rollout, success_ratio
+from ..learning.evaluate import policy_on, score, task_judge
 from ..learning.mapgen import generate_map
 from ..learning.svg import dfa_svg
-from ..learning.training import TrainingState, build_net, plan_policy
+from ..learning.training import TrainingState
 from .auth import Principal, digest, new_token, principal
 from .deps import MAX_DB_INT, IdPath, db_of, get_job, get_map, runner_of, settings_of, world_of
 from .schemas import (
@@ -261,13 +261,11 @@ def evaluate(job_id: IdPath, body: EvaluationIn, request: Request,
         worlds += [(f"generated:{g.height}x{g.width}:seed={g.seed + i}",
                     generate_map(g.height, g.width, g.seed + i)) for i in range(body.count)]
     memory = memory_for(job.method, dfa)
-    net = build_net(memory, 0)
-    net.load_state_dict(state.net_state)
+    judge = task_judge(judge_dfa)
     results = []
     for name, world in worlds:
-        mdp, pol = plan_policy(net, world, memory, params.training.gamma)
-        ro = rollout(mdp, pol.numpy(), body.rollouts, np.random.default_rng(params.seed))
-        beta = success_ratio(ro.words, lambda w: judge_dfa.first_acceptance(w) is not None)
+        mdp, pol = policy_on(world, memory, state.net_state, params.training.gamma)
+        beta = score(mdp, pol, judge, body.rollouts, np.random.default_rng(params.seed)).success_ratio
         results.append({"map": name, "success_ratio": beta})
     mean = float(np.mean([r["success_ratio"] for r in results]))
     return EvaluationOut(judged_by="the job's learned DFA" if dfa is not None else
