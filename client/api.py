@@ -32,6 +32,8 @@ class Lease:
     reason: str | None = None
     #: where a free demonstration should start, if the learner suggests a cell
     start: tuple[int, int] | None = None
+    #: the hypothesis an alternative query asks about
+    hypothesis_id: int | None = None
 
 
 class AtigClient:
@@ -152,7 +154,8 @@ class AtigClient:
         d = r.json()
         return Lease(d["id"], d["seq"], d["kind"], None if d["word"] is None else tuple(d["word"]),
                      d["demonstrations_wanted"], d["lease_expires_at"], d["purpose"],
-                     d.get("reason"), tuple(d["start"]) if d.get("start") else None)
+                     d.get("reason"), tuple(d["start"]) if d.get("start") else None,
+                     d.get("hypothesis_id"))
 
     def answer(self, query_id: str, accepted: bool, completed_at: int | None = None,
                demonstrations: list[dict[str, Any]] | None = None) -> dict[str, Any]:

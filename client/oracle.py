@@ -48,6 +48,12 @@ class ScriptedOracle:
                                                       noise=self.noise)
         return self._demonstrator
 
+    def _hypothesis(self, hypothesis_id: int | None) -> DFA:
+        for h in self.client.hypotheses(self.job_id):
+            if h["id"] == hypothesis_id:
+                return DFA.from_json(h["dfa"])
+        raise ApiError(404, f"the job has no hypothesis {hypothesis_id}")
+
     def answer_one(self, wait: float = 5.0) -> bool:
         """Lease and answer one query; False when there was none."""
         lease = self.client.lease(self.job_id, wait=wait)
@@ -58,6 +64,9 @@ class ScriptedOracle:
         if lease.kind == "demonstrate":
             demos = demo.demonstrate(max(n, 1), key=lease.seq, start=lease.start)
             body = {"accepted": True, "demonstrations": [demo_json(d) for d in demos]}
+        elif lease.kind == "alternative":
+            demos = demo.alternative(self._hypothesis(lease.hypothesis_id), max(n, 1))
+            body = {"accepted": bool(demos), "demonstrations": [demo_json(d) for d in demos]}
         else:
             ans, demos = demo.answer(lease.word or (), n)
             body = {"accepted": ans.accepted, "completed_at": ans.completed_at,

@@ -1,4 +1,5 @@
-"""queries.start: the start cell a free-demonstration request suggests
+"""queries.start, queries.hypothesis_id: the start cell a free-demonstration request
+suggests, and the hypothesis an alternative query asks about
 
 Revision ID: 0003
 Revises: 0002
@@ -19,8 +20,10 @@ depends_on: str | Sequence[str] | None = None
 def upgrade() -> None:
     with op.batch_alter_table("queries", schema=None) as batch_op:
         batch_op.add_column(sa.Column("start", sa.JSON(), nullable=True))
+        batch_op.add_column(sa.Column("hypothesis_id", sa.Integer(), nullable=True))
 
 
 def downgrade() -> None:
     with op.batch_alter_table("queries", schema=None) as batch_op:
+        batch_op.drop_column("hypothesis_id")
         batch_op.drop_column("start")

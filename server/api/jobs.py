@@ -71,6 +71,7 @@ def job_out(s, job: Job) -> JobOut:
         iteration=job.iteration, success_ratio=job.success_ratio, history=job.history or [],
         hypothesis_id=job.hypothesis_id, questions_asked=answered + counts.get("open", 0),
         questions_answered=answered, effort=job_effort(s, job.id).to_dict(),
+        confirmed_by=((job.ledger or {}).get("finished") or {}).get("confirmed_by") or None,
         error=job.error, params=job.params,
         demonstrations_from=job.demonstrations_from, created_at=job.created_at,
         updated_at=job.updated_at)

@@ -12,9 +12,11 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response,
 from sqlalchemy import and_, func, or_, select, update
 from starlette.concurrency import run_in_threadpool
 
-from ..db.models import AnswerRow, DemonstrationRow, Job, JobEvent, utcnow
+from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEvent, utcnow
 from ..db.models import Query as QueryRow
 from ..jobs.runner import UNFINISHED
+from ..learning.atig import accepts_permanently
+from ..learning.dfa import DFA
 from ..learning.world import ReplayError, check_demonstration
 from ..settings import Settings
 from .auth import Principal, principal
@@ -68,6 +70,7 @@ def _lease_once(db, job_id: str, holder: str, ttl: float, gated: bool) -> LeaseO
 def _lease_out(q: QueryRow) -> LeaseOut:
     return LeaseOut(id=q.id, seq=q.seq, kind=q.kind, word=q.word,
                     demonstrations_wanted=q.demonstrations_wanted, start=q.start,
+                    hypothesis_id=q.hypothesis_id,
                     lease_expires_at=q.lease_expires_at, purpose=q.purpose, reason=q.reason)
 
 
@@ -136,7 +139,14 @@ def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str
         if q.status == "obsolete" or job.status not in UNFINISHED:
             raise HTTPException(status.HTTP_409_CONFLICT,
                                 "this query is closed: the job no longer needs it")
-        word = None if q.kind == "demonstrate" else tuple(q.word or ())
+        free = q.kind in ("demonstrate", "alternative")  # the demonstrator picks the word
+        word = None if free else tuple(q.word or ())
+        if q.kind == "alternative":
+            if body.completed_at is not None:
+                raise _unprocessable("completed_at does not apply to an alternative")
+            if not body.accepted and body.demonstrations:
+                raise _unprocessable("accepted=false says there is no other way: it takes no "
+                                     "demonstrations")
         if q.kind == "demonstrate":
             if not body.accepted:
                 raise _unprocessable("a free demonstration answers accepted=true with at least "
@@ -170,6 +180,8 @@ def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str
         world = world_of(get_map(s, job.map_id))
         replays = [_replay(world, i, demo, word, limits)
                    for i, demo in enumerate(body.demonstrations)]
+        if q.kind == "alternative":
+            _missed_by_hypothesis(s, q, replays)
         ans = AnswerRow(query_id=q.id, job_id=q.job_id, accepted=body.accepted,
                         completed_at=body.completed_at, digest=d,
                         demonstrator=demonstrator or who.name)
@@ -194,6 +206,21 @@ def _answer(db, query_id: str, body: AnswerIn, who: Principal, demonstrator: str
                              "accepted": body.accepted, "demonstrations": n}))
         return AnswerOut(query_id=q.id, accepted=body.accepted, completed_at=body.completed_at,
                          demonstrations=n, status="answered"), True, q.job_id
+
+
+def _missed_by_hypothesis(s, q: QueryRow, replays) -> None:
+    """An alternative must be a way the named hypothesis misses: 422 for one it accepts."""
+    row = s.get(HypothesisRow, q.hypothesis_id) if q.hypothesis_id is not None else None
+    if row is None:
+        return
+    hyp = DFA.from_json(row.dfa)
+    for i, rep in enumerate(replays):
+        if accepts_permanently(hyp, rep.word):
+            raise _unprocessable({
+                "demonstration": i, "step": -1, "reason": "already accepted",
+                "message": f"demonstration {i}: visiting {list(rep.word)} completes the task "
+                           f"in hypothesis {row.iteration} too; show a way it misses, or "
+                           "answer accepted=false if there is none"})
 
 
 def _replay(world, i: int, demo, word: tuple[int, ...] | None, limits: Settings):

@@ -170,6 +170,9 @@ class JobParams(StrictModel):
     demonstration_agreement: float = Field(_S.demonstration_agreement, ge=0.0, le=1.0, description=(
         "no more demonstrations are asked once the policy already takes a new one's actions "
         "with this mean probability"))
+    alternative_query: bool = Field(_S.alternative_query, description=(
+        "before a DFA is final, ask the demonstrator for a way of doing the task it misses"))
+    max_alternatives: int = Field(_S.max_alternatives, ge=0, le=50)
     kappa: float = Field(_S.kappa, ge=0.0, le=1.0,
                          description="a job succeeds only with a final success ratio above it")
     max_iterations: int = Field(_S.max_iterations, ge=1, le=50)
@@ -224,6 +227,8 @@ class JobOut(BaseModel):
     questions_asked: int
     questions_answered: int
     effort: EffortOut
+    #: a finished job's DFA rests on this (conformance depth, "the demonstrator: no other way")
+    confirmed_by: str | None = None
     error: str | None
     params: dict[str, Any]
     demonstrations_from: str | None
@@ -241,8 +246,10 @@ class LeaseOut(BaseModel):
     id: str
     #: the query's number within its job (1, 2, ...), in the order the job asked
     seq: int
-    kind: Literal["membership", "demonstrate", "confirm"]
+    kind: Literal["membership", "demonstrate", "confirm", "alternative"]
     word: list[int] | None
+    #: an alternative query names the hypothesis (an id of GET /api/jobs/{id}/hypotheses)
+    hypothesis_id: int | None = None
     demonstrations_wanted: int
     #: a free demonstration the learner would like to start here ([row, col]); a suggestion
     start: list[int] | None = None

@@ -96,7 +96,7 @@ class Query(Base):
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"))
     seq: Mapped[int] = mapped_column(Integer)
-    #: "membership" | "demonstrate" | "confirm"
+    #: "membership" | "demonstrate" | "confirm" | "alternative"
     kind: Mapped[str] = mapped_column(String(16))
     #: what makes the query unique within its job, e.g. "m:0,1,2" or "d:0" or "c:1:0,1"
     key: Mapped[str] = mapped_column(String(512))
@@ -106,6 +106,8 @@ class Query(Base):
     demonstrations_wanted: Mapped[int] = mapped_column(Integer, default=0)
     #: for a free demonstration: the [row, col] the learner would like it to start from
     start: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+    #: for an alternative query: the hypothesis it asks about
+    hypothesis_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     #: "open" | "answered" | "obsolete"
     status: Mapped[str] = mapped_column(String(16), default="open")
     lease_holder: Mapped[str | None] = mapped_column(String(128), nullable=True)

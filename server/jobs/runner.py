@@ -37,6 +37,7 @@ from ..db.models import (
 from ..db.session import Database
 from ..learning.atig import (
     AskAgain,
+    AskAlternative,
     AskDemonstration,
     AskMembership,
     AtigParams,
@@ -260,6 +261,8 @@ class JobRunner:
         a word (a membership answer, or the answer to a word asked again)."""
         if q.kind == "demonstrate":
             return ("free", demos)
+        if q.kind == "alternative":
+            return ("alternative", (int(q.key.split(":")[1]), demos))
         return ("answer", (Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), demos))
 
     def _borrow(self, s, session: AtigSession, source_id: str) -> None:
@@ -291,6 +294,9 @@ class JobRunner:
                 if kind == "free":
                     ctx.session.receive_free_demonstrations(payload)
                     continue
+                if kind == "alternative":
+                    ctx.session.receive_alternative(*payload)
+                    continue
                 for conflict in ctx.session.receive_answer(*payload):
                     add_event(s, ctx.job_id, "conflict", {"reason": conflict.reason,
                               "words": [list(w) for w in conflict.words]})
@@ -315,6 +321,11 @@ class JobRunner:
                 wanted.append((f"m:{word_key(w)}", "membership", list(w), step.purpose, None,
                                step.demonstrations_wanted))
             phase = f"waiting for answers ({step.purpose})"
+        elif isinstance(step, AskAlternative):
+            wanted.append((f"a:{step.index}", "alternative", None, "another way?",
+                           "is there a way to complete the task that this hypothesis misses? "
+                           "Show it, or say there is none", 1))
+            phase = "waiting for an answer (another way?)"
         elif isinstance(step, AskAgain):
             for w, n, reason in zip(step.words, step.votes, step.reasons, strict=True):
                 wanted.append((f"c:{n}:{word_key(w)}", "confirm", list(w), "asked again", reason,
@@ -332,9 +343,15 @@ class JobRunner:
                 q = existing.get(key)
                 if q is None:
                     seq += 1
+                    hyp_id = None
+                    if isinstance(step, AskAlternative):
+                        hyp_id = s.scalar(select(HypothesisRow.id).where(
+                            HypothesisRow.job_id == job_id,
+                            HypothesisRow.iteration == step.iteration))
                     s.add(Query(job_id=job_id, seq=seq, kind=kind, key=key, word=word,
                                 purpose=purpose, reason=reason, demonstrations_wanted=n,
-                                start=start if kind == "demonstrate" else None))
+                                start=start if kind == "demonstrate" else None,
+                                hypothesis_id=hyp_id))
                     add_event(s, job_id, "query", {"key": key, "kind": kind, "word": word,
                                                    "purpose": purpose})
                     changed = True
@@ -394,6 +411,7 @@ class JobRunner:
                           .values(status="obsolete"))
                 add_event(s, ctx.job_id, "finished", {"status": final,
                           "success_ratio": step.success_ratio, "reason": step.reason,
+                          "confirmed_by": step.confirmed_by,
                           "effort": job_effort(s, ctx.job_id).to_dict(),
                           "dfa": step.dfa.to_json() if step.dfa is not None else None})
             else:

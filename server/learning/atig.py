@@ -60,6 +60,9 @@ class AtigParams:
     #: a requested demonstration whose actions the current policy already takes with at least
     #: this mean probability would barely move the reward: no more are asked for
     demonstration_agreement: float = 0.9
+    #: before a DFA is final, ask the demonstrator for a way of doing the task it misses
+    alternative_query: bool = True
+    max_alternatives: int = 4
     search_questions: int = 20
     seed: int = 0
 
@@ -126,9 +129,34 @@ class Finished:
     #: the outcome rule, in one place: a job succeeds only when its final success ratio is
     #: above kappa (and, for ATIG-DIRL, it has a DFA); otherwise it fails, with ``reason``
     succeeded: bool = False
+    #: what the DFA rests on beyond the conjecture check, in words
+    confirmed_by: str = ""
 
 
-Step = AskDemonstration | AskMembership | AskAgain | Train | Finished
+@dataclass(frozen=True)
+class AskAlternative:
+    """"Is there a way to complete the task that this hypothesis misses? Show it, or say
+    there is none." ``iteration`` names the hypothesis (its DFA is ``hypothesis``)."""
+
+    index: int
+    iteration: int
+    hypothesis: DFA
+
+
+Step = AskDemonstration | AskMembership | AskAgain | AskAlternative | Train | Finished
+
+
+@dataclass
+class Alternative:
+    """One "another way?" question and what came of it."""
+
+    index: int
+    iteration: int
+    hypothesis: DFA
+    answered: bool = False
+    #: the demonstrator said there is no other way
+    none: bool = False
+    words: list[Word] = field(default_factory=list)
 
 
 @dataclass
@@ -207,6 +235,7 @@ class AtigSession:
         #: trained before it gave its actions (how much it told the learner that was new)
         self.agreements: list[float] = []
         self._policies: dict[int, tuple[ProductMDP, np.ndarray, int]] = {}
+        self.alternatives: list[Alternative] = []
         self.questions = 0  # membership answers received from the demonstrator
         self.searched = False
         self.search_asked: list[Word] = []
@@ -378,8 +407,10 @@ class AtigSession:
             hyp = st.dfa
             known = self._known_counterexample(hyp)
             if known is not None:
-                source = "free demonstration" if known in self.free_words else \
-                    self.asked_for.get(known, "task inference")
+                source = next((f"alternative {a.index}" for a in self.alternatives
+                               if known in a.words), None) or (
+                    "free demonstration" if known in self.free_words else
+                    self.asked_for.get(known, "task inference"))
                 self._add_counterexample(known, source)
                 continue
             it = self._iteration_for(hyp)
@@ -398,6 +429,9 @@ class AtigSession:
             if it.success_ratio > p.kappa:
                 if self._audit(hyp):
                     return self.next()
+                step = self._alternative(hyp, it)
+                if step is not None:
+                    return step
                 return self._finish(hyp, it, "success ratio above kappa, no counterexample found")
             if self.free_requested < p.max_free_demonstrations and self._demonstrations_help():
                 return AskDemonstration(self.free_requested, p.demonstrations_per_request,
@@ -431,14 +465,59 @@ class AtigSession:
 
     def _finish(self, hyp: DFA, it: Iteration, reason: str) -> Finished:
         it.closed = True
-        return self._outcome(hyp, it.success_ratio or 0.0, reason)
+        return self._outcome(hyp, it.success_ratio or 0.0, reason, self._confirmed_by(hyp))
 
-    def _outcome(self, dfa: DFA | None, success: float, reason: str) -> Finished:
+    def _alternative(self, hyp: DFA, it: Iteration) -> AskAlternative | None:
+        """The "another way?" question for this hypothesis, unless it was answered "none"
+        for an equivalent one or the question budget is spent."""
+        if not self.params.alternative_query:
+            return None
+        for a in self.alternatives:
+            if a.none and a.hypothesis.equivalent(hyp):
+                return None
+        pending = [a for a in self.alternatives if a.answered is False]
+        if pending:
+            return AskAlternative(pending[0].index, pending[0].iteration, pending[0].hypothesis)
+        if len(self.alternatives) >= self.params.max_alternatives:
+            return None
+        a = Alternative(len(self.alternatives), it.index, hyp)
+        self.alternatives.append(a)
+        return AskAlternative(a.index, a.iteration, hyp)
+
+    def _confirmed_by(self, hyp: DFA) -> str:
+        parts = ["the conjecture check (policy and exploration rollouts)"]
+        if any(a.none and a.hypothesis.equivalent(hyp) for a in self.alternatives):
+            parts.append("the demonstrator: no other way")
+        elif self.params.alternative_query:
+            parts.append(f"{len(self.alternatives)} alternative questions (budget spent)")
+        if self.ballot.audited:
+            parts.append(f"{len(self.ballot.audited)} audited answers")
+        return "; ".join(parts)
+
+    def receive_alternative(self, index: int, demos: Sequence[Demonstration]) -> None:
+        """The answer to alternative question ``index``: demonstrations of ways the named
+        hypothesis misses (each a positive and a counterexample), or none ("no other way")."""
+        if index >= len(self.alternatives):  # replaying before the ledger is restored
+            self.alternatives.extend(Alternative(i, -1, DFA.reject_all(N_SYMBOLS))
+                                     for i in range(len(self.alternatives), index + 1))
+        a = self.alternatives[index]
+        a.answered = True
+        a.none = not demos
+        for d in demos:
+            word = replay(self.world, d.start, list(d.actions)).word
+            self.demonstrations.append((d, word))
+            if word not in self.free_words:
+                self.free_words.append(word)
+            a.words.append(word)
+        self._settle(rebuild=True)
+
+    def _outcome(self, dfa: DFA | None, success: float, reason: str,
+                 confirmed_by: str = "") -> Finished:
         kappa = self.params.kappa
         ok = success > kappa and (dfa is not None or self.params.method != "atig-dirl")
         if not ok and success <= kappa:
             reason = f"success ratio {success:.3f} is not above kappa {kappa:g} ({reason})"
-        self._finished = Finished(dfa, success, reason, succeeded=ok)
+        self._finished = Finished(dfa, success, reason, succeeded=ok, confirmed_by=confirmed_by)
         return self._finished
 
     def _iteration_for(self, hyp: DFA) -> Iteration:
@@ -591,6 +670,8 @@ class AtigSession:
             "searched": self.searched,
             "audited": [list(w) for w in sorted(self.ballot.audited)],
             "agreements": self.agreements,
+            "alternatives": [{"index": a.index, "iteration": a.iteration,
+                              "hypothesis": a.hypothesis.to_json()} for a in self.alternatives],
             "checks": [[list(w), n] for w, n in self.ballot.checks.items()],
             "check_reasons": [[list(w), r] for w, r in self.check_reasons.items()],
             "search_asked": [list(w) for w in self.search_asked],
@@ -615,7 +696,7 @@ class AtigSession:
             "finished": None if self._finished is None else {
                 "dfa": self._finished.dfa.to_json() if self._finished.dfa is not None else None,
                 "success_ratio": self._finished.success_ratio, "reason": self._finished.reason,
-                "succeeded": self._finished.succeeded},
+                "succeeded": self._finished.succeeded, "confirmed_by": self._finished.confirmed_by},
         }
 
     @classmethod
@@ -624,9 +705,9 @@ class AtigSession:
                 training: dict[int, TrainingState]) -> AtigSession:
         """Rebuild a session from its ledger and the inputs it was fed, in their order.
 
-        ``events`` are ("free", [Demonstration, ...]) and ("answer", (Answer, [Demonstration]))
-        items (an answer to a word asked again is one more "answer"); ``training`` maps
-        iteration -> state.
+        ``events`` are ("free", [Demonstration, ...]), ("answer", (Answer, [Demonstration]))
+        (an answer to a word asked again is one more "answer") and ("alternative", (index,
+        [Demonstration, ...])) items; ``training`` maps iteration -> state.
         """
         s = cls(world, params)
         for kind, payload in events:
@@ -634,12 +715,20 @@ class AtigSession:
                 s.receive_free_demonstrations(payload)
             elif kind == "answer":
                 s.receive_answer(*payload)
+            elif kind == "alternative":
+                s.receive_alternative(*payload)
         if not ledger:
             return s
         s.free_requested = max(s.free_requested, int(ledger.get("free_requested", 0)))
         s.searched = bool(ledger.get("searched", False))
         s.ballot.audit(tuple(w) for w in ledger.get("audited", []))
         s.agreements = [float(x) for x in ledger.get("agreements", [])]
+        for d in ledger.get("alternatives", []):
+            i = int(d["index"])
+            while len(s.alternatives) <= i:
+                s.alternatives.append(Alternative(len(s.alternatives), -1, DFA.reject_all(N_SYMBOLS)))
+            a = s.alternatives[i]
+            a.iteration, a.hypothesis = int(d["iteration"]), DFA.from_json(d["hypothesis"])
         for w, n in ledger.get("checks", []):
             s.ballot.checks[tuple(w)] = max(s.ballot.checks.get(tuple(w), 0), int(n))
         for w, r in ledger.get("check_reasons", []):
@@ -666,12 +755,13 @@ class AtigSession:
         if fin:
             s._finished = Finished(DFA.from_json(fin["dfa"]) if fin["dfa"] else None,
                                    fin["success_ratio"], fin["reason"],
-                                   bool(fin.get("succeeded", False)))
+                                   bool(fin.get("succeeded", False)), fin.get("confirmed_by", ""))
         return s
 
     def effort(self) -> Effort:
         """What the demonstrator gave this session (every answer, free requests included)."""
-        return Effort(answers=self.questions + self.free_requested,
+        return Effort(answers=self.questions + self.free_requested
+                      + sum(a.answered for a in self.alternatives),
                       demonstrations=len(self.demonstrations),
                       actions=sum(len(d.actions) for d, _ in self.demonstrations))
 
@@ -709,6 +799,7 @@ class AtigResult:
     memory: Memory | None
     succeeded: bool = False
     effort: Effort = field(default_factory=Effort)
+    confirmed_by: str = ""
 
 
 def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
@@ -736,6 +827,10 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
         elif isinstance(step, AskAgain):
             for w in step.words:
                 session.receive_answer(demonstrator.answer(w, 0)[0])
+        elif isinstance(step, AskAlternative):
+            notify("alternative", {"index": step.index})
+            other = getattr(demonstrator, "alternative", None)
+            session.receive_alternative(step.index, other(step.hypothesis) if other else [])
         elif isinstance(step, Train):
             notify("train", {"iteration": step.iteration})
             judge = train_judge or session.judge(step.hypothesis)
@@ -750,5 +845,5 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
                 session.free_requested, session.training_demonstrations(),
                 list(session.counterexamples), last.training if last else None,
                 memory_for(p.method, step.dfa) if (step.dfa is not None or p.method != "atig-dirl")
-                else None, step.succeeded, session.effort())
+                else None, step.succeeded, session.effort(), step.confirmed_by)
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from .dfa import DFA
 from .knowledge import Answer
-from .planner import plan
+from .planner import plan, planner_for
 from .training import Demonstration
 from .world import ACTIONS, GridMap, Word, emits
 
@@ -68,6 +68,14 @@ class ScriptedDemonstrator:
                 out.append(Demonstration.of(found[0], found[1]))
         return out
 
+    def alternative(self, hypothesis: DFA, n: int = 1) -> list[Demonstration]:
+        """The answer to "is there a way the hypothesis misses?": demonstrations of a
+        shortest executable word of the task that the hypothesis rejects, or none."""
+        word = shortest_missed_way(self.world, self.task, hypothesis)
+        if word is None:
+            return []
+        return self.demonstrations(word, n)
+
     def demonstrate(self, n: int | None = None, key: int | None = None,
                     start: tuple[int, int] | None = None) -> list[Demonstration]:
         """Free demonstrations: the task done by a shortest route from random start cells
@@ -91,6 +99,41 @@ class ScriptedDemonstrator:
             if path is not None:
                 out.append(Demonstration.of(self.world.cell(int(c)), path))
         return out
+
+
+def shortest_missed_way(world: GridMap, task: DFA, hypothesis: DFA,
+                        max_length: int = 32) -> Word | None:
+    """A shortest word the map can execute that completes ``task`` and that ``hypothesis``
+    rejects — completion being permanent for both (a word counts as accepted once a prefix
+    is) — or None. A breadth-first search over (map reach, task state, hypothesis state)."""
+    graph = planner_for(world).graph
+    start = -1  # no subgoal yet: any component may come first
+    t0, h0 = task.initial, hypothesis.initial
+    if t0 in task.accepting:
+        return None if h0 in hypothesis.accepting else ()
+    seen = {(start, t0, h0, h0 in hypothesis.accepting)}
+    queue: deque[tuple[int, int, int, bool, Word]] = deque(
+        [(start, t0, h0, h0 in hypothesis.accepting, ())])
+    while queue:
+        reach, qt, qh, h_done, word = queue.popleft()
+        if len(word) >= max_length:
+            continue
+        for a in range(task.n_symbols):
+            r2 = graph.first[a] if reach == start else graph.step(reach, a)
+            if not r2:
+                continue
+            t2, h2 = int(task.transitions[qt, a]), int(hypothesis.transitions[qh, a])
+            done2 = h_done or h2 in hypothesis.accepting
+            w2 = (*word, a)
+            if t2 in task.accepting:
+                if not done2:
+                    return w2
+                continue  # the hypothesis completed this way already
+            key = (r2, t2, h2, done2)
+            if key not in seen:
+                seen.add(key)
+                queue.append((r2, t2, h2, done2, w2))
+    return None
 
 
 def shortest_completion(world: GridMap, task: DFA, start: tuple[int, int],

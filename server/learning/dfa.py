@@ -48,6 +48,11 @@ class DFA:
         if self.names is not None and len(self.names) != t.shape[0]:
             raise DFAFormatError("one name per state")
 
+    @classmethod
+    def reject_all(cls, n_symbols: int = N_SYMBOLS) -> DFA:
+        """The one-state DFA that accepts nothing."""
+        return cls(np.zeros((1, n_symbols), dtype=np.int64), frozenset())
+
     # -- basics ---------------------------------------------------------------------------
     @property
     def n_states(self) -> int:
