@@ -14,7 +14,7 @@ from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import DFA
 from server.learning.world import ACTIONS, GridMap
 
-from .api import ApiError, AtigClient
+from .api import ApiError, AtigClient, Lease
 
 FINISHED = ("succeeded", "failed", "cancelled")
 
@@ -59,6 +59,11 @@ class ScriptedOracle:
         lease = self.client.lease(self.job_id, wait=wait)
         if lease is None:
             return False
+        self.answer_lease(lease)
+        return True
+
+    def answer_lease(self, lease: Lease) -> None:
+        """Answer a query this oracle holds (a 409 — closed meanwhile — is counted, not raised)."""
         demo = self._world()
         n = lease.demonstrations_wanted
         if lease.kind == "demonstrate":
@@ -81,7 +86,6 @@ class ScriptedOracle:
             self.refused += 1
         if self.on_answer:
             self.on_answer(lease.kind, lease.word, body["accepted"])
-        return True
 
     def run(self, poll: float = 5.0) -> str:
         """Answer until the job ends (or ``stop`` is set); returns the job's final status."""
