@@ -30,4 +30,9 @@ if [ "$dev" = 1 ] && [ ! -x /usr/bin/chromium ] && command -v apt-get >/dev/null
   (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
     || echo "warning: could not install chromium; browser tests will be skipped" >&2
 fi
+# Graphviz lays out the DFA drawings (`dot -Tsvg`); without it the server draws them itself
+if ! command -v dot >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq graphviz >/dev/null) \
+    || echo "warning: could not install graphviz; DFA drawings use the built-in layout" >&2
+fi
 echo "ready: $(pwd)/.venv/bin/atig"

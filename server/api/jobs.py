@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import base64
 import io
+import logging
 import re
 from collections.abc import AsyncIterator
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -27,6 +28,7 @@ from ..db.models import (
 from ..db.models import Query as QueryRow
 from ..jobs.runner import cancel_job, job_effort, params_from_job
 from ..learning.atig import memory_for
+from ..learning.describe import describe
 from ..learning.dfa import DFA
 from ..learning.evaluate import policy_on, score, task_judge
 from ..learning.mapgen import generate_map
@@ -38,6 +40,7 @@ from .schemas import (
     ERRORS,
     ERRORS_AS_JSON,
     DemonstrationOut,
+    DescriptionOut,
     EvaluationIn,
     EvaluationOut,
     HypothesisOut,
@@ -49,6 +52,7 @@ from .schemas import (
 )
 from .streams import EventHub, StreamLimitReached
 
+log = logging.getLogger("atig")
 router = APIRouter(prefix="/api/jobs", tags=["jobs"], responses=ERRORS)
 #: what a Last-Event-ID may hold (the id of an event: its digits)
 EVENT_ID = r"^[0-9]{1,19}$"
@@ -187,7 +191,17 @@ def list_hypotheses(job_id: IdPath, request: Request,
         get_job(s, job_id)
         rows = s.scalars(select(HypothesisRow).where(HypothesisRow.job_id == job_id)
                          .order_by(HypothesisRow.iteration))
-        return [HypothesisOut(id=h.id, iteration=h.iteration, dfa=h.dfa) for h in rows]
+        return [HypothesisOut(id=h.id, iteration=h.iteration, dfa=h.dfa,
+                              description=_description(h.dfa)) for h in rows]
+
+
+def _description(dfa_json: dict) -> DescriptionOut | None:
+    """The hypothesis in words; None (logged) if it can't be read, so the list still comes."""
+    try:
+        return DescriptionOut(**describe(DFA.from_json(dfa_json)).to_dict())
+    except Exception:  # a description is a courtesy: never a 500 for the whole list
+        log.exception("could not describe a hypothesis")
+        return None
 
 
 @router.get("/{job_id}/hypotheses/{iteration}.svg", summary="One hypothesis drawn as SVG",
@@ -195,7 +209,10 @@ def list_hypotheses(job_id: IdPath, request: Request,
             responses={200: {"content": {"image/svg+xml": {}}}, **ERRORS_AS_JSON})
 def hypothesis_svg(job_id: IdPath, iteration: Annotated[int, Path(ge=0, le=MAX_DB_INT)],
                    request: Request,
-                   who: Principal = Depends(principal)) -> Response:
+                   who: Principal = Depends(principal),
+                   direction: Literal["LR", "TB"] = Query(
+                       "LR", description="left to right, or top to bottom (narrow screens)"),
+                   ) -> Response:
     who.require_job(job_id)
     with db_of(request).session() as s:
         get_job(s, job_id)
@@ -203,7 +220,10 @@ def hypothesis_svg(job_id: IdPath, iteration: Annotated[int, Path(ge=0, le=MAX_D
                                                   HypothesisRow.iteration == iteration))
         if h is None:
             raise HTTPException(status.HTTP_404_NOT_FOUND, f"no hypothesis {iteration} yet")
-        return Response(dfa_svg(DFA.from_json(h.dfa)), media_type="image/svg+xml")
+        dfa = DFA.from_json(h.dfa)
+    # laid out by Graphviz where it is installed (outside the database session: it may take
+    # a moment), else by the built-in layout
+    return Response(dfa_svg(dfa, direction=direction), media_type="image/svg+xml")
 
 
 def _final_model(s, job: Job) -> tuple[ModelRow, DFA | None]:

@@ -294,10 +294,22 @@ class QueryOut(BaseModel):
     accepted: bool | None = None
 
 
+class DescriptionOut(BaseModel):
+    """A hypothesis in plain words (``server.learning.describe``): ``ways`` are the listed
+    ways of completing the task (region sequences); ``exact`` says whether ``text`` tells
+    everything the DFA does."""
+
+    text: str
+    ways: list[list[int]]
+    exact: bool
+
+
 class HypothesisOut(BaseModel):
     id: int
     iteration: int
     dfa: dict[str, Any]
+    #: the task as this hypothesis has it, in words
+    description: DescriptionOut | None = None
 
 
 class DemonstrationOut(BaseModel):
