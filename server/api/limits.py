@@ -22,6 +22,7 @@ unread body is never drained).
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable
 
 from fastapi import HTTPException
@@ -32,6 +33,10 @@ from .auth import PRINCIPAL_SCOPE_KEY, Principal, digest
 
 #: paths under /api that need no token
 OPEN_API_PATHS = frozenset({"/api/health"})
+#: paths under /api whose token may come in the body instead of a header: a page that closes
+#: releases its query with navigator.sendBeacon, which cannot set headers; the route itself
+#: authenticates that token (a request that does carry an Authorization header is checked here)
+BODY_TOKEN_PATHS = re.compile(r"/api/queries/[0-9A-Za-z_-]{1,64}/release")
 #: how many known tokens the gate remembers (all are forgotten when it is full)
 KNOWN_TOKENS = 10_000
 
@@ -89,7 +94,8 @@ class RequestGate:
                                         f"{self.max_bytes}-byte limit")
                 return
         path: str = scope.get("path", "")
-        if path.startswith("/api/") and path not in OPEN_API_PATHS:
+        body_token = authorization is None and BODY_TOKEN_PATHS.fullmatch(path) is not None
+        if path.startswith("/api/") and path not in OPEN_API_PATHS and not body_token:
             who = await self._principal(authorization)
             if who is None:
                 detail = "missing bearer token" if authorization is None else "unknown token"

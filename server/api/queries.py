@@ -7,6 +7,7 @@ import datetime as dt
 import hashlib
 import json
 import time
+import urllib.parse
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
 from sqlalchemy import and_, func, or_, select, update
@@ -19,9 +20,9 @@ from ..learning.atig import accepts_permanently
 from ..learning.dfa import DFA
 from ..learning.world import ReplayError, check_demonstration
 from ..settings import Settings
-from .auth import Principal, principal
+from .auth import PRINCIPAL_SCOPE_KEY, Principal, authenticate, principal
 from .deps import IdPath, db_of, get_job, get_map, runner_of, settings_of, world_of
-from .schemas import ERRORS, AnswerIn, AnswerOut, LeaseOut
+from .schemas import ERRORS, AnswerIn, AnswerOut, ErrorOut, LeaseOut
 
 #: demonstrations an answer may carry beyond those its query wants
 MORE_DEMONSTRATIONS = 10
@@ -264,3 +265,133 @@ def answer(query_id: IdPath, body: AnswerIn, request: Request,
     if new and runner is not None:
         runner.notify_answer(job_id)
     return out
+
+
+# -- release: a page that closes hands its question back ---------------------------------------
+#: what a release body may hold: the bearer token (see below) and the lease's demonstrator name
+RELEASE_BODY = {
+    "type": "object", "additionalProperties": False,
+    "properties": {
+        "token": {"type": "string", "minLength": 1, "maxLength": 512,
+                  "description": "the token, when no Authorization header can be sent"},
+        "demonstrator": {"type": "string", "minLength": 1, "maxLength": 100,
+                         "description": "the name the lease was taken with"}},
+}
+
+
+def _release_fields(raw: bytes, content_type: str) -> dict[str, str]:
+    """The body's fields (JSON object, or a form); 415/422 for anything else."""
+    kind = content_type.split(";", 1)[0].strip().lower()
+    if not raw.strip():
+        return {}
+    if kind == "application/json":
+        try:
+            data = json.loads(raw)
+        except (ValueError, UnicodeDecodeError):
+            raise _unprocessable("the body is not JSON") from None
+        if not isinstance(data, dict):
+            raise _unprocessable("the body must be a JSON object")
+    elif kind in ("application/x-www-form-urlencoded", "text/plain"):
+        try:
+            pairs = urllib.parse.parse_qsl(raw.decode("utf-8"), keep_blank_values=True,
+                                           strict_parsing=True, max_num_fields=4)
+        except (ValueError, UnicodeDecodeError):
+            raise _unprocessable("the body is not a form (token=...&demonstrator=...)") from None
+        data = {}
+        for k, v in pairs:
+            if k in data:
+                raise _unprocessable(f"{k!r} is given twice")
+            data[k] = v
+    else:
+        raise HTTPException(status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+                            "send JSON or a form (application/x-www-form-urlencoded)")
+    unknown = sorted(set(data) - set(RELEASE_BODY["properties"]))
+    if unknown:
+        raise _unprocessable(f"unknown field(s) {unknown}; the fields are: demonstrator, token")
+    for key, spec in RELEASE_BODY["properties"].items():
+        v = data.get(key)
+        if v is not None and (not isinstance(v, str)
+                              or not spec["minLength"] <= len(v) <= spec["maxLength"]):
+            raise _unprocessable(f"{key!r} must be a string of {spec['minLength']} to "
+                                 f"{spec['maxLength']} characters")
+    return data
+
+
+def _release(db, query_id: str, who: Principal, demonstrator: str | None) -> None:
+    with db.session() as s:
+        q = s.get(QueryRow, query_id)
+        if q is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id!r}")
+        who.require_job(q.job_id)
+        if q.status != "open":
+            raise HTTPException(status.HTTP_409_CONFLICT, f"this query is {q.status}: there is "
+                                                          "no lease to release")
+        holder, expires = q.lease_holder, q.lease_expires_at
+        if holder is None or expires is None or expires <= utcnow():
+            return  # nobody holds it: nothing to do
+        if demonstrator is not None:
+            mine = holder == f"{who.name}/{demonstrator}"
+        else:
+            mine = who.admin or holder.startswith(f"{who.name}/")
+        if not mine:
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                "another demonstrator holds this query's lease")
+        # only the lease read here: one answered or re-leased meanwhile is left alone
+        res = s.execute(update(QueryRow).where(
+            QueryRow.id == q.id, QueryRow.status == "open", QueryRow.lease_holder == holder,
+            QueryRow.lease_expires_at == expires).values(lease_holder=None, lease_expires_at=None))
+        if res.rowcount != 1:
+            s.rollback()
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                "the query changed meanwhile (answered, or leased again)")
+
+
+@router.post("/queries/{query_id}/release", status_code=status.HTTP_204_NO_CONTENT,
+             response_class=Response,
+             responses={204: {"description": "released (or nobody held it)"},
+                        415: {"model": ErrorOut, "description": "neither JSON nor a form"}},
+             summary="Hand a leased query back at once (a page that closes or hides)",
+             # the bearer token, or none (then the body's token)
+             openapi_extra={"security": [{"HTTPBearer": []}, {}],
+                            "requestBody": {"required": False, "content": {
+                 "application/json": {"schema": RELEASE_BODY},
+                 "application/x-www-form-urlencoded": {"schema": RELEASE_BODY}}}},
+             description=(
+                 "Clears the lease (one conditional UPDATE), so the query goes to the next "
+                 "demonstrator who asks, without waiting for the lease to expire. Only the lease "
+                 "holder's token may release it: the job's demonstrator token (with the "
+                 "`demonstrator` name the lease was taken with, if given) or the admin token. "
+                 "204 also when nobody held it; 409 when the query is closed or someone else "
+                 "holds it.\n\n"
+                 "The token may come in the body (`token`), for this operation only: a page "
+                 "that closes can only send `navigator.sendBeacon`, which cannot set an "
+                 "Authorization header, and a token in the URL would reach logs. With an "
+                 "Authorization header as well, the two must be the same token."))
+async def release(query_id: IdPath, request: Request) -> Response:
+    raw = await request.body()
+    fields = _release_fields(raw, request.headers.get("content-type", ""))
+    body_token = fields.get("token")
+    header = request.headers.get("authorization")
+    db = db_of(request)
+    if header is not None:
+        scheme, _, given = header.partition(" ")
+        given = given.strip()
+        if body_token is not None and body_token != given:
+            raise HTTPException(status.HTTP_401_UNAUTHORIZED,
+                                "the body's token is not the bearer token",
+                                headers={"WWW-Authenticate": "Bearer"})
+        found = request.scope.get(PRINCIPAL_SCOPE_KEY)
+        who = found if isinstance(found, Principal) else None
+        if who is None and scheme.lower() == "bearer" and given:
+            who = await run_in_threadpool(authenticate, db, given)
+    elif body_token is not None:
+        who = await run_in_threadpool(authenticate, db, body_token)
+    else:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED,
+                            "missing token (an Authorization header, or `token` in the body)",
+                            headers={"WWW-Authenticate": "Bearer"})
+    if who is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown token",
+                            headers={"WWW-Authenticate": "Bearer"})
+    await run_in_threadpool(_release, db, query_id, who, fields.get("demonstrator"))
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
