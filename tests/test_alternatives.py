@@ -8,11 +8,29 @@ from service_helpers import wait_finished
 
 from client.api import ApiError, AtigClient
 from client.oracle import ScriptedOracle, demo_json
-from server.learning.atig import AskAlternative, AtigParams, AtigSession, accepts_permanently, run_atig
+from server.learning.atig import (
+    AskAlternative,
+    AtigParams,
+    AtigSession,
+    accepted_ways,
+    accepts_permanently,
+    run_atig,
+)
 from server.learning.demonstrator import ScriptedDemonstrator, shortest_missed_way
 from server.learning.dfa import DFA, load_task, random_dfa
 from server.learning.mapgen import generate_map
 from server.learning.planner import executable, plan
+from server.learning.taskgen import (
+    FAMILIES,
+    MAX_STATES,
+    any_order_task,
+    avoid_until_task,
+    counting_task,
+    generate_task,
+    sequences_task,
+    union,
+    words_up_to,
+)
 from server.learning.training import TrainingParams
 
 QUICK = AtigParams(training=TrainingParams(max_steps=60, min_steps=40), seed=0)
@@ -125,3 +143,38 @@ def test_over_http_an_alternative_the_hypothesis_accepts_gets_422(live_server, a
     assert final["status"] == "succeeded" and "no other way" in final["confirmed_by"]
     kinds = {q["kind"] for q in admin.http.get(f"/api/jobs/{job['id']}/queries").json()}
     assert "alternative" in kinds
+
+
+def test_the_conformance_test_asks_about_ways_a_wrongly_merged_state_accepts():
+    task = sequences_task([(0, 1)])
+    # the hypothesis merged "after 2" with the start: it accepts 2, 0, 1 too
+    hyp = DFA(np.array([[1, 3, 0, 3], [3, 2, 3, 3], [2, 2, 2, 2], [3, 3, 3, 3]]), frozenset({2}))
+    ways = accepted_ways(hyp, [(0, 1), (2,), (3,)], lambda w: True)
+    assert (2, 0, 1) in ways and not accepts_permanently(task, (2, 0, 1))
+    assert all(hyp.first_acceptance(w) == len(w) for w in ways)
+    assert ways == sorted(ways, key=lambda w: (len(w), w))
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_generated_tasks_are_complete_small_and_completable(family):
+    rng = np.random.default_rng(11)
+    for _ in range(15):
+        t = generate_task(rng, family)
+        assert t.family == family and t.dfa.n_states <= MAX_STATES
+        assert t.dfa.transitions.shape[1] == 4 and t.dfa.accepting
+        done = [w for w in words_up_to(6) if accepts_permanently(t.dfa, w)]
+        assert done, t.description  # some short way completes it
+        for q in t.dfa.accepting:  # completion is permanent
+            assert all(int(r) == q for r in t.dfa.transitions[q]) or \
+                all(int(r) in t.dfa.accepting for r in t.dfa.transitions[q])
+
+
+def test_the_task_shapes_say_what_they_mean():
+    assert accepts_permanently(any_order_task([0, 2]), (2, 1, 0))
+    assert not accepts_permanently(any_order_task([0, 2], forbidden=[1]), (2, 1, 0))
+    assert accepts_permanently(counting_task(1, 2, 3), (1, 0, 1, 3))
+    assert not accepts_permanently(counting_task(1, 2, 3), (1, 3))
+    assert not accepts_permanently(avoid_until_task(0, 1, 2), (0, 1, 2))
+    assert accepts_permanently(avoid_until_task(0, 1, 2), (1, 0, 2))
+    either = union(sequences_task([(3, 3)]), any_order_task([0, 1]))
+    assert accepts_permanently(either, (3, 3)) and accepts_permanently(either, (1, 0))

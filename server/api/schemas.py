@@ -170,6 +170,8 @@ class JobParams(StrictModel):
     demonstration_agreement: float = Field(_S.demonstration_agreement, ge=0.0, le=1.0, description=(
         "no more demonstrations are asked once the policy already takes a new one's actions "
         "with this mean probability"))
+    conformance_questions: int = Field(_S.conformance_questions, ge=0, le=1000, description=(
+        "before a DFA is final: questions about ways it accepts that no answer covers yet"))
     alternative_query: bool = Field(_S.alternative_query, description=(
         "before a DFA is final, ask the demonstrator for a way of doing the task it misses"))
     max_alternatives: int = Field(_S.max_alternatives, ge=0, le=50)

@@ -60,6 +60,10 @@ class AtigParams:
     #: a requested demonstration whose actions the current policy already takes with at least
     #: this mean probability would barely move the reward: no more are asked for
     demonstration_agreement: float = 0.9
+    #: before a DFA is final, ask about this many of the ways it accepts that no answer
+    #: covers yet (shortest first, one per path through it): an over-general hypothesis
+    #: accepts ways the policy, trained on the real ones, never takes
+    conformance_questions: int = 12
     #: before a DFA is final, ask the demonstrator for a way of doing the task it misses
     alternative_query: bool = True
     max_alternatives: int = 4
@@ -179,6 +183,8 @@ class Iteration:
     #: the words the conjecture check handed out; all are waited for before judging, so the
     #: outcome does not depend on how many answers had arrived when the session looked
     check_asked: list[Word] = field(default_factory=list)
+    #: the accepted ways the conformance test asked about
+    conformance_asked: list[Word] = field(default_factory=list)
     #: how many demonstrations the training used
     demonstrations_used: int = 0
     #: free-demonstration requests answered before it trained (an answer to one asked for
@@ -197,6 +203,7 @@ class Iteration:
             "counterexample_source": self.counterexample.source if self.counterexample else None,
             "questions_before": self.questions_before,
             "check_questions": self.check_questions,
+            "conformance_questions": len(self.conformance_asked),
             "demonstrations_used": self.demonstrations_used,
         }
 
@@ -429,6 +436,11 @@ class AtigSession:
             if it.success_ratio > p.kappa:
                 if self._audit(hyp):
                     return self.next()
+                step = self._conformance(hyp, it)
+                if step is not None:
+                    return step
+                if it.closed:
+                    continue  # one of the ways it accepts does not complete the task
                 step = self._alternative(hyp, it)
                 if step is not None:
                     return step
@@ -467,6 +479,27 @@ class AtigSession:
         it.closed = True
         return self._outcome(hyp, it.success_ratio or 0.0, reason, self._confirmed_by(hyp))
 
+    def _conformance(self, hyp: DFA, it: Iteration) -> AskMembership | Finished | None:
+        """Ask about the ways the hypothesis accepts that nothing known covers (bounded by
+        ``conformance_questions`` per iteration); a ``no`` among them is a counterexample."""
+        pending = [w for w in it.conformance_asked if self.knowledge.lookup(w) is None]
+        if pending:
+            return self._ask(tuple(pending), "conformance test")
+        for w in it.conformance_asked:
+            if self.knowledge.lookup(w) is False:
+                self._add_counterexample(w, "conformance test")
+                return None
+        budget = self.params.conformance_questions - len(it.conformance_asked)
+        if budget <= 0:
+            return None
+        known = [*self.free_words, *self.knowledge.answers]
+        fresh = [w for w in accepted_ways(hyp, known, self.knowledge.is_executable)
+                 if self.knowledge.lookup(w) is None and w not in it.conformance_asked][:budget]
+        if not fresh:
+            return None
+        it.conformance_asked.extend(fresh)
+        return self._ask(tuple(fresh), "conformance test")
+
     def _alternative(self, hyp: DFA, it: Iteration) -> AskAlternative | None:
         """The "another way?" question for this hypothesis, unless it was answered "none"
         for an equivalent one or the question budget is spent."""
@@ -486,6 +519,9 @@ class AtigSession:
 
     def _confirmed_by(self, hyp: DFA) -> str:
         parts = ["the conjecture check (policy and exploration rollouts)"]
+        it = self.iterations[-1] if self.iterations else None
+        if it is not None and it.conformance_asked:
+            parts.append(f"a conformance test of {len(it.conformance_asked)} accepted ways")
         if any(a.none and a.hypothesis.equivalent(hyp) for a in self.alternatives):
             parts.append("the demonstrator: no other way")
         elif self.params.alternative_query:
@@ -688,6 +724,7 @@ class AtigSession:
                   "iteration": it.counterexample.iteration},
                  "check_questions": it.check_questions,
                  "check_asked": [list(w) for w in it.check_asked],
+                 "conformance_asked": [list(w) for w in it.conformance_asked],
                  "questions_before": it.questions_before, "closed": it.closed,
                  "demonstrations_used": it.demonstrations_used,
                  "requests_used": it.requests_used}
@@ -748,8 +785,10 @@ class AtigSession:
                 training.get(d["index"]), d.get("success_ratio"),
                 Counterexample(tuple(cx["word"]), cx["source"], cx["iteration"]) if cx else None,
                 d.get("check_questions", 0), d.get("questions_before", 0), d.get("closed", False),
-                [tuple(w) for w in d.get("check_asked", [])], d.get("demonstrations_used", 0),
-                d.get("requests_used", 0))
+                [tuple(w) for w in d.get("check_asked", [])],
+                conformance_asked=[tuple(w) for w in d.get("conformance_asked", [])],
+                demonstrations_used=d.get("demonstrations_used", 0),
+                requests_used=d.get("requests_used", 0))
             s.iterations.append(it)
         fin = ledger.get("finished")
         if fin:
@@ -772,6 +811,45 @@ class AtigSession:
 
     def history(self) -> list[dict[str, Any]]:
         return [it.summary() for it in self.iterations]
+
+
+def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], bool]
+                  ) -> list[Word]:
+    """Words to test a hypothesis with: every prefix u of a known word, continued by the
+    shortest way the hypothesis completes the task from where u leaves it (u + v, first
+    accepted at its end), shortest first. Two stretches of history the hypothesis merged into
+    one state, wrongly, show here: from one of them v does not complete the task."""
+    to_accept = _shortest_completions(hyp)
+    out: dict[Word, None] = {}
+    for w in known:
+        for k in range(len(w) + 1):
+            u = w[:k]
+            if hyp.first_acceptance(u) is not None:
+                break
+            v = to_accept.get(hyp.run(u))
+            if v is not None and executable((*u, *v)):
+                out.setdefault((*u, *v), None)
+    return sorted(out, key=lambda x: (len(x), x))
+
+
+def _shortest_completions(hyp: DFA) -> dict[int, Word]:
+    """For each state from which the hypothesis can still accept: a shortest word that takes
+    it to an accepting state (a breadth-first search backwards from the accepting ones)."""
+    out: dict[int, Word] = {q: () for q in hyp.accepting}
+    frontier = list(hyp.accepting)
+    while frontier:
+        nxt = []
+        for q in range(hyp.n_states):
+            if q in out:
+                continue
+            for a in range(hyp.n_symbols):
+                r = int(hyp.transitions[q, a])
+                if r in frontier:
+                    out[q] = (a, *out[r])
+                    nxt.append(q)
+                    break
+        frontier = nxt
+    return out
 
 
 def is_subsequence(small: Sequence[int], big: Sequence[int]) -> bool:
