@@ -16,6 +16,7 @@ from server.learning.atig import (
     accepts_permanently,
     run_atig,
 )
+from server.learning.conformance import w_method
 from server.learning.demonstrator import ScriptedDemonstrator, shortest_missed_way
 from server.learning.dfa import DFA, load_task, random_dfa
 from server.learning.mapgen import generate_map
@@ -178,3 +179,22 @@ def test_the_task_shapes_say_what_they_mean():
     assert accepts_permanently(avoid_until_task(0, 1, 2), (1, 0, 2))
     either = union(sequences_task([(3, 3)]), any_order_task([0, 1]))
     assert accepts_permanently(either, (3, 3)) and accepts_permanently(either, (1, 0))
+
+
+def test_without_the_question_the_w_method_finds_the_way_the_policy_never_takes(world):
+    params = AtigParams(training=QUICK.training, seed=0, alternative_query=False)
+    result = run_atig(world, ScriptedDemonstrator(world, EITHER, seed=1), params)
+    assert result.dfa is not None and result.dfa.equivalent(EITHER)
+    assert "W-method" in result.confirmed_by
+    assert any(c.source.startswith("conformance test") for c in result.counterexamples)
+
+
+def test_the_w_method_suite_tells_a_hypothesis_from_a_task_with_more_states():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        task = random_dfa(int(rng.integers(3, 6)), 4, rng).minimise()
+        hyp = random_dfa(int(rng.integers(1, task.n_states + 1)), 4, rng).minimise()
+        if hyp.equivalent(task) or task.n_states - hyp.n_states > 2:
+            continue
+        suite = w_method(hyp, 2)
+        assert any(task.accepts(w) != hyp.accepts(w) for w in suite)

@@ -175,6 +175,9 @@ class JobParams(StrictModel):
     alternative_query: bool = Field(_S.alternative_query, description=(
         "before a DFA is final, ask the demonstrator for a way of doing the task it misses"))
     max_alternatives: int = Field(_S.max_alternatives, ge=0, le=50)
+    extra_states: int = Field(_S.extra_states, ge=0, le=4, description=(
+        "without the alternative query: the W-method test covers this many states more"))
+    w_method_questions: int = Field(_S.w_method_questions, ge=0, le=5000)
     kappa: float = Field(_S.kappa, ge=0.0, le=1.0,
                          description="a job succeeds only with a final success ratio above it")
     max_iterations: int = Field(_S.max_iterations, ge=1, le=50)

@@ -27,6 +27,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from .conformance import accepted_ways, w_method
 from .dfa import DFA
 from .effort import Effort
 from .evaluate import default_horizon, policy_on, rollout, success_ratio
@@ -66,6 +67,10 @@ class AtigParams:
     conformance_questions: int = 12
     #: before a DFA is final, ask the demonstrator for a way of doing the task it misses
     alternative_query: bool = True
+    #: without that question: the W-method test for this many states more than the
+    #: hypothesis, at most ``w_method_questions`` questions per hypothesis
+    extra_states: int = 2
+    w_method_questions: int = 150
     max_alternatives: int = 4
     search_questions: int = 20
     seed: int = 0
@@ -183,8 +188,12 @@ class Iteration:
     #: the words the conjecture check handed out; all are waited for before judging, so the
     #: outcome does not depend on how many answers had arrived when the session looked
     check_asked: list[Word] = field(default_factory=list)
-    #: the accepted ways the conformance test asked about
+    #: the words the conformance tests asked about (:meth:`AtigSession._conformance`)
     conformance_asked: list[Word] = field(default_factory=list)
+    ways_asked: int = 0
+    suite_asked: int = 0
+    #: the W-method suite had more unknown words than its budget
+    suite_left: bool = False
     #: how many demonstrations the training used
     demonstrations_used: int = 0
     #: free-demonstration requests answered before it trained (an answer to one asked for
@@ -480,25 +489,41 @@ class AtigSession:
         return self._outcome(hyp, it.success_ratio or 0.0, reason, self._confirmed_by(hyp))
 
     def _conformance(self, hyp: DFA, it: Iteration) -> AskMembership | Finished | None:
-        """Ask about the ways the hypothesis accepts that nothing known covers (bounded by
-        ``conformance_questions`` per iteration); a ``no`` among them is a counterexample."""
+        """Test the hypothesis beyond the policy's words (:mod:`.conformance`): the ways it
+        accepts that nothing known covers (``conformance_questions`` per iteration), and,
+        without the "another way?" question, the W-method suite for ``extra_states``
+        (``w_method_questions``). A disagreement is a counterexample."""
         pending = [w for w in it.conformance_asked if self.knowledge.lookup(w) is None]
         if pending:
             return self._ask(tuple(pending), "conformance test")
         for w in it.conformance_asked:
-            if self.knowledge.lookup(w) is False:
+            v = self.knowledge.lookup(w)
+            if v is not None and v != accepts_permanently(hyp, w):
                 self._add_counterexample(w, "conformance test")
                 return None
-        budget = self.params.conformance_questions - len(it.conformance_asked)
-        if budget <= 0:
+        p = self.params
+        unknown = self.knowledge.lookup
+        if it.ways_asked < p.conformance_questions:
+            known = [*self.free_words, *self.knowledge.answers]
+            fresh = [w for w in accepted_ways(hyp, known, self.knowledge.is_executable)
+                     if unknown(w) is None and w not in it.conformance_asked]
+            fresh = fresh[:p.conformance_questions - it.ways_asked]
+            if fresh:
+                it.ways_asked += len(fresh)
+                it.conformance_asked.extend(fresh)
+                return self._ask(tuple(fresh), "conformance test")
+        if p.alternative_query or it.suite_asked >= p.w_method_questions:
             return None
-        known = [*self.free_words, *self.knowledge.answers]
-        fresh = [w for w in accepted_ways(hyp, known, self.knowledge.is_executable)
-                 if self.knowledge.lookup(w) is None and w not in it.conformance_asked][:budget]
+        suite = [self.knowledge.question_for(w) for w in w_method(hyp, p.extra_states)]
+        fresh = list(dict.fromkeys(w for w in suite if unknown(w) is None
+                                   and w not in it.conformance_asked))
+        it.suite_left = len(fresh) > p.w_method_questions - it.suite_asked
+        fresh = fresh[:p.w_method_questions - it.suite_asked]
         if not fresh:
             return None
+        it.suite_asked += len(fresh)
         it.conformance_asked.extend(fresh)
-        return self._ask(tuple(fresh), "conformance test")
+        return self._ask(tuple(fresh), "conformance test (W-method)")
 
     def _alternative(self, hyp: DFA, it: Iteration) -> AskAlternative | None:
         """The "another way?" question for this hypothesis, unless it was answered "none"
@@ -520,8 +545,11 @@ class AtigSession:
     def _confirmed_by(self, hyp: DFA) -> str:
         parts = ["the conjecture check (policy and exploration rollouts)"]
         it = self.iterations[-1] if self.iterations else None
-        if it is not None and it.conformance_asked:
-            parts.append(f"a conformance test of {len(it.conformance_asked)} accepted ways")
+        if it is not None and it.ways_asked:
+            parts.append(f"a conformance test of {it.ways_asked} accepted ways")
+        if it is not None and not self.params.alternative_query and it.suite_asked:
+            parts.append(f"W-method: {'budget spent after' if it.suite_left else 'complete up to'}"
+                         f" {self.params.extra_states} extra states ({it.suite_asked} questions)")
         if any(a.none and a.hypothesis.equivalent(hyp) for a in self.alternatives):
             parts.append("the demonstrator: no other way")
         elif self.params.alternative_query:
@@ -725,6 +753,8 @@ class AtigSession:
                  "check_questions": it.check_questions,
                  "check_asked": [list(w) for w in it.check_asked],
                  "conformance_asked": [list(w) for w in it.conformance_asked],
+                 "ways_asked": it.ways_asked, "suite_asked": it.suite_asked,
+                 "suite_left": it.suite_left,
                  "questions_before": it.questions_before, "closed": it.closed,
                  "demonstrations_used": it.demonstrations_used,
                  "requests_used": it.requests_used}
@@ -788,7 +818,8 @@ class AtigSession:
                 [tuple(w) for w in d.get("check_asked", [])],
                 conformance_asked=[tuple(w) for w in d.get("conformance_asked", [])],
                 demonstrations_used=d.get("demonstrations_used", 0),
-                requests_used=d.get("requests_used", 0))
+                requests_used=d.get("requests_used", 0), ways_asked=d.get("ways_asked", 0),
+                suite_asked=d.get("suite_asked", 0), suite_left=d.get("suite_left", False))
             s.iterations.append(it)
         fin = ledger.get("finished")
         if fin:
@@ -811,45 +842,6 @@ class AtigSession:
 
     def history(self) -> list[dict[str, Any]]:
         return [it.summary() for it in self.iterations]
-
-
-def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], bool]
-                  ) -> list[Word]:
-    """Words to test a hypothesis with: every prefix u of a known word, continued by the
-    shortest way the hypothesis completes the task from where u leaves it (u + v, first
-    accepted at its end), shortest first. Two stretches of history the hypothesis merged into
-    one state, wrongly, show here: from one of them v does not complete the task."""
-    to_accept = _shortest_completions(hyp)
-    out: dict[Word, None] = {}
-    for w in known:
-        for k in range(len(w) + 1):
-            u = w[:k]
-            if hyp.first_acceptance(u) is not None:
-                break
-            v = to_accept.get(hyp.run(u))
-            if v is not None and executable((*u, *v)):
-                out.setdefault((*u, *v), None)
-    return sorted(out, key=lambda x: (len(x), x))
-
-
-def _shortest_completions(hyp: DFA) -> dict[int, Word]:
-    """For each state from which the hypothesis can still accept: a shortest word that takes
-    it to an accepting state (a breadth-first search backwards from the accepting ones)."""
-    out: dict[int, Word] = {q: () for q in hyp.accepting}
-    frontier = list(hyp.accepting)
-    while frontier:
-        nxt = []
-        for q in range(hyp.n_states):
-            if q in out:
-                continue
-            for a in range(hyp.n_symbols):
-                r = int(hyp.transitions[q, a])
-                if r in frontier:
-                    out[q] = (a, *out[r])
-                    nxt.append(q)
-                    break
-        frontier = nxt
-    return out
 
 
 def is_subsequence(small: Sequence[int], big: Sequence[int]) -> bool:

@@ -1,0 +1,112 @@
+"""Conformance tests of a hypothesis DFA: words to ask before believing it is the task.
+
+Two suites, both shortest first:
+
+* :func:`accepted_ways` — the ways the hypothesis completes the task from where each known
+  prefix leaves it. An over-general hypothesis (two stretches of history merged into one
+  state) accepts ways there that the task does not; the policy, trained on the real ways,
+  never takes them, so only asking shows them.
+* :func:`w_method` — Chow's W-method: access words x every word of up to ``extra + 1``
+  symbols x a characterising set. If the task's minimal DFA has at most ``extra`` states more
+  than the hypothesis, a hypothesis that agrees with the task on the whole suite *is* the
+  task — the guarantee a budget may cut short (the session records which).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Sequence
+from itertools import product
+
+from .dfa import DFA
+from .world import Word
+
+
+def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], bool]
+                  ) -> list[Word]:
+    """Words to test a hypothesis with: every prefix u of a known word, continued by the
+    shortest way the hypothesis completes the task from where u leaves it (u + v, first
+    accepted at its end), shortest first. Two stretches of history the hypothesis merged into
+    one state, wrongly, show here: from one of them v does not complete the task."""
+    to_accept = _shortest_completions(hyp)
+    out: dict[Word, None] = {}
+    for w in known:
+        for k in range(len(w) + 1):
+            u = w[:k]
+            if hyp.first_acceptance(u) is not None:
+                break
+            v = to_accept.get(hyp.run(u))
+            if v is not None and executable((*u, *v)):
+                out.setdefault((*u, *v), None)
+    return sorted(out, key=lambda x: (len(x), x))
+
+
+def _shortest_completions(hyp: DFA) -> dict[int, Word]:
+    """For each state from which the hypothesis can still accept: a shortest word that takes
+    it to an accepting state (a breadth-first search backwards from the accepting ones)."""
+    out: dict[int, Word] = {q: () for q in hyp.accepting}
+    frontier = list(hyp.accepting)
+    while frontier:
+        nxt = []
+        for q in range(hyp.n_states):
+            if q in out:
+                continue
+            for a in range(hyp.n_symbols):
+                r = int(hyp.transitions[q, a])
+                if r in frontier:
+                    out[q] = (a, *out[r])
+                    nxt.append(q)
+                    break
+        frontier = nxt
+    return out
+
+
+def access_words(hyp: DFA) -> dict[int, Word]:
+    """A shortest word reaching each reachable state."""
+    out: dict[int, Word] = {hyp.initial: ()}
+    queue = deque([hyp.initial])
+    while queue:
+        q = queue.popleft()
+        for a in range(hyp.n_symbols):
+            r = int(hyp.transitions[q, a])
+            if r not in out:
+                out[r] = (*out[q], a)
+                queue.append(r)
+    return out
+
+
+def characterising_set(hyp: DFA) -> list[Word]:
+    """Suffixes that tell every pair of states of a minimal DFA apart (the empty word
+    included), each a shortest distinguishing word of some pair."""
+    n, k = hyp.n_states, hyp.n_symbols
+    acc = [q in hyp.accepting for q in range(n)]
+    dist: dict[tuple[int, int], Word] = {}
+    frontier = []
+    for p in range(n):
+        for q in range(p + 1, n):
+            if acc[p] != acc[q]:
+                dist[(p, q)] = ()
+                frontier.append((p, q))
+    while frontier:
+        nxt = []
+        for p in range(n):
+            for q in range(p + 1, n):
+                if (p, q) in dist:
+                    continue
+                for a in range(k):
+                    r, s = sorted((int(hyp.transitions[p, a]), int(hyp.transitions[q, a])))
+                    if r != s and (r, s) in dist:
+                        dist[(p, q)] = (a, *dist[(r, s)])
+                        nxt.append((p, q))
+                        break
+        frontier = nxt
+    return sorted({(), *dist.values()}, key=lambda w: (len(w), w))
+
+
+def w_method(hyp: DFA, extra: int) -> list[Word]:
+    """The W-method suite for up to ``extra`` states more than ``hyp`` (minimised first)."""
+    h = hyp.minimise()
+    middles = [m for d in range(extra + 2) for m in product(range(h.n_symbols), repeat=d)]
+    suffixes = characterising_set(h)
+    suite = {(*p, *m, *w) for p in access_words(h).values() for m in middles for w in suffixes}
+    return sorted(suite, key=lambda w: (len(w), w))
