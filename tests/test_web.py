@@ -2,28 +2,35 @@
 
 The answer page: a negative membership query answered with a key, a positive one teleoperated
 with key presses along a planned path (first cut short: the server's 422 reason is shown in
-place), and the demonstration stored by the server. The job page: the hypothesis DFA and the
-success curve arrive over Server-Sent Events while a scripted oracle drives the job. The jobs
-page: token entry, a generated map previewed, a job started and its demonstrator link shown.
-Each test saves a screenshot under docs/.
+place), and the demonstration stored by the server; on a phone, a free demonstration given by
+taps and swipes; a closed tab's question handed back and taken again; the double-tap guard;
+answer buttons that stay put; what a question is worth. The job page: the hypothesis DFA (laid
+out by Graphviz where installed, with the task in words), the questions and the success curve
+arrive over Server-Sent Events while a scripted oracle drives the job; a failed job says why
+and what next. The jobs page: token entry, a generated map previewed, a job started and its
+demonstrator link shown. Every page runs with no console error, no failed request and no
+Content-Security-Policy violation. Tests save screenshots under docs/.
 """
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from sqlalchemy import update
 
 from client.api import AtigClient
 from client.embedded import EmbeddedServer
 from client.oracle import ScriptedOracle
+from server.db.models import Query
 from server.learning.demonstrator import shortest_completion
-from server.learning.dfa import load_task
+from server.learning.dfa import DFA, load_task
 from server.learning.planner import plan
-from server.learning.world import GridMap
+from server.learning.world import GridMap, check_demonstration
 
 pytestmark = pytest.mark.browser
 
@@ -67,34 +74,86 @@ def world_map(client):
     return client.generate_map(12, 12, seed=3)
 
 
+#: requests a page ends itself: a long poll for the next question (aborted when the page hides
+#: or closes) and the event stream (closed with the page)
+OWN_ABORTS = re.compile(r"/queries/lease|/events")
+CSP_WATCH = ("window.__csp = []; document.addEventListener('securitypolicyviolation', "
+             "e => window.__csp.push(e.violatedDirective + ' ' + e.blockedURI));")
+
+
+class Watch:
+    """Everything that went wrong on a context's pages: script errors, console errors,
+    failed requests, HTTP errors and policy violations; a test names the HTTP errors it
+    provokes on purpose with :meth:`allow`."""
+
+    def __init__(self, context) -> None:
+        self.problems: list[str] = []
+        self.allowed: list[re.Pattern] = []
+        self.pages: list = []
+        context.add_init_script(CSP_WATCH)
+        context.on("page", self.watch)
+
+    def allow(self, pattern: str) -> None:
+        self.allowed.append(re.compile(pattern))
+
+    def watch(self, p) -> None:
+        self.pages.append(p)
+        p.set_default_timeout(20_000)
+        p.on("pageerror", lambda exc: self.problems.append(f"page error: {exc}"))
+        p.on("console", lambda m: self.problems.append(f"console {m.type}: {m.text}")
+             if m.type == "error" or "Content Security Policy" in m.text else None)
+        p.on("requestfailed", lambda r: None if (OWN_ABORTS.search(r.url) and r.failure
+                                                 and "ABORTED" in r.failure)
+             else self.problems.append(f"request failed: {r.method} {r.url} {r.failure}"))
+        p.on("response", lambda r: self.problems.append(f"HTTP {r.status}: {r.request.method} {r.url}")
+             if r.status >= 400 else None)
+
+    def check(self) -> None:
+        for p in self.pages:
+            if not p.is_closed():
+                self.problems += [f"CSP violation: {v}" for v in p.evaluate("window.__csp || []")]
+        bad = [m for m in self.problems if not any(a.search(m) for a in self.allowed)]
+        assert not bad, f"problems on the page: {bad}"
+
+
+def open_context(browser, **kw):
+    context = browser.new_context(**({"viewport": {"width": 1280, "height": 800}} | kw))
+    return context, Watch(context)
+
+
 @pytest.fixture
-def page(browser):
-    context = browser.new_context(viewport={"width": 1280, "height": 800})
+def watched(browser):
+    context, watch = open_context(browser)
     p = context.new_page()
-    errors: list[str] = []
-    p.on("pageerror", lambda exc: errors.append(str(exc)))
-    p.set_default_timeout(20_000)
-    yield p
+    yield p, watch
+    watch.check()
     context.close()
-    assert not errors, f"JavaScript errors on the page: {errors}"
+
+
+@pytest.fixture
+def page(watched):
+    return watched[0]
 
 
 def screenshot(p, name: str, full_page: bool = True) -> None:
     DOCS.mkdir(exist_ok=True)
     path = DOCS / name
     p.screenshot(path=str(path), full_page=full_page)
-    assert path.stat().st_size < 400_000, f"{name} is {path.stat().st_size} bytes"
+    assert path.stat().st_size < 600_000, f"{name} is {path.stat().st_size} bytes"
 
 
 def next_question(p, after: str | None) -> tuple[str, tuple[int, ...]]:
     """Wait for a question other than ``after``; its id and word."""
     sel = "#question:not([hidden])" + (f":not([data-query-id='{after}'])" if after else "")
     q = p.wait_for_selector(sel)
+    p.wait_for_selector("#answer-card:not(.arming)")  # input counts again (the double-tap guard)
     return q.get_attribute("data-query-id"), tuple(
         int(x) for x in (q.get_attribute("data-word") or "").split(",") if x)
 
 
-def test_answer_page_negative_positive_and_a_rejected_path(client, page, world_map):
+def test_answer_page_negative_positive_and_a_rejected_path(client, watched, world_map):
+    page, watch = watched
+    watch.allow(r"HTTP 422|status of 422")  # the path cut short, refused on purpose
     task = load_task("task1")
     job = client.create_job(world_map["id"], params=PARAMS)
     kinds: list[str] = []
@@ -122,7 +181,7 @@ def test_answer_page_negative_positive_and_a_rejected_path(client, page, world_m
 
     # the positive question: the suggested start with Enter, then the planned key presses
     assert page.locator("#q-word .subgoal").count() == len(word)
-    assert "2 demonstrations wanted" in page.locator("#q-meta").inner_text()
+    assert "2 demonstrations" in page.locator("#q-need").inner_text()
     page.keyboard.press("Enter")
     start = tuple(int(x) for x in page.locator("#map").get_attribute("data-start").split(","))
     grid = GridMap(np.asarray(world_map["grid"]))
@@ -185,8 +244,12 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     runner = threading.Thread(target=oracle.run, kwargs={"poll": 1.0}, daemon=True)
     runner.start()
     try:
-        # the first points and the first hypothesis arrive without a reload
+        # during task inference: the questions count up live, the phase says what the learner
+        # does, and the first hypothesis shows (in words too) as soon as L* has one
         # (selectors, not wait_for_function: the pages' CSP forbids the eval it relies on)
+        page.wait_for_selector("#q-chart svg[data-answered]:not([data-answered='0'])", timeout=45_000)
+        page.wait_for_selector("#guess[data-iteration]", timeout=45_000)
+        assert page.inner_text("#guess-text").startswith(("To complete", "Nothing completes", "There are"))
         page.wait_for_selector("#curve svg[data-points]:not([data-points='0'])", timeout=45_000)
         page.wait_for_selector("#dfa svg g.state", timeout=45_000)
         page.wait_for_selector("#summary-card[data-status='succeeded']", timeout=60_000)
@@ -207,6 +270,23 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
         [h for h in final["history"] if h["success_curve"]])
     assert page.locator("#demo-select option").count() == len(client.demonstrations(job["id"]))
     assert page.locator("#events li").count() > 5
+    # the questions over the job: every question put and answered, each hypothesis marked
+    queries = client.queries(job["id"])
+    chart = page.locator("#q-chart svg")
+    assert int(chart.get_attribute("data-answered")) == final["questions_answered"]
+    assert int(chart.get_attribute("data-asked")) >= len(queries)
+    assert chart.get_attribute("data-hypotheses") == str(len(hyps))
+    assert page.inner_text("#qs-answered") == str(final["questions_answered"])
+    # succeeded: in green, in words, with what next
+    assert page.locator("#verdict.tone-ok").count() == 1
+    assert "completes the task in" in page.inner_text("#verdict-text")
+    assert "ratio-ok" in page.locator("#st-ratio").get_attribute("class")
+    # the DFA: laid out readably (by Graphviz where installed), the task in words beside it
+    words = latest["description"]["text"]
+    assert page.inner_text("#dfa-words-text").startswith(words)
+    assert DFA.from_json(latest["dfa"]).equivalent(task)
+    assert "either visit R0 (building), then R2 (barrel), then R1 (tree)" in words
+    check_dfa_labels(page)
 
     # an earlier hypothesis from the selector
     if len(hyps) > 1:
@@ -220,8 +300,31 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     page.wait_for_timeout(600)
     screenshot(page, "screenshot-job.png")
 
+    # on a phone the drawing flows top to bottom and its labels stay readable (it scrolls)
+    page.set_viewport_size({"width": 390, "height": 844})
+    page.wait_for_selector("#dfa svg[data-direction='TB'], #dfa[data-direction='TB']", state="attached")
+    check_dfa_labels(page)
+    assert page.evaluate("document.documentElement.scrollWidth") <= 390
 
-def test_jobs_page_lists_jobs_and_starts_one(client, page):
+
+def check_dfa_labels(page) -> None:
+    """Edge labels at 12 px or more on screen and, with Graphviz's layout, none overlapping."""
+    box = page.locator("#dfa")
+    font = float(page.locator("#dfa svg").get_attribute("data-font"))
+    assert float(box.get_attribute("data-scale")) * font >= 11.99
+    rects = page.evaluate("[...document.querySelectorAll('#dfa svg g.edge text')].map(t => {"
+                          "const r = t.getBoundingClientRect(); "
+                          "return [r.left, r.top, r.right, r.bottom]; })")
+    assert rects and min(b - t for _, t, _, b in rects) >= 11
+    if box.get_attribute("data-layout") == "dot":
+        for i, a in enumerate(rects):
+            for b in rects[i + 1:]:
+                assert a[2] <= b[0] + 1 or b[2] <= a[0] + 1 or a[3] <= b[1] + 1 or b[3] <= a[1] + 1, (a, b)
+
+
+def test_jobs_page_lists_jobs_and_starts_one(client, watched):
+    page, watch = watched
+    watch.allow(r"HTTP 401|status of 401")  # the wrong token, refused on purpose
     page.goto(f"{client.http.base_url}/")
     page.wait_for_selector("#auth-card:not([hidden])")
     page.fill("#auth-token", "not-the-token")
@@ -263,7 +366,8 @@ def test_jobs_page_lists_jobs_and_starts_one(client, page):
     # the link opens the answer page on the job's free demonstration: click a start, fly, send
     page.goto(url)
     page.wait_for_selector("#question[data-kind='demonstrate']:not([hidden])")
-    assert page.locator("#btn-no").is_hidden()
+    page.wait_for_selector("#answer-card:not(.arming)")
+    assert not page.locator("#btn-no").is_visible()  # its place is kept, so "send" stays put
     world = GridMap(np.asarray(client.get_map(created["map_id"])["grid"]))
     task = load_task("task1")
     start, actions = next((c, a) for c in ((r, c) for r in range(world.height) for c in range(world.width))
@@ -279,6 +383,9 @@ def test_jobs_page_lists_jobs_and_starts_one(client, page):
     assert page.locator("#map").get_attribute("data-start") == f"{start[0]},{start[1]}"
     for a in actions:
         page.keyboard.press(KEYS[a])
+    # the regions entered, neutrally: no check marks (the page knows no task to check them by)
+    assert page.locator("#q-word .produced .chip.seen").count() >= 1
+    assert page.locator("#q-word .chip.done").count() == 0 and "✓" not in page.inner_text("#track")
     page.keyboard.press("y")
     page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
     stored = client.demonstrations(created["id"])
@@ -287,9 +394,11 @@ def test_jobs_page_lists_jobs_and_starts_one(client, page):
     client.cancel(created["id"])
 
 
-def test_job_page_asks_for_a_token_and_takes_the_jobs_own(client, page, world_map):
+def test_job_page_asks_for_a_token_and_takes_the_jobs_own(client, watched, world_map):
     """Without a token in the link the job page asks for one: a wrong token is refused in
     place, the job's own demonstrator token opens the page."""
+    page, watch = watched
+    watch.allow(r"HTTP 401|status of 401")  # the wrong token, refused on purpose
     job = client.create_job(world_map["id"], params=PARAMS)
     try:
         page.goto(f"{client.http.base_url}/jobs/{job['id']}")
@@ -303,3 +412,309 @@ def test_job_page_asks_for_a_token_and_takes_the_jobs_own(client, page, world_ma
         assert page.locator("#job-id").inner_text() == job["id"]
     finally:
         client.cancel(job["id"])
+
+
+# -- a person on a phone, a closed tab, a double tap, a failed job -------------------------------
+PHONE = {"viewport": {"width": 390, "height": 844}, "is_mobile": True, "has_touch": True}
+
+
+def cell_centre(page, world, cell):
+    box = page.locator("#map").bounding_box()
+    size = box["width"] / world.width
+    return box["x"] + (cell[1] + 0.5) * size, box["y"] + (cell[0] + 0.5) * size, size
+
+
+def swipe(cdp, x: float, y: float, dx: float, dy: float, steps: int = 6) -> None:
+    """A finger on the screen (Chromium's touch input, as a phone sends it)."""
+    cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [{"x": x, "y": y}]})
+    for i in range(1, steps + 1):
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": [
+            {"x": x + dx * i / steps, "y": y + dy * i / steps}]})
+    cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+
+
+def free_start(world, task):
+    """An unlabelled cell from which the task can be done, and a shortest way to do it."""
+    return next((c, a) for c in ((r, c) for r in range(world.height) for c in range(world.width))
+                if world.label(c) is None and (a := shortest_completion(world, task, c)))
+
+
+def test_phone_free_demonstration_by_touch(client, browser, world_map):
+    """On a phone-sized touch screen: a tap picks the start, swipes and the on-screen arrows
+    (thumb-sized) fly the agent, the regions entered show neutrally, the fixed bar sends it, and
+    the next question is in view."""
+    task = load_task("task1")
+    job = client.create_job(world_map["id"], params=PARAMS)
+    context, watch = open_context(browser, **PHONE)
+    page = context.new_page()
+    try:
+        page.goto(job["answer_url"])
+        page.wait_for_selector("#question[data-kind='demonstrate']:not([hidden])")
+        page.wait_for_selector("#answer-card:not(.arming)")
+        world = GridMap(np.asarray(world_map["grid"]))
+        start, actions = free_start(world, task)
+        assert page.locator("#pad").is_visible()
+        for b in page.locator(".pad-btn").all():
+            box = b.bounding_box()
+            assert box["width"] >= 48 and box["height"] >= 48  # a thumb's size
+        bar = page.locator("#btn-yes").bounding_box()
+        assert bar["height"] >= 44 and bar["y"] + bar["height"] <= 844
+        x, y, size = cell_centre(page, world, start)
+        page.touchscreen.tap(x, y)
+        assert page.locator("#map").get_attribute("data-start") == f"{start[0]},{start[1]}"
+        cdp = context.new_cdp_session(page)
+        dirs = {"up": (0, -1), "down": (0, 1), "left": (-1, 0), "right": (1, 0)}
+        # as a person holds it: the map and the arrows under it in view, above the answer bar
+        page.evaluate("window.scrollBy(0, document.getElementById('pad').getBoundingClientRect().bottom"
+                      " - document.getElementById('answer-card').getBoundingClientRect().top + 8)")
+        assert page.locator("#map").bounding_box()["y"] >= 0
+        for i, a in enumerate(actions):
+            if i % 2 == 0:  # a swipe of a little more than one cell, anywhere on the map: one step
+                x, y, size = cell_centre(page, world, (world.height // 2, world.width // 2))
+                swipe(cdp, x, y, dirs[a][0] * size * 1.3, dirs[a][1] * size * 1.3)
+            else:
+                page.tap(f"[data-move='{a}']")
+            assert page.locator("#map").get_attribute("data-steps") == str(i + 1), (i, a)
+            if i == len(actions) // 2:
+                screenshot(page, "screenshot-phone.png", full_page=False)
+        # what the path produced, shown as it is: no check marks for a task the page doesn't know
+        produced = replay_word(world, start, actions)
+        assert page.locator("#q-word .produced .chip.seen").count() == len(produced)
+        assert page.locator("#q-word .chip.done").count() == 0
+        assert "✓" not in page.inner_text("#track")
+        qid = page.locator("#question").get_attribute("data-query-id")
+        page.tap("#btn-yes")
+        page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
+        stored = client.demonstrations(job["id"])
+        assert [(d["start"], d["actions"]) for d in stored] == [(list(start), actions)]
+        # the next question: visibly new and in view, the bar's buttons where they were
+        next_question(page, qid)
+        top = page.locator("#question").bounding_box()["y"]
+        assert 0 <= top < 844 * 0.5, top
+        assert page.locator("#btn-yes").bounding_box() == bar
+        assert page.evaluate("document.documentElement.scrollWidth") <= 390
+        watch.check()
+    finally:
+        context.close()
+        client.cancel(job["id"])
+
+
+def replay_word(world, start, actions) -> list[int]:
+    return list(check_demonstration(world, tuple(start), list(actions), None).word)
+
+
+def lease_of(client, job_id: str, query_id: str) -> tuple[str | None, str | None]:
+    q = {q["id"]: q for q in client.queries(job_id)}[query_id]
+    return q["lease_holder"], q["lease_expires_at"]
+
+
+def wait_until(fn, timeout: float = 5.0, every: float = 0.02):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if (v := fn()):
+            return v
+        time.sleep(every)
+    raise AssertionError("timed out")
+
+
+def test_a_closed_tab_hands_its_question_back(client, browser, world_map):
+    """A tab closed while holding a question releases its lease (a beacon as it closes); the
+    same link reopened takes it back at once, as the same demonstrator. A hidden page hands its
+    question back too, and takes it back, recording and all, when it shows again."""
+    job = client.create_job(world_map["id"], params=PARAMS)
+    context, watch = open_context(browser)
+    try:
+        first = context.new_page()
+        first.goto(job["answer_url"])
+        qid, _ = next_question(first, None)
+        holder, _ = lease_of(client, job["id"], qid)
+        assert holder and holder.startswith(f"job:{job['id']}/browser-")
+
+        t0 = time.monotonic()
+        first.close()
+        wait_until(lambda: lease_of(client, job["id"], qid)[0] is None)
+        released = time.monotonic() - t0
+        again = context.new_page()
+        again.goto(job["answer_url"])
+        again.wait_for_selector(f"#question[data-query-id='{qid}']:not([hidden])")
+        retaken = time.monotonic() - t0
+        assert released < 2.0 and retaken < 2.0, (released, retaken)
+        assert lease_of(client, job["id"], qid)[0] == holder  # the same demonstrator's name
+        print(f"lease released {released:.2f} s after the tab closed, re-taken after {retaken:.2f} s")
+
+        # hidden: handed back; shown again: taken back, the recording kept
+        again.wait_for_selector("#answer-card:not(.arming)")
+        again.keyboard.press("Enter")
+        again.keyboard.press("ArrowLeft")
+        assert again.locator("#map").get_attribute("data-steps") == "1"
+        set_visibility(again, "hidden")
+        wait_until(lambda: lease_of(client, job["id"], qid)[0] is None)
+        set_visibility(again, "visible")
+        wait_until(lambda: lease_of(client, job["id"], qid)[0] == holder)
+        again.wait_for_selector("#log li:has-text('the question is yours again')")
+        assert again.locator("#question").get_attribute("data-query-id") == qid
+        assert again.locator("#map").get_attribute("data-steps") == "1"
+        watch.check()
+    finally:
+        context.close()
+        client.cancel(job["id"])
+
+
+def set_visibility(page, state: str) -> None:
+    """What the browser does when a tab goes to the background (or a phone locks) and back."""
+    page.evaluate("s => { Object.defineProperty(document, 'visibilityState', {value: s, configurable: true});"
+                  " Object.defineProperty(document, 'hidden', {value: s === 'hidden', configurable: true});"
+                  " document.dispatchEvent(new Event('visibilitychange')); }", state)
+
+
+def test_a_visible_page_renews_its_lease(browser, tmp_path, monkeypatch):
+    """With a short lease (6 s) the open page renews it: still held, and later, long after it
+    would have run out."""
+    monkeypatch.setenv("ATIG_LEASE_TTL_SECONDS", "6")
+    with EmbeddedServer(tmp_path / "short", ADMIN) as srv:
+        admin = AtigClient(srv.url, ADMIN)
+        m = admin.generate_map(10, 10, seed=2)
+        job = admin.create_job(m["id"])
+        context, watch = open_context(browser)
+        try:
+            p = context.new_page()
+            p.goto(job["answer_url"])
+            qid, _ = next_question(p, None)
+            holder, first_expiry = lease_of(admin, job["id"], qid)
+            time.sleep(8.5)  # past the first lease's end; renewed at about 5 s
+            now_holder, expiry = lease_of(admin, job["id"], qid)
+            assert now_holder == holder and expiry > first_expiry
+            assert p.locator("#question").get_attribute("data-query-id") == qid
+            watch.check()
+        finally:
+            context.close()
+            admin.cancel(job["id"])
+            admin.close()
+
+
+def test_a_failed_job_says_why_and_what_next(client, watched, world_map):
+    """A job whose success ratio is not above kappa ends failed; every page says so in red,
+    in words, with the reason and what to do next."""
+    page, _ = watched
+    job = client.create_job(world_map["id"], method="memoryless", params={**PARAMS, "kappa": 1.0})
+    oracle = ScriptedOracle(client, job["id"], load_task("task1"), seed=1)
+    assert oracle.run(poll=1.0) == "failed"
+    final = client.job(job["id"])
+    assert "not above kappa 1" in final["error"]
+
+    page.goto(f"{client.http.base_url}/jobs/{job['id']}#token={ADMIN}")
+    page.wait_for_selector("#verdict.tone-bad")
+    assert page.inner_text("#verdict-title") == "Failed"
+    assert "is not above kappa 1" in page.inner_text("#verdict-text")
+    nxt = page.inner_text("#verdict-next")
+    assert nxt.startswith("What next:") and "κ below 1" in nxt and "ATIG-DIRL" in nxt
+    assert page.locator("#st-status .badge.status-failed").count() == 1
+    assert "ratio-low" in page.locator("#st-ratio").get_attribute("class")
+
+    page.goto(f"{client.http.base_url}/#token={ADMIN}")
+    row = page.wait_for_selector(f"#jobs-body tr[data-job-id='{job['id']}']")
+    assert row.query_selector(".badge.status-failed") is not None
+    assert "not above kappa" in row.query_selector(".why-failed").inner_text()
+    assert row.query_selector(".ratio.ratio-low") is not None
+    assert "What next" in row.query_selector(".badge").get_attribute("title")
+
+    page.goto(job["answer_url"])
+    page.wait_for_selector("#waiting-card[data-status='failed']")
+    assert "not above kappa" in page.inner_text("#waiting-text")
+    assert page.inner_text("#waiting-next").startswith("What next:")
+    assert page.locator("#answer-card").is_hidden()
+
+
+def truthful_key(task, word) -> str:
+    return "y" if task.first_acceptance(word) is not None else "n"
+
+
+def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, server, watched,
+                                                                    world_map):
+    """A free demonstration the learner wants from a given cell: that cell ringed on the map
+    and taken by Enter, and why it is wanted. Then plain membership questions: no demonstration
+    needed (the recording panel stays shut until asked for), why each is asked, the effort so
+    far; the answer buttons in one place for every question, whatever the word's length; and a
+    second tap (or key) just after a new question appears does not answer it."""
+    page, _ = watched
+    task = load_task("task1")
+    job = client.create_job(world_map["id"], params={**PARAMS, "demonstrations_per_word": 0})
+    first = wait_until(lambda: [q for q in client.queries(job["id"]) if q["kind"] == "demonstrate"],
+                       timeout=20)[0]
+    world = GridMap(np.asarray(world_map["grid"]))
+    start, actions = free_start(world, task)
+    # the cell a later request suggests where the policy fails (set on the first one here,
+    # which has none, to keep the test short: the page reads it from the lease all the same)
+    with server.app.state.db.session() as s:
+        s.execute(update(Query).where(Query.id == first["id"]).values(
+            start=list(start), reason=f"the policy fails from row {start[0]}, column {start[1]}: "
+                                      "start there if you can"))
+    page.goto(job["answer_url"])
+    next_question(page, None)
+    canvas = page.locator("#map")
+    assert canvas.get_attribute("data-suggested") == f"{start[0]},{start[1]}"
+    assert canvas.get_attribute("data-cursor") == f"{start[0]},{start[1]}"
+    assert f"best from row {start[0]}, column {start[1]} (marked on the map)" in page.inner_text("#q-need")
+    assert page.inner_text("#q-reason").startswith("Why there: the policy fails from row")
+    assert "example of the task done" in page.inner_text("#q-purpose")
+    assert "suggested cell" in page.inner_text("#btn-start")
+    yes_box = page.locator("#btn-yes").bounding_box()
+    page.keyboard.press("Enter")
+    assert canvas.get_attribute("data-start") == f"{start[0]},{start[1]}"
+    for a in actions:
+        page.keyboard.press(KEYS[a])
+    page.keyboard.press("y")
+    page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
+
+    qid, word = next_question(page, first["id"])
+    no_box = page.locator("#btn-no").bounding_box()
+    assert page.locator("#btn-yes").bounding_box() == yes_box
+    assert page.locator("#record-card").is_hidden() and page.locator("#pad").is_hidden()
+    assert page.inner_text("#q-need") == "No demonstration needed: a yes or a no is the whole answer."
+    assert "working out the task's rules" in page.inner_text("#q-purpose")
+    page.wait_for_selector("#effort:has-text('1 demonstration')")
+    effort = client.job(job["id"])["effort"]
+    assert f"{effort['actions']} moves" in page.inner_text("#effort")
+
+    # the recording panel on request, and shut again; the buttons don't move meanwhile
+    page.click("#btn-record")
+    assert page.locator("#record-card").is_visible() and page.locator("#pad").is_visible()
+    assert page.get_attribute("#btn-record", "aria-expanded") == "true"
+    assert page.locator("#btn-yes").bounding_box() == yes_box
+    page.click("#btn-record")
+    assert page.locator("#record-card").is_hidden()
+
+    lengths = {len(word)}
+    guarded = 0
+    for n in range(12):
+        key = truthful_key(task, word)
+        if n in (2, 5):
+            # a double tap: the first answers, the second lands on the question that follows
+            page.click("#btn-yes" if key == "y" else "#btn-no")
+            nxt, nword = next_question_now(page, qid)
+            if n == 2:
+                page.locator("#btn-no").dispatch_event("click")
+            else:
+                page.keyboard.press("n")
+            page.wait_for_selector("#answer-status:has-text('it was ignored')")
+            assert page.locator("#question.fresh").count() == 1
+            assert {q["id"]: q for q in client.queries(job["id"])}[nxt]["status"] == "open"
+            assert page.locator("#question").get_attribute("data-query-id") == nxt
+            guarded += 1
+            page.wait_for_selector("#answer-card:not(.arming)")
+            qid, word = nxt, nword
+        else:
+            page.keyboard.press(key)
+            qid, word = next_question(page, qid)
+        lengths.add(len(word))
+        assert page.locator("#btn-yes").bounding_box() == yes_box, word
+        assert page.locator("#btn-no").bounding_box() == no_box, word
+    assert guarded == 2 and len(lengths) >= 2, lengths
+    client.cancel(job["id"])
+
+
+def next_question_now(page, after: str) -> tuple[str, tuple[int, ...]]:
+    """The next question as soon as it shows (the double-tap guard still on)."""
+    q = page.wait_for_selector(f"#question:not([hidden]):not([data-query-id='{after}'])")
+    return q.get_attribute("data-query-id"), tuple(
+        int(x) for x in (q.get_attribute("data-word") or "").split(",") if x)

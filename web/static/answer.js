@@ -1,19 +1,47 @@
-// The demonstrator's page: lease a question, fly the agent through the subgoals, answer.
+// The demonstrator's page: lease a question, fly the agent through the subgoals (keys, on-screen
+// arrows, swipes), answer. The lease is handed back when the page is hidden or closed and taken
+// back when it shows again; input is ignored for a moment after a new question appears.
 import { Api, ApiError, adminToken, demonstratorName, describeDetail, el, tokenFromFragment } from "./api.js";
 import {
   MapView, centralFreeCell, legend, planRoute, progress, regionChip, regionName, replay, step,
 } from "./map.js";
+import { effortWords, purposeWords, verdict } from "./status.js";
 
 const $ = (id) => document.getElementById(id);
 const jobId = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop());
 const tokenKey = `atig.token.${jobId}`;
+const jobPath = `/api/jobs/${encodeURIComponent(jobId)}`;
 const FINISHED = ["succeeded", "failed", "cancelled"];
 const KEYMOVES = {
   ArrowUp: "up", ArrowDown: "down", ArrowLeft: "left", ArrowRight: "right",
   w: "up", s: "down", a: "left", d: "right", W: "up", S: "down", A: "left", D: "right",
 };
+/** Input is ignored this long after a new question appears (a double tap can't answer it). */
+const GUARD_MS = 400;
+const coarse = window.matchMedia("(pointer: coarse)");
+
+// How each kind of query is put to the person. The server's `alternative` query ("is there a
+// way of doing the task that this hypothesis misses? show it, or say there is none") gets an
+// entry here once the server asks it: a word-less recording like `demonstrate`, with a "no"
+// that means "there is no other way". Until then an unknown kind is shown but not answered.
+const KINDS = {
+  membership: {
+    badge: "membership", word: true, yes: "Completes the task", no: "Does not complete the task",
+    text: "Does visiting these regions, in this order, complete the task?",
+  },
+  confirm: {
+    badge: "asked again", word: true, yes: "Completes the task", no: "Does not complete the task",
+    text: "Once more, please: does visiting these regions, in this order, complete the task?",
+  },
+  demonstrate: {
+    badge: "free demonstration", word: false, yes: "Send the demonstration", no: null,
+    text: "Show the task done, any way you like: pick a start cell and fly the agent through the regions.",
+  },
+};
 
 let api = null;
+let token = null;
+let job = null;
 let map = null;
 let view = null;
 let query = null;        // the leased question
@@ -22,8 +50,14 @@ let cursor = null;       // start-cell cursor before the recording starts
 let saved = [];          // kept demonstrations (when several are wanted)
 let route = null;        // a planned route for the word
 let showRoute = false;
+let recordOpen = false;  // the recording controls are shown
 let busy = false;
 let leaseLoop = 0;
+let leaseAbort = null;   // the pending long poll
+let renewTimer = 0;
+let released = null;     // the id of the question handed back while the page was hidden
+let armedAt = 0;         // input counts from this time on (performance.now())
+let finished = false;
 
 function show(id, on) { $(id).hidden = !on; }
 
@@ -57,9 +91,9 @@ async function main() {
   $("legend-slot").append(legend());
   const fromLink = tokenFromFragment();
   if (fromLink) sessionStorage.setItem(tokenKey, fromLink);
-  const token = fromLink || sessionStorage.getItem(tokenKey) || adminToken.get();
-  if (!token) { askToken(); return; }
-  await begin(token);
+  const t = fromLink || sessionStorage.getItem(tokenKey) || adminToken.get();
+  if (!t) { askToken(); return; }
+  await begin(t);
 }
 
 function askToken(message) {
@@ -77,11 +111,11 @@ function askToken(message) {
   $("auth-token").focus();
 }
 
-async function begin(token) {
-  api = new Api(token);
-  let job;
+async function begin(t) {
+  token = t;
+  api = new Api(t);
   try {
-    job = await api.get(`/api/jobs/${encodeURIComponent(jobId)}`);
+    job = await api.get(jobPath);
     map = await api.get(`/api/maps/${encodeURIComponent(job.map_id)}`);
   } catch (err) {
     if (err instanceof ApiError && (err.status === 401 || err.status === 403)) {
@@ -95,54 +129,83 @@ async function begin(token) {
   showJob(job);
   view = new MapView($("map"), map, { maxCell: 44 });
   $("map").setAttribute("aria-label", `Grid map, ${map.height} rows by ${map.width} columns. ` +
-    "Use the arrow keys or W A S D to move the agent; click a cell to start there.");
+    "Use the arrow keys or W A S D to move the agent; click or tap a cell to start there.");
   wire();
+  keepBarClear();
   nextQuery();
 }
 
-function showJob(job) {
+function showJob(j) {
+  job = j;
   const info = $("job-info");
   info.textContent = "";
-  info.append(el("span", { class: "muted", text: "Job " }), el("code", { text: job.id }),
-    el("span", { class: `badge status-${job.status}`, text: job.status }),
-    el("span", { class: "muted small", text: `${job.questions_answered} answered` }));
+  info.append(el("span", { class: "muted", text: "Job " }), el("code", { text: j.id }),
+    el("span", { class: `badge status-${j.status}`, text: j.status }),
+    el("span", { class: "muted small", text: `${j.questions_answered} answered` }));
+  $("effort").textContent = j.effort ? `Your effort so far: ${effortWords(j.effort)}.` : "";
 }
 
-function showWaiting(title, text) {
+function showWaiting(title, text, next = "") {
   show("waiting-card", true);
   show("question", false);
   show("record-card", false);
-  show("answer-card", false);
+  show("pad", false);
+  show("pad-hint", false);
   $("waiting-title").textContent = title;
   $("waiting-text").textContent = text;
+  $("waiting-next").textContent = next;
+  $("waiting-next").hidden = !next;
+  show("waiting-spinner", !finished);
+  // the answer buttons stay where they are (disabled) until the next question
+  show("answer-card", !finished);
+  $("btn-yes").disabled = true;
+  $("btn-no").disabled = true;
+}
+
+function showFinished(j) {
+  finished = true;
+  const v = verdict(j);
+  const title = j.status === "succeeded" ? "The job has succeeded" : `The job has ${j.status}`;
+  showWaiting(title, `${v.text}${j.status === "succeeded" ? " Thank you: there is nothing more to answer." : ""}`,
+    j.status === "succeeded" ? "" : v.next);
+  $("waiting-card").dataset.status = j.status;
+  log(`The job ${j.status}.`);
 }
 
 // -- leasing -------------------------------------------------------------------------------------
+const leasePath = `${jobPath}/queries/lease`;
+
 async function nextQuery() {
   const mine = ++leaseLoop;
+  clearTimeout(renewTimer);
   query = null;
+  released = null;
   render();
   showWaiting("Waiting for the next question…",
     "The server is working (asking, or training the reward network). The next question appears here by itself.");
-  const name = demonstratorName();
-  api.get(`/api/jobs/${encodeURIComponent(jobId)}`).then(showJob, () => {});
+  try {
+    const j = await api.get(jobPath);
+    if (mine !== leaseLoop) return;
+    showJob(j);
+    if (FINISHED.includes(j.status)) { showFinished(j); return; }
+  } catch { /* the lease loop below retries */ }
   let failures = 0;
   while (mine === leaseLoop) {
+    if (document.visibilityState === "hidden") return; // taken up again when the page shows
+    const ctl = new AbortController();
+    leaseAbort = ctl;
     try {
-      const got = await api.post(`/api/jobs/${encodeURIComponent(jobId)}/queries/lease`, undefined,
-        { query: { wait: 20, demonstrator: name } });
+      const got = await api.post(leasePath, undefined,
+        { query: { wait: 20, demonstrator: demonstratorName(jobId) }, signal: ctl.signal });
       failures = 0;
-      if (got) { if (mine === leaseLoop) present(got); return; }
-      const job = await api.get(`/api/jobs/${encodeURIComponent(jobId)}`);
-      showJob(job);
-      if (FINISHED.includes(job.status)) {
-        showWaiting(`The job has ${job.status}`,
-          job.status === "succeeded" ? "Thank you: there is nothing more to answer." : (job.error || job.phase));
-        log(`The job ${job.status}.`);
-        return;
-      }
-      $("waiting-text").textContent = `The job is ${job.status}: ${job.phase}.`;
+      if (mine !== leaseLoop) { if (got) handBackNow(got.id); return; }
+      if (got) { present(got); return; }
+      const j = await api.get(jobPath);
+      showJob(j);
+      if (FINISHED.includes(j.status)) { showFinished(j); return; }
+      $("waiting-text").textContent = `The job is ${j.status}: ${j.phase}.`;
     } catch (err) {
+      if (mine !== leaseLoop || ctl.signal.aborted) return;
       failures++;
       $("waiting-text").textContent = `Lost the connection (${err.message}); trying again…`;
       await new Promise((r) => setTimeout(r, Math.min(1000 * 2 ** failures, 15000)));
@@ -150,43 +213,190 @@ async function nextQuery() {
   }
 }
 
+function expiresAt(q) {
+  const s = q.lease_expires_at;
+  if (!s) return null;
+  const d = new Date(/[zZ]|[+-]\d\d:?\d\d$/.test(s) ? s : `${s}Z`);
+  return isNaN(d) ? null : d;
+}
+
+/** Renew the lease while the page is visible: a third of the time left, 5 to 60 s. */
+function scheduleRenew() {
+  clearTimeout(renewTimer);
+  if (!query || document.visibilityState === "hidden") return;
+  const until = expiresAt(query);
+  const left = until ? until.getTime() - Date.now() : 60000;
+  renewTimer = setTimeout(renew, Math.max(5000, Math.min(60000, left / 3)));
+}
+
+async function renew() {
+  if (!query || document.visibilityState === "hidden") return;
+  const held = query.id;
+  let got;
+  try {
+    got = await api.post(leasePath, undefined, { query: { wait: 0, demonstrator: demonstratorName(jobId) } });
+  } catch { got = undefined; }
+  if (!query || query.id !== held) return;
+  if (got && got.id === held) {
+    query.lease_expires_at = got.lease_expires_at;
+    $("question").dataset.leaseExpires = got.lease_expires_at;
+    showMeta();
+  } else if (got) {
+    log("Your question went to someone else meanwhile; here is the next one.", "off");
+    present(got);
+    return;
+  } // none: the server is catching up on answers; try again soon
+  scheduleRenew();
+}
+
+/** Release a lease with a beacon: it still goes out while the page closes. */
+function handBackNow(queryId) {
+  const url = `/api/queries/${encodeURIComponent(queryId)}/release`;
+  // the token rides in the body: a beacon can't set an Authorization header
+  const body = new URLSearchParams({ token, demonstrator: demonstratorName(jobId) });
+  let sent = false;
+  try { sent = navigator.sendBeacon(url, body); } catch { sent = false; }
+  if (!sent) {
+    fetch(url, { method: "POST", body, keepalive: true, headers: { Authorization: `Bearer ${token}` } })
+      .catch(() => {});
+  }
+}
+
+function onHidden() {
+  clearTimeout(renewTimer);
+  leaseLoop++;
+  if (leaseAbort) leaseAbort.abort();
+  if (query && released !== query.id && !busy) {
+    handBackNow(query.id);
+    released = query.id;
+    log("Page hidden: your question is handed back until you return.");
+  }
+}
+
+async function onVisible() {
+  if (!api || finished) return;
+  if (!query) { nextQuery(); return; }
+  const held = query.id;
+  const mine = ++leaseLoop;
+  let got;
+  try {
+    got = await api.post(leasePath, undefined, { query: { wait: 0, demonstrator: demonstratorName(jobId) } });
+  } catch { got = undefined; }
+  if (mine !== leaseLoop || !query || query.id !== held) return;
+  if (got && got.id === held) {
+    query.lease_expires_at = got.lease_expires_at;
+    $("question").dataset.leaseExpires = got.lease_expires_at;
+    if (released === held) log("Back: the question is yours again.");
+    released = null;
+    showMeta();
+    scheduleRenew();
+  } else if (got) {
+    log("While the page was hidden your question went to someone else; here is another.", "off");
+    present(got);
+  } else {
+    nextQuery();
+  }
+}
+
+// -- presenting a question -----------------------------------------------------------------------
+function wantsRecording(q) { return q.kind !== "membership" && q.kind !== "confirm" ? true : q.demonstrations_wanted > 0; }
+
 function present(q) {
   query = q;
+  released = null;
   saved = [];
   rec = { start: null, actions: [] };
   route = q.word ? planRoute(map, q.word) : null;
-  cursor = route ? route.start : centralFreeCell(map);
+  cursor = q.start || (route ? route.start : centralFreeCell(map));
   showRoute = false;
+  recordOpen = wantsRecording(q);
   setError(null);
   show("waiting-card", false);
   show("question", true);
-  show("record-card", true);
   show("answer-card", true);
+  const kind = KINDS[q.kind];
   const box = $("question");
   box.dataset.queryId = q.id;
   box.dataset.kind = q.kind;
   box.dataset.word = q.word ? q.word.join(",") : "";
-  const free = q.kind === "demonstrate";
-  $("q-kind").textContent = free ? "free demonstration" : q.kind === "confirm" ? "confirmation" : "membership";
-  $("q-text").textContent = free
-    ? "Show the task done, any way you like: pick a start cell and fly the agent through the subgoals."
-    : "Does visiting these regions, in this order, complete the task? Fly the agent through them to try it.";
+  box.dataset.leaseExpires = q.lease_expires_at || "";
+  $("q-num").textContent = q.seq != null ? `${q.seq}` : "";
+  $("q-kind").textContent = kind ? kind.badge : q.kind;
+  $("q-text").textContent = kind ? kind.text
+    : `This page can't answer a question of kind “${q.kind}” yet: answer it with the command line or the API.`;
+  showNeed(q);
+  showMeta();
+  $("btn-yes").innerHTML = "";
+  $("btn-yes").append(kind ? kind.yes : "Answer", " ", el("kbd", { text: "Y" }));
+  $("btn-yes").hidden = !kind;
+  // a kind without a "no" keeps the button's place, so "yes" stays where it always is
+  $("btn-no").classList.toggle("placeholder", !kind || !kind.no);
+  $("btn-no").setAttribute("aria-hidden", String(!kind || !kind.no));
+  log(q.kind === "demonstrate" ? "New question: show the task done."
+    : q.word ? `New question: ${q.word.length ? q.word.map(regionName).join(" → ") : "no subgoals"}.`
+      : `New question (${q.kind}).`, "q");
+  // visibly new, and deaf to input for a moment: a second tap meant for the last one is lost
+  armedAt = performance.now() + GUARD_MS;
+  const bar = $("answer-card");
+  bar.classList.add("arming");
+  setTimeout(() => { if (query === q) bar.classList.remove("arming"); }, GUARD_MS);
+  box.classList.remove("fresh");
+  void box.offsetWidth; // restart the highlight
+  box.classList.add("fresh");
+  render();
+  revealQuestion();
+  $("q-title").focus({ preventScroll: true });
+  scheduleRenew();
+}
+
+/** After an answer the new question is in view (on a phone the buttons sit below it). */
+function revealQuestion() {
+  const r = $("question").getBoundingClientRect();
+  if (r.top < 0 || r.top > window.innerHeight * 0.45) $("q-area").scrollIntoView({ block: "start" });
+}
+
+/** What the learner needs from this question, and why it asks. */
+function showNeed(q) {
+  const n = q.demonstrations_wanted;
+  let need;
+  if (q.kind === "demonstrate") {
+    need = `The learner needs ${n > 1 ? `${n} demonstrations` : "a demonstration"} of the task done${q.start ? `, best from row ${q.start[0]}, column ${q.start[1]} (marked on the map)` : ""}.`;
+  } else if (n === 0) {
+    need = "No demonstration needed: a yes or a no is the whole answer.";
+  } else {
+    need = `With a yes the learner needs ${n} demonstration${n > 1 ? "s" : ""} (from different start cells if you can); a no needs none.`;
+  }
+  $("q-need").textContent = need;
   const reason = $("q-reason");
   reason.hidden = !q.reason;
-  reason.textContent = !q.reason ? "" : free ? `Hint: ${q.reason}.` : `Why this is asked again: ${q.reason}`;
-  const n = q.demonstrations_wanted;
-  const until = q.lease_expires_at ? new Date(/[zZ]|[+-]\d\d:?\d\d$/.test(q.lease_expires_at) ? q.lease_expires_at : `${q.lease_expires_at}Z`) : null;
-  $("q-meta").textContent = [
-    n === 0 ? "No demonstration needed: a yes or a no is the whole answer (you may still record one)."
-      : `${n} demonstration${n > 1 ? "s" : ""} wanted${n > 1 ? " (from different start cells if you can; at least one)" : ""}.`,
-    until && !isNaN(until) ? `Reserved for you until ${until.toLocaleTimeString()}.` : "",
-    q.purpose ? `Purpose: ${q.purpose}.` : "",
-  ].filter(Boolean).join(" ");
-  $("btn-yes").innerHTML = free ? "Send the demonstration <kbd>Y</kbd>" : "Completes the task <kbd>Y</kbd>";
-  $("btn-no").hidden = free;
-  log(free ? "New question: show the task done." : `New question: ${q.word.length ? q.word.map(regionName).join(" → ") : "no subgoals"}.`, "q");
+  reason.textContent = !q.reason ? ""
+    : q.kind === "demonstrate" ? `Why there: ${q.reason}.` : `Why it is asked again: ${q.reason}.`;
+  $("q-purpose").textContent = purposeWords(q);
+}
+
+function showMeta() {
+  if (!query) return;
+  const until = expiresAt(query);
+  $("q-meta").textContent = until ? `Reserved for you until ${until.toLocaleTimeString()}.` : "";
+}
+
+// -- input ---------------------------------------------------------------------------------------
+function ready() {
+  if (performance.now() >= armedAt) return true;
+  setStatus("That came just as a new question appeared, so it was ignored: read the new question first.");
+  return false;
+}
+
+/** Input handlers: nothing while no question is shown, or in the moment after a new one. */
+function input(fn) {
+  return (...args) => { if (query && ready()) fn(...args); };
+}
+
+function openRecord(open = true) {
+  if (!query) return;
+  recordOpen = open || wantsRecording(query);
+  if (!recordOpen) { rec = { start: null, actions: [] }; saved = []; }
   render();
-  $("map").focus({ preventScroll: true });
 }
 
 // -- recording -----------------------------------------------------------------------------------
@@ -196,6 +406,7 @@ function current() {
 
 function startAt(cell) {
   if (!query || busy) return;
+  recordOpen = true;
   rec = { start: cell, actions: [] };
   cursor = cell;
   setError(null);
@@ -208,6 +419,7 @@ function startAt(cell) {
 
 function move(action) {
   if (!query || busy) return;
+  recordOpen = true;
   if (!rec.start) {
     cursor = step(map, cursor, action);
     render();
@@ -224,15 +436,15 @@ function move(action) {
 function announceEvent(r, t) {
   const k = r.events[t];
   const produced = r.events.slice(0, t + 1).filter((e) => e != null);
-  const p = progress(query.word, produced);
   const where = t === 0 ? "At the start" : `Step ${t}`;
   let text = `${where}: entered ${regionName(k)}`;
   let cls = "ev";
   if (query.word) {
+    const p = progress(query.word, produced);
     if (p.state === "off") { text += ` — off track: ${p.reason}.`; cls = "ev off"; }
     else text += ` — subgoal ${produced.length} of ${query.word.length}${p.state === "done" ? ", the word is complete" : ""}.`;
   } else {
-    text += ` (subgoal ${produced.length}).`;
+    text += ` (region ${produced.length} of your path).`;
   }
   const item = el("li", { class: cls }, el("time", { text: new Date().toLocaleTimeString() }), " ", regionChip(k), " ", text);
   $("log").prepend(item);
@@ -268,6 +480,7 @@ function keep() {
 
 function toggleRoute() {
   if (!route) return;
+  recordOpen = true;
   showRoute = !showRoute;
   render();
 }
@@ -275,13 +488,16 @@ function toggleRoute() {
 // -- drawing the state ---------------------------------------------------------------------------
 function render() {
   if (!view) return;
-  const r = current();
-  const marks = [];
+  const canvas = $("map");
   if (!query) {
-    view.set({ path: null, agent: null, cursor: null, route: null, marks, errorCell: null });
+    view.set({ path: null, agent: null, cursor: null, route: null, marks: [], errorCell: null, suggest: null });
     $("position").textContent = "";
+    canvas.dataset.suggested = "";
+    canvas.classList.remove("steer");
     return;
   }
+  const r = current();
+  const marks = [];
   if (r) {
     // the cells where subgoal events happened light up (red where the word was left)
     const produced0 = [];
@@ -293,32 +509,43 @@ function render() {
     });
   }
   const routeCells = showRoute && route ? replay(map, route.start, route.actions).states : null;
+  const suggest = query.start || null;
   view.set({
     path: r ? r.states : null, agent: r ? r.states[r.states.length - 1] : null,
-    cursor: r ? null : cursor, route: routeCells, marks, errorCell: view.state.errorCell && r ? view.state.errorCell : null,
+    cursor: r || !recordOpen ? null : cursor, route: routeCells, marks, suggest,
+    errorCell: view.state.errorCell && r ? view.state.errorCell : null,
   });
   const at = r ? r.states[r.states.length - 1] : cursor;
-  const canvas = $("map");
   canvas.dataset.start = rec.start ? rec.start.join(",") : "";
   canvas.dataset.agent = r ? at.join(",") : "";
   canvas.dataset.cursor = r ? "" : cursor.join(",");
   canvas.dataset.steps = String(rec.actions.length);
+  canvas.dataset.suggested = suggest ? suggest.join(",") : "";
+  canvas.classList.toggle("steer", recordOpen);
   $("position").textContent = r
     ? `Agent at row ${at[0]}, column ${at[1]} · ${rec.actions.length} step${rec.actions.length === 1 ? "" : "s"}`
-    : `Start cell: row ${at[0]}, column ${at[1]}`;
+    : recordOpen ? `Start cell: row ${at[0]}, column ${at[1]}` : "";
 
-  // the word with each subgoal's state
+  renderWord(r);
+  renderTrack(r);
+  renderRecording(r);
+  $("btn-yes").disabled = busy || !KINDS[query.kind];
+  $("btn-no").disabled = busy || !KINDS[query.kind] || !KINDS[query.kind].no;
+}
+
+/** The word with each subgoal's state; for a free demonstration, the regions entered, neutrally. */
+function renderWord(r) {
   const produced = r ? r.word : [];
   const p = progress(query.word, produced);
   const wordBox = $("q-word");
   wordBox.textContent = "";
   if (query.word) {
-    const row = el("ol", { class: "word big", "aria-label": "The word, subgoal by subgoal" });
+    const row = el("ol", { class: `word big${query.word.length > 8 ? " long" : ""}`, "aria-label": "The word, subgoal by subgoal" });
     if (!query.word.length) row.append(el("li", { class: "empty-word", text: "ε — no subgoals at all (visit no region)" }));
     query.word.forEach((k, i) => {
       let state = "pending";
       if (i < produced.length) state = p.state === "off" && i >= p.at ? "wrong" : "done";
-      else if (i === produced.length && p.state === "on") state = "next";
+      else if (i === produced.length && p.state === "on" && r) state = "next";
       const chip = regionChip(k, state);
       chip.setAttribute("aria-label", `Subgoal ${i + 1}: ${regionName(k)}, ${state === "next" ? "next" : state}`);
       row.append(el("li", { class: `subgoal ${state}` }, el("span", { class: "idx", text: String(i + 1) }), chip));
@@ -326,22 +553,34 @@ function render() {
     wordBox.append(row);
   }
   if (produced.length && (!query.word || p.state === "off")) {
-    const got = el("div", { class: "produced" }, el("span", { class: "muted small", text: "Your path produced: " }));
+    // the page knows a membership word, so it can say where a path left it; for a free
+    // demonstration it knows no task, so the regions entered are shown as they are
+    const got = el("div", { class: "produced" }, el("span", { class: "muted small", text: query.word ? "Your path produced: " : "Regions entered so far: " }));
     produced.forEach((k, i) => {
-      got.append(regionChip(k, query.word && i >= p.at ? "wrong" : "done"));
+      got.append(regionChip(k, !query.word ? "seen" : i >= p.at ? "wrong" : "done"));
     });
     wordBox.append(got);
   }
+}
 
+function renderTrack(r) {
+  const produced = r ? r.word : [];
+  const p = progress(query.word, produced);
   let text;
   let cls = "";
-  if (!r) {
-    text = "Pick a start cell: click one, or press Enter to start at the marked cell (the arrow keys move the mark).";
+  if (!KINDS[query.kind]) {
+    text = "";
+  } else if (!recordOpen) {
+    text = "Answer with the buttons below (Y or N). Trying it on the map first is up to you.";
+  } else if (!r) {
+    text = query.start
+      ? "Start at the marked cell (Enter, or tap it), or choose another: click or tap a cell."
+      : "Pick a start cell: click or tap one, or press Enter to start at the marked cell (the arrow keys move the mark).";
   } else if (!query.word) {
     text = produced.length
-      ? `${produced.length} subgoal${produced.length > 1 ? "s" : ""} visited. Send it when the task is done.`
-      : "No subgoal visited yet.";
-    cls = produced.length ? "on" : "idle";
+      ? `${produced.length} region${produced.length > 1 ? "s" : ""} entered. Send it once you have done the task.`
+      : "No region entered yet.";
+    cls = "idle";
   } else if (p.state === "done") {
     text = "✓ The path realises the whole word. Does it complete the task?";
     cls = "done";
@@ -353,51 +592,61 @@ function render() {
     text = `✗ Off track: ${p.reason}. Undo (U) or restart (R).`;
     cls = "off";
   }
-
   const track = $("track");
   track.className = `track ${cls}`.trim();
   if (track.textContent !== text) track.textContent = text;
+}
 
-  // the recording controls
+function renderRecording(r) {
   const n = wanted();
+  show("record-card", recordOpen);
+  show("pad", recordOpen);
+  show("pad-hint", recordOpen && coarse.matches);
+  const rb = $("btn-record");
+  rb.hidden = wantsRecording(query) || !KINDS[query.kind];
+  rb.setAttribute("aria-expanded", String(recordOpen));
+  rb.textContent = recordOpen ? "Hide the map controls" : "Try it on the map (optional)";
   const total = saved.length + (r ? 1 : 0);
-  $("rec-count").textContent = `${total} of ${n} wanted`;
+  $("rec-count").textContent = query.demonstrations_wanted ? `${total} of ${n} wanted` : `${total} recorded (optional)`;
   $("rec-hint").textContent = r
-    ? "Move with the arrow keys or W A S D. Each region you enter lights up above."
+    ? "Move with the arrow keys, W A S D, the arrows under the map, or a swipe on it. Each region you enter is marked on the map."
     : "Choose where the agent starts.";
   $("btn-start").disabled = !!r;
+  $("btn-start").innerHTML = "";
+  $("btn-start").append(query.start && !r ? "Start at the suggested cell" : "Start here", " ", el("kbd", { text: "Enter" }));
   $("btn-undo").disabled = !r;
   $("btn-restart").disabled = !r;
   $("btn-keep").hidden = n < 2;
   $("btn-keep").disabled = !r || saved.length + 1 >= n;
-  const rb = $("btn-route");
-  rb.hidden = !route;
-  rb.setAttribute("aria-pressed", String(showRoute));
-  rb.innerHTML = `${showRoute ? "Hide" : "Show"} a route <kbd>H</kbd>`;
+  const route_ = $("btn-route");
+  route_.hidden = !route;
+  route_.setAttribute("aria-pressed", String(showRoute));
+  route_.innerHTML = "";
+  route_.append(`${showRoute ? "Hide" : "Show"} a route `, el("kbd", { text: "H" }));
   const list = $("saved");
   list.textContent = "";
   saved.forEach((d, i) => {
     const rp = replay(map, d.start, d.actions);
     const ok = query.word ? progress(query.word, rp.word).state === "done" : true;
     list.append(el("li", { class: ok ? "ok" : "bad" },
-      `Demonstration ${i + 1}: start (${d.start[0]}, ${d.start[1]}), ${d.actions.length} steps ${ok ? "✓" : "✗ does not realise the word"} `,
+      `Demonstration ${i + 1}: start (${d.start[0]}, ${d.start[1]}), ${d.actions.length} steps ${ok ? "" : "✗ does not realise the word"} `,
       el("button", { class: "btn small ghost", type: "button", "aria-label": `Discard demonstration ${i + 1}`,
         onclick: () => { saved.splice(i, 1); render(); } }, "Discard")));
   });
-  $("btn-yes").disabled = busy;
-  $("btn-no").disabled = busy;
 }
 
 // -- answering -----------------------------------------------------------------------------------
 async function answer(accepted, confirmed = false) {
-  if (!query || busy) return;
-  if (!accepted && query.kind === "demonstrate") return;
+  if (!query || busy || !KINDS[query.kind]) return;
+  if (!accepted && !KINDS[query.kind].no) return;
   const demos = [];
   if (accepted) {
     demos.push(...saved);
     if (rec.start) demos.push({ start: rec.start, actions: rec.actions.slice() });
     if (!demos.length && (query.kind === "demonstrate" || query.demonstrations_wanted > 0)) {
       setError("record at least one demonstration first: pick a start cell and fly the agent through the subgoals.");
+      recordOpen = true;
+      render();
       return;
     }
   }
@@ -409,7 +658,7 @@ async function answer(accepted, confirmed = false) {
   render();
   try {
     await api.post(`/api/queries/${encodeURIComponent(query.id)}/answer`, body,
-      { query: { demonstrator: demonstratorName() } });
+      { query: { demonstrator: demonstratorName(jobId) } });
     const what = query.kind === "demonstrate" ? "Demonstration sent"
       : accepted ? `Answered “completes the task”${demos.length ? ` with ${demos.length} demonstration${demos.length > 1 ? "s" : ""}` : ""}`
         : "Answered “does not complete the task”";
@@ -470,22 +719,90 @@ function showRejection(detail, demos) {
   }
 }
 
-// -- input ---------------------------------------------------------------------------------------
-function wire() {
-  $("btn-start").onclick = () => startAt(cursor);
-  $("btn-undo").onclick = undo;
-  $("btn-restart").onclick = restart;
-  $("btn-keep").onclick = keep;
-  $("btn-route").onclick = toggleRoute;
-  $("btn-yes").onclick = () => answer(true);
-  $("btn-no").onclick = () => answer(false);
-  $("map").addEventListener("click", (ev) => {
-    const cell = view.cellAt(ev);
-    if (!cell || !query) return;
-    if (rec.start && rec.actions.length) log("Restarted from the clicked cell.");
-    startAt(cell);
+// -- wiring --------------------------------------------------------------------------------------
+function tapCell(cell) {
+  if (!cell) return;
+  if (!rec.start || !rec.actions.length) { startAt(cell); return; }
+  // a stray tap must not throw a recording away: restarting elsewhere takes Restart first
+  setStatus("Tap Restart first to start again from another cell.");
+}
+
+function wireTouch(canvas) {
+  let touch = null; // {id, x, y, x0, y0, moved}
+  canvas.addEventListener("pointerdown", (ev) => {
+    if (ev.pointerType === "mouse") return;
+    touch = { id: ev.pointerId, x: ev.clientX, y: ev.clientY, x0: ev.clientX, y0: ev.clientY, moved: false };
   });
+  canvas.addEventListener("pointermove", (ev) => {
+    if (!touch || ev.pointerId !== touch.id || !recordOpen) return;
+    const dx = ev.clientX - touch.x, dy = ev.clientY - touch.y;
+    // one step per cell's length of swipe, so a long swipe moves several cells
+    const stride = Math.max(24, view.cell * 0.9);
+    if (Math.max(Math.abs(dx), Math.abs(dy)) < stride) return;
+    const action = Math.abs(dx) > Math.abs(dy) ? (dx > 0 ? "right" : "left") : (dy > 0 ? "down" : "up");
+    touch.x = ev.clientX;
+    touch.y = ev.clientY;
+    touch.moved = true;
+    input(move)(action);
+  });
+  const end = (ev) => {
+    if (!touch || ev.pointerId !== touch.id) return;
+    const tap = !touch.moved && Math.hypot(ev.clientX - touch.x0, ev.clientY - touch.y0) < 12;
+    touch = null;
+    if (tap && ev.type === "pointerup") input(tapCell)(view.cellAt(ev));
+  };
+  canvas.addEventListener("pointerup", end);
+  canvas.addEventListener("pointercancel", end);
+}
+
+/** Room under the page for the fixed answer bar, however tall it grows. */
+function keepBarClear() {
+  const bar = $("answer-card");
+  const fit = () => { document.body.style.paddingBottom = `${bar.hidden ? 0 : bar.offsetHeight + 16}px`; };
+  new ResizeObserver(fit).observe(bar);
+  new MutationObserver(fit).observe(bar, { attributes: true, attributeFilter: ["hidden"] });
+  fit();
+}
+
+function wire() {
+  $("btn-start").onclick = input(() => startAt(cursor));
+  $("btn-undo").onclick = input(undo);
+  $("btn-restart").onclick = input(restart);
+  $("btn-keep").onclick = input(keep);
+  $("btn-route").onclick = input(toggleRoute);
+  $("btn-record").onclick = input(() => openRecord(!recordOpen));
+  $("btn-yes").onclick = input(() => answer(true));
+  $("btn-no").onclick = input(() => answer(false));
+  for (const b of document.querySelectorAll("[data-move]")) {
+    // a finger moves on touch down: quick taps on one arrow are steps, never a double tap
+    // (the browser may fold a second quick tap into a gesture and send no click for it)
+    b.addEventListener("pointerdown", (ev) => {
+      if (ev.pointerType === "mouse") return;
+      ev.preventDefault();
+      input(() => move(b.dataset.move))();
+    });
+    b.addEventListener("click", (ev) => {
+      if (ev.pointerType === "touch" || ev.pointerType === "pen") return; // moved on pointerdown
+      input(() => move(b.dataset.move))();
+    });
+  }
+  const canvas = $("map");
+  canvas.addEventListener("click", (ev) => {
+    if (ev.pointerType && ev.pointerType !== "mouse") return; // touch taps: see wireTouch
+    input(() => {
+      const cell = view.cellAt(ev);
+      if (!cell) return;
+      if (rec.start && rec.actions.length) log("Restarted from the clicked cell.");
+      startAt(cell);
+    })();
+  });
+  wireTouch(canvas);
   document.addEventListener("keydown", onKey);
+  document.addEventListener("visibilitychange", () => {
+    if (document.visibilityState === "hidden") onHidden(); else onVisible();
+  });
+  window.addEventListener("pagehide", onHidden);
+  window.addEventListener("pageshow", (ev) => { if (ev.persisted) onVisible(); });
 }
 
 function onKey(ev) {
@@ -496,23 +813,20 @@ function onKey(ev) {
   const onControl = tag === "BUTTON" || tag === "A" || tag === "SUMMARY";
   if (!query) return;
   const key = ev.key;
-  if (KEYMOVES[key]) {
-    ev.preventDefault();
-    move(KEYMOVES[key]);
-    return;
-  }
-  if ((key === "Enter" || key === " ") && !onControl) {
-    ev.preventDefault();
-    if (!rec.start) startAt(cursor);
-    return;
-  }
+  const known = KEYMOVES[key] || ((key === "Enter" || key === " ") && !onControl) ||
+    ["u", "backspace", "r", "k", "h", "y", "n"].includes(key.toLowerCase());
+  if (!known) return;
+  ev.preventDefault();
+  if (!ready()) return;
+  if (KEYMOVES[key]) { move(KEYMOVES[key]); return; }
+  if (key === "Enter" || key === " ") { if (!rec.start) startAt(cursor); return; }
   switch (key.toLowerCase()) {
-    case "u": case "backspace": ev.preventDefault(); undo(); break;
-    case "r": ev.preventDefault(); restart(); break;
-    case "k": ev.preventDefault(); keep(); break;
-    case "h": ev.preventDefault(); toggleRoute(); break;
-    case "y": ev.preventDefault(); answer(true); break;
-    case "n": ev.preventDefault(); answer(false); break;
+    case "u": case "backspace": undo(); break;
+    case "r": restart(); break;
+    case "k": keep(); break;
+    case "h": toggleRoute(); break;
+    case "y": answer(true); break;
+    case "n": answer(false); break;
     default: break;
   }
 }

@@ -193,15 +193,21 @@ export class Api {
   }
 }
 
-/** A stable name for this browser tab's demonstrator, so the lease endpoint hands back its own lease. */
-export function demonstratorName() {
-  const key = "atig.demonstrator";
-  let name = sessionStorage.getItem(key);
+/**
+ * A stable name for this browser's demonstrator of a job, so that the lease endpoint hands
+ * back its own lease: kept in localStorage, so a closed tab reopened from the same link (or a
+ * reload) is the same demonstrator and takes its question back at once.
+ */
+export function demonstratorName(jobId = "") {
+  const key = `atig.demonstrator.${jobId}`;
+  let store = sessionStorage;
+  try { localStorage.getItem(key); store = localStorage; } catch { /* storage blocked */ }
+  let name = store.getItem(key);
   if (!name) {
     const bytes = new Uint8Array(6);
     crypto.getRandomValues(bytes);
     name = "browser-" + Array.from(bytes, (b) => b.toString(16).padStart(2, "0")).join("");
-    sessionStorage.setItem(key, name);
+    store.setItem(key, name);
   }
   return name;
 }

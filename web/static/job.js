@@ -5,6 +5,7 @@ import {
   tokenFromFragment,
 } from "./api.js";
 import { MapView, REGIONS, legend, replay, wordChips } from "./map.js";
+import { aboveTarget, effortWords, phaseWords, verdict } from "./status.js";
 
 const $ = (id) => document.getElementById(id);
 const jobId = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop());
@@ -25,6 +26,12 @@ const curves = new Map();          // iteration -> Map(step -> ratio)
 const states = new Map();          // iteration -> number of DFA states
 let refreshTimer = null;
 let animTimer = null;
+// questions over the job, from its events in order: one point per question put or answered
+const timeline = [];               // [{asked, answered}]
+const hypMarks = [];               // [{at, iteration}]
+let askedN = 0;
+let answeredN = 0;
+let dfaDirection = null;           // the layout the shown drawing was made for
 
 async function main() {
   $("job-id").textContent = jobId;
@@ -63,21 +70,30 @@ async function begin(t) {
     throw err;
   }
   $("auth-card").hidden = true;
-  for (const id of ["summary-card", "curve-card", "dfa-card", "demo-card", "link-card", "history-card", "events-card"]) {
+  for (const id of ["summary-card", "questions-card", "curve-card", "dfa-card", "demo-card", "link-card", "history-card", "events-card"]) {
     $(id).hidden = false;
   }
+  setupLink();
   map = await api.get(`/api/maps/${encodeURIComponent(job.map_id)}`);
   demoView = new MapView($("demo-map"), map, { maxCell: 28, minCell: 3 });
   $("demo-legend").append(legend());
   $("dfa-legend").append(legend());
-  setupLink();
   setupControls();
   absorbHistory(job.history);
   renderJob();
   await Promise.all([loadHypotheses(), loadDemonstrations()]);
   drawCurve();
+  drawQuestions();
+  window.addEventListener("resize", () => {
+    clearTimeout(refitTimer);
+    refitTimer = setTimeout(() => {
+      if (shownIteration != null && wantedDirection() !== dfaDirection) showHypothesis(shownIteration);
+      else fitDfa();
+    }, 200);
+  });
   stream();
 }
+let refitTimer = 0;
 
 // -- the live stream -----------------------------------------------------------------------------
 function streamState(state) {
@@ -99,14 +115,25 @@ function onEvent({ id, event, data }) {
   const d = data && typeof data === "object" ? data : {};
   switch (event) {
     case "status":
-      if (job) { job.status = d.status || job.status; job.phase = d.phase || job.phase; renderJob(); }
+      // a finished job stays finished: these are its history, replayed as the page opens
+      if (job && !FINISHED.includes(job.status)) {
+        job.status = d.status || job.status;
+        job.phase = d.phase || job.phase;
+        renderJob();
+      }
       logEvent(id, "status", `${d.status}: ${d.phase}`);
       break;
     case "query":
       logEvent(id, "query", d.kind === "demonstrate" ? "asks for a free demonstration" : "asks", d.word);
+      askedN++;
+      timeline.push({ asked: askedN, answered: answeredN });
+      drawQuestionsSoon();
       scheduleRefresh();
       break;
     case "answer":
+      answeredN++;
+      timeline.push({ asked: askedN, answered: answeredN });
+      drawQuestionsSoon();
       logEvent(id, "answer", d.accepted ? `answered yes (${d.demonstrations} demonstration${d.demonstrations === 1 ? "" : "s"})` : "answered no",
         d.kind === "demonstrate" ? null : d.word);
       scheduleRefresh(true);
@@ -115,13 +142,15 @@ function onEvent({ id, event, data }) {
       const it = d.iteration;
       if (!curves.has(it)) curves.set(it, new Map());
       curves.get(it).set(d.step, d.success_ratio);
-      if (job) { job.success_ratio = d.success_ratio; renderJob(); }
+      if (job && !FINISHED.includes(job.status)) { job.success_ratio = d.success_ratio; renderJob(); }
       drawCurve();
       logEvent(id, "progress", `iteration ${it}, step ${d.step}: success ratio ${fmtRatio(d.success_ratio)}`);
       break;
     }
     case "hypothesis":
       states.set(d.iteration, d.states);
+      hypMarks.push({ at: timeline.length, iteration: d.iteration });
+      drawQuestionsSoon();
       logEvent(id, "hypothesis", `hypothesis ${d.iteration}: ${d.states} states`);
       loadHypotheses();
       break;
@@ -130,7 +159,7 @@ function onEvent({ id, event, data }) {
       scheduleRefresh(true);
       break;
     case "effort":
-      if (job) { job.effort = d; renderJob(); }
+      if (job && !FINISHED.includes(job.status)) { job.effort = d; renderJob(); }
       break;
     case "conflict":
       logEvent(id, "conflict", `conflicting answers: ${d.reason}`);
@@ -181,9 +210,7 @@ function absorbHistory(history) {
 
 // -- summary -------------------------------------------------------------------------------------
 function effortText(e) {
-  if (!e) return "-";
-  return `${e.answers} answers, ${e.demonstrations} demonstrations, ${e.actions} key presses ` +
-    `(about ${e.minutes_estimate} min for a person)`;
+  return e ? effortWords(e) : "-";
 }
 
 function renderJob() {
@@ -193,14 +220,28 @@ function renderJob() {
   st.append(el("span", { class: `badge status-${job.status}`, text: job.status }));
   $("st-method").textContent = job.method;
   $("st-iteration").textContent = String(job.iteration);
-  $("st-ratio").textContent = fmtRatio(job.success_ratio);
+  const ratio = $("st-ratio");
+  ratio.textContent = fmtRatio(job.success_ratio);
+  const above = aboveTarget(job);
+  ratio.className = above === true ? "ratio-ok" : above === false && FINISHED.includes(job.status) ? "ratio-low" : "";
+  const kappa = job.params && job.params.kappa;
+  $("st-target").textContent = kappa != null ? `target: above ${fmtRatio(kappa)}` : "";
   $("st-questions").textContent = `${job.questions_answered} answered of ${job.questions_asked} asked`;
+  $("qs-asked").textContent = String(job.questions_asked);
+  $("qs-answered").textContent = String(job.questions_answered);
+  $("qs-open").textContent = String(Math.max(0, job.questions_asked - job.questions_answered));
+  const v = verdict(job);
+  const box = $("verdict");
+  box.className = `verdict tone-${v.tone}`;
+  box.dataset.status = job.status;
+  $("verdict-title").textContent = v.title;
+  $("verdict-text").textContent = v.text;
+  $("verdict-next").textContent = v.next;
+  $("verdict-next").hidden = !v.next;
   $("st-effort").textContent = effortText(job.effort);
   $("st-demos").textContent = String(demos.length);
-  $("st-phase").textContent = job.phase;
-  const err = $("st-error");
-  err.hidden = !job.error;
-  err.textContent = job.error || "";
+  $("st-phase").textContent = phaseWords(job.phase);
+  $("st-phase").title = job.phase;
   $("cancel-btn").hidden = isDemonstratorToken(token) || FINISHED.includes(job.status);
   $("summary-card").dataset.status = job.status;
 }
@@ -305,7 +346,94 @@ function niceTicks(max) {
   return out;
 }
 
+// -- questions over the job ----------------------------------------------------------------------
+let questionsTimer = 0;
+function drawQuestionsSoon() {
+  clearTimeout(questionsTimer);
+  questionsTimer = setTimeout(drawQuestions, 150); // a replayed history draws once
+}
+
+function drawQuestions() {
+  const W = 640, H = 190, L = 40, R = 12, T = 16, B = 24;
+  const n = timeline.length;
+  const top = Math.max(1, ...timeline.map((p) => p.asked));
+  const x = (i) => L + (n > 1 ? i / (n - 1) : 0) * (W - L - R);
+  const y = (v) => T + (1 - v / top) * (H - T - B);
+  const ns = "http://www.w3.org/2000/svg";
+  const svg = document.createElementNS(ns, "svg");
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
+  svg.setAttribute("class", "q-chart-svg");
+  svg.dataset.asked = String(askedN);
+  svg.dataset.answered = String(answeredN);
+  svg.dataset.hypotheses = String(hypMarks.length);
+  const add = (tag, attrs, text) => {
+    const node = document.createElementNS(ns, tag);
+    for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, String(v));
+    if (text != null) node.textContent = text;
+    svg.append(node);
+    return node;
+  };
+  for (const v of niceTicks(top)) {
+    add("line", { x1: L, x2: W - R, y1: y(v), y2: y(v), class: "gridline" });
+    add("text", { x: L - 6, y: y(v) + 4, "text-anchor": "end", class: "axis-label" }, String(v));
+  }
+  add("line", { x1: L, x2: W - R, y1: H - B, y2: H - B, class: "axis" });
+  for (const m of hypMarks) {
+    const at = x(Math.min(Math.max(m.at - 1, 0), Math.max(n - 1, 0)));
+    add("line", { x1: at, x2: at, y1: T - 4, y2: H - B, class: "hyp" });
+    add("text", { x: at + 3, y: T + 6, class: "hyp-label" }, `H${m.iteration}`);
+  }
+  const line = (key, cls) => {
+    if (!n) return;
+    const pts = timeline.map((p, i) => `${x(i).toFixed(1)},${y(p[key]).toFixed(1)}`);
+    add("polyline", { points: pts.join(" "), class: cls });
+  };
+  line("asked", "asked");
+  line("answered", "answered");
+  if (!n) add("text", { x: (L + W - R) / 2, y: (T + H - B) / 2, "text-anchor": "middle", class: "empty" }, "No questions yet");
+  const box = $("q-chart");
+  box.textContent = "";
+  box.append(svg);
+  box.setAttribute("aria-label", `Questions over the job: ${askedN} put, ${answeredN} answered, ${hypMarks.length} hypotheses so far`);
+  $("qs-note").textContent = n ? `${askedN} put, ${answeredN} answered` : "";
+}
+
 // -- hypotheses ----------------------------------------------------------------------------------
+/** The task as a hypothesis has it, in words (from the server's `description`). */
+function describeInto(box, h, chips = true) {
+  box.textContent = "";
+  const d = h && h.description;
+  if (!d) {
+    box.append(el("span", { class: "muted", text: h ? "This hypothesis could not be put in words; the drawing has it all." : "No hypothesis yet." }));
+    return;
+  }
+  box.append(d.text);
+  if (chips && d.ways.length) {
+    const list = el("ul", { class: "ways", "aria-label": "Ways to complete the task" });
+    for (const w of d.ways) list.append(el("li", {}, wordChips(w, "word small")));
+    box.append(list);
+  }
+  if (!d.exact) box.append(el("span", { class: "muted small", text: " (A summary: the drawing below has everything.)" }));
+}
+
+function wantedDirection() {
+  return $("dfa").clientWidth && $("dfa").clientWidth < 520 ? "TB" : "LR";
+}
+
+/** Fit the drawing to its box, but never with labels under 12 px: it scrolls instead. */
+function fitDfa() {
+  const box = $("dfa");
+  const svg = box.querySelector("svg");
+  if (!svg) return;
+  const vb = (svg.getAttribute("viewBox") || "").trim().split(/[\s,]+/).map(Number);
+  if (vb.length !== 4 || !(vb[2] > 0)) return;
+  const font = Number(svg.dataset.font) || 14;
+  const avail = Math.max(120, box.clientWidth - 12);
+  const width = Math.min(Math.max(avail, vb[2] * (12 / font)), vb[2] * 1.4);
+  svg.style.width = `${Math.round(width)}px`;
+  box.dataset.scale = (width / vb[2]).toFixed(3);
+}
+
 async function loadHypotheses() {
   try {
     hypotheses = await api.get(`/api/jobs/${encodeURIComponent(jobId)}/hypotheses`);
@@ -319,6 +447,9 @@ async function loadHypotheses() {
   }
   sel.disabled = !hypotheses.length;
   if (!hypotheses.length) return;
+  const newest = hypotheses[hypotheses.length - 1];
+  describeInto($("guess-text"), newest, false);
+  $("guess").dataset.iteration = String(newest.iteration);
   const want = pinned != null ? pinned : hypotheses[hypotheses.length - 1].iteration;
   sel.value = String(want);
   if (sel.value !== prev || shownIteration !== want) await showHypothesis(want);
@@ -328,9 +459,12 @@ async function showHypothesis(iteration) {
   const h = hypotheses.find((x) => x.iteration === iteration);
   if (!h) return;
   shownIteration = iteration;
+  describeInto($("dfa-words-text"), h);
+  const direction = wantedDirection();
   let text;
   try {
-    text = await api.text(`/api/jobs/${encodeURIComponent(jobId)}/hypotheses/${iteration}.svg`);
+    text = await api.text(`/api/jobs/${encodeURIComponent(jobId)}/hypotheses/${iteration}.svg`,
+      { query: { direction } });
   } catch (err) {
     $("dfa").textContent = `Could not draw hypothesis ${iteration}: ${err.message}`;
     return;
@@ -378,6 +512,10 @@ async function showHypothesis(iteration) {
   box.textContent = "";
   box.append(document.importNode(svg, true));
   box.dataset.iteration = String(iteration);
+  box.dataset.layout = svg.getAttribute("data-layout") || "";
+  dfaDirection = direction;
+  box.dataset.direction = direction;
+  fitDfa();
   const it = (job.history || []).find((x) => x.iteration === iteration);
   $("dfa-info").textContent = `${dfa.states.length} states · accepting: ${dfa.accepting.join(", ") || "none"}` +
     (it && it.success_ratio != null ? ` · success ratio ${fmtRatio(it.success_ratio)}` : "");

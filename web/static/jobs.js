@@ -3,6 +3,7 @@ import {
   Api, ApiError, adminToken, answerLinks, askTokenForm, el, fmtRatio, fmtTime, tokenFromFragment,
 } from "./api.js";
 import { MapView, legend } from "./map.js";
+import { aboveTarget, verdict } from "./status.js";
 
 const $ = (id) => document.getElementById(id);
 let api = null;
@@ -70,7 +71,7 @@ async function begin(token) {
 async function refresh() {
   const jobs = await api.get("/api/jobs");
   $("jobs-updated").textContent = `${jobs.length} job${jobs.length === 1 ? "" : "s"} · updated ${new Date().toLocaleTimeString()}`;
-  const key = JSON.stringify(jobs.map((j) => [j.id, j.status, j.phase, j.iteration, j.success_ratio, j.questions_asked, j.questions_answered]));
+  const key = JSON.stringify(jobs.map((j) => [j.id, j.status, j.phase, j.iteration, j.success_ratio, j.questions_asked, j.questions_answered, j.error]));
   if (key === refresh.last) return;  // unchanged: keep the rows (and the keyboard focus in them)
   refresh.last = key;
   const body = $("jobs-body");
@@ -80,10 +81,10 @@ async function refresh() {
     body.append(el("tr", { dataset: { jobId: j.id } },
       el("td", {}, el("a", { href: url, class: "job-link" }, el("code", { text: j.id }))),
       el("td", { text: j.method }),
-      el("td", {}, el("span", { class: `badge status-${j.status}`, text: j.status })),
+      el("td", { class: "status" }, statusCell(j)),
       el("td", { class: "phase", text: j.phase }),
       el("td", { class: "num", text: String(j.iteration) }),
-      el("td", { class: "num" }, ratioBar(j.success_ratio)),
+      el("td", { class: "num" }, ratioBar(j)),
       el("td", { class: "num", text: `${j.questions_asked} / ${j.questions_answered}` }),
       el("td", { class: "muted small", text: fmtTime(j.created_at.endsWith("Z") ? j.created_at : `${j.created_at}Z`) }),
     ));
@@ -92,14 +93,28 @@ async function refresh() {
   $("jobs-table").hidden = jobs.length === 0;
 }
 
-function ratioBar(x) {
-  const box = el("span", { class: "ratio" });
+/** The status badge, and for a failed job why it failed (the title has what to do next). */
+function statusCell(j) {
+  const v = verdict(j);
+  const badge = el("span", { class: `badge status-${j.status}`, text: j.status, title: [v.text, v.next].filter(Boolean).join(" ") });
+  if (j.status !== "failed") return badge;
+  const why = j.error || "no reason given";
+  return el("span", {}, badge, el("span", { class: "why-failed", text: why.length > 110 ? `${why.slice(0, 107)}…` : why }));
+}
+
+/** The success ratio against the job's target: green above it, red for a finished job below. */
+function ratioBar(j) {
+  const x = j.success_ratio;
+  const above = aboveTarget(j);
+  const low = above === false && ["succeeded", "failed", "cancelled"].includes(j.status);
+  const box = el("span", { class: `ratio${low ? " ratio-low" : above ? " ratio-ok" : ""}` });
   if (x != null) {
-    const bar = el("span", { class: "ratio-bar", "aria-hidden": "true" });
+    const bar = el("span", { class: `ratio-bar${low ? " low" : ""}`, "aria-hidden": "true" });
     bar.style.setProperty("--v", String(Math.max(0, Math.min(1, x))));
     box.append(bar);
   }
-  box.append(el("span", { text: fmtRatio(x) }));
+  const kappa = j.params && j.params.kappa;
+  box.append(el("span", { text: fmtRatio(x), title: kappa != null ? `target: above ${fmtRatio(kappa)}` : null }));
   return box;
 }
 

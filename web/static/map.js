@@ -197,7 +197,8 @@ export function centralFreeCell(map) {
 // -- drawing -------------------------------------------------------------------------------------
 /**
  * A canvas view of a map. `state` holds what to draw over it: {path: [[r,c]...], agent: [r,c],
- * cursor: [r,c], route: [[r,c]...], marks: [{cell, color}], errorCell}.
+ * cursor: [r,c], route: [[r,c]...], marks: [{cell, color}], errorCell, suggest: [r,c] (a start
+ * cell the learner suggests, ringed in amber)}.
  */
 export class MapView {
   constructor(canvas, map, { maxCell = 40, minCell = 6 } = {}) {
@@ -308,6 +309,20 @@ export class MapView {
           ctx.fillText(REGIONS[k].key, c * s + s / 2, r * s + s / 2 + 1);
         }
       }
+    }
+    if (st.suggest) {
+      const [r, c] = st.suggest;
+      ctx.strokeStyle = "#f59f00";
+      ctx.lineWidth = Math.max(3, s * 0.16);
+      ctx.setLineDash([]);
+      ctx.beginPath();
+      ctx.arc(c * s + s / 2, r * s + s / 2, s * 0.62, 0, Math.PI * 2);
+      ctx.stroke();
+      ctx.strokeStyle = "#ffffff";
+      ctx.lineWidth = Math.max(1, s * 0.05);
+      ctx.beginPath();
+      ctx.arc(c * s + s / 2, r * s + s / 2, s * 0.62, 0, Math.PI * 2);
+      ctx.stroke();
     }
     if (st.errorCell) {
       const [r, c] = st.errorCell;
