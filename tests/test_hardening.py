@@ -252,6 +252,8 @@ def test_empty_words_are_refused_or_confirmed_and_an_empty_task_does_not_crash(s
             continue
         if q.kind == "demonstrate":
             body = {"accepted": True, "demonstrations": one_demo(*good)}
+        elif q.kind == "alternative":  # "another way?": with every word complete, none
+            body = {"accepted": False}
         else:
             word = tuple(q.word or ())
             path = (cell, []) if not word else plan(world, word)
