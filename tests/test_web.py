@@ -322,6 +322,39 @@ def check_dfa_labels(page) -> None:
                 assert a[2] <= b[0] + 1 or b[2] <= a[0] + 1 or a[3] <= b[1] + 1 or b[3] <= a[1] + 1, (a, b)
 
 
+def test_a_failed_job_says_why_and_what_next(client, watched, world_map):
+    """A job whose success ratio is not above kappa ends failed; every page says so in red,
+    in words, with the reason and what to do next."""
+    page, _ = watched
+    job = client.create_job(world_map["id"], method="memoryless", params={**PARAMS, "kappa": 1.0})
+    oracle = ScriptedOracle(client, job["id"], load_task("task1"), seed=1)
+    assert oracle.run(poll=1.0) == "failed"
+    final = client.job(job["id"])
+    assert "not above kappa 1" in final["error"]
+
+    page.goto(f"{client.http.base_url}/jobs/{job['id']}#token={ADMIN}")
+    page.wait_for_selector("#verdict.tone-bad")
+    assert page.inner_text("#verdict-title") == "Failed"
+    assert "is not above kappa 1" in page.inner_text("#verdict-text")
+    nxt = page.inner_text("#verdict-next")
+    assert nxt.startswith("What next:") and "κ below 1" in nxt and "ATIG-DIRL" in nxt
+    assert page.locator("#st-status .badge.status-failed").count() == 1
+    assert "ratio-low" in page.locator("#st-ratio").get_attribute("class")
+
+    page.goto(f"{client.http.base_url}/#token={ADMIN}")
+    row = page.wait_for_selector(f"#jobs-body tr[data-job-id='{job['id']}']")
+    assert row.query_selector(".badge.status-failed") is not None
+    assert "not above kappa" in row.query_selector(".why-failed").inner_text()
+    assert row.query_selector(".ratio.ratio-low") is not None
+    assert "What next" in row.query_selector(".badge").get_attribute("title")
+
+    page.goto(job["answer_url"])
+    page.wait_for_selector("#waiting-card[data-status='failed']")
+    assert "not above kappa" in page.inner_text("#waiting-text")
+    assert page.inner_text("#waiting-next").startswith("What next:")
+    assert page.locator("#answer-card").is_hidden()
+
+
 def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     page, watch = watched
     watch.allow(r"HTTP 401|status of 401")  # the wrong token, refused on purpose
@@ -592,39 +625,6 @@ def test_a_visible_page_renews_its_lease(browser, tmp_path, monkeypatch):
             admin.close()
 
 
-def test_a_failed_job_says_why_and_what_next(client, watched, world_map):
-    """A job whose success ratio is not above kappa ends failed; every page says so in red,
-    in words, with the reason and what to do next."""
-    page, _ = watched
-    job = client.create_job(world_map["id"], method="memoryless", params={**PARAMS, "kappa": 1.0})
-    oracle = ScriptedOracle(client, job["id"], load_task("task1"), seed=1)
-    assert oracle.run(poll=1.0) == "failed"
-    final = client.job(job["id"])
-    assert "not above kappa 1" in final["error"]
-
-    page.goto(f"{client.http.base_url}/jobs/{job['id']}#token={ADMIN}")
-    page.wait_for_selector("#verdict.tone-bad")
-    assert page.inner_text("#verdict-title") == "Failed"
-    assert "is not above kappa 1" in page.inner_text("#verdict-text")
-    nxt = page.inner_text("#verdict-next")
-    assert nxt.startswith("What next:") and "κ below 1" in nxt and "ATIG-DIRL" in nxt
-    assert page.locator("#st-status .badge.status-failed").count() == 1
-    assert "ratio-low" in page.locator("#st-ratio").get_attribute("class")
-
-    page.goto(f"{client.http.base_url}/#token={ADMIN}")
-    row = page.wait_for_selector(f"#jobs-body tr[data-job-id='{job['id']}']")
-    assert row.query_selector(".badge.status-failed") is not None
-    assert "not above kappa" in row.query_selector(".why-failed").inner_text()
-    assert row.query_selector(".ratio.ratio-low") is not None
-    assert "What next" in row.query_selector(".badge").get_attribute("title")
-
-    page.goto(job["answer_url"])
-    page.wait_for_selector("#waiting-card[data-status='failed']")
-    assert "not above kappa" in page.inner_text("#waiting-text")
-    assert page.inner_text("#waiting-next").startswith("What next:")
-    assert page.locator("#answer-card").is_hidden()
-
-
 def truthful_key(task, word) -> str:
     return "y" if task.first_acceptance(word) is not None else "n"
 
@@ -670,6 +670,14 @@ def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, serv
     no_box = page.locator("#btn-no").bounding_box()
     assert page.locator("#btn-yes").bounding_box() == yes_box
     assert page.locator("#record-card").is_hidden() and page.locator("#pad").is_hidden()
+    # keyboard: the new question's heading has the focus; Tab goes on to the map, then the answer
+    assert page.evaluate("document.activeElement.id") == "q-title"
+    order = []
+    for _ in range(4):
+        page.keyboard.press("Tab")
+        order.append(page.evaluate("document.activeElement.id"))
+    assert order == ["btn-record", "map", "btn-yes", "btn-no"], order
+    page.locator("#q-title").focus()
     assert page.inner_text("#q-need") == "No demonstration needed: a yes or a no is the whole answer."
     assert "working out the task's rules" in page.inner_text("#q-purpose")
     page.wait_for_selector("#effort:has-text('1 demonstration')")

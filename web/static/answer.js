@@ -127,7 +127,10 @@ async function begin(t) {
     return;
   }
   showJob(job);
-  view = new MapView($("map"), map, { maxCell: 44 });
+  // the map, its controls and the answer bar fit on one screen
+  view = new MapView($("map"), map, {
+    maxCell: 44, fitHeight: () => window.innerHeight - Math.max($("answer-card").offsetHeight, 80) - 250,
+  });
   $("map").setAttribute("aria-label", `Grid map, ${map.height} rows by ${map.width} columns. ` +
     "Use the arrow keys or W A S D to move the agent; click or tap a cell to start there.");
   wire();

@@ -3,7 +3,7 @@ import {
   Api, ApiError, adminToken, answerLinks, askTokenForm, el, fmtRatio, fmtTime, tokenFromFragment,
 } from "./api.js";
 import { MapView, legend } from "./map.js";
-import { aboveTarget, verdict } from "./status.js";
+import { aboveTarget, phaseWords, verdict } from "./status.js";
 
 const $ = (id) => document.getElementById(id);
 let api = null;
@@ -82,7 +82,7 @@ async function refresh() {
       el("td", {}, el("a", { href: url, class: "job-link" }, el("code", { text: j.id }))),
       el("td", { text: j.method }),
       el("td", { class: "status" }, statusCell(j)),
-      el("td", { class: "phase", text: j.phase }),
+      el("td", { class: "phase", text: phaseWords(j.phase), title: j.phase }),
       el("td", { class: "num", text: String(j.iteration) }),
       el("td", { class: "num" }, ratioBar(j)),
       el("td", { class: "num", text: `${j.questions_asked} / ${j.questions_answered}` }),

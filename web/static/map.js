@@ -201,24 +201,33 @@ export function centralFreeCell(map) {
  * cell the learner suggests, ringed in amber)}.
  */
 export class MapView {
-  constructor(canvas, map, { maxCell = 40, minCell = 6 } = {}) {
+  /** `fitHeight` (optional): the most pixels the map may take in height (the screen's room). */
+  constructor(canvas, map, { maxCell = 40, minCell = 6, fitHeight = null } = {}) {
     this.canvas = canvas;
     this.map = map;
     this.maxCell = maxCell;
     this.minCell = minCell;
+    this.fitHeight = fitHeight;
     this.state = {};
     this.resize = this.resize.bind(this);
     this.observer = new ResizeObserver(this.resize);
     this.observer.observe(canvas.parentElement);
+    if (fitHeight) window.addEventListener("resize", this.resize);
     this.resize();
   }
 
-  destroy() { this.observer.disconnect(); }
+  destroy() {
+    this.observer.disconnect();
+    window.removeEventListener("resize", this.resize);
+  }
 
   resize() {
     const box = this.canvas.parentElement.getBoundingClientRect();
-    const avail = Math.max(box.width, 120);
-    const cell = Math.max(this.minCell, Math.min(this.maxCell, Math.floor(avail / this.map.width)));
+    const avail = Math.max(box.width - 12, 120);
+    let fit = Math.floor(avail / this.map.width);
+    if (this.fitHeight) fit = Math.min(fit, Math.floor(Math.max(this.fitHeight(), 120) / this.map.height));
+    const cell = Math.max(this.minCell, Math.min(this.maxCell, fit));
+    if (cell === this.cell && this.canvas.width) { this.draw(); return; }
     this.cell = cell;
     const w = cell * this.map.width, h = cell * this.map.height;
     const dpr = window.devicePixelRatio || 1;
