@@ -181,6 +181,8 @@ class JobParams(StrictModel):
     kappa: float = Field(_S.kappa, ge=0.0, le=1.0,
                          description="a job succeeds only with a final success ratio above it")
     max_iterations: int = Field(_S.max_iterations, ge=1, le=50)
+    max_questions: int = Field(_S.max_questions, ge=1, le=100_000,
+                               description="the most membership questions a job asks")
     check_rollouts: int = Field(_S.check_rollouts, ge=1, le=5000)
     explore_rollouts: int = Field(_S.explore_rollouts, ge=0, le=5000)
     explore_temperature: float = Field(_S.explore_temperature, gt=0.0, le=100.0)

@@ -53,6 +53,9 @@ class AtigParams:
     training: TrainingParams = field(default_factory=TrainingParams)
     kappa: float = 0.95
     max_iterations: int = 8
+    #: no job asks its demonstrator more than this many membership questions (a demonstrator
+    #: whose answers keep contradicting each other would otherwise be asked without end)
+    max_questions: int = 600
     check_rollouts: int = 200
     explore_rollouts: int = 100
     explore_temperature: float = 3.0
@@ -407,6 +410,10 @@ class AtigSession:
         if self._finished is not None:
             return self._finished
         p = self.params
+        if self.questions >= p.max_questions:
+            return self._finish_without(
+                f"{self.questions} questions asked, the most a job asks (max_questions): the "
+                "answers did not settle on a task")
         again = self.ballot.unsettled()
         if again:
             return AskAgain(tuple(again), tuple(len(self.ballot.votes[w]) + 1 for w in again),
