@@ -70,10 +70,11 @@ export function advice(reason, job = {}) {
     tips.push("a learning step ran out of time or memory: try a smaller map or fewer rollouts");
   }
   const kappa = job.params && job.params.kappa;
-  if (/not above kappa/.test(r) && kappa != null && kappa >= 1) {
-    tips.push("a success ratio can never be above κ = 1: start a new job with κ below 1");
-  } else if (/not above kappa/.test(r) && !tips.length) {
+  if (/not above kappa/.test(r) && !tips.length) {
     tips.push("start a new job with more training steps (Max training steps)");
+  }
+  if (/not above kappa/.test(r) && kappa != null && kappa >= 1) {
+    tips.push("set κ below 1 (a success ratio can never be above 1)");
   }
   if (job.method && job.method !== "atig-dirl" && /not above kappa/.test(r)) {
     tips.push("a baseline that does not learn the task's DFA often can't do a task with an order in it: compare with an ATIG-DIRL job");
