@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from service_helpers import wait_finished
 from sqlalchemy import update
 
 from client.api import AtigClient
@@ -726,3 +727,53 @@ def next_question_now(page, after: str) -> tuple[str, tuple[int, ...]]:
     q = page.wait_for_selector(f"#question:not([hidden]):not([data-query-id='{after}'])")
     return q.get_attribute("data-query-id"), tuple(
         int(x) for x in (q.get_attribute("data-word") or "").split(",") if x)
+
+
+def test_another_way_shows_the_hypothesis_refuses_a_way_it_has_and_takes_none(client, watched, world_map):
+    """The `alternative` query: the hypothesis in words and drawn; a way it already accepts is
+    refused in place (422); "There is no other way" (N) ends the job."""
+    page, watch = watched
+    watch.allow(r"HTTP 422|status of 422")  # the way the hypothesis has, refused on purpose
+    task = load_task("task3")  # one way only: "none" is the truth
+    job = client.create_job(world_map["id"], params=PARAMS)
+    script = AtigClient(client.http.base_url.__str__(), job["demonstrator_token"], demonstrator="script")
+    oracle = ScriptedOracle(script, job["id"], task, seed=1)
+    deadline = time.monotonic() + 240
+    alternative = None
+    while time.monotonic() < deadline and alternative is None:
+        lease = script.lease(job["id"], wait=2.0)
+        if lease is None:
+            continue
+        if lease.kind == "alternative":
+            alternative = lease
+            r = script.http.post(f"/api/queries/{lease.id}/release")
+            assert r.status_code == 204, r.text
+        else:
+            oracle.answer_lease(lease)
+    assert alternative is not None, "the job never asked for another way"
+
+    page.goto(job["answer_url"])
+    page.wait_for_selector("#question[data-kind='alternative']")
+    page.wait_for_selector("#answer-card:not(.arming)")
+    assert page.locator("#q-kind").inner_text() == "another way?"
+    page.wait_for_selector("#q-hyp-words:has-text('The learner thinks')")
+    page.wait_for_selector("#q-hyp-graph svg")
+    assert "There is no other way" in page.locator("#btn-no").inner_text()
+    screenshot(page, "screenshot-alternative.png", full_page=False)
+
+    # the way the free demonstration showed: the hypothesis has it, so it is refused
+    free = client.demonstrations(job["id"])[0]
+    page.keyboard.press("Enter")
+    start = tuple(int(x) for x in page.locator("#map").get_attribute("data-start").split(","))
+    found = plan(GridMap(np.asarray(world_map["grid"])), tuple(free["word"]), start=start)
+    assert found is not None
+    for a in found[1]:
+        page.keyboard.press(KEYS[a])
+    page.keyboard.press("y")
+    err = page.wait_for_selector("#answer-error:not([hidden])")
+    assert "completes the task in hypothesis" in err.inner_text()
+    # no other way: the job ends, resting on that answer
+    page.keyboard.press("n")
+    final = wait_finished(client, job["id"], timeout=120)
+    assert final["status"] == "succeeded", final
+    assert "no other way" in final["confirmed_by"]

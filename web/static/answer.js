@@ -20,10 +20,7 @@ const KEYMOVES = {
 const GUARD_MS = 400;
 const coarse = window.matchMedia("(pointer: coarse)");
 
-// How each kind of query is put to the person. The server's `alternative` query ("is there a
-// way of doing the task that this hypothesis misses? show it, or say there is none") gets an
-// entry here once the server asks it: a word-less recording like `demonstrate`, with a "no"
-// that means "there is no other way". Until then an unknown kind is shown but not answered.
+// How each kind of query is put to the person. An unknown kind is shown but not answered.
 const KINDS = {
   membership: {
     badge: "membership", word: true, yes: "Completes the task", no: "Does not complete the task",
@@ -36,6 +33,11 @@ const KINDS = {
   demonstrate: {
     badge: "free demonstration", word: false, yes: "Send the demonstration", no: null,
     text: "Show the task done, any way you like: pick a start cell and fly the agent through the regions.",
+  },
+  // "another way?": a word-less recording like `demonstrate`; its "no" means "there is none"
+  alternative: {
+    badge: "another way?", word: false, yes: "Send this other way", no: "There is no other way",
+    text: "This is the task as the learner understands it. Is there a way to complete it that this misses? Show it on the map, or say there is none.",
   },
 };
 
@@ -329,9 +331,12 @@ function present(q) {
     : `This page can't answer a question of kind “${q.kind}” yet: answer it with the command line or the API.`;
   showNeed(q);
   showMeta();
+  showHypothesis(q);
   $("btn-yes").innerHTML = "";
   $("btn-yes").append(kind ? kind.yes : "Answer", " ", el("kbd", { text: "Y" }));
   $("btn-yes").hidden = !kind;
+  $("btn-no").innerHTML = "";
+  $("btn-no").append(kind && kind.no ? kind.no : "Does not complete the task", " ", el("kbd", { text: "N" }));
   // a kind without a "no" keeps the button's place, so "yes" stays where it always is
   $("btn-no").classList.toggle("placeholder", !kind || !kind.no);
   $("btn-no").setAttribute("aria-hidden", String(!kind || !kind.no));
@@ -352,6 +357,45 @@ function present(q) {
   scheduleRenew();
 }
 
+/** For an `alternative` query: the hypothesis it names, in words and drawn. */
+async function showHypothesis(q) {
+  const box = $("q-hyp");
+  box.hidden = q.kind !== "alternative";
+  if (box.hidden) return;
+  $("q-hyp-words").textContent = "Loading the learner's understanding of the task…";
+  $("q-hyp-graph").textContent = "";
+  let h;
+  try {
+    const all = await api.get(`/api/jobs/${encodeURIComponent(job.id)}/hypotheses`);
+    h = all.find((x) => x.id === q.hypothesis_id);
+  } catch (err) {
+    $("q-hyp-words").textContent = `Could not load the hypothesis: ${err.message}`;
+    return;
+  }
+  if (query !== q) return;
+  if (!h) { $("q-hyp-words").textContent = "The hypothesis this question names is gone."; return; }
+  const d = h.description;
+  $("q-hyp-words").textContent = d ? `The learner thinks: ${d.text}` : "The learner's hypothesis is drawn below.";
+  let text;
+  try {
+    text = await api.text(`/api/jobs/${encodeURIComponent(job.id)}/hypotheses/${h.iteration}.svg`,
+      { query: { direction: $("q-hyp").clientWidth < 520 ? "TB" : "LR" } });
+  } catch { return; }
+  if (query !== q) return;
+  const svg = new DOMParser().parseFromString(text, "image/svg+xml").documentElement;
+  if (svg.nodeName !== "svg") return;
+  // inline it safely: no scripts, no event handlers, no external references
+  svg.querySelectorAll("script, foreignObject").forEach((n) => n.remove());
+  for (const n of [svg, ...svg.querySelectorAll("*")]) {
+    for (const a of [...n.attributes]) {
+      if (/^on/i.test(a.name) || (/href$/i.test(a.name) && !a.value.startsWith("#"))) n.removeAttribute(a.name);
+    }
+  }
+  svg.setAttribute("role", "img");
+  svg.setAttribute("aria-label", "The learner's hypothesis as a state diagram");
+  $("q-hyp-graph").append(svg);
+}
+
 /** After an answer the new question is in view (on a phone the buttons sit below it). */
 function revealQuestion() {
   const r = $("question").getBoundingClientRect();
@@ -362,7 +406,9 @@ function revealQuestion() {
 function showNeed(q) {
   const n = q.demonstrations_wanted;
   let need;
-  if (q.kind === "demonstrate") {
+  if (q.kind === "alternative") {
+    need = "To show another way, record it on the map (one demonstration is enough); if there is none, say so.";
+  } else if (q.kind === "demonstrate") {
     need = `The learner needs ${n > 1 ? `${n} demonstrations` : "a demonstration"} of the task done${q.start ? `, best from row ${q.start[0]}, column ${q.start[1]} (marked on the map)` : ""}.`;
   } else if (n === 0) {
     need = "No demonstration needed: a yes or a no is the whole answer.";
@@ -373,7 +419,9 @@ function showNeed(q) {
   const reason = $("q-reason");
   reason.hidden = !q.reason;
   reason.textContent = !q.reason ? ""
-    : q.kind === "demonstrate" ? `Why there: ${q.reason}.` : `Why it is asked again: ${q.reason}.`;
+    : q.kind === "demonstrate" ? `Why there: ${q.reason}.`
+      : q.kind === "alternative" ? "" : `Why it is asked again: ${q.reason}.`;
+  if (q.kind === "alternative") reason.hidden = true;
   $("q-purpose").textContent = purposeWords(q);
 }
 
@@ -699,7 +747,11 @@ async function answer(accepted, confirmed = false) {
 
 function showRejection(detail, demos) {
   setStatus("");
-  if (detail && typeof detail === "object" && !Array.isArray(detail) && "demonstration" in detail) {
+  if (detail && typeof detail === "object" && detail.reason === "already accepted") {
+    // an "another way?" answer showing a way the hypothesis already has: the whole walk is fine
+    setError(`${detail.message.replace(/^demonstration \d+: /, "")}.`);
+    log(`Not accepted: the learner already knows that way. Show another, or answer “There is no other way”.`, "off");
+  } else if (detail && typeof detail === "object" && !Array.isArray(detail) && "demonstration" in detail) {
     const i = detail.demonstration;
     const d = demos[i];
     const stepText = detail.step >= 0 ? `step ${detail.step + 1}` : "the start cell";

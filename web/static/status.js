@@ -41,6 +41,11 @@ export function purposeWords(query) {
       return "Answers to this sequence (or ones it implies) disagreed, so it is asked again; the majority of votes counts.";
     case "free demonstration":
       return "A demonstration is the learner's example of the task done: the reward network learns from it.";
+    case "another way?":
+      return "Before the learner settles on this understanding of the task, it asks whether the task can be done in a way it does not know: a policy only ever shows one way.";
+    case "conformance test":
+    case "conformance test (W-method)":
+      return "The learner tests its understanding of the task beyond what its policy does: a way it thinks completes the task, or a sequence its understanding and a slightly bigger one would judge differently.";
     default:
       return query.purpose ? `Purpose: ${query.purpose}.` : "";
   }
