@@ -64,10 +64,11 @@ class AtigParams:
     #: a requested demonstration whose actions the current policy already takes with at least
     #: this mean probability would barely move the reward: no more are asked for
     demonstration_agreement: float = 0.9
-    #: before a DFA is final, ask about this many of the ways it accepts that no answer
-    #: covers yet (shortest first, one per path through it): an over-general hypothesis
-    #: accepts ways the policy, trained on the real ones, never takes
-    conformance_questions: int = 12
+    #: before a DFA is final, ask about this many of the ways it accepts from where known
+    #: prefixes leave it: an over-general hypothesis accepts ways the policy, trained on the
+    #: real ones, never takes. Off by default: in a task with many ways of doing it most of
+    #: these are a yes, and a careless demonstrator's yes costs several votes
+    conformance_questions: int = 0
     #: before a DFA is final, ask the demonstrator for a way of doing the task it misses
     alternative_query: bool = True
     #: without that question: the W-method test for this many states more than the
