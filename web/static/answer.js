@@ -1,7 +1,7 @@
 // The demonstrator's page: lease a question, fly the agent through the subgoals (keys, on-screen
 // arrows, swipes), answer. The lease is handed back when the page is hidden or closed and taken
 // back when it shows again; input is ignored for a moment after a new question appears.
-import { Api, ApiError, adminToken, demonstratorName, describeDetail, el, tokenFromFragment } from "./api.js";
+import { Api, ApiError, adminToken, demonstratorName, describeDetail, el, safeSvg, tokenFromFragment } from "./api.js";
 import {
   MapView, centralFreeCell, legend, planRoute, progress, regionChip, regionName, replay, step,
 } from "./map.js";
@@ -382,15 +382,8 @@ async function showHypothesis(q) {
       { query: { direction: $("q-hyp").clientWidth < 520 ? "TB" : "LR" } });
   } catch { return; }
   if (query !== q) return;
-  const svg = new DOMParser().parseFromString(text, "image/svg+xml").documentElement;
-  if (svg.nodeName !== "svg") return;
-  // inline it safely: no scripts, no event handlers, no external references
-  svg.querySelectorAll("script, foreignObject").forEach((n) => n.remove());
-  for (const n of [svg, ...svg.querySelectorAll("*")]) {
-    for (const a of [...n.attributes]) {
-      if (/^on/i.test(a.name) || (/href$/i.test(a.name) && !a.value.startsWith("#"))) n.removeAttribute(a.name);
-    }
-  }
+  const svg = safeSvg(text);
+  if (!svg) return;
   svg.setAttribute("role", "img");
   svg.setAttribute("aria-label", "The learner's hypothesis as a state diagram");
   $("q-hyp-graph").append(svg);

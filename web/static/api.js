@@ -238,3 +238,17 @@ export function fmtTime(iso) {
   const d = new Date(iso);
   return isNaN(d) ? iso : d.toLocaleString();
 }
+
+/** An SVG document from the server as an element safe to inline: no scripts, no event
+ * handlers, no external references (null if it is not an SVG). */
+export function safeSvg(text) {
+  const svg = new DOMParser().parseFromString(text, "image/svg+xml").documentElement;
+  if (svg.nodeName !== "svg") return null;
+  svg.querySelectorAll("script, foreignObject").forEach((n) => n.remove());
+  for (const n of [svg, ...svg.querySelectorAll("*")]) {
+    for (const a of [...n.attributes]) {
+      if (/^on/i.test(a.name) || (/href$/i.test(a.name) && !a.value.startsWith("#"))) n.removeAttribute(a.name);
+    }
+  }
+  return svg;
+}

@@ -2,7 +2,7 @@
 // demonstrations replayed on the map, and the demonstrator link.
 import {
   Api, ApiError, adminToken, answerLinks, answerUrlFor, askTokenForm, el, fmtRatio,
-  tokenFromFragment,
+  safeSvg, tokenFromFragment,
 } from "./api.js";
 import { MapView, REGIONS, legend, replay, wordChips } from "./map.js";
 import { aboveTarget, effortWords, phaseWords, verdict } from "./status.js";
@@ -470,16 +470,9 @@ async function showHypothesis(iteration) {
     return;
   }
   if (shownIteration !== iteration) return;
-  const doc = new DOMParser().parseFromString(text, "image/svg+xml");
-  const svg = doc.documentElement;
-  if (svg.nodeName !== "svg") { $("dfa").textContent = "The server sent no drawing."; return; }
-  // inline it safely: no scripts, no event handlers, no external references
-  svg.querySelectorAll("script, foreignObject").forEach((n) => n.remove());
-  for (const n of [svg, ...svg.querySelectorAll("*")]) {
-    for (const a of [...n.attributes]) {
-      if (/^on/i.test(a.name) || (/href$/i.test(a.name) && !a.value.startsWith("#"))) n.removeAttribute(a.name);
-    }
-  }
+  const svg = safeSvg(text);
+  if (!svg) { $("dfa").textContent = "The server sent no drawing."; return; }
+  const doc = svg.ownerDocument;
   const dfa = h.dfa;
   svg.querySelectorAll("g.state").forEach((g) => {
     const name = g.getAttribute("data-state");
