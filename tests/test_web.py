@@ -265,6 +265,9 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     assert page.locator("#dfa svg g.state").count() == len(latest["dfa"]["states"])
     assert page.locator("#dfa svg g.state.accepting").count() == len(latest["dfa"]["accepting"]) >= 1
     assert page.locator("#dfa svg g.state.initial").count() == 1
+    # what the finished job's DFA rests on, next to it
+    page.wait_for_selector("#dfa-rests:has-text('rests on')")
+    assert "no other way" in page.inner_text("#dfa-rests")
     points = sum(len(h["success_curve"]) for h in final["history"])
     page.wait_for_selector(f"#curve svg[data-points='{points}']", state="attached")
     assert page.locator("#curve svg polyline.series").count() == len(

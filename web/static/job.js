@@ -215,6 +215,9 @@ function effortText(e) {
 
 function renderJob() {
   if (!job) return;
+  // what a finished job's DFA rests on (the conjecture check, "no other way", the W-method)
+  $("dfa-rests").hidden = !job.confirmed_by;
+  $("dfa-rests").textContent = job.confirmed_by ? `The final DFA rests on ${job.confirmed_by}.` : "";
   const st = $("st-status");
   st.textContent = "";
   st.append(el("span", { class: `badge status-${job.status}`, text: job.status }));
