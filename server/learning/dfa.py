@@ -254,6 +254,14 @@ class DFA:
     def save(self, path: str | Path) -> None:
         Path(path).write_text(self.dumps() + "\n")
 
+    def moves(self, q: int) -> dict[int, list[int]]:
+        """State ``q``'s moves with parallel ones merged: next state -> the symbols that go
+        there (one drawn edge each)."""
+        out: dict[int, list[int]] = {}
+        for a in range(self.n_symbols):
+            out.setdefault(int(self.transitions[q, a]), []).append(a)
+        return out
+
     def to_dot(self, symbol_names: Sequence[str] | None = None, title: str | None = None) -> str:
         """Graphviz DOT: accepting states double circles, parallel edges merged into one label."""
         sym = list(symbol_names) if symbol_names is not None else [
@@ -267,10 +275,7 @@ class DFA:
             lines.append(f'  "{_esc(self.name(q))}" [shape={shape}];')
         lines.append(f'  __start -> "{_esc(self.name(self.initial))}";')
         for q in range(self.n_states):
-            groups: dict[int, list[int]] = {}
-            for a in range(self.n_symbols):
-                groups.setdefault(int(self.transitions[q, a]), []).append(a)
-            for r, syms in groups.items():
+            for r, syms in self.moves(q).items():
                 label = ",".join(sym[a] for a in syms)
                 lines.append(
                     f'  "{_esc(self.name(q))}" -> "{_esc(self.name(r))}" [label="{label}"];')

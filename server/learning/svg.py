@@ -76,10 +76,7 @@ def _dot_source(dfa: DFA, names: list[str], direction: Direction) -> str:
         lines.append(f"  n{q} [shape={shape}, label={_dot_label(dfa.name(q))}];")
     lines.append(f"  start -> n{dfa.initial};")
     for q in range(dfa.n_states):
-        groups: dict[int, list[int]] = {}
-        for a in range(dfa.n_symbols):
-            groups.setdefault(dfa.step(q, a), []).append(a)
-        for r, syms in groups.items():
+        for r, syms in dfa.moves(q).items():
             lines.append(f"  n{q} -> n{r} [label={_dot_label(','.join(names[a] for a in syms))}];")
     lines.append("}")
     return "\n".join(lines) + "\n"
@@ -187,10 +184,7 @@ def builtin_svg(dfa: DFA, symbol_names: list[str] | None = None,
     parts.append(f'<g class="start"><path d="M{x0 - R - 30},{y0} L{x0 - R},{y0}" fill="none" '
                  f'stroke="black" marker-end="url(#{mid})"/></g>')
     for q in range(dfa.n_states):
-        groups: dict[int, list[int]] = {}
-        for a in range(dfa.n_symbols):
-            groups.setdefault(dfa.step(q, a), []).append(a)
-        for r, syms in groups.items():
+        for r, syms in dfa.moves(q).items():
             label = escape(",".join(names[a] for a in syms))
             x1, y1 = xy(q)
             if r == q:
