@@ -248,8 +248,6 @@ class AtigSession:
         self.ballot = Ballot()
         #: why a word is asked again (shown to the demonstrator)
         self.check_reasons: dict[Word, str] = {}
-        #: words whose votes ran out while contradicting others: not believed
-        self.overruled: set[Word] = set()
         self._believed: list[Answer] = []
         #: for each demonstration asked for after training: the mean probability the policy
         #: trained before it gave its actions (how much it told the learner that was new)
@@ -287,12 +285,20 @@ class AtigSession:
         if self.free_requested > 1 and last is not None and last.hypothesis is not None \
                 and last.training is not None and last.training.done and demos:
             self.agreements.append(self._agreement(last, demos))
+        self._take_positives(demos)
+
+    def _take_positives(self, demos: Sequence[Demonstration]) -> list[Word]:
+        """Demonstrations the demonstrator chose the way of (free, or another way): each one's
+        event word is a positive; returns them."""
+        words = []
         for d in demos:
             word = replay(self.world, d.start, list(d.actions)).word
             self.demonstrations.append((d, word))
             if word not in self.free_words:
                 self.free_words.append(word)
+            words.append(word)
         self._settle(rebuild=True)
+        return words
 
     # -- what to believe ------------------------------------------------------------------
     def _settle(self, rebuild: bool = False) -> list[Conflict]:
@@ -301,8 +307,8 @@ class AtigSession:
         found: list[Conflict] = []
         for _ in range(4 * MAX_VOTES):  # each round either ends or adds a vote requirement
             beliefs = self.ballot.beliefs()
-            grown = beliefs[:len(self._believed)] == self._believed
-            if not rebuild and grown and len(beliefs) >= len(self._believed):
+            grown = beliefs[:len(self._believed)] == self._believed  # only new beliefs added
+            if not rebuild and grown:
                 conflicts = [c for a in beliefs[len(self._believed):]
                              if (c := self.knowledge.record(a)) is not None]
                 self._believed = beliefs
@@ -318,8 +324,7 @@ class AtigSession:
                 self.ballot.check(words)
                 for w in words:
                     self.check_reasons.setdefault(w, "your answers contradict each other: " + c.reason)
-            if self.ballot.checks == before:  # nothing left to ask: the rest is overruled
-                self.overruled |= {c.answer.word for c in conflicts}
+            if self.ballot.checks == before:  # nothing left to ask: the rest stay unbelieved
                 return found
             rebuild = True
         return found
@@ -569,19 +574,18 @@ class AtigSession:
     def receive_alternative(self, index: int, demos: Sequence[Demonstration]) -> None:
         """The answer to alternative question ``index``: demonstrations of ways the named
         hypothesis misses (each a positive and a counterexample), or none ("no other way")."""
-        if index >= len(self.alternatives):  # replaying before the ledger is restored
-            self.alternatives.extend(Alternative(i, -1, DFA.reject_all(N_SYMBOLS))
-                                     for i in range(len(self.alternatives), index + 1))
-        a = self.alternatives[index]
+        a = self._alternative_slot(index)
         a.answered = True
         a.none = not demos
-        for d in demos:
-            word = replay(self.world, d.start, list(d.actions)).word
-            self.demonstrations.append((d, word))
-            if word not in self.free_words:
-                self.free_words.append(word)
-            a.words.append(word)
-        self._settle(rebuild=True)
+        a.words.extend(self._take_positives(demos))
+
+    def _alternative_slot(self, index: int) -> Alternative:
+        """Alternative question ``index``; a placeholder until the ledger names its hypothesis
+        (a restore replays the answers before it reads the ledger)."""
+        while len(self.alternatives) <= index:
+            self.alternatives.append(
+                Alternative(len(self.alternatives), -1, DFA.reject_all(N_SYMBOLS)))
+        return self.alternatives[index]
 
     def _outcome(self, dfa: DFA | None, success: float, reason: str,
                  confirmed_by: str = "") -> Finished:
@@ -799,10 +803,7 @@ class AtigSession:
         s.ballot.audit(tuple(w) for w in ledger.get("audited", []))
         s.agreements = [float(x) for x in ledger.get("agreements", [])]
         for d in ledger.get("alternatives", []):
-            i = int(d["index"])
-            while len(s.alternatives) <= i:
-                s.alternatives.append(Alternative(len(s.alternatives), -1, DFA.reject_all(N_SYMBOLS)))
-            a = s.alternatives[i]
+            a = s._alternative_slot(int(d["index"]))
             a.iteration, a.hypothesis = int(d["iteration"]), DFA.from_json(d["hypothesis"])
         for w, n in ledger.get("checks", []):
             s.ballot.checks[tuple(w)] = max(s.ballot.checks.get(tuple(w), 0), int(n))

@@ -66,17 +66,13 @@ class Ballot:
     checks: dict[Word, int] = field(default_factory=dict)
     #: votes that disagreed with the word's earlier votes (a measure of the demonstrator's care)
     disagreements: int = 0
-    #: votes asked only to check an earlier one
-    rechecks: int = 0
     #: words under audit
     audited: set[Word] = field(default_factory=set)
 
     def add(self, answer: Answer) -> None:
         earlier = self.votes.setdefault(answer.word, [])
-        if earlier:
-            self.rechecks += 1
-            if any(a.accepted != answer.accepted for a in earlier):
-                self.disagreements += 1
+        if any(a.accepted != answer.accepted for a in earlier):
+            self.disagreements += 1
         earlier.append(answer)
 
     def check(self, words: Iterable[Word]) -> None:
