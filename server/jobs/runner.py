@@ -70,6 +70,12 @@ def transition(s, job_id: str, **values: Any) -> bool:
     return res.rowcount == 1
 
 
+def close_open_queries(s, job_id: str) -> None:
+    """A job that ended asks nothing more: its open queries become obsolete."""
+    s.execute(update(Query).where(Query.job_id == job_id, Query.status == "open")
+              .values(status="obsolete"))
+
+
 def job_effort(s, job_id: str) -> Effort:
     """What the job has cost its demonstrator, from the stored answers and demonstrations."""
     answers = s.scalar(select(func.count()).select_from(AnswerRow)
@@ -407,8 +413,7 @@ class JobRunner:
                 transition(s, ctx.job_id, status=final,
                            error=None if ok else step.reason, phase="finished: " + step.reason,
                            success_ratio=step.success_ratio)
-                s.execute(update(Query).where(Query.job_id == ctx.job_id, Query.status == "open")
-                          .values(status="obsolete"))
+                close_open_queries(s, ctx.job_id)
                 add_event(s, ctx.job_id, "finished", {"status": final,
                           "success_ratio": step.success_ratio, "reason": step.reason,
                           "confirmed_by": step.confirmed_by,
@@ -479,8 +484,7 @@ class JobRunner:
         with self.db.session() as s:
             if not transition(s, job_id, status="failed", phase="failed", error=error):
                 return
-            s.execute(update(Query).where(Query.job_id == job_id, Query.status == "open")
-                      .values(status="obsolete"))
+            close_open_queries(s, job_id)
             add_event(s, job_id, "finished", {"status": "failed", "error": error})
 
 
@@ -490,7 +494,6 @@ def cancel_job(db: Database, job_id: str) -> bool:
         if not transition(s, job_id, status="cancelled", phase="cancelled",
                           cancel_requested=True):
             return False
-        s.execute(update(Query).where(Query.job_id == job_id, Query.status == "open")
-                  .values(status="obsolete"))
+        close_open_queries(s, job_id)
         add_event(s, job_id, "finished", {"status": "cancelled"})
     return True
