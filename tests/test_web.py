@@ -14,6 +14,7 @@ Content-Security-Policy violation. Tests save screenshots under docs/.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import threading
 import time
@@ -31,7 +32,7 @@ from server.db.models import Query
 from server.learning.demonstrator import shortest_completion
 from server.learning.dfa import DFA, load_task
 from server.learning.planner import plan
-from server.learning.world import GridMap, check_demonstration
+from server.learning.world import ACTIONS, GridMap, check_demonstration
 
 pytestmark = pytest.mark.browser
 
@@ -143,6 +144,16 @@ def screenshot(p, name: str, full_page: bool = True) -> None:
     assert path.stat().st_size < 600_000, f"{name} is {path.stat().st_size} bytes"
 
 
+def marks(p, selector: str) -> str:
+    """What a person sees in ``selector``: its text and the content CSS adds before and after
+    every element in it (a region chip's check mark is drawn by ``::after``)."""
+    return p.evaluate("sel => [...document.querySelectorAll(sel + ', ' + sel + ' *')].map(e => {"
+                      "const b = getComputedStyle(e, '::before').content, "
+                      "a = getComputedStyle(e, '::after').content; "
+                      "return [b, e.childElementCount ? '' : e.textContent, a].join(' '); }).join(' ')",
+                      selector)
+
+
 def next_question(p, after: str | None) -> tuple[str, tuple[int, ...]]:
     """Wait for a question other than ``after``; its id and word."""
     sel = "#question:not([hidden])" + (f":not([data-query-id='{after}'])" if after else "")
@@ -182,7 +193,17 @@ def test_answer_page_negative_positive_and_a_rejected_path(client, watched, worl
 
     # the positive question: the suggested start with Enter, then the planned key presses
     assert page.locator("#q-word .subgoal").count() == len(word)
-    assert "2 demonstrations" in page.locator("#q-need").inner_text()
+    need = page.locator("#q-need").inner_text()
+    assert "2 demonstrations" in need
+    # what fewer costs, how many more, and the effort so far
+    assert "One is enough to answer" in need and "with fewer than 2" in need and "fewer examples" in need
+    assert page.locator("#record-card").is_visible() and page.locator("#pad").is_visible()
+    assert page.inner_text("#rec-count") == "0 of 2 wanted: at least one needed"
+    effort = client.job(job["id"])["effort"]
+    assert effort["answers"] == negatives + 1
+    assert page.inner_text("#effort") == (
+        f"Your effort so far: {negatives + 1} answers, 1 demonstration, {effort['actions']} moves "
+        f"(key presses or taps) · about {effort['minutes_estimate']} min of a person's time.")
     page.keyboard.press("Enter")
     start = tuple(int(x) for x in page.locator("#map").get_attribute("data-start").split(","))
     grid = GridMap(np.asarray(world_map["grid"]))
@@ -196,6 +217,7 @@ def test_answer_page_negative_positive_and_a_rejected_path(client, watched, worl
     assert "On track" in page.locator("#track").inner_text()
     assert page.locator("#q-word .chip.done").count() == len(word) - 1
     assert page.locator("#q-word .chip.next").count() == 1
+    assert page.inner_text("#rec-count") == "1 of 2 wanted: 1 more would help"
     screenshot(page, "screenshot-answer.png", full_page=False)
 
     # an extra step undone, then the short path sent: the server's reason is shown in place
@@ -242,6 +264,17 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     stop = threading.Event()
     oracle = ScriptedOracle(AtigClient(client.http.base_url.__str__(), job["demonstrator_token"],
                                        demonstrator="scripted-test"), job["id"], task, seed=1, stop=stop)
+    # the free demonstration only: then L* asks and waits, and the page says so while it waits
+    assert oracle.answer_one(wait=30)
+    page.wait_for_selector("#st-phase:has-text(\"Waiting for answers: working out the task's rules\")")
+    page.wait_for_selector("#q-chart svg[data-asked]:not([data-asked='0']):not([data-asked='1'])")
+    chart = page.locator("#q-chart svg")
+    assert int(chart.get_attribute("data-answered")) == 1 < int(chart.get_attribute("data-asked"))
+    assert page.locator("#q-chart svg polyline.asked").count() == 1
+    assert page.locator("#q-chart svg polyline.answered").count() == 1
+    assert page.inner_text("#guess-text").startswith("No guess yet")
+    assert page.inner_text("#verdict-title") == "Waiting for the demonstrator"
+    assert "1 answer, 1 demonstration" in page.inner_text("#st-effort")
     runner = threading.Thread(target=oracle.run, kwargs={"poll": 1.0}, daemon=True)
     runner.start()
     try:
@@ -281,6 +314,10 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     assert int(chart.get_attribute("data-asked")) >= len(queries)
     assert chart.get_attribute("data-hypotheses") == str(len(hyps))
     assert page.inner_text("#qs-answered") == str(final["questions_answered"])
+    e = final["effort"]
+    assert page.inner_text("#st-effort").startswith(
+        f"{e['answers']} answers, {e['demonstrations']} demonstration")
+    assert f"about {e['minutes_estimate']} min" in page.inner_text("#st-effort")
     # succeeded: in green, in words, with what next
     assert page.locator("#verdict.tone-ok").count() == 1
     assert "completes the task in" in page.inner_text("#verdict-text")
@@ -411,6 +448,16 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
                           if world.label(c) is None and (a := shortest_completion(world, task, c)))
     box = page.locator("#map").bounding_box()
     cell = box["width"] / world.width
+    # a wrong first region (the task fails on entering it): shown as entered, no check mark
+    wrong_start, wrong_move, wrong = wrong_first_region(world, task)
+    page.mouse.click(box["x"] + (wrong_start[1] + 0.5) * cell, box["y"] + (wrong_start[0] + 0.5) * cell)
+    page.keyboard.press(KEYS[wrong_move])
+    assert page.locator("#q-word .produced .chip.seen").count() == 1
+    assert f"R{wrong}" in page.inner_text("#q-word .produced")
+    assert page.locator("#q-word .chip.done, #q-word .chip.wrong").count() == 0
+    assert "✓" not in marks(page, "#q-word") and "✗" not in marks(page, "#q-word")
+    assert page.inner_text("#track") == "1 region entered. Send it once you have done the task."
+    page.keyboard.press("r")
     page.mouse.click(box["x"] + (start[1] + 0.5) * cell, box["y"] + (start[0] + 0.5) * cell)
     assert page.locator("#map").get_attribute("data-start") == f"{start[0]},{start[1]}"
     page.keyboard.press(KEYS[actions[0]])
@@ -423,12 +470,30 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     # the regions entered, neutrally: no check marks (the page knows no task to check them by)
     assert page.locator("#q-word .produced .chip.seen").count() >= 1
     assert page.locator("#q-word .chip.done").count() == 0 and "✓" not in page.inner_text("#track")
+    assert "✓" not in marks(page, "#q-word")
     page.keyboard.press("y")
     page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
     stored = client.demonstrations(created["id"])
     assert len(stored) == 1 and stored[0]["start"] == list(start) and stored[0]["actions"] == actions
     assert task.first_acceptance(stored[0]["word"]) is not None
     client.cancel(created["id"])
+
+
+def wrong_first_region(world, task):
+    """An unlabelled cell next to a region the task fails on entering first: the cell, the move
+    into the region, and the region."""
+    def dead(q: int) -> bool:
+        return not set(dataclasses.replace(task, initial=q).reachable()) & task.accepting
+    wrong = {k for k in range(task.n_symbols) if dead(task.step(task.initial, k))}
+    for r in range(world.height):
+        for c in range(world.width):
+            if world.label((r, c)) is not None:
+                continue
+            for i, a in enumerate(ACTIONS):
+                k = world.label(world.step((r, c), i))
+                if k in wrong:
+                    return (r, c), a, k
+    raise AssertionError("no wrong first region on the map")
 
 
 def test_job_page_asks_for_a_token_and_takes_the_jobs_own(client, watched, world_map):
@@ -518,7 +583,7 @@ def test_phone_free_demonstration_by_touch(client, browser, world_map):
         produced = replay_word(world, start, actions)
         assert page.locator("#q-word .produced .chip.seen").count() == len(produced)
         assert page.locator("#q-word .chip.done").count() == 0
-        assert "✓" not in page.inner_text("#track")
+        assert "✓" not in page.inner_text("#track") and "✓" not in marks(page, "#q-word")
         qid = page.locator("#question").get_attribute("data-query-id")
         page.tap("#btn-yes")
         page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
@@ -662,6 +727,8 @@ def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, serv
     assert page.inner_text("#q-reason").startswith("Why there: the policy fails from row")
     assert "example of the task done" in page.inner_text("#q-purpose")
     assert "suggested cell" in page.inner_text("#btn-start")
+    assert page.locator("#record-card").is_visible() and page.locator("#pad").is_visible()
+    assert page.locator("#btn-record").is_hidden()  # a demonstration is the answer: no toggle
     yes_box = page.locator("#btn-yes").bounding_box()
     page.keyboard.press("Enter")
     assert canvas.get_attribute("data-start") == f"{start[0]},{start[1]}"
@@ -762,6 +829,8 @@ def test_another_way_shows_the_hypothesis_refuses_a_way_it_has_and_takes_none(cl
     page.wait_for_selector("#q-hyp-words:has-text('The learner thinks')")
     page.wait_for_selector("#q-hyp-graph svg")
     assert "There is no other way" in page.locator("#btn-no").inner_text()
+    assert "Send this other way" in page.locator("#btn-yes").inner_text()
+    assert page.locator("#record-card").is_visible() and page.locator("#pad").is_visible()
     screenshot(page, "screenshot-alternative.png", full_page=False)
 
     # the way the free demonstration showed: the hypothesis has it, so it is refused

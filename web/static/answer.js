@@ -395,6 +395,12 @@ function revealQuestion() {
   if (r.top < 0 || r.top > window.innerHeight * 0.45) $("q-area").scrollIntoView({ block: "start" });
 }
 
+/** What giving fewer than the `n` demonstrations wanted costs. */
+function fewerWords(n) {
+  return `One is enough to answer. Each is an example the reward network learns the task from: with fewer than ${n}, ` +
+    "it learns from fewer examples, so its policy may fall short and the learner ask more questions later.";
+}
+
 /** What the learner needs from this question, and why it asks. */
 function showNeed(q) {
   const n = q.demonstrations_wanted;
@@ -403,10 +409,11 @@ function showNeed(q) {
     need = "To show another way, record it on the map (one demonstration is enough); if there is none, say so.";
   } else if (q.kind === "demonstrate") {
     need = `The learner needs ${n > 1 ? `${n} demonstrations` : "a demonstration"} of the task done${q.start ? `, best from row ${q.start[0]}, column ${q.start[1]} (marked on the map)` : ""}.`;
+    if (n > 1) need += ` ${fewerWords(n)}`;
   } else if (n === 0) {
     need = "No demonstration needed: a yes or a no is the whole answer.";
   } else {
-    need = `With a yes the learner needs ${n} demonstration${n > 1 ? "s" : ""} (from different start cells if you can); a no needs none.`;
+    need = `With a yes the learner needs ${n} demonstration${n > 1 ? "s" : ""} (from different start cells if you can); a no needs none.${n > 1 ? ` ${fewerWords(n)}` : ""}`;
   }
   $("q-need").textContent = need;
   const reason = $("q-reason");
@@ -651,7 +658,9 @@ function renderRecording(r) {
   rb.setAttribute("aria-expanded", String(recordOpen));
   rb.textContent = recordOpen ? "Hide the map controls" : "Try it on the map (optional)";
   const total = saved.length + (r ? 1 : 0);
-  $("rec-count").textContent = query.demonstrations_wanted ? `${total} of ${n} wanted` : `${total} recorded (optional)`;
+  $("rec-count").textContent = !query.demonstrations_wanted ? `${total} recorded (optional)`
+    : total >= n ? `${total} of ${n} wanted: all there`
+      : total ? `${total} of ${n} wanted: ${n - total} more would help` : `0 of ${n} wanted: at least one needed`;
   $("rec-hint").textContent = r
     ? "Move with the arrow keys, W A S D, the arrows under the map, or a swipe on it. Each region you enter is marked on the map."
     : "Choose where the agent starts.";

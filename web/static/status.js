@@ -51,11 +51,11 @@ export function purposeWords(query) {
   }
 }
 
-/** "12 answers, 1 demonstration, 40 moves · about 1.2 min" from a job's `effort`. */
+/** "12 answers, 1 demonstration, 40 moves (key presses or taps) · about 1.2 min" from a job's `effort`. */
 export function effortWords(e) {
   if (!e) return "";
   return `${plural(e.answers, "answer")}, ${plural(e.demonstrations, "demonstration")}, ` +
-    `${plural(e.actions, "move")} · about ${e.minutes_estimate} min of a person's time`;
+    `${plural(e.actions, "move")} (key presses or taps) · about ${e.minutes_estimate} min of a person's time`;
 }
 
 /** What to do about a failure, from its reason. */
