@@ -22,8 +22,10 @@ def table(moves: dict[int, dict[int, int]], accepting: set[int], n_symbols: int 
 def test_task1_in_words():
     d = describe(task1())
     assert d.exact and d.ways == ((0, 2, 1), (1, 3, 0))
-    assert d.text.startswith("To complete the task, either visit R0 (building), then R2 (barrel), "
-                             "then R1 (tree); or visit R1 (tree), then R3 (rock), then R0 (building).")
+    assert d.text.startswith(
+        "To complete the task, either visit R0 (building), then R2 (barrel), "
+        "then R1 (tree); or visit R1 (tree), then R3 (rock), then R0 (building)."
+    )
     assert "Re-entering a region already visited on the way changes nothing" in d.text
     assert "entering any other region fails" in d.text
 
@@ -45,8 +47,11 @@ def test_task3_in_words():
 
 def test_the_first_hypothesis_rejects_everything():
     d = describe(DFA(np.zeros((1, 4), dtype=int), frozenset(), 0))
-    assert d == Description("Nothing completes the task: whatever regions are visited, in "
-                            "whatever order, it is never complete.", (), True)
+    assert d == Description(
+        "Nothing completes the task: whatever regions are visited, in whatever order, it is never complete.",
+        (),
+        True,
+    )
 
 
 def test_complete_from_the_start():
@@ -132,7 +137,7 @@ def check(dfa: DFA) -> None:
             for word in itertools.product(range(dfa.n_symbols), repeat=n):
                 completes = done.first_acceptance(word) is not None
                 red = _reduced(m, word)
-                assert completes == any(red[:len(w)] == w for w in d.ways), (word, d.text)
+                assert completes == any(red[: len(w)] == w for w in d.ways), (word, d.text)
 
 
 @settings(max_examples=150, deadline=None)
@@ -147,8 +152,7 @@ def test_random_tables(data):
     """Any table at all: unreachable states, several accepting states, two or three symbols."""
     n = data.draw(st.integers(1, 7))
     k = data.draw(st.integers(1, 4))
-    t = data.draw(st.lists(st.lists(st.integers(0, n - 1), min_size=k, max_size=k),
-                           min_size=n, max_size=n))
+    t = data.draw(st.lists(st.lists(st.integers(0, n - 1), min_size=k, max_size=k), min_size=n, max_size=n))
     acc = data.draw(st.frozensets(st.integers(0, n - 1)))
     check(DFA(np.array(t), acc, data.draw(st.integers(0, n - 1))))
 

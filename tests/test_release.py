@@ -11,9 +11,12 @@ from client.api import AtigClient
 
 
 def _lease(url: str, token: str, job_id: str, name: str) -> httpx.Response:
-    return httpx.post(f"{url}/api/jobs/{job_id}/queries/lease",
-                      params={"demonstrator": name, "wait": 10},
-                      headers={"Authorization": f"Bearer {token}"}, timeout=30)
+    return httpx.post(
+        f"{url}/api/jobs/{job_id}/queries/lease",
+        params={"demonstrator": name, "wait": 10},
+        headers={"Authorization": f"Bearer {token}"},
+        timeout=30,
+    )
 
 
 def _holder(admin: AtigClient, job_id: str, query_id: str) -> str | None:
@@ -40,8 +43,10 @@ def test_release(live_server, admin_token):
         (dict(data={"token": other["demonstrator_token"]}), 403),  # another job's token
         (dict(data={"token": token, "demonstrator": "tab-b"}), 409),  # someone else's lease
         (dict(data={"token": token, "colour": "red"}), 422),
-        (dict(content=b"token=a&token=b", headers={"Content-Type":
-                                                   "application/x-www-form-urlencoded"}), 422),
+        (
+            dict(content=b"token=a&token=b", headers={"Content-Type": "application/x-www-form-urlencoded"}),
+            422,
+        ),
         (dict(content=b"\xff\xfe", headers={"Content-Type": "application/json"}), 422),
         (dict(json=["not", "an", "object"]), 422),
         (dict(json={"token": 7}), 422),

@@ -14,9 +14,14 @@ from server.learning import svg
 from server.learning.dfa import random_dfa, task1, task2, task3
 
 NS = {"s": "http://www.w3.org/2000/svg"}
-LAYOUTS = [pytest.param(False, id="builtin"),
-           pytest.param(True, id="dot", marks=pytest.mark.skipif(
-               not svg.dot_available(), reason="graphviz (dot) is not installed"))]
+LAYOUTS = [
+    pytest.param(False, id="builtin"),
+    pytest.param(
+        True,
+        id="dot",
+        marks=pytest.mark.skipif(not svg.dot_available(), reason="graphviz (dot) is not installed"),
+    ),
+]
 
 
 def structure(text: str):
@@ -72,7 +77,7 @@ def test_dot_labels_do_not_overlap():
             x, y, w = float(t.get("x")), float(t.get("y")), 0.55 * 14 * len(t.text)
             boxes.append((x - w / 2, y - 11, x + w / 2, y + 2))
         for i, a in enumerate(boxes):
-            for b in boxes[i + 1:]:
+            for b in boxes[i + 1 :]:
                 assert a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1], (a, b)
 
 
@@ -100,6 +105,6 @@ def test_odd_state_names_are_escaped():
     dfa = task2()
     names = ('a "quoted" <name>', "back\\slash", "&amp;", "q-3", "ü", "x y")
     odd = type(dfa)(dfa.transitions, dfa.accepting, dfa.initial, names)
-    for use_dot in ([False, True] if svg.dot_available() else [False]):
+    for use_dot in [False, True] if svg.dot_available() else [False]:
         _, states, _ = structure(svg.dfa_svg(odd, use_dot=use_dot))
         assert sorted(g.get("data-state") for g in states) == sorted(names)

@@ -41,8 +41,14 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
 ADMIN = "web-test-admin-token"
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 # small and quick: a 12x12 map, short training
-PARAMS = {"demonstrations_per_word": 2, "max_steps": 20, "min_steps": 5, "eval_every": 5,
-          "rollouts": 50, "seed": 0}
+PARAMS = {
+    "demonstrations_per_word": 2,
+    "max_steps": 20,
+    "min_steps": 5,
+    "eval_every": 5,
+    "rollouts": 50,
+    "seed": 0,
+}
 KEYS = {"up": "ArrowUp", "down": "ArrowDown", "left": "ArrowLeft", "right": "ArrowRight"}
 WASD = {"up": "w", "down": "s", "left": "a", "right": "d"}
 
@@ -79,8 +85,10 @@ def world_map(client):
 #: requests a page ends itself: a long poll for the next question (aborted when the page hides
 #: or closes) and the event stream (closed with the page)
 OWN_ABORTS = re.compile(r"/queries/lease|/events")
-CSP_WATCH = ("window.__csp = []; document.addEventListener('securitypolicyviolation', "
-             "e => window.__csp.push(e.violatedDirective + ' ' + e.blockedURI));")
+CSP_WATCH = (
+    "window.__csp = []; document.addEventListener('securitypolicyviolation', "
+    "e => window.__csp.push(e.violatedDirective + ' ' + e.blockedURI));"
+)
 
 
 class Watch:
@@ -102,13 +110,30 @@ class Watch:
         self.pages.append(p)
         p.set_default_timeout(20_000)
         p.on("pageerror", lambda exc: self.problems.append(f"page error: {exc}"))
-        p.on("console", lambda m: self.problems.append(f"console {m.type}: {m.text}")
-             if m.type == "error" or "Content Security Policy" in m.text else None)
-        p.on("requestfailed", lambda r: None if (OWN_ABORTS.search(r.url) and r.failure
-                                                 and "ABORTED" in r.failure)
-             else self.problems.append(f"request failed: {r.method} {r.url} {r.failure}"))
-        p.on("response", lambda r: self.problems.append(f"HTTP {r.status}: {r.request.method} {r.url}")
-             if r.status >= 400 else None)
+        p.on(
+            "console",
+            lambda m: (
+                self.problems.append(f"console {m.type}: {m.text}")
+                if m.type == "error" or "Content Security Policy" in m.text
+                else None
+            ),
+        )
+        p.on(
+            "requestfailed",
+            lambda r: (
+                None
+                if (OWN_ABORTS.search(r.url) and r.failure and "ABORTED" in r.failure)
+                else self.problems.append(f"request failed: {r.method} {r.url} {r.failure}")
+            ),
+        )
+        p.on(
+            "response",
+            lambda r: (
+                self.problems.append(f"HTTP {r.status}: {r.request.method} {r.url}")
+                if r.status >= 400
+                else None
+            ),
+        )
 
     def check(self) -> None:
         for p in self.pages:
@@ -147,11 +172,13 @@ def screenshot(p, name: str, full_page: bool = True) -> None:
 def marks(p, selector: str) -> str:
     """What a person sees in ``selector``: its text and the content CSS adds before and after
     every element in it (a region chip's check mark is drawn by ``::after``)."""
-    return p.evaluate("sel => [...document.querySelectorAll(sel + ', ' + sel + ' *')].map(e => {"
-                      "const b = getComputedStyle(e, '::before').content, "
-                      "a = getComputedStyle(e, '::after').content; "
-                      "return [b, e.childElementCount ? '' : e.textContent, a].join(' '); }).join(' ')",
-                      selector)
+    return p.evaluate(
+        "sel => [...document.querySelectorAll(sel + ', ' + sel + ' *')].map(e => {"
+        "const b = getComputedStyle(e, '::before').content, "
+        "a = getComputedStyle(e, '::after').content; "
+        "return [b, e.childElementCount ? '' : e.textContent, a].join(' '); }).join(' ')",
+        selector,
+    )
 
 
 def next_question(p, after: str | None) -> tuple[str, tuple[int, ...]]:
@@ -160,7 +187,8 @@ def next_question(p, after: str | None) -> tuple[str, tuple[int, ...]]:
     q = p.wait_for_selector(sel)
     p.wait_for_selector("#answer-card:not(.arming)")  # input counts again (the double-tap guard)
     return q.get_attribute("data-query-id"), tuple(
-        int(x) for x in (q.get_attribute("data-word") or "").split(",") if x)
+        int(x) for x in (q.get_attribute("data-word") or "").split(",") if x
+    )
 
 
 def test_answer_page_negative_positive_and_a_rejected_path(client, watched, world_map):
@@ -203,7 +231,8 @@ def test_answer_page_negative_positive_and_a_rejected_path(client, watched, worl
     assert effort["answers"] == negatives + 1
     assert page.inner_text("#effort") == (
         f"Your effort so far: {negatives + 1} answers, 1 demonstration, {effort['actions']} moves "
-        f"(key presses or taps) · about {effort['minutes_estimate']} min of a person's time.")
+        f"(key presses or taps) · about {effort['minutes_estimate']} min of a person's time."
+    )
     page.keyboard.press("Enter")
     start = tuple(int(x) for x in page.locator("#map").get_attribute("data-start").split(","))
     grid = GridMap(np.asarray(world_map["grid"]))
@@ -236,7 +265,8 @@ def test_answer_page_negative_positive_and_a_rejected_path(client, watched, worl
     page.wait_for_selector("#answer-status:has-text('completes the task')")
     stored = client.demonstrations(job["id"])
     assert {"start": list(start), "actions": actions, "word": list(word)} in [
-        {k: d[k] for k in ("start", "actions", "word")} for d in stored]
+        {k: d[k] for k in ("start", "actions", "word")} for d in stored
+    ]
     answered = {q["id"]: q for q in client.queries(job["id"])}
     assert answered[qid]["status"] == "answered" and answered[qid]["accepted"] is True
 
@@ -262,11 +292,16 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     assert page.locator("#link-url").input_value() == job["answer_url"]
 
     stop = threading.Event()
-    oracle = ScriptedOracle(AtigClient(client.http.base_url.__str__(), job["demonstrator_token"],
-                                       demonstrator="scripted-test"), job["id"], task, seed=1, stop=stop)
+    oracle = ScriptedOracle(
+        AtigClient(client.http.base_url.__str__(), job["demonstrator_token"], demonstrator="scripted-test"),
+        job["id"],
+        task,
+        seed=1,
+        stop=stop,
+    )
     # the free demonstration only: then L* asks and waits, and the page says so while it waits
     assert oracle.answer_one(wait=30)
-    page.wait_for_selector("#st-phase:has-text(\"Waiting for answers: working out the task's rules\")")
+    page.wait_for_selector('#st-phase:has-text("Waiting for answers: working out the task\'s rules")')
     page.wait_for_selector("#q-chart svg[data-asked]:not([data-asked='0']):not([data-asked='1'])")
     chart = page.locator("#q-chart svg")
     assert int(chart.get_attribute("data-answered")) == 1 < int(chart.get_attribute("data-asked"))
@@ -304,7 +339,8 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     points = sum(len(h["success_curve"]) for h in final["history"])
     page.wait_for_selector(f"#curve svg[data-points='{points}']", state="attached")
     assert page.locator("#curve svg polyline.series").count() == len(
-        [h for h in final["history"] if h["success_curve"]])
+        [h for h in final["history"] if h["success_curve"]]
+    )
     assert page.locator("#demo-select option").count() == len(client.demonstrations(job["id"]))
     assert page.locator("#events li").count() > 5
     # the questions over the job: every question put and answered, each hypothesis marked
@@ -316,7 +352,8 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     assert page.inner_text("#qs-answered") == str(final["questions_answered"])
     e = final["effort"]
     assert page.inner_text("#st-effort").startswith(
-        f"{e['answers']} answers, {e['demonstrations']} demonstration")
+        f"{e['answers']} answers, {e['demonstrations']} demonstration"
+    )
     assert f"about {e['minutes_estimate']} min" in page.inner_text("#st-effort")
     # succeeded: in green, in words, with what next
     assert page.locator("#verdict.tone-ok").count() == 1
@@ -353,13 +390,15 @@ def check_dfa_labels(page) -> None:
     box = page.locator("#dfa")
     font = float(page.locator("#dfa svg").get_attribute("data-font"))
     assert float(box.get_attribute("data-scale")) * font >= 11.99
-    rects = page.evaluate("[...document.querySelectorAll('#dfa svg g.edge text')].map(t => {"
-                          "const r = t.getBoundingClientRect(); "
-                          "return [r.left, r.top, r.right, r.bottom]; })")
+    rects = page.evaluate(
+        "[...document.querySelectorAll('#dfa svg g.edge text')].map(t => {"
+        "const r = t.getBoundingClientRect(); "
+        "return [r.left, r.top, r.right, r.bottom]; })"
+    )
     assert rects and min(b - t for _, t, _, b in rects) >= 11
     if box.get_attribute("data-layout") == "dot":
         for i, a in enumerate(rects):
-            for b in rects[i + 1:]:
+            for b in rects[i + 1 :]:
                 assert a[2] <= b[0] + 1 or b[2] <= a[0] + 1 or a[3] <= b[1] + 1 or b[3] <= a[1] + 1, (a, b)
 
 
@@ -444,8 +483,11 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     assert not page.locator("#btn-no").is_visible()  # its place is kept, so "send" stays put
     world = GridMap(np.asarray(client.get_map(created["map_id"])["grid"]))
     task = load_task("task1")
-    start, actions = next((c, a) for c in ((r, c) for r in range(world.height) for c in range(world.width))
-                          if world.label(c) is None and (a := shortest_completion(world, task, c)))
+    start, actions = next(
+        (c, a)
+        for c in ((r, c) for r in range(world.height) for c in range(world.width))
+        if world.label(c) is None and (a := shortest_completion(world, task, c))
+    )
     box = page.locator("#map").bounding_box()
     cell = box["width"] / world.width
     # a wrong first region (the task fails on entering it): shown as entered, no check mark
@@ -482,8 +524,10 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
 def wrong_first_region(world, task):
     """An unlabelled cell next to a region the task fails on entering first: the cell, the move
     into the region, and the region."""
+
     def dead(q: int) -> bool:
         return not set(dataclasses.replace(task, initial=q).reachable()) & task.accepting
+
     wrong = {k for k in range(task.n_symbols) if dead(task.step(task.initial, k))}
     for r in range(world.height):
         for c in range(world.width):
@@ -530,15 +574,20 @@ def swipe(cdp, x: float, y: float, dx: float, dy: float, steps: int = 6) -> None
     """A finger on the screen (Chromium's touch input, as a phone sends it)."""
     cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [{"x": x, "y": y}]})
     for i in range(1, steps + 1):
-        cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": [
-            {"x": x + dx * i / steps, "y": y + dy * i / steps}]})
+        cdp.send(
+            "Input.dispatchTouchEvent",
+            {"type": "touchMove", "touchPoints": [{"x": x + dx * i / steps, "y": y + dy * i / steps}]},
+        )
     cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
 
 
 def free_start(world, task):
     """An unlabelled cell from which the task can be done, and a shortest way to do it."""
-    return next((c, a) for c in ((r, c) for r in range(world.height) for c in range(world.width))
-                if world.label(c) is None and (a := shortest_completion(world, task, c)))
+    return next(
+        (c, a)
+        for c in ((r, c) for r in range(world.height) for c in range(world.width))
+        if world.label(c) is None and (a := shortest_completion(world, task, c))
+    )
 
 
 def test_phone_free_demonstration_by_touch(client, browser, world_map):
@@ -567,8 +616,10 @@ def test_phone_free_demonstration_by_touch(client, browser, world_map):
         cdp = context.new_cdp_session(page)
         dirs = {"up": (0, -1), "down": (0, 1), "left": (-1, 0), "right": (1, 0)}
         # as a person holds it: the map and the arrows under it in view, above the answer bar
-        page.evaluate("window.scrollBy(0, document.getElementById('pad').getBoundingClientRect().bottom"
-                      " - document.getElementById('answer-card').getBoundingClientRect().top + 8)")
+        page.evaluate(
+            "window.scrollBy(0, document.getElementById('pad').getBoundingClientRect().bottom"
+            " - document.getElementById('answer-card').getBoundingClientRect().top + 8)"
+        )
         assert page.locator("#map").bounding_box()["y"] >= 0
         for i, a in enumerate(actions):
             if i % 2 == 0:  # a swipe of a little more than one cell, anywhere on the map: one step
@@ -613,7 +664,7 @@ def lease_of(client, job_id: str, query_id: str) -> tuple[str | None, str | None
 def wait_until(fn, timeout: float = 5.0, every: float = 0.02):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if (v := fn()):
+        if v := fn():
             return v
         time.sleep(every)
     raise AssertionError("timed out")
@@ -664,9 +715,12 @@ def test_a_closed_tab_hands_its_question_back(client, browser, world_map):
 
 def set_visibility(page, state: str) -> None:
     """What the browser does when a tab goes to the background (or a phone locks) and back."""
-    page.evaluate("s => { Object.defineProperty(document, 'visibilityState', {value: s, configurable: true});"
-                  " Object.defineProperty(document, 'hidden', {value: s === 'hidden', configurable: true});"
-                  " document.dispatchEvent(new Event('visibilitychange')); }", state)
+    page.evaluate(
+        "s => { Object.defineProperty(document, 'visibilityState', {value: s, configurable: true});"
+        " Object.defineProperty(document, 'hidden', {value: s === 'hidden', configurable: true});"
+        " document.dispatchEvent(new Event('visibilitychange')); }",
+        state,
+    )
 
 
 def test_a_visible_page_renews_its_lease(browser, tmp_path, monkeypatch):
@@ -698,8 +752,7 @@ def truthful_key(task, word) -> str:
     return "y" if task.first_acceptance(word) is not None else "n"
 
 
-def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, server, watched,
-                                                                    world_map):
+def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, server, watched, world_map):
     """A free demonstration the learner wants from a given cell: that cell ringed on the map
     and taken by Enter, and why it is wanted. Then plain membership questions: no demonstration
     needed (the recording panel stays shut until asked for), why each is asked, the effort so
@@ -708,16 +761,22 @@ def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, serv
     page, _ = watched
     task = load_task("task1")
     job = client.create_job(world_map["id"], params={**PARAMS, "demonstrations_per_word": 0})
-    first = wait_until(lambda: [q for q in client.queries(job["id"]) if q["kind"] == "demonstrate"],
-                       timeout=20)[0]
+    first = wait_until(
+        lambda: [q for q in client.queries(job["id"]) if q["kind"] == "demonstrate"], timeout=20
+    )[0]
     world = GridMap(np.asarray(world_map["grid"]))
     start, actions = free_start(world, task)
     # the cell a later request suggests where the policy fails (set on the first one here,
     # which has none, to keep the test short: the page reads it from the lease all the same)
     with server.app.state.db.session() as s:
-        s.execute(update(Query).where(Query.id == first["id"]).values(
-            start=list(start), reason=f"the policy fails from row {start[0]}, column {start[1]}: "
-                                      "start there if you can"))
+        s.execute(
+            update(Query)
+            .where(Query.id == first["id"])
+            .values(
+                start=list(start),
+                reason=f"the policy fails from row {start[0]}, column {start[1]}: start there if you can",
+            )
+        )
     page.goto(job["answer_url"])
     next_question(page, None)
     canvas = page.locator("#map")
@@ -796,7 +855,8 @@ def next_question_now(page, after: str) -> tuple[str, tuple[int, ...]]:
     """The next question as soon as it shows (the double-tap guard still on)."""
     q = page.wait_for_selector(f"#question:not([hidden]):not([data-query-id='{after}'])")
     return q.get_attribute("data-query-id"), tuple(
-        int(x) for x in (q.get_attribute("data-word") or "").split(",") if x)
+        int(x) for x in (q.get_attribute("data-word") or "").split(",") if x
+    )
 
 
 def test_another_way_shows_the_hypothesis_refuses_a_way_it_has_and_takes_none(client, watched, world_map):

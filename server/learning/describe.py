@@ -50,8 +50,7 @@ class Description:
 
 def region_names(n_symbols: int) -> list[str]:
     """``R0 (building)`` ... for the map's region types; ``symbol k`` beyond them."""
-    return [f"R{a} ({REGION_NAMES[a]})" if a < len(REGION_NAMES) else f"symbol {a}"
-            for a in range(n_symbols)]
+    return [f"R{a} ({REGION_NAMES[a]})" if a < len(REGION_NAMES) else f"symbol {a}" for a in range(n_symbols)]
 
 
 def short_names(n_symbols: int) -> list[str]:
@@ -187,9 +186,11 @@ def _any_order(ways: Sequence[Word]) -> bool:
     first = set(ways[0])
     if len(first) != k or k < 2:
         return False
-    return (len(ways) == math.factorial(k)
-            and all(len(w) == k and set(w) == first for w in ways)
-            and len(set(ways)) == len(ways))
+    return (
+        len(ways) == math.factorial(k)
+        and all(len(w) == k and set(w) == first for w in ways)
+        and len(set(ways)) == len(ways)
+    )
 
 
 def _stage_line(st: _Stage, short: Sequence[str]) -> str:
@@ -205,8 +206,10 @@ def _stage_line(st: _Stage, short: Sequence[str]) -> str:
     if st.fails:
         bits.append(f"{names(st.fails)} {'fails' if len(st.fails) == 1 else 'fail'}")
     if st.elsewhere:
-        bits.append(f"{names(st.elsewhere)} {'leads' if len(st.elsewhere) == 1 else 'lead'} to "
-                    "a stage not described here")
+        bits.append(
+            f"{names(st.elsewhere)} {'leads' if len(st.elsewhere) == 1 else 'lead'} to "
+            "a stage not described here"
+        )
     return f"{where}: {'; '.join(bits)}."
 
 
@@ -216,11 +219,19 @@ def describe(dfa: DFA, names: Sequence[str] | None = None) -> Description:
     short = short_names(dfa.n_symbols) if len(names) == dfa.n_symbols else names
     d = permanent(dfa).minimise()
     if d.initial in d.accepting:
-        return Description("The task is complete from the start: every sequence of regions "
-                           "completes it, even visiting none at all.", ((),), True)
+        return Description(
+            "The task is complete from the start: every sequence of regions "
+            "completes it, even visiting none at all.",
+            ((),),
+            True,
+        )
     if not d.accepting:
-        return Description("Nothing completes the task: whatever regions are visited, in "
-                           "whatever order, it is never complete.", (), True)
+        return Description(
+            "Nothing completes the task: whatever regions are visited, in "
+            "whatever order, it is never complete.",
+            (),
+            True,
+        )
     done = next(iter(d.accepting))  # minimal: one absorbing accepting state
     dead = _dead_states(d)
     progress = set(d.reachable()) - dead - {done}
@@ -237,26 +248,32 @@ def describe(dfa: DFA, names: Sequence[str] | None = None) -> Description:
     elif len(ways) == 1:
         sentences.append(f"To complete the task, {_way_words(ways[0], names)}.")
     elif complete and len(ways) == 2:
-        sentences.append(f"To complete the task, either {_way_words(ways[0], names)}; or "
-                         f"{_way_words(ways[1], names)}.")
+        sentences.append(
+            f"To complete the task, either {_way_words(ways[0], names)}; or {_way_words(ways[1], names)}."
+        )
     elif complete and len(ways) <= MAX_WAYS_LISTED:
-        sentences.append(f"There are {len(ways)} ways to complete the task: " +
-                         "; ".join(_way_words(w, names) for w in ways) + ".")
+        sentences.append(
+            f"There are {len(ways)} ways to complete the task: "
+            + "; ".join(_way_words(w, names) for w in ways)
+            + "."
+        )
     else:
         more = "more than " if not complete else ""
         shown = "; ".join(_way_words(w, names) for w in listed)
-        sentences.append(f"There are {more}{len(ways)} ways to complete the task; the "
-                         f"shortest {'is' if len(listed) == 1 else 'are'}: {shown}.")
+        sentences.append(
+            f"There are {more}{len(ways)} ways to complete the task; the "
+            f"shortest {'is' if len(listed) == 1 else 'are'}: {shown}."
+        )
         exact = False
     if cyclic:
-        sentences.append("Some regions lead back to an earlier stage, so there are longer "
-                         "ways too; they are not listed.")
+        sentences.append(
+            "Some regions lead back to an earlier stage, so there are longer ways too; they are not listed."
+        )
 
     # every enumerated way when they are all known; else only the listed ones
     stages = _stages(d, ways if complete else listed, dead)
     on = "" if complete else "On these ways, "
-    visited_rule = (any(st.loops for st in stages)
-                    and all(set(st.loops) == set(st.prefix) for st in stages))
+    visited_rule = any(st.loops for st in stages) and all(set(st.loops) == set(st.prefix) for st in stages)
     no_loops = not any(st.loops for st in stages)
     no_elsewhere = not any(st.elsewhere for st in stages)
     any_fail = any(st.fails for st in stages)
@@ -267,8 +284,7 @@ def describe(dfa: DFA, names: Sequence[str] | None = None) -> Description:
         if any_fail:
             again = any(set(st.fails) & set(st.prefix) for st in stages)
             if no_loops and again:
-                rules.append("entering any other region at any point fails, even one already "
-                             "visited")
+                rules.append("entering any other region at any point fails, even one already visited")
             elif no_loops:
                 rules.append("entering any other region at any point fails")
             else:
@@ -280,10 +296,8 @@ def describe(dfa: DFA, names: Sequence[str] | None = None) -> Description:
         lines = [_stage_line(st, short) for st in stages[:MAX_STAGE_LINES]]
         sentences.extend(lines)
         if len(stages) > MAX_STAGE_LINES:
-            sentences.append(f"(And {len(stages) - MAX_STAGE_LINES} more stages not spelled "
-                             "out here.)")
+            sentences.append(f"(And {len(stages) - MAX_STAGE_LINES} more stages not spelled out here.)")
             exact = False
     if not dead:
-        sentences.append("Nothing fails for good: until the task is complete, it can still "
-                         "be completed.")
+        sentences.append("Nothing fails for good: until the task is complete, it can still be completed.")
     return Description(" ".join(sentences), tuple(listed), exact)

@@ -36,8 +36,13 @@ DOT_TIMEOUT_S = 10.0
 Direction = Literal["LR", "TB"]
 
 
-def dfa_svg(dfa: DFA, symbol_names: list[str] | None = None, id_prefix: str | None = None,
-            direction: Direction = "LR", use_dot: bool | None = None) -> str:
+def dfa_svg(
+    dfa: DFA,
+    symbol_names: list[str] | None = None,
+    id_prefix: str | None = None,
+    direction: Direction = "LR",
+    use_dot: bool | None = None,
+) -> str:
     """The drawing; ``use_dot`` None: Graphviz when ``dot`` is on the PATH, else the built-in
     layout. ``direction`` is the flow of the graph (left to right, or top to bottom for narrow
     screens; the built-in layout is always left to right). ``id_prefix`` keeps the arrow
@@ -46,9 +51,11 @@ def dfa_svg(dfa: DFA, symbol_names: list[str] | None = None, id_prefix: str | No
     if use_dot is None:
         use_dot = dot_available()
     if use_dot:
-        drawn = _dot_svg(_dot_source(dfa, names, direction),
-                         tuple(dfa.name(q) for q in range(dfa.n_states)),
-                         tuple(sorted(dfa.accepting)))
+        drawn = _dot_svg(
+            _dot_source(dfa, names, direction),
+            tuple(dfa.name(q) for q in range(dfa.n_states)),
+            tuple(sorted(dfa.accepting)),
+        )
         if drawn is not None:
             return drawn
     return builtin_svg(dfa, names, id_prefix)
@@ -67,10 +74,14 @@ def _dot_source(dfa: DFA, names: list[str], direction: Direction) -> str:
     """The graph of :meth:`DFA.to_dot` (double circles for accepting states, parallel moves
     merged into one label), with nodes named by index (``n0``...) so that any state name
     comes back intact."""
-    lines = ["digraph DFA {", f"  rankdir={direction};",
-             '  graph [bgcolor="transparent", pad="0.15", nodesep="0.35", ranksep="0.55"];',
-             '  node [shape=circle, fontname="Helvetica", fontsize=14];',
-             '  edge [fontname="Helvetica", fontsize=14];', '  start [shape=point, label=""];']
+    lines = [
+        "digraph DFA {",
+        f"  rankdir={direction};",
+        '  graph [bgcolor="transparent", pad="0.15", nodesep="0.35", ranksep="0.55"];',
+        '  node [shape=circle, fontname="Helvetica", fontsize=14];',
+        '  edge [fontname="Helvetica", fontsize=14];',
+        '  start [shape=point, label=""];',
+    ]
     for q in range(dfa.n_states):
         shape = "doublecircle" if q in dfa.accepting else "circle"
         lines.append(f"  n{q} [shape={shape}, label={_dot_label(dfa.name(q))}];")
@@ -87,8 +98,9 @@ def _dot_svg(source: str, states: tuple[str, ...], accepting: tuple[int, ...]) -
     """``dot -Tsvg`` on ``source``, restructured (see the module's docstring); None when
     ``dot`` fails, times out or writes something unreadable."""
     try:
-        out = subprocess.run(["dot", "-Tsvg"], input=source.encode(), capture_output=True,
-                             timeout=DOT_TIMEOUT_S, check=False)
+        out = subprocess.run(
+            ["dot", "-Tsvg"], input=source.encode(), capture_output=True, timeout=DOT_TIMEOUT_S, check=False
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     if out.returncode != 0:
@@ -155,12 +167,13 @@ def _layers(dfa: DFA) -> dict[int, tuple[int, int]]:
 
 def _label(x: float, y: float, text: str) -> str:
     # a white halo under the letters keeps a label legible where it crosses an edge
-    return (f'<text x="{x:.1f}" y="{y:.1f}" text-anchor="middle" stroke="white" '
-            f'stroke-width="4" paint-order="stroke" stroke-linejoin="round">{text}</text>')
+    return (
+        f'<text x="{x:.1f}" y="{y:.1f}" text-anchor="middle" stroke="white" '
+        f'stroke-width="4" paint-order="stroke" stroke-linejoin="round">{text}</text>'
+    )
 
 
-def builtin_svg(dfa: DFA, symbol_names: list[str] | None = None,
-                id_prefix: str | None = None) -> str:
+def builtin_svg(dfa: DFA, symbol_names: list[str] | None = None, id_prefix: str | None = None) -> str:
     """The dependency-free drawing: states in breadth-first columns, accepting states as
     double circles, parallel edges merged into one label, self-loops as arcs above."""
     names = symbol_names or [f"R{a}" for a in range(dfa.n_symbols)]
@@ -174,24 +187,30 @@ def builtin_svg(dfa: DFA, symbol_names: list[str] | None = None,
         d, r = pos[q]
         return 75 + d * DX, 62 + r * DY
 
-    parts = [f'<svg xmlns="{SVG_NS}" class="dfa" data-layout="builtin" data-font="{FONT}" '
-             f'width="{width}" height="{height}" viewBox="0 0 {width} {height}" '
-             f'font-family="sans-serif" font-size="{FONT}">',
-             f'<defs><marker id="{mid}" viewBox="0 0 10 10" refX="10" refY="5" markerWidth="7" '
-             'markerHeight="7" orient="auto-start-reverse"><path d="M0,0 L10,5 L0,10 z"/>'
-             '</marker></defs>']
+    parts = [
+        f'<svg xmlns="{SVG_NS}" class="dfa" data-layout="builtin" data-font="{FONT}" '
+        f'width="{width}" height="{height}" viewBox="0 0 {width} {height}" '
+        f'font-family="sans-serif" font-size="{FONT}">',
+        f'<defs><marker id="{mid}" viewBox="0 0 10 10" refX="10" refY="5" markerWidth="7" '
+        'markerHeight="7" orient="auto-start-reverse"><path d="M0,0 L10,5 L0,10 z"/>'
+        "</marker></defs>",
+    ]
     x0, y0 = xy(dfa.initial)
-    parts.append(f'<g class="start"><path d="M{x0 - R - 30},{y0} L{x0 - R},{y0}" fill="none" '
-                 f'stroke="black" marker-end="url(#{mid})"/></g>')
+    parts.append(
+        f'<g class="start"><path d="M{x0 - R - 30},{y0} L{x0 - R},{y0}" fill="none" '
+        f'stroke="black" marker-end="url(#{mid})"/></g>'
+    )
     for q in range(dfa.n_states):
         for r, syms in dfa.moves(q).items():
             label = escape(",".join(names[a] for a in syms))
             x1, y1 = xy(q)
             if r == q:
-                parts.append(f'<g class="edge"><path d="M{x1 - 10},{y1 - R + 2} '
-                             f'C{x1 - 26},{y1 - R - 36} {x1 + 26},{y1 - R - 36} {x1 + 10},'
-                             f'{y1 - R + 2}" fill="none" stroke="black" '
-                             f'marker-end="url(#{mid})"/>{_label(x1, y1 - R - 32, label)}</g>')
+                parts.append(
+                    f'<g class="edge"><path d="M{x1 - 10},{y1 - R + 2} '
+                    f"C{x1 - 26},{y1 - R - 36} {x1 + 26},{y1 - R - 36} {x1 + 10},"
+                    f'{y1 - R + 2}" fill="none" stroke="black" '
+                    f'marker-end="url(#{mid})"/>{_label(x1, y1 - R - 32, label)}</g>'
+                )
                 continue
             x2, y2 = xy(r)
             ang = math.atan2(y2 - y1, x2 - x1)
@@ -200,18 +219,21 @@ def builtin_svg(dfa: DFA, symbol_names: list[str] | None = None,
             sx, sy = x1 + R * math.cos(ang), y1 + R * math.sin(ang)
             ex, ey = x2 - R * math.cos(ang), y2 - R * math.sin(ang)
             mx, my = (sx + ex) / 2 - bend * math.sin(ang), (sy + ey) / 2 + bend * math.cos(ang)
-            parts.append(f'<g class="edge"><path d="M{sx:.1f},{sy:.1f} Q{mx:.1f},{my:.1f} '
-                         f'{ex:.1f},{ey:.1f}" fill="none" stroke="black" '
-                         f'marker-end="url(#{mid})"/>{_label(mx, my - 4, label)}</g>')
+            parts.append(
+                f'<g class="edge"><path d="M{sx:.1f},{sy:.1f} Q{mx:.1f},{my:.1f} '
+                f'{ex:.1f},{ey:.1f}" fill="none" stroke="black" '
+                f'marker-end="url(#{mid})"/>{_label(mx, my - 4, label)}</g>'
+            )
     for q in range(dfa.n_states):
         x, y = xy(q)
         acc = q in dfa.accepting
         cls = "state accepting" if acc else "state"
-        parts.append(f'<g class="{cls}" data-state="{escape(dfa.name(q))}">'
-                     f'<circle cx="{x}" cy="{y}" r="{R}" fill="white" stroke="black"/>')
+        parts.append(
+            f'<g class="{cls}" data-state="{escape(dfa.name(q))}">'
+            f'<circle cx="{x}" cy="{y}" r="{R}" fill="white" stroke="black"/>'
+        )
         if acc:
             parts.append(f'<circle cx="{x}" cy="{y}" r="{R - 4}" fill="none" stroke="black"/>')
-        parts.append(f'<text x="{x}" y="{y + 5}" text-anchor="middle">{escape(dfa.name(q))}'
-                     '</text></g>')
+        parts.append(f'<text x="{x}" y="{y + 5}" text-anchor="middle">{escape(dfa.name(q))}</text></g>')
     parts.append("</svg>")
     return "\n".join(parts)
