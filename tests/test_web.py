@@ -221,10 +221,10 @@ def test_answer_page_negative_positive_and_a_rejected_path(client, watched, worl
 
     # the positive question: the suggested start with Enter, then the planned key presses
     assert page.locator("#q-word .subgoal").count() == len(word)
-    need = page.locator("#q-need").inner_text()
-    assert "2 demonstrations" in need
+    assert "2 demonstrations" in page.locator("#q-need").inner_text()
     # what fewer costs, how many more, and the effort so far
-    assert "One is enough to answer" in need and "with fewer than 2" in need and "fewer examples" in need
+    fewer = page.locator("#q-fewer").inner_text()
+    assert "One is enough to answer" in fewer and "with fewer than 2" in fewer and "fewer examples" in fewer
     assert page.locator("#record-card").is_visible() and page.locator("#pad").is_visible()
     assert page.inner_text("#rec-count") == "0 of 2 wanted: at least one needed"
     effort = client.job(job["id"])["effort"]
@@ -350,6 +350,11 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     assert int(chart.get_attribute("data-asked")) >= len(queries)
     assert chart.get_attribute("data-hypotheses") == str(len(hyps))
     assert page.inner_text("#qs-answered") == str(final["questions_answered"])
+    put, done = int(chart.get_attribute("data-asked")), final["questions_answered"]
+    assert page.inner_text("#qs-note") == f"{put} put, {done} answered" + (
+        f", {put - done} withdrawn unanswered (no longer needed)" if put > done else ""
+    )
+    assert put - done == len([q for q in queries if q["status"] != "answered"])
     e = final["effort"]
     assert page.inner_text("#st-effort").startswith(
         f"{e['answers']} answers, {e['demonstrations']} demonstration"
@@ -605,6 +610,7 @@ def test_phone_free_demonstration_by_touch(client, browser, world_map):
         world = GridMap(np.asarray(world_map["grid"]))
         start, actions = free_start(world, task)
         assert page.locator("#pad").is_visible()
+        assert page.inner_text("#effort") == "Your effort so far: nothing yet."
         for b in page.locator(".pad-btn").all():
             box = b.bounding_box()
             assert box["width"] >= 48 and box["height"] >= 48  # a thumb's size
@@ -830,6 +836,13 @@ def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, serv
             # a double tap: the first answers, the second lands on the question that follows
             page.click("#btn-yes" if key == "y" else "#btn-no")
             nxt, nword = next_question_now(page, qid)
+            # visibly new: its highlight started just now, the buttons dimmed while input is off
+            fresh = page.evaluate(
+                "[...document.getElementById('question').getAnimations()]"
+                ".filter(a => a.animationName === 'fresh').map(a => a.currentTime)"
+            )
+            assert len(fresh) == 1 and fresh[0] < 400, fresh
+            assert page.locator("#answer-card.arming").count() == 1
             if n == 2:
                 page.locator("#btn-no").dispatch_event("click")
             else:

@@ -409,13 +409,15 @@ function showNeed(q) {
     need = "To show another way, record it on the map (one demonstration is enough); if there is none, say so.";
   } else if (q.kind === "demonstrate") {
     need = `The learner needs ${n > 1 ? `${n} demonstrations` : "a demonstration"} of the task done${q.start ? `, best from row ${q.start[0]}, column ${q.start[1]} (marked on the map)` : ""}.`;
-    if (n > 1) need += ` ${fewerWords(n)}`;
   } else if (n === 0) {
     need = "No demonstration needed: a yes or a no is the whole answer.";
   } else {
-    need = `With a yes the learner needs ${n} demonstration${n > 1 ? "s" : ""} (from different start cells if you can); a no needs none.${n > 1 ? ` ${fewerWords(n)}` : ""}`;
+    need = `With a yes the learner needs ${n} demonstration${n > 1 ? "s" : ""} (from different start cells if you can); a no needs none.`;
   }
   $("q-need").textContent = need;
+  const fewer = q.kind !== "alternative" && n > 1 ? fewerWords(n) : "";
+  $("q-fewer").textContent = fewer;
+  $("q-fewer").hidden = !fewer;
   const reason = $("q-reason");
   reason.hidden = !q.reason;
   reason.textContent = !q.reason ? ""

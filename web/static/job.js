@@ -247,6 +247,7 @@ function renderJob() {
   $("st-phase").title = job.phase;
   $("cancel-btn").hidden = isDemonstratorToken(token) || FINISHED.includes(job.status);
   $("summary-card").dataset.status = job.status;
+  if (FINISHED.includes(job.status)) drawQuestionsSoon(); // its note counts what was withdrawn
 }
 
 function renderHistory(history) {
@@ -398,7 +399,10 @@ function drawQuestions() {
   box.textContent = "";
   box.append(svg);
   box.setAttribute("aria-label", `Questions over the job: ${askedN} put, ${answeredN} answered, ${hypMarks.length} hypotheses so far`);
-  $("qs-note").textContent = n ? `${askedN} put, ${answeredN} answered` : "";
+  // a finished job has no open question: what was put and never answered, the learner withdrew
+  const withdrawn = job && FINISHED.includes(job.status) ? Math.max(0, askedN - answeredN) : 0;
+  $("qs-note").textContent = !n ? ""
+    : `${askedN} put, ${answeredN} answered${withdrawn ? `, ${withdrawn} withdrawn unanswered (no longer needed)` : ""}`;
 }
 
 // -- hypotheses ----------------------------------------------------------------------------------

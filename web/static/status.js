@@ -54,6 +54,7 @@ export function purposeWords(query) {
 /** "12 answers, 1 demonstration, 40 moves (key presses or taps) · about 1.2 min" from a job's `effort`. */
 export function effortWords(e) {
   if (!e) return "";
+  if (!e.answers && !e.demonstrations && !e.actions) return "nothing yet";
   return `${plural(e.answers, "answer")}, ${plural(e.demonstrations, "demonstration")}, ` +
     `${plural(e.actions, "move")} (key presses or taps) · about ${e.minutes_estimate} min of a person's time`;
 }
