@@ -318,6 +318,9 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
         # (selectors, not wait_for_function: the pages' CSP forbids the eval it relies on)
         page.wait_for_selector("#q-chart svg[data-answered]:not([data-answered='0'])", timeout=45_000)
         page.wait_for_selector("#guess[data-iteration]", timeout=45_000)
+        # the first hypothesis, while the job still runs (not once it is over)
+        assert page.get_attribute("#guess", "data-iteration") == "0"
+        assert page.get_attribute("#summary-card", "data-status") in ("running", "waiting")
         assert page.inner_text("#guess-text").startswith(("To complete", "Nothing completes", "There are"))
         page.wait_for_selector("#curve svg[data-points]:not([data-points='0'])", timeout=45_000)
         page.wait_for_selector("#dfa svg g.state", timeout=45_000)
@@ -390,15 +393,16 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     assert page.evaluate("document.documentElement.scrollWidth") <= 390
 
 
-def check_dfa_labels(page) -> None:
+def check_dfa_labels(page, where: str = "#dfa") -> None:
     """Edge labels at 12 px or more on screen and, with Graphviz's layout, none overlapping."""
-    box = page.locator("#dfa")
-    font = float(page.locator("#dfa svg").get_attribute("data-font"))
+    box = page.locator(where)
+    font = float(page.locator(f"{where} svg").get_attribute("data-font"))
     assert float(box.get_attribute("data-scale")) * font >= 11.99
     rects = page.evaluate(
-        "[...document.querySelectorAll('#dfa svg g.edge text')].map(t => {"
+        "where => [...document.querySelectorAll(where + ' svg g.edge text')].map(t => {"
         "const r = t.getBoundingClientRect(); "
-        "return [r.left, r.top, r.right, r.bottom]; })"
+        "return [r.left, r.top, r.right, r.bottom]; })",
+        where,
     )
     assert rects and min(b - t for _, t, _, b in rects) >= 11
     if box.get_attribute("data-layout") == "dot":
@@ -901,9 +905,14 @@ def test_another_way_shows_the_hypothesis_refuses_a_way_it_has_and_takes_none(cl
     assert page.locator("#q-kind").inner_text() == "another way?"
     page.wait_for_selector("#q-hyp-words:has-text('The learner thinks')")
     page.wait_for_selector("#q-hyp-graph svg")
+    check_dfa_labels(page, "#q-hyp-graph")  # readable: a big drawing scrolls, and says so
+    wide = page.evaluate("(b => b.scrollWidth > b.clientWidth + 2)(document.getElementById('q-hyp-graph'))")
+    assert page.locator("#q-hyp-scroll").is_visible() == wide
     assert "There is no other way" in page.locator("#btn-no").inner_text()
     assert "Send this other way" in page.locator("#btn-yes").inner_text()
     assert page.locator("#record-card").is_visible() and page.locator("#pad").is_visible()
+    # the learner's understanding in view, in words and drawn, above the answer bar
+    page.evaluate("document.getElementById('q-kind').scrollIntoView({block: 'start'})")
     screenshot(page, "screenshot-alternative.png", full_page=False)
 
     # the way the free demonstration showed: the hypothesis has it, so it is refused

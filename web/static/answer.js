@@ -1,7 +1,9 @@
 // The demonstrator's page: lease a question, fly the agent through the subgoals (keys, on-screen
 // arrows, swipes), answer. The lease is handed back when the page is hidden or closed and taken
 // back when it shows again; input is ignored for a moment after a new question appears.
-import { Api, ApiError, adminToken, demonstratorName, describeDetail, el, safeSvg, tokenFromFragment } from "./api.js";
+import {
+  Api, ApiError, adminToken, demonstratorName, describeDetail, el, fitDrawing, safeSvg, tokenFromFragment,
+} from "./api.js";
 import {
   MapView, centralFreeCell, legend, planRoute, progress, regionChip, regionName, replay, step,
 } from "./map.js";
@@ -364,6 +366,7 @@ async function showHypothesis(q) {
   if (box.hidden) return;
   $("q-hyp-words").textContent = "Loading the learner's understanding of the task…";
   $("q-hyp-graph").textContent = "";
+  $("q-hyp-scroll").hidden = true;
   let h;
   try {
     const all = await api.get(`/api/jobs/${encodeURIComponent(job.id)}/hypotheses`);
@@ -386,7 +389,13 @@ async function showHypothesis(q) {
   if (!svg) return;
   svg.setAttribute("role", "img");
   svg.setAttribute("aria-label", "The learner's hypothesis as a state diagram");
-  $("q-hyp-graph").append(svg);
+  svg.removeAttribute("width");
+  svg.removeAttribute("height");
+  const graph = $("q-hyp-graph");
+  graph.append(svg);
+  graph.dataset.layout = svg.getAttribute("data-layout") || "";
+  fitDrawing(graph); // labels 12 px or more on screen: a big drawing scrolls
+  $("q-hyp-scroll").hidden = graph.scrollWidth <= graph.clientWidth + 2;
 }
 
 /** After an answer the new question is in view (on a phone the buttons sit below it). */

@@ -252,3 +252,20 @@ export function safeSvg(text) {
   }
   return svg;
 }
+
+/**
+ * Size a drawing of the server's (in `box`, an overflow: auto box) to the box's width, but never
+ * with its labels under 12 px on screen: a bigger drawing scrolls instead. Its on-screen scale
+ * goes to `box.dataset.scale`.
+ */
+export function fitDrawing(box) {
+  const svg = box.querySelector("svg");
+  if (!svg) return;
+  const vb = (svg.getAttribute("viewBox") || "").trim().split(/[\s,]+/).map(Number);
+  if (vb.length !== 4 || !(vb[2] > 0)) return;
+  const font = Number(svg.dataset.font) || 14;
+  const avail = Math.max(120, box.clientWidth - 12);
+  const width = Math.min(Math.max(avail, vb[2] * (12 / font)), vb[2] * 1.4);
+  svg.style.width = `${Math.round(width)}px`;
+  box.dataset.scale = (width / vb[2]).toFixed(3);
+}

@@ -2,7 +2,7 @@
 // demonstrations replayed on the map, and the demonstrator link.
 import {
   Api, ApiError, adminToken, answerLinks, answerUrlFor, askTokenForm, el, fmtRatio,
-  safeSvg, tokenFromFragment,
+  fitDrawing, safeSvg, tokenFromFragment,
 } from "./api.js";
 import { MapView, REGIONS, legend, replay, wordChips } from "./map.js";
 import { aboveTarget, effortWords, phaseWords, verdict } from "./status.js";
@@ -428,18 +428,7 @@ function wantedDirection() {
 }
 
 /** Fit the drawing to its box, but never with labels under 12 px: it scrolls instead. */
-function fitDfa() {
-  const box = $("dfa");
-  const svg = box.querySelector("svg");
-  if (!svg) return;
-  const vb = (svg.getAttribute("viewBox") || "").trim().split(/[\s,]+/).map(Number);
-  if (vb.length !== 4 || !(vb[2] > 0)) return;
-  const font = Number(svg.dataset.font) || 14;
-  const avail = Math.max(120, box.clientWidth - 12);
-  const width = Math.min(Math.max(avail, vb[2] * (12 / font)), vb[2] * 1.4);
-  svg.style.width = `${Math.round(width)}px`;
-  box.dataset.scale = (width / vb[2]).toFixed(3);
-}
+function fitDfa() { fitDrawing($("dfa")); }
 
 async function loadHypotheses() {
   try {
