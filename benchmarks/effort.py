@@ -24,8 +24,11 @@ from dataclasses import replace
 
 import numpy as np
 
+from server.learning.atig import AtigParams
+
 TASKS = ("task1", "task2", "task3")
 TEST_SEED_OFFSET = 500
+KAPPA = AtigParams().kappa
 
 
 def run_one(task_name: str, noise: float, seed: int, test_maps: int, rollouts: int) -> dict:
@@ -85,8 +88,8 @@ def summarise(rows: list[dict]) -> list[dict]:
                 "test_mean": round(float(np.mean([r["test_mean"] for r in rs])), 3),
                 # the service can't see the test maps: a success it reports rests on the
                 # training map, judged by what it believes; this counts where they part
-                "succeeded_but_test_at_or_below_kappa": sum(r["succeeded"] and r["test_mean"] <= 0.95
-                                                            for r in rs),
+                "succeeded_but_test_at_or_below_kappa": sum(
+                    r["succeeded"] and r["test_mean"] <= KAPPA for r in rs),
             })
     return out
 

@@ -35,8 +35,12 @@ from dataclasses import dataclass, field
 from .knowledge import Answer
 from .world import Word
 
-#: no word is asked more often than this
-MAX_VOTES = 9
+#: no word is asked more often than this. A word whose votes still split this late is one a
+#: careless demonstrator got wrong about half the time; at 10% noise a 5-4 split after nine votes
+#: was wrong twice in thirty jobs (a false yes, which reaches furthest), so the cap leaves room
+#: for the truth to pull ahead: ``benchmarks/effort.py``, task 1 at 10% noise, 7/10 exact DFAs
+#: with a cap of 9 and 9/10 with 15, for the same answers at 5% noise.
+MAX_VOTES = 15
 #: the chance of believing the wrong side of a word that the rule accepts
 WRONG_SIDE = 0.002
 
