@@ -26,7 +26,8 @@ from ..db.models import (
     ModelRow,
 )
 from ..db.models import Query as QueryRow
-from ..jobs.runner import cancel_job, job_effort, params_from_job
+from ..jobs.runner import cancel_job
+from ..jobs.state import job_effort, params_from_job
 from ..learning.atig import memory_for
 from ..learning.describe import describe
 from ..learning.dfa import DFA

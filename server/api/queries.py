@@ -15,7 +15,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEvent, utcnow
 from ..db.models import Query as QueryRow
-from ..jobs.runner import UNFINISHED
+from ..jobs.state import UNFINISHED
 from ..learning.atig import accepts_permanently
 from ..learning.dfa import DFA
 from ..learning.world import ReplayError, check_demonstration

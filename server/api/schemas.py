@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
+from ..jobs.state import JobStatus
 from ..learning.atig import AtigParams
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
 from ..learning.training import TrainingParams
@@ -216,9 +217,6 @@ class JobCreate(StrictModel):
     method: MethodName = "atig-dirl"
     params: JobParams = Field(default_factory=JobParams)
     demonstrations_from: str | None = Field(None, min_length=1, max_length=64)
-
-
-JobStatus = Literal["queued", "running", "waiting", "succeeded", "failed", "cancelled"]
 
 
 class JobOut(BaseModel):

@@ -21,7 +21,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ..db.models import Job, JobEvent
 from ..db.session import Database
-from ..jobs.runner import UNFINISHED
+from ..jobs.state import UNFINISHED
 
 Event = tuple[int, str, dict[str, Any]]  # (id, kind, data)
 

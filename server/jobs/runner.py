@@ -28,11 +28,9 @@ from ..db.models import (
     DemonstrationRow,
     HypothesisRow,
     Job,
-    JobEvent,
     MapRow,
     ModelRow,
     Query,
-    utcnow,
 )
 from ..db.session import Database
 from ..learning.atig import (
@@ -46,56 +44,27 @@ from ..learning.atig import (
     Train,
 )
 from ..learning.dfa import DFA
-from ..learning.effort import Effort
 from ..learning.knowledge import Answer
 from ..learning.training import Demonstration, Trainer, TrainingState
 from ..learning.world import GridMap
 from .budget import BudgetExceeded, StepBudget, StepCancelled, StepGuard
+from .state import (
+    UNFINISHED,
+    add_event,
+    end_job,
+    job_effort,
+    params_from_job,
+    transition,
+    word_key,
+)
 
 log = logging.getLogger("atig.runner")
-UNFINISHED = ("queued", "running", "waiting")
 #: no step budget given: generous enough never to stop a real job
 UNBOUNDED = StepBudget(seconds=24 * 3600.0, memory_bytes=1 << 40)
 
 
 class JobEnded(Exception):
     """The job was finished (cancelled, most likely) by someone else; stop driving it."""
-
-
-def transition(s, job_id: str, **values: Any) -> bool:
-    """Update the job only while it is unfinished (one conditional UPDATE, so a cancel is
-    never overwritten); False if it had already ended."""
-    res = s.execute(update(Job).where(Job.id == job_id, Job.status.in_(UNFINISHED))
-                    .values(updated_at=utcnow(), **values))
-    return res.rowcount == 1
-
-
-def close_open_queries(s, job_id: str) -> None:
-    """A job that ended asks nothing more: its open queries become obsolete."""
-    s.execute(update(Query).where(Query.job_id == job_id, Query.status == "open")
-              .values(status="obsolete"))
-
-
-def job_effort(s, job_id: str) -> Effort:
-    """What the job has cost its demonstrator, from the stored answers and demonstrations."""
-    answers = s.scalar(select(func.count()).select_from(AnswerRow)
-                       .where(AnswerRow.job_id == job_id)) or 0
-    actions = list(s.scalars(select(DemonstrationRow.actions)
-                             .where(DemonstrationRow.job_id == job_id)))
-    return Effort(answers=answers, demonstrations=len(actions),
-                  actions=sum(len(a) for a in actions))
-
-
-def word_key(word) -> str:
-    return ",".join(str(int(a)) for a in word)
-
-
-def params_from_job(job: Job) -> AtigParams:
-    return AtigParams.from_flat(job.method, dict(job.params))
-
-
-def add_event(s, job_id: str, kind: str, data: dict[str, Any]) -> None:
-    s.add(JobEvent(job_id=job_id, kind=kind, data=data))
 
 
 @dataclass
@@ -409,16 +378,13 @@ class JobRunner:
                               "id": row.id, "states": it.hypothesis.n_states})
             if isinstance(step, Finished):
                 ok = step.succeeded
-                final = "succeeded" if ok else "failed"
-                transition(s, ctx.job_id, status=final,
-                           error=None if ok else step.reason, phase="finished: " + step.reason,
-                           success_ratio=step.success_ratio)
-                close_open_queries(s, ctx.job_id)
-                add_event(s, ctx.job_id, "finished", {"status": final,
-                          "success_ratio": step.success_ratio, "reason": step.reason,
-                          "confirmed_by": step.confirmed_by,
-                          "effort": job_effort(s, ctx.job_id).to_dict(),
-                          "dfa": step.dfa.to_json() if step.dfa is not None else None})
+                end_job(s, ctx.job_id, "succeeded" if ok else "failed", {
+                    "success_ratio": step.success_ratio, "reason": step.reason,
+                    "confirmed_by": step.confirmed_by,
+                    "effort": job_effort(s, ctx.job_id).to_dict(),
+                    "dfa": step.dfa.to_json() if step.dfa is not None else None},
+                    error=None if ok else step.reason, phase="finished: " + step.reason,
+                    success_ratio=step.success_ratio)
             else:
                 last = sess.iterations[-1] if sess.iterations else None
                 if last is not None and last.success_ratio is not None:
@@ -482,18 +448,10 @@ class JobRunner:
     def _fail(self, job_id: str, error: str) -> None:
         """Fail an unfinished job with ``error`` (shown to its demonstrators too)."""
         with self.db.session() as s:
-            if not transition(s, job_id, status="failed", phase="failed", error=error):
-                return
-            close_open_queries(s, job_id)
-            add_event(s, job_id, "finished", {"status": "failed", "error": error})
+            end_job(s, job_id, "failed", {"error": error}, phase="failed", error=error)
 
 
 def cancel_job(db: Database, job_id: str) -> bool:
     """Mark a job cancelled and close its open queries; False if it had already ended."""
     with db.session() as s:
-        if not transition(s, job_id, status="cancelled", phase="cancelled",
-                          cancel_requested=True):
-            return False
-        close_open_queries(s, job_id)
-        add_event(s, job_id, "finished", {"status": "cancelled"})
-    return True
+        return end_job(s, job_id, "cancelled", {}, phase="cancelled", cancel_requested=True)

@@ -1,0 +1,68 @@
+"""A job's stored state: its statuses, and the few writes every part of the service shares.
+
+Every status change is one conditional UPDATE (:func:`transition`), so a job that has ended
+(cancelled, most likely) is never written back to life by a step that was still running.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, get_args
+
+from sqlalchemy import func, select, update
+
+from ..db.models import AnswerRow, DemonstrationRow, Job, JobEvent, Query, utcnow
+from ..learning.atig import AtigParams
+from ..learning.effort import Effort
+
+JobStatus = Literal["queued", "running", "waiting", "succeeded", "failed", "cancelled"]
+#: a job in one of these still has work to do (a step to run or an answer to wait for)
+UNFINISHED: tuple[JobStatus, ...] = ("queued", "running", "waiting")
+#: a job in one of these is over: it asks nothing more and nothing changes it
+FINISHED: tuple[JobStatus, ...] = tuple(s for s in get_args(JobStatus) if s not in UNFINISHED)
+
+
+def transition(s, job_id: str, **values: Any) -> bool:
+    """Update the job only while it is unfinished (one conditional UPDATE, so a cancel is
+    never overwritten); False if it had already ended."""
+    res = s.execute(update(Job).where(Job.id == job_id, Job.status.in_(UNFINISHED))
+                    .values(updated_at=utcnow(), **values))
+    return res.rowcount == 1
+
+
+def close_open_queries(s, job_id: str) -> None:
+    """A job that ended asks nothing more: its open queries become obsolete."""
+    s.execute(update(Query).where(Query.job_id == job_id, Query.status == "open")
+              .values(status="obsolete"))
+
+
+def end_job(s, job_id: str, status: JobStatus, event: dict[str, Any], **values: Any) -> bool:
+    """Finish an unfinished job with ``status`` in one transaction: the conditional update,
+    its open queries closed, and its ``finished`` event. False if it had already ended."""
+    assert status in FINISHED
+    if not transition(s, job_id, status=status, **values):
+        return False
+    close_open_queries(s, job_id)
+    add_event(s, job_id, "finished", {"status": status, **event})
+    return True
+
+
+def job_effort(s, job_id: str) -> Effort:
+    """What the job has cost its demonstrator, from the stored answers and demonstrations."""
+    answers = s.scalar(select(func.count()).select_from(AnswerRow)
+                       .where(AnswerRow.job_id == job_id)) or 0
+    actions = list(s.scalars(select(DemonstrationRow.actions)
+                             .where(DemonstrationRow.job_id == job_id)))
+    return Effort(answers=answers, demonstrations=len(actions),
+                  actions=sum(len(a) for a in actions))
+
+
+def word_key(word) -> str:
+    return ",".join(str(int(a)) for a in word)
+
+
+def params_from_job(job: Job) -> AtigParams:
+    return AtigParams.from_flat(job.method, dict(job.params))
+
+
+def add_event(s, job_id: str, kind: str, data: dict[str, Any]) -> None:
+    s.add(JobEvent(job_id=job_id, kind=kind, data=data))
