@@ -12,6 +12,8 @@ from server.learning.atig import (
     AskAlternative,
     AtigParams,
     AtigSession,
+    FreeDemonstrations,
+    Vote,
     accepted_ways,
     accepts_permanently,
     run_atig,
@@ -90,13 +92,13 @@ def test_a_restart_while_another_way_is_asked_asks_nothing_twice(world):
         if isinstance(step, AskDemonstration):
             demos = d.demonstrate(step.demonstrations_wanted)
             s.receive_free_demonstrations(demos)
-            events.append(("free", demos))
+            events.append(FreeDemonstrations(tuple(demos)))
         elif isinstance(step, AskMembership | AskAgain):
             for w in step.words:
                 if isinstance(step, AskAgain) or s.knowledge.lookup(w) is None:
                     a, demos = d.answer(w, 0)
                     s.receive_answer(a, demos)
-                    events.append(("answer", (a, demos)))
+                    events.append(Vote(a, tuple(demos)))
         elif isinstance(step, Train):
             st = Trainer(world, step.memory, s.training_demonstrations(), QUICK.training,
                          s.judge(step.hypothesis)).run()

@@ -10,7 +10,7 @@ from service_helpers import wait_finished
 from client.api import AtigClient
 from client.oracle import ScriptedOracle
 from server.api.schemas import JobParams
-from server.learning.atig import AskAgain, AtigParams, AtigSession, run_atig
+from server.learning.atig import AskAgain, AtigParams, AtigSession, FreeDemonstrations, Vote, run_atig
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import load_task
 from server.learning.knowledge import Answer
@@ -140,7 +140,7 @@ def test_votes_and_audits_survive_a_restore(world):
     events = []
     free = d.demonstrate(s.next().demonstrations_wanted)
     s.receive_free_demonstrations(free)
-    events.append(("free", free))
+    events.append(FreeDemonstrations(tuple(free)))
     for _ in range(12):
         step = s.next()
         words = getattr(step, "words", ())
@@ -150,7 +150,7 @@ def test_votes_and_audits_survive_a_restore(world):
             if isinstance(step, AskAgain) or s.knowledge.lookup(w) is None:
                 a, demos = d.answer(w, 0)
                 s.receive_answer(a, demos)
-                events.append(("answer", (a, demos)))
+                events.append(Vote(a, tuple(demos)))
     pending = s.next()
     again = AtigSession.restore(world, QUICK, s.export_ledger(), events, {})
     assert type(again.next()) is type(pending)

@@ -98,6 +98,35 @@ class AtigParams:
         return cls(method=method, training=TrainingParams(**training), **session)  # type: ignore[arg-type]
 
 
+# -- what the session is given ----------------------------------------------------------------
+@dataclass(frozen=True)
+class FreeDemonstrations:
+    """The answer to a free-demonstration request: demonstrations of the task, any way."""
+
+    demonstrations: tuple[Demonstration, ...]
+
+
+@dataclass(frozen=True)
+class Vote:
+    """One answer to a word (asked for the first time or again), with the demonstrations that
+    came with a ``yes``."""
+
+    answer: Answer
+    demonstrations: tuple[Demonstration, ...] = ()
+
+
+@dataclass(frozen=True)
+class AlternativeAnswer:
+    """The answer to alternative question ``index``: ways the hypothesis misses, or none."""
+
+    index: int
+    demonstrations: tuple[Demonstration, ...] = ()
+
+
+#: everything a demonstrator gives a session, in the order it was given
+SessionInput = FreeDemonstrations | Vote | AlternativeAnswer
+
+
 # -- what the session asks for ----------------------------------------------------------------
 @dataclass(frozen=True)
 class AskDemonstration:
@@ -266,6 +295,16 @@ class AtigSession:
         self._finished: Finished | None = None
 
     # -- feeding --------------------------------------------------------------------------
+    def receive(self, given: SessionInput) -> list[Conflict]:
+        """Take one input; returns the contradictions a vote revealed (asked again first)."""
+        if isinstance(given, Vote):
+            return self.receive_answer(given.answer, given.demonstrations)
+        if isinstance(given, FreeDemonstrations):
+            self.receive_free_demonstrations(given.demonstrations)
+        else:
+            self.receive_alternative(given.index, given.demonstrations)
+        return []
+
     def receive_answer(self, answer: Answer,
                        demos: Sequence[Demonstration] = ()) -> list[Conflict]:
         """One vote on a word (a membership answer, or the answer to asking it again) and its
@@ -780,22 +819,13 @@ class AtigSession:
 
     @classmethod
     def restore(cls, world: GridMap, params: AtigParams, ledger: dict[str, Any] | None,
-                events: Sequence[tuple[str, Any]],
+                given: Sequence[SessionInput],
                 training: dict[int, TrainingState]) -> AtigSession:
-        """Rebuild a session from its ledger and the inputs it was fed, in their order.
-
-        ``events`` are ("free", [Demonstration, ...]), ("answer", (Answer, [Demonstration]))
-        (an answer to a word asked again is one more "answer") and ("alternative", (index,
-        [Demonstration, ...])) items; ``training`` maps iteration -> state.
-        """
+        """Rebuild a session from its ledger and the inputs it was given, in their order;
+        ``training`` maps iteration -> state."""
         s = cls(world, params)
-        for kind, payload in events:
-            if kind == "free":
-                s.receive_free_demonstrations(payload)
-            elif kind == "answer":
-                s.receive_answer(*payload)
-            elif kind == "alternative":
-                s.receive_alternative(*payload)
+        for g in given:
+            s.receive(g)
         if not ledger:
             return s
         s.free_requested = max(s.free_requested, int(ledger.get("free_requested", 0)))

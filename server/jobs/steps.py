@@ -1,0 +1,460 @@
+"""One job step: advance a job from what is stored, as far as it goes without a person.
+
+:meth:`JobSteps.advance` reads the job (its ledger, its answers in the order they were stored,
+its training checkpoints), feeds the answers the session has not seen, and then does what it
+can on its own: L* steps, a training run (checkpointed every few gradient steps), a
+conjecture check. It stores each outcome as it goes — the ledger, the hypotheses, the open
+queries, the events — and returns once the session asks a person something (``WAITING``) or
+the job is over. Nothing it needs lives only in memory: a process killed at any moment loses
+nothing, and any process may take the next step. Two executors run it, the in-process one
+(:mod:`server.jobs.runner`) and Procrastinate workers (:mod:`server.jobs.workers`); steps of
+one job never overlap (each executor keeps one lock per job).
+
+The session a step restores is kept in memory for the next step of the same job, and reused
+only if the stored ledger is still the one it wrote (another worker may have moved the job
+on meanwhile): a cache, never a source of truth.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import json
+import logging
+import threading
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select, update
+
+from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, MapRow, ModelRow, Query
+from ..db.session import Database
+from ..learning.atig import (
+    AlternativeAnswer,
+    AskAgain,
+    AskAlternative,
+    AskDemonstration,
+    AskMembership,
+    AtigParams,
+    AtigSession,
+    Finished,
+    FreeDemonstrations,
+    SessionInput,
+    Step,
+    Train,
+    Vote,
+)
+from ..learning.dfa import DFA
+from ..learning.knowledge import Answer
+from ..learning.training import Demonstration, Trainer, TrainingState
+from ..learning.world import GridMap
+from .budget import BudgetExceeded, StepCancelled, StepGuard
+from .state import (
+    UNFINISHED,
+    add_event,
+    end_job,
+    job_effort,
+    params_from_job,
+    transition,
+    word_key,
+)
+
+log = logging.getLogger("atig.steps")
+
+
+class Outcome(enum.StrEnum):
+    """Where a step left its job."""
+
+    WAITING = "waiting"  # for a person: the next step runs when an answer arrives
+    FINISHED = "finished"  # succeeded or failed, by the session's own rule
+    ENDED = "ended"  # cancelled, failed on a budget or an error, or gone
+
+
+class JobEnded(Exception):
+    """The job was finished (cancelled, most likely) by someone else; stop driving it."""
+
+
+@dataclass
+class JobContext:
+    job_id: str
+    world: GridMap
+    params: AtigParams
+    session: AtigSession
+    #: ids of the stored answers the session has been given
+    fed: set[int] = field(default_factory=set)
+    #: the ledger as this process last stored it (the cache's validity check)
+    ledger: str = ""
+    #: the session's last step asked a person, and nothing has been fed since
+    waiting: bool = False
+
+
+def _canonical(ledger: Any) -> str:
+    return json.dumps(ledger, sort_keys=True, separators=(",", ":"))
+
+
+class JobSteps:
+    """Advances jobs. ``training_slot`` bounds how many training runs share this process (the
+    in-process executor trains one at a time so requests stay fast; a worker runs one step
+    at a time anyway). ``on_queries_changed(job_id)`` is called after a step changed a job's
+    open queries, from the step's thread."""
+
+    def __init__(self, db: Database, guard: StepGuard,
+                 training_slot: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
+                 on_queries_changed: Callable[[str], None] = lambda job_id: None) -> None:
+        self.db = db
+        self.guard = guard
+        self.training_slot = training_slot
+        self.on_queries_changed = on_queries_changed
+        self._contexts: dict[str, JobContext] = {}
+        self._cancel: dict[str, threading.Event] = {}
+        self._lock = threading.Lock()
+
+    # -- cancellation -----------------------------------------------------------------------
+    def cancel_flag(self, job_id: str) -> threading.Event:
+        with self._lock:
+            return self._cancel.setdefault(job_id, threading.Event())
+
+    def cancel(self, job_id: str) -> None:
+        """Stop the job's running step (if any) within a tick; its stored status says why."""
+        self.cancel_flag(job_id).set()
+
+    def active(self) -> list[str]:
+        """Jobs with a step running in this process now."""
+        with self._lock:
+            return [j for j, ev in self._cancel.items() if not ev.is_set()]
+
+    # -- the step ---------------------------------------------------------------------------
+    def advance(self, job_id: str) -> Outcome:
+        """Advance ``job_id`` as far as it goes without a person; never raises for the job's
+        own failures (they fail the job, with a reason its demonstrators may read)."""
+        try:
+            return self._advance(job_id)
+        except (StepCancelled, JobEnded):
+            self._forget(job_id)
+            return Outcome.ENDED  # cancelled (or ended elsewhere): its stored status says so
+        except BudgetExceeded as exc:
+            log.warning("job %s failed: %s", job_id, exc)
+            self._forget(job_id)
+            self._fail(job_id, str(exc))
+            return Outcome.ENDED
+        except Exception:  # a bug or a broken stored state: fail the job, keep serving
+            incident = uuid.uuid4().hex[:8]
+            log.exception("job %s failed (incident %s)", job_id, incident)
+            self._forget(job_id)
+            # the details stay in the server log: job.error is read by demonstrators too
+            self._fail(job_id, "the job stopped on an internal error "
+                       f"(incident {incident}; the server log has the details)")
+            return Outcome.ENDED
+        finally:
+            with self._lock:
+                ev = self._cancel.get(job_id)
+                if ev is not None and not ev.is_set():
+                    del self._cancel[job_id]
+
+    def _advance(self, job_id: str) -> Outcome:
+        cancel = self.cancel_flag(job_id)
+        ctx = self._guarded(job_id, "restoring the job", lambda: self._context(job_id))
+        if ctx is None:
+            return Outcome.ENDED
+        if not self._feed(ctx) and ctx.waiting:
+            return Outcome.WAITING  # woken for nothing new: what it asks is already stored
+        while True:
+            if cancel.is_set():
+                raise StepCancelled(job_id)
+            step = self._guarded(job_id, "a learning step", ctx.session.next)
+            self._persist(ctx, step)
+            if self._sync_queries(ctx, step):
+                self.on_queries_changed(job_id)
+            if isinstance(step, Finished):
+                self._forget(job_id)
+                return Outcome.FINISHED
+            if isinstance(step, Train):
+                self._train(ctx, step)
+                continue
+            if not self._feed(ctx):  # answers that arrived during the step come in now
+                ctx.waiting = True
+                return Outcome.WAITING
+
+    def _guarded(self, job_id: str, label: str, fn):
+        """``fn`` under the step budget, interrupted within a tick when the job is cancelled."""
+        return self.guard.call(fn, label, self.cancel_flag(job_id))
+
+    def _forget(self, job_id: str) -> None:
+        self._contexts.pop(job_id, None)
+
+    # -- restoring --------------------------------------------------------------------------
+    def _context(self, job_id: str) -> JobContext | None:
+        """The job's session: the one kept from this process's last step if the stored ledger
+        is still what that step wrote, else rebuilt from what is stored."""
+        with self.db.session() as s:
+            job = s.get(Job, job_id)
+            if job is None or job.status not in UNFINISHED:
+                self._forget(job_id)
+                return None
+            kept = self._contexts.get(job_id)
+            if kept is not None and kept.ledger == _canonical(job.ledger):
+                return kept
+            m = s.get(MapRow, job.map_id)
+            world = GridMap(np.asarray(m.grid), slip=m.slip)
+            params = params_from_job(job)
+            given, fed = self._inputs(s, job_id)
+            training = {
+                r.iteration: TrainingState.from_bytes(r.state)
+                for r in s.scalars(select(ModelRow).where(ModelRow.job_id == job_id))
+            }
+            session = AtigSession.restore(world, params, job.ledger, given, training)
+            if job.demonstrations_from:
+                self._borrow(s, session, job.demonstrations_from)
+            if job.status != "waiting":  # new, or a step that was cut short: say so
+                phase = "resuming" if job.ledger else "starting"
+                if not transition(s, job_id, status="running", phase=phase):
+                    return None  # cancelled meanwhile
+                add_event(s, job_id, "status", {"status": "running", "phase": phase})
+            ctx = JobContext(job_id, world, params, session, fed, _canonical(job.ledger))
+        self._contexts[job_id] = ctx
+        return ctx
+
+    @staticmethod
+    def _answers(s, job_id: str) -> list[tuple[AnswerRow, Query]]:
+        return list(s.execute(
+            select(AnswerRow, Query).join(Query, Query.id == AnswerRow.query_id)
+            .where(AnswerRow.job_id == job_id).order_by(AnswerRow.id)).all())
+
+    @staticmethod
+    def _demonstrations(s, condition) -> dict[int, list[Demonstration]]:
+        """Stored demonstrations by answer id, in the order they were given."""
+        demos: dict[int, list[Demonstration]] = {}
+        for d in s.scalars(select(DemonstrationRow).where(condition).order_by(DemonstrationRow.id)):
+            demos.setdefault(d.answer_id, []).append(
+                Demonstration.of((d.start_row, d.start_col), d.actions))
+        return demos
+
+    def _inputs(self, s, job_id: str) -> tuple[list[SessionInput], set[int]]:
+        rows = self._answers(s, job_id)
+        demos = self._demonstrations(s, DemonstrationRow.job_id == job_id)
+        given = [self._as_input(ans, q, demos.get(ans.id, [])) for ans, q in rows]
+        return given, {ans.id for ans, _ in rows}
+
+    @staticmethod
+    def _as_input(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> SessionInput:
+        """A stored answer as the session's input: a free demonstration, another way, or
+        one more vote on a word (a membership answer, or the answer to a word asked again)."""
+        if q.kind == "demonstrate":
+            return FreeDemonstrations(tuple(demos))
+        if q.kind == "alternative":
+            return AlternativeAnswer(int(q.key.split(":")[1]), tuple(demos))
+        return Vote(Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), tuple(demos))
+
+    def _borrow(self, s, session: AtigSession, source_id: str) -> None:
+        """A baseline trained on another job's demonstrations, judged by its final DFA."""
+        src = s.get(Job, source_id)
+        given, _ = self._inputs(s, source_id)
+        for g in given:
+            if isinstance(g, FreeDemonstrations):
+                session.borrowed.extend(g.demonstrations)
+            elif isinstance(g, Vote):
+                session.knowledge.record(g.answer)
+                if g.answer.accepted:
+                    session.borrowed.extend(g.demonstrations)
+        if src is not None and src.ledger and (src.ledger.get("finished") or {}).get("dfa"):
+            session.reference = DFA.from_json(src.ledger["finished"]["dfa"])
+
+    # -- feeding ----------------------------------------------------------------------------
+    def _feed(self, ctx: JobContext) -> bool:
+        """Give the session the stored answers it has not seen; True if there were any."""
+        with self.db.session() as s:
+            rows = self._answers(s, ctx.job_id)
+            new = [(a, q) for a, q in rows if a.id not in ctx.fed]
+            if not new:
+                return False
+            demos = self._demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
+            for a, q in new:
+                ctx.fed.add(a.id)
+                for conflict in ctx.session.receive(self._as_input(a, q, demos.get(a.id, []))):
+                    add_event(s, ctx.job_id, "conflict", {"reason": conflict.reason,
+                              "words": [list(w) for w in conflict.words]})
+            add_event(s, ctx.job_id, "effort", job_effort(s, ctx.job_id).to_dict())
+        ctx.waiting = False
+        return True
+
+    # -- storing ----------------------------------------------------------------------------
+    def _sync_queries(self, ctx: JobContext, step: Step) -> bool:
+        """Make the open queries exactly what ``step`` asks (none for training or the end),
+        and mark every answer fed so far as acted on — in one transaction. True if the open
+        queries changed."""
+        job_id = ctx.job_id
+        wanted, phase = _wanted_queries(step)
+        start = list(step.start) if isinstance(step, AskDemonstration) and step.start else None
+        changed = False
+        with self.db.session() as s:
+            existing = {q.key: q for q in s.scalars(select(Query).where(Query.job_id == job_id))}
+            seq = (s.scalar(select(func.max(Query.seq)).where(Query.job_id == job_id)) or 0)
+            keys = set()
+            for key, kind, word, purpose, reason, n in wanted:
+                keys.add(key)
+                q = existing.get(key)
+                if q is None:
+                    seq += 1
+                    hyp_id = None
+                    if isinstance(step, AskAlternative):
+                        hyp_id = s.scalar(select(HypothesisRow.id).where(
+                            HypothesisRow.job_id == job_id,
+                            HypothesisRow.iteration == step.iteration))
+                    s.add(Query(job_id=job_id, seq=seq, kind=kind, key=key, word=word,
+                                purpose=purpose, reason=reason, demonstrations_wanted=n,
+                                start=start if kind == "demonstrate" else None,
+                                hypothesis_id=hyp_id))
+                    add_event(s, job_id, "query", {"key": key, "kind": kind, "word": word,
+                                                   "purpose": purpose})
+                    changed = True
+                elif q.status == "obsolete":
+                    changed |= _move_query(s, q.id, "obsolete", "open")
+            # open questions the session no longer needs (implied since) go away; an answer
+            # may arrive meanwhile, so each move is conditional on the status read here
+            for key, q in existing.items():
+                if q.status == "open" and key not in keys:
+                    changed |= _move_query(s, q.id, "open", "obsolete")
+            job = s.get(Job, job_id)
+            seen = max(ctx.fed, default=0)
+            values: dict[str, Any] = {"answers_seen": seen}
+            announce = phase is not None and (job.status, job.phase) != ("waiting", phase)
+            if phase is not None:
+                values.update(status="waiting", phase=phase)
+            if not transition(s, job_id, **values):
+                s.rollback()  # no new queries for a job that has ended
+                raise JobEnded(job_id)
+            if announce:
+                add_event(s, job_id, "status", {"status": "waiting", "phase": phase})
+            # answers acted on: a lease held back until they were is free to go
+            changed |= seen != (job.answers_seen or 0)
+        return changed
+
+    def _persist(self, ctx: JobContext, step: Step) -> None:
+        sess = ctx.session
+        with self.db.session() as s:
+            if not transition(s, ctx.job_id):  # takes the write lock: no cancel in between
+                raise JobEnded(ctx.job_id)
+            job = s.get(Job, ctx.job_id)
+            ledger = sess.export_ledger()
+            job.ledger = ledger
+            job.history = sess.history()
+            job.iteration = len(sess.iterations)
+            for it in sess.iterations:
+                if it.hypothesis is not None and s.scalar(select(HypothesisRow.id).where(
+                        HypothesisRow.job_id == ctx.job_id,
+                        HypothesisRow.iteration == it.index)) is None:
+                    row = HypothesisRow(job_id=ctx.job_id, iteration=it.index,
+                                        dfa=it.hypothesis.to_json())
+                    s.add(row)
+                    s.flush()
+                    job.hypothesis_id = row.id
+                    add_event(s, ctx.job_id, "hypothesis", {"iteration": it.index,
+                              "id": row.id, "states": it.hypothesis.n_states})
+            if isinstance(step, Finished):
+                ok = step.succeeded
+                end_job(s, ctx.job_id, "succeeded" if ok else "failed", {
+                    "success_ratio": step.success_ratio, "reason": step.reason,
+                    "confirmed_by": step.confirmed_by,
+                    "effort": job_effort(s, ctx.job_id).to_dict(),
+                    "dfa": step.dfa.to_json() if step.dfa is not None else None},
+                    error=None if ok else step.reason, phase="finished: " + step.reason,
+                    success_ratio=step.success_ratio)
+            else:
+                last = sess.iterations[-1] if sess.iterations else None
+                if last is not None and last.success_ratio is not None:
+                    job.success_ratio = last.success_ratio
+        ctx.ledger = _canonical(ledger)
+
+    # -- training ---------------------------------------------------------------------------
+    def _train(self, ctx: JobContext, step: Train) -> None:
+        job_id = ctx.job_id
+        self._set_phase(job_id, "running", f"training the reward network (iteration {step.iteration})")
+        cancel = self.cancel_flag(job_id)
+        guard = self.guard
+        state = self._checkpoint(job_id, step.iteration)
+
+        def should_stop() -> bool:
+            guard.rearm()  # the time budget is per gradient step
+            return cancel.is_set()
+
+        def save(st: TrainingState) -> None:
+            with guard.shield(), self.db.session() as s:
+                row = s.scalar(select(ModelRow).where(ModelRow.job_id == job_id,
+                                                      ModelRow.iteration == step.iteration))
+                blob = st.to_bytes()
+                if row is None:
+                    s.add(ModelRow(job_id=job_id, iteration=step.iteration, step=st.step,
+                                   done=st.done, state=blob, memory_kind=step.memory.kind))
+                else:
+                    row.step, row.done, row.state = st.step, st.done, blob
+
+        def progress(t: int, beta: float) -> None:
+            with guard.shield(), self.db.session() as s:
+                if transition(s, job_id, success_ratio=beta):
+                    add_event(s, job_id, "progress", {"iteration": step.iteration,
+                                                      "step": t, "success_ratio": beta})
+
+        def work() -> TrainingState:
+            trainer = Trainer(ctx.world, step.memory, ctx.session.training_demonstrations(),
+                              ctx.params.training, ctx.session.judge(step.hypothesis), state=state)
+            return trainer.run(on_checkpoint=save, should_stop=should_stop, on_step=progress)
+
+        with self.training_slot():
+            st = self._guarded(job_id, f"training (iteration {step.iteration})", work)
+        if not st.done:
+            raise StepCancelled(job_id)
+        ctx.session.receive_training(step.iteration, st)
+
+    def _checkpoint(self, job_id: str, iteration: int) -> TrainingState | None:
+        with self.db.session() as s:
+            row = s.scalar(select(ModelRow).where(ModelRow.job_id == job_id,
+                                                  ModelRow.iteration == iteration))
+            return TrainingState.from_bytes(row.state) if row is not None else None
+
+    def _set_phase(self, job_id: str, status: str, phase: str) -> None:
+        with self.db.session() as s:
+            if not transition(s, job_id, status=status, phase=phase):
+                raise JobEnded(job_id)
+            add_event(s, job_id, "status", {"status": status, "phase": phase})
+
+    def _fail(self, job_id: str, error: str) -> None:
+        """Fail an unfinished job with ``error`` (shown to its demonstrators too)."""
+        with self.db.session() as s:
+            end_job(s, job_id, "failed", {"error": error}, phase="failed", error=error)
+
+
+def _wanted_queries(step: Step) -> tuple[list[tuple[str, str, list[int] | None, str, str | None, int]],
+                                          str | None]:
+    """The queries ``step`` asks for — (key, kind, word, purpose, reason, demonstrations
+    wanted) each — and the job's phase while they are open (None: nothing is asked)."""
+    if isinstance(step, AskDemonstration):
+        reason = None if step.start is None else (
+            f"the policy fails from row {step.start[0]}, column {step.start[1]}: "
+            "start there if you can")
+        return ([(f"d:{step.index}", "demonstrate", None, "free demonstration", reason,
+                  step.demonstrations_wanted)], "waiting for a demonstration")
+    if isinstance(step, AskMembership):
+        return ([(f"m:{word_key(w)}", "membership", list(w), step.purpose, None,
+                  step.demonstrations_wanted) for w in step.words],
+                f"waiting for answers ({step.purpose})")
+    if isinstance(step, AskAlternative):
+        return ([(f"a:{step.index}", "alternative", None, "another way?",
+                  "is there a way to complete the task that this hypothesis misses? "
+                  "Show it, or say there is none", 1)], "waiting for an answer (another way?)")
+    if isinstance(step, AskAgain):
+        return ([(f"c:{n}:{word_key(w)}", "confirm", list(w), "asked again", reason, 0)
+                 for w, n, reason in zip(step.words, step.votes, step.reasons, strict=True)],
+                "waiting for answers (asked again)")
+    return [], None  # training or finished: nothing to ask
+
+
+def _move_query(s, query_id: str, old: str, new: str) -> bool:
+    """Change a query's status only if it still has ``old`` (one conditional UPDATE).
+    Its lease stays: a query closed and reopened while a demonstrator holds it is still
+    theirs, so nobody else answers it in the meantime."""
+    res = s.execute(update(Query).where(Query.id == query_id, Query.status == old)
+                    .values(status=new))
+    return res.rowcount == 1
