@@ -94,6 +94,24 @@ def summarise(rows: list[dict]) -> list[dict]:
     return out
 
 
+def markdown(rows: list[dict], summary: list[dict]) -> str:
+    """The summary table, then every row (what docs/effort.md holds)."""
+    out = ["| task | noise | exact DFA | answers (mean / max) | x noise-free | actions (max) "
+           "| test success | succeeded but test <= kappa |", "|---|---|---|---|---|---|---|---|"]
+    for r in summary:
+        out.append(f"| {r['task']} | {r['noise']:g} | {r['dfa_exact']}/{r['jobs']} | "
+                   f"{r['answers_mean']} / {r['answers_max']} | {r['answers_vs_noise_free'] or 0:.2f} | "
+                   f"{r['actions_max']} | {r['test_mean']:.3f} | "
+                   f"{r['succeeded_but_test_at_or_below_kappa']} |")
+    out += ["", "| task | noise | seed | answers | demonstrations | actions | minutes | slips "
+            "| exact | succeeded | test |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (r["task"], r["noise"], r["seed"])):
+        out.append(f"| {r['task']} | {r['noise']:g} | {r['seed']} | {r['answers']} | "
+                   f"{r['demonstrations']} | {r['actions']} | {r['minutes_estimate']:.1f} | "
+                   f"{r['slips']} | {r['dfa_exact']} | {r['succeeded']} | {r['test_mean']:.3f} |")
+    return "\n".join(out) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
@@ -103,9 +121,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rollouts", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", action="store_true", help="rows as JSON lines, then the summary")
+    ap.add_argument("--markdown", metavar="FILE", help="also write the tables as Markdown here")
+    ap.add_argument("--from-json", metavar="FILE",
+                    help="no runs: read the rows a --json run printed, and report them")
     args = ap.parse_args(argv)
     jobs = [(t, n, s) for t in args.tasks for n in args.noise for s in range(1, args.seeds + 1)]
     rows: list[dict] = []
+    if args.from_json:
+        with open(args.from_json) as f:
+            rows = [r for line in f if line.strip() and "summary" not in (r := json.loads(line))]
+        jobs = []
     with ProcessPoolExecutor(args.workers) as pool:
         futures = [pool.submit(run_one, t, n, s, args.test_maps, args.rollouts) for t, n, s in jobs]
         for k, f in enumerate(futures, 1):
@@ -117,6 +142,12 @@ def main(argv: list[str] | None = None) -> int:
             if args.json:
                 print(json.dumps(row), flush=True)
     summary = summarise(rows)
+    if args.markdown:
+        with open(args.markdown, "w") as f:
+            f.write(f"# `benchmarks/effort.py --json --seeds {args.seeds} --test-maps {args.test_maps}`\n\n"
+                    "Every job, service defaults, 16x16 training maps (map seed = seed), test "
+                    f"success on {args.test_maps} unseen maps judged by the true task; `slips` are "
+                    "the answers the seeded noisy demonstrator flipped.\n\n" + markdown(rows, summary))
     if args.json:
         print(json.dumps({"summary": summary}))
     else:
