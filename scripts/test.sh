@@ -1,5 +1,10 @@
 #!/usr/bin/env bash
-# The test command: lint, validate docker-compose.yml offline, run the suite.
+# The test command: lint, validate docker-compose.yml offline, run the suite. The suite runs
+# inside a throwaway PostgreSQL 15 cluster (pg_virtualenv, from Debian's postgresql-common:
+# it sets PGHOST, PGPORT, PGUSER, PGPASSWORD and PGDATABASE, and drops the cluster after),
+# so the database tests run on SQLite and on PostgreSQL. Without pg_virtualenv the suite runs
+# against whatever the PG* variables name, or skips the PostgreSQL tests when none is set
+# (with ATIG_REQUIRE_POSTGRES=1, as CI sets it, they fail instead).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
@@ -7,4 +12,10 @@ export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 if [ -f docker-compose.yml ]; then
   .venv/bin/check-jsonschema --builtin-schema vendor.compose-spec docker-compose.yml
 fi
-.venv/bin/python -m pytest -q "$@"
+pytest=(.venv/bin/python -m pytest -q "$@")
+if command -v pg_virtualenv >/dev/null 2>&1 && [ -x /usr/lib/postgresql/15/bin/postgres ]; then
+  # -t: the cluster's files in a temporary directory even as root (two runs side by side do
+  # not share /etc/postgresql/15/regress). fsync off: nothing here must outlive the run.
+  exec pg_virtualenv -t -v 15 -o fsync=off -o max_connections=200 -- "${pytest[@]}"
+fi
+exec "${pytest[@]}"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -12,6 +13,7 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 from client.api import AtigClient
 from client.oracle import FINISHED, ScriptedOracle
@@ -52,35 +54,74 @@ def run_oracles(url: str, job: dict, task: str, n: int = 1, retry_for: float = 6
     return oracles, threads
 
 
+#: run a test on SQLite and on PostgreSQL (ids ``sqlite``, ``postgresql``): it takes the
+#: ``backend`` fixture, or ``database_url`` / ``live_server``, which follow it (conftest.py)
+BOTH_BACKENDS = pytest.mark.parametrize(
+    "backend", ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
+
+
 # -- `atig serve` as a child process (its memory and CPU can be read from /proc) ----------
 class ServeProcess:
-    """`atig serve` on a free loopback port with a SQLite file, settings from ``env``."""
+    """`atig serve` on a free loopback port, settings from ``env``. ``db`` is a database URL
+    (any SQLAlchemy URL, e.g. the ``postgres_url`` fixture's) or the path of a SQLite file;
+    the server gets it as ATIG_DATABASE_URL, as a deployment passes it. ``log`` names a file
+    for the server's output (default: discarded)."""
 
-    def __init__(self, db_path: Path, token: str, env: dict[str, str] | None = None) -> None:
+    def __init__(self, db: Path | str, token: str, env: dict[str, str] | None = None,
+                 log: Path | None = None) -> None:
         from client.embedded import free_port
 
-        self.db_url = f"sqlite:///{db_path}"
+        self.db_url = db if isinstance(db, str) and "://" in db else f"sqlite:///{db}"
         self.token = token
-        self.env = {**os.environ, "ATIG_ADMIN_TOKEN": token, **(env or {})}
+        self.env = {**os.environ, "ATIG_ADMIN_TOKEN": token, "ATIG_DATABASE_URL": self.db_url,
+                    **(env or {})}
+        self.log = log
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen | None = None
 
-    def start(self) -> ServeProcess:
+    def start(self, timeout: float = 60.0) -> ServeProcess:
         atig = str(Path(sys.executable).with_name("atig"))
-        self.proc = subprocess.Popen([atig, "serve", "--port", str(self.port), "--database-url",
-                                      self.db_url, "--log-level", "warning"], env=self.env,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 60
+        out = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115
+        try:
+            self.proc = subprocess.Popen([atig, "serve", "--port", str(self.port),
+                                          "--log-level", "warning"], env=self.env,
+                                         stdout=out, stderr=subprocess.STDOUT if self.log
+                                         else subprocess.DEVNULL)
+        finally:
+            if self.log:
+                out.close()
+        deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError("atig serve exited at start")
+                raise RuntimeError(f"atig serve exited at start (status {self.proc.returncode})"
+                                   + (f"; its output is in {self.log}" if self.log else ""))
             try:
                 if httpx.get(f"{self.url}/api/health", timeout=1).status_code == 200:
                     return self
             except httpx.HTTPError:
                 time.sleep(0.1)
-        raise RuntimeError("atig serve did not start within 60 s")
+        raise RuntimeError(f"atig serve did not start within {timeout:.0f} s")
+
+    def schema_version(self) -> str | None:
+        """The Alembic revision the server's database is at (None: not migrated), read from
+        the database itself: proof of which database the server uses."""
+        from sqlalchemy import create_engine, inspect, text
+
+        eng = create_engine(self.db_url)
+        try:
+            with eng.connect() as c:
+                if "alembic_version" not in inspect(c).get_table_names():
+                    return None
+                return c.execute(text("SELECT version_num FROM alembic_version")).scalar()
+        finally:
+            eng.dispose()
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown code runs (a crash, an OOM kill, a pulled plug)."""
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=30)
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:

@@ -21,6 +21,7 @@ import httpx
 import numpy as np
 import pytest
 from service_helpers import (
+    BOTH_BACKENDS,
     HealthWatch,
     ServeProcess,
     in_and_out,
@@ -50,13 +51,15 @@ def shared(tmp_path_factory):
 
 
 @pytest.fixture
-def serve(tmp_path, admin_token):
-    """Start servers with given settings (environment variables); stopped at the end."""
+def serve(new_database, admin_token):
+    """Start servers with given settings (environment variables), each on a fresh database on
+    the test's backend (SQLite unless it runs on both); stopped at the end."""
     started: list[ServeProcess] = []
 
     def make(env: dict[str, str] | None = None) -> ServeProcess:
-        srv = ServeProcess(tmp_path / f"atig{len(started)}.db", admin_token, env).start()
+        srv = ServeProcess(new_database(), admin_token, env).start()
         started.append(srv)
+        assert srv.schema_version() is not None  # it migrated the database it was given
         return srv
 
     yield make
@@ -295,6 +298,7 @@ def test_training_on_an_already_complete_task_does_not_crash():
 
 
 # -- 4. cancel ------------------------------------------------------------------------------
+@BOTH_BACKENDS
 def test_a_cancel_sticks_through_the_runner_and_a_restart(serve):
     srv = serve()
     admin = srv.client()

@@ -1,15 +1,18 @@
-"""Alembic: upgrade -> downgrade -> upgrade on an empty database; models match migrations."""
+"""Alembic: upgrade -> downgrade -> upgrade on an empty database (SQLite and PostgreSQL);
+models match migrations."""
 
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
+from service_helpers import BOTH_BACKENDS
 from sqlalchemy import create_engine, inspect
 
 from server.db.models import Base
 from server.db.session import downgrade, upgrade
 
 
-def test_upgrade_downgrade_upgrade_and_models_match(tmp_path):
-    url = f"sqlite:///{tmp_path / 'm.db'}"
+@BOTH_BACKENDS
+def test_upgrade_downgrade_upgrade_and_models_match(database_url):
+    url = database_url
     upgrade(url)
     engine = create_engine(url)
     tables = set(inspect(engine).get_table_names())
@@ -21,4 +24,5 @@ def test_upgrade_downgrade_upgrade_and_models_match(tmp_path):
     with engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}),
                                 Base.metadata)
+    engine.dispose()
     assert diff == []

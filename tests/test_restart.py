@@ -3,61 +3,19 @@ iterations, restarted on the same database: the job finishes as a clean run does
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
-import httpx
-from service_helpers import run_oracles, start_job, wait_finished
+from service_helpers import BOTH_BACKENDS, ServeProcess, run_oracles, start_job, wait_finished
 from sqlalchemy import create_engine, text
 
 from client.api import AtigClient
-from client.embedded import free_port
 from server.learning.dfa import DFA, load_task
 
-ATIG = str(Path(sys.executable).with_name("atig"))
 PARAMS = {"max_steps": 60, "min_steps": 30}
 
 
-class Server:
-    def __init__(self, db_url: str, token: str) -> None:
-        self.db_url, self.token = db_url, token
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        env = {**os.environ, "ATIG_ADMIN_TOKEN": self.token}
-        self.proc = subprocess.Popen([ATIG, "serve", "--port", str(self.port), "--database-url",
-                                      self.db_url, "--log-level", "warning"], env=env,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{self.url}/api/health", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        raise RuntimeError("server did not start")
-
-    def kill(self) -> None:
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=30)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(timeout=30)
-
-
-def _run(tmp: Path, token: str, kill_when=()) -> tuple[dict, list, str]:
-    tmp.mkdir(parents=True, exist_ok=True)
-    db_url = f"sqlite:///{tmp / 'atig.db'}"
-    srv = Server(db_url, token)
+def _run(db_url: str, token: str, kill_when=()) -> tuple[dict, list, list]:
+    srv = ServeProcess(db_url, token)
     srv.start()
     kills = []
     try:
@@ -83,11 +41,12 @@ def _run(tmp: Path, token: str, kill_when=()) -> tuple[dict, list, str]:
         hyps = admin.hypotheses(job["id"])
     finally:
         srv.stop()
-    return final, kills, db_url, hyps
+    return final, kills, hyps
 
 
-def test_sigkill_at_any_phase_loses_nothing_and_asks_nothing_twice(tmp_path, admin_token):
-    clean, _, _, clean_hyps = _run(tmp_path / "clean", admin_token)
+@BOTH_BACKENDS
+def test_sigkill_at_any_phase_loses_nothing_and_asks_nothing_twice(new_database, admin_token):
+    clean, _, clean_hyps = _run(new_database(), admin_token)
     assert clean["status"] == "succeeded"
     assert clean["iteration"] >= 2, "task1 on this map takes two iterations; the test needs them"
 
@@ -97,7 +56,8 @@ def test_sigkill_at_any_phase_loses_nothing_and_asks_nothing_twice(tmp_path, adm
          and (j["success_ratio"] or 0) > 0),
         ("between iterations", lambda j: j["iteration"] >= 2 and "training" not in j["phase"]),
     ]
-    final, kills, db_url, hyps = _run(tmp_path / "killed", admin_token, kill_when)
+    db_url = new_database()
+    final, kills, hyps = _run(db_url, admin_token, kill_when)
     assert len(kills) == 3, kills
     assert final["status"] == "succeeded", final
     assert DFA.from_json(hyps[-1]["dfa"]).equivalent(load_task("task1"))
@@ -105,9 +65,13 @@ def test_sigkill_at_any_phase_loses_nothing_and_asks_nothing_twice(tmp_path, adm
     assert [h["dfa"] for h in hyps] == [h["dfa"] for h in clean_hyps]
     eng = create_engine(db_url)
     with eng.connect() as c:
-        dup = c.execute(text("SELECT COUNT(*) FROM (SELECT answer_id, start_row, start_col, "
-                             "actions, COUNT(*) n FROM demonstrations GROUP BY answer_id, "
-                             "start_row, start_col, actions HAVING n > 1)")).scalar()
-        per_answer = c.execute(text("SELECT COUNT(*) FROM (SELECT query_id, COUNT(*) n FROM "
-                                    "answers GROUP BY query_id HAVING n > 1)")).scalar()
+        # (the actions as text: PostgreSQL's json type has no equality)
+        dup = c.execute(text("SELECT COUNT(*) FROM (SELECT answer_id FROM demonstrations "
+                             "GROUP BY answer_id, start_row, start_col, CAST(actions AS TEXT) "
+                             "HAVING COUNT(*) > 1) AS d")).scalar()
+        per_answer = c.execute(text("SELECT COUNT(*) FROM (SELECT query_id FROM answers "
+                                    "GROUP BY query_id HAVING COUNT(*) > 1) AS a")).scalar()
+        demos = c.execute(text("SELECT COUNT(*) FROM demonstrations")).scalar()
+    eng.dispose()
+    assert demos > 0  # the duplicate check looked at something
     assert dup == 0 and per_answer == 0

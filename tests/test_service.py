@@ -1,4 +1,5 @@
-"""The service against a real server on loopback with a real SQLite file."""
+"""The service against a real server on loopback with a real database: a SQLite file, and
+(the tests marked BOTH_BACKENDS) a PostgreSQL database as well."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from service_helpers import run_oracles, start_job, wait_finished
+from service_helpers import BOTH_BACKENDS, run_oracles, start_job, wait_finished
 from sqlalchemy import create_engine, func, select, text
 
 from client.api import AtigClient
@@ -19,6 +20,7 @@ from server.learning.planner import plan
 from server.learning.world import GridMap
 
 
+@BOTH_BACKENDS
 def test_task1_job_answered_over_http_ends_with_the_right_dfa(live_server, admin_token):
     admin, job = start_job(live_server.url, admin_token)
     oracles, threads = run_oracles(live_server.url, job, "task1")
@@ -43,6 +45,7 @@ def test_task1_job_answered_over_http_ends_with_the_right_dfa(live_server, admin
     assert [e[0] for e in later] == [e[0] for e in events[len(events) // 2 + 1:]]
 
 
+@BOTH_BACKENDS
 def test_eight_racing_oracles_answer_every_query_exactly_once(live_server, admin_token):
     admin, job = start_job(live_server.url, admin_token, params={"max_steps": 20})
     oracles, threads = run_oracles(live_server.url, job, "task2", n=8)
@@ -55,6 +58,7 @@ def test_eight_racing_oracles_answer_every_query_exactly_once(live_server, admin
         per_query = c.execute(select(AnswerRow.query_id, func.count()).group_by(AnswerRow.query_id)).all()
         answered = c.execute(select(func.count()).select_from(Query)
                              .where(Query.status == "answered")).scalar()
+    db.dispose()
     assert all(n == 1 for _, n in per_query)
     assert len(per_query) == answered == final["questions_answered"]
     assert sum(o.answered for o in oracles) == answered  # each answer taken once, by one oracle
@@ -67,8 +71,11 @@ TABLES = ("maps", "jobs", "queries", "answers", "demonstrations", "hypotheses", 
 
 def _counts(url: str) -> dict[str, int]:
     eng = create_engine(url)
-    with eng.connect() as c:
-        return {t: c.execute(text(f"SELECT COUNT(*) FROM {t}")).scalar() for t in TABLES}
+    try:
+        with eng.connect() as c:
+            return {t: c.execute(text(f"SELECT COUNT(*) FROM {t}")).scalar() for t in TABLES}
+    finally:
+        eng.dispose()
 
 
 def _settle(url: str) -> None:
@@ -104,6 +111,7 @@ def waiting_job(live_server, admin_token):
     raise AssertionError("no non-empty membership query came")
 
 
+@BOTH_BACKENDS
 def test_bad_input_gets_a_clear_4xx_and_changes_nothing(live_server, admin_token, waiting_job):
     _admin, job, _demo, lease, world = waiting_job
     url = live_server.url
@@ -204,6 +212,7 @@ def test_bad_input_gets_a_clear_4xx_and_changes_nothing(live_server, admin_token
     assert _counts(live_server.app.state.db.url)["answers"] == after_first["answers"]
 
 
+@BOTH_BACKENDS
 def test_cancel_closes_open_queries(live_server, admin_token):
     admin, job = start_job(live_server.url, admin_token)
     demo = AtigClient(live_server.url, job["demonstrator_token"])
@@ -216,13 +225,17 @@ def test_cancel_closes_open_queries(live_server, admin_token):
     assert r.status_code == 409
 
 
-def test_lease_expires_back_to_the_pool_and_own_lease_first(tmp_path, admin_token):
+@BOTH_BACKENDS
+def test_lease_expires_back_to_the_pool_and_own_lease_first(tmp_path, admin_token, database_url,
+                                                           monkeypatch):
     from client.embedded import EmbeddedServer
     from server.settings import Settings
 
+    monkeypatch.setenv("ATIG_DATABASE_URL", database_url)
     srv = EmbeddedServer(tmp_path / "d", admin_token)
     srv.app.state.settings = Settings(data_dir=tmp_path / "d", admin_token=admin_token,
                                       lease_ttl_seconds=0.5)
+    assert srv.app.state.db.url == database_url
     with srv:
         _admin, job = start_job(srv.url, admin_token)
         a = AtigClient(srv.url, job["demonstrator_token"], demonstrator="a")
