@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -25,8 +26,19 @@ class Settings(BaseSettings):
     lease_ttl_seconds: float = Field(300.0, gt=0)
     max_long_poll_seconds: float = Field(60.0, ge=0)
     cors_origins: list[str] = Field(default_factory=list)
-    #: run the background job runner in this process
+    #: who runs job steps: ``inprocess`` (this process; the embedded default, any database) or
+    #: ``procrastinate`` (``atig worker`` processes over PostgreSQL; ``atig serve`` only serves)
+    executor: Literal["inprocess", "procrastinate"] = "inprocess"
+    #: run the in-process executor in this process (off: jobs wait, e.g. for tests)
     run_jobs: bool = True
+    #: a worker's heartbeat; a worker silent for ``worker_stalled_seconds`` is taken for dead
+    #: and its running step goes back to the queue for another worker
+    worker_heartbeat_seconds: float = Field(2.0, gt=0)
+    worker_stalled_seconds: float = Field(10.0, gt=0)
+    #: how often a worker looks for stalled steps and for jobs with work but no step queued
+    worker_sweep_seconds: float = Field(5.0, gt=0)
+    #: a worker lowers its CPU priority by this much (learning yields to request handling)
+    worker_nice: int = Field(5, ge=0, le=19)
     torch_threads: int = Field(1, ge=1)
 
     # -- limits: what one request, one demonstration and one learning step may cost ---------

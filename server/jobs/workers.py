@@ -1,0 +1,264 @@
+"""Job steps on Procrastinate workers over PostgreSQL: the web tier only serves and enqueues.
+
+Each step of a job is one Procrastinate job of the task :data:`TASK`, locked by the job's id
+(``lock``: steps of one job never overlap, whichever worker takes them; ``queueing_lock``: at
+most one waiting in the queue, however many answers arrive meanwhile). A new job, an answer or
+a cancel enqueues a step (:class:`QueueDispatcher`, in each web process); ``atig worker``
+processes take them (:func:`run_worker`), on any number of machines.
+
+A worker's maintenance loop (every ``worker_sweep_seconds``) keeps that honest without a
+person: steps of workers whose heartbeat stopped (a SIGKILL, a lost machine) go back to the
+queue and another worker takes them — the step restores the job from what is stored, and
+training resumes from its last checkpoint; a job with work to do and no step queued or
+running (its enqueue was lost with the process that stored its answer) gets one; and a step
+whose job was cancelled elsewhere is stopped within a second. Open queries that a step
+changed are announced with ``NOTIFY atig_queries`` so that long polls in every web process
+wake at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import socket
+from collections.abc import Iterator
+
+import procrastinate
+from procrastinate.exceptions import AlreadyEnqueued
+from procrastinate.jobs import Status
+from sqlalchemy import func, or_, select, text
+from sqlalchemy.engine import make_url
+
+from ..db.models import AnswerRow, Job
+from ..db.session import Database
+from ..settings import Settings
+from .budget import StepBudget, StepGuard
+from .state import UNFINISHED
+from .steps import JobSteps
+
+log = logging.getLogger("atig.workers")
+TASK = "atig.advance_job"
+QUEUE = "atig-jobs"
+CHANNEL = "atig_queries"
+#: the advisory lock held while a process creates or upgrades the queue's schema
+SCHEMA_LOCK = 0x61746967  # "atig"
+
+
+def libpq_url(database_url: str) -> str:
+    """The libpq form of a SQLAlchemy PostgreSQL URL (``postgresql+psycopg://`` -> ``postgresql://``)."""
+    url = make_url(database_url)
+    if url.get_backend_name() != "postgresql":
+        raise ValueError("the Procrastinate executor needs a PostgreSQL database "
+                         f"(ATIG_DATABASE_URL is {url.get_backend_name()})")
+    return url.set(drivername="postgresql").render_as_string(hide_password=False)
+
+
+def make_queue(database_url: str, *, sync: bool) -> procrastinate.App:
+    """The Procrastinate app with the one task, over a sync connector (web processes: they
+    enqueue from request threads) or an async one (workers)."""
+    conninfo = libpq_url(database_url)
+    connector = (procrastinate.SyncPsycopgConnector(conninfo=conninfo) if sync
+                 else procrastinate.PsycopgConnector(conninfo=conninfo))
+    app = procrastinate.App(connector=connector)
+
+    @app.task(name=TASK, queue=QUEUE, pass_context=True)
+    def advance_job(context: procrastinate.JobContext, job_id: str) -> None:
+        steps: JobSteps = context.additional_context["steps"]
+        outcome = steps.advance(job_id)
+        log.info("job %s: step done (%s)", job_id, outcome)
+
+    return app
+
+
+def ensure_queue_schema(db: Database) -> None:
+    """Create Procrastinate's tables once (under an advisory lock: several processes may start
+    at the same moment)."""
+    with db.engine.connect() as c:
+        c.execute(text("SELECT pg_advisory_lock(:k)"), {"k": SCHEMA_LOCK})
+        try:
+            if c.scalar(text("SELECT to_regclass('procrastinate_jobs')")) is None:
+                app = make_queue(db.url, sync=True)
+                with app.open():
+                    app.schema_manager.apply_schema()
+                log.info("created the job queue's tables")
+        finally:
+            c.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": SCHEMA_LOCK})
+            c.commit()
+
+
+def _defer(app: procrastinate.App, job_id: str) -> None:
+    with contextlib.suppress(AlreadyEnqueued):  # one is waiting already: it will see this too
+        app.configure_task(TASK, lock=job_id, queueing_lock=job_id).defer(job_id=job_id)
+
+
+async def _defer_async(app: procrastinate.App, job_id: str) -> None:
+    with contextlib.suppress(AlreadyEnqueued):
+        await app.configure_task(TASK, lock=job_id, queueing_lock=job_id).defer_async(job_id=job_id)
+
+
+class QueueDispatcher:
+    """The web tier's side: enqueue a step when something happened to a job, and wake long
+    polls when a worker announces that a job's open queries changed. Same interface as the
+    in-process :class:`~server.jobs.runner.JobRunner`."""
+
+    def __init__(self, db: Database) -> None:
+        self.db = db
+        self.app = make_queue(db.url, sync=True)
+        self._queries: dict[str, asyncio.Event] = {}
+        self._listener: asyncio.Task | None = None
+        self._stack = contextlib.ExitStack()
+
+    async def start(self) -> None:
+        await asyncio.to_thread(ensure_queue_schema, self.db)
+        self._stack.enter_context(self.app.open())
+        self._listener = asyncio.create_task(self._listen(), name="atig-listen")
+
+    async def stop(self) -> None:
+        if self._listener is not None:
+            self._listener.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._listener
+        self._stack.close()
+
+    def submit(self, job_id: str) -> None:
+        _defer(self.app, job_id)
+
+    notify_answer = submit
+
+    def notify_cancel(self, job_id: str) -> None:
+        # the cancel is stored already; a worker running a step of it stops within a sweep
+        _defer(self.app, job_id)
+
+    def queries_event(self, job_id: str) -> asyncio.Event:
+        return self._queries.setdefault(job_id, asyncio.Event())
+
+    def _queries_changed(self, job_id: str) -> None:
+        ev = self._queries.pop(job_id, None)
+        if ev is not None:
+            ev.set()
+
+    async def _listen(self) -> None:
+        import psycopg
+
+        while True:
+            try:
+                async with await psycopg.AsyncConnection.connect(libpq_url(self.db.url),
+                                                                 autocommit=True) as conn:
+                    await conn.execute(f"LISTEN {CHANNEL}")
+                    for job_id in list(self._queries):  # missed while reconnecting: look again
+                        self._queries_changed(job_id)
+                    async for note in conn.notifies():
+                        self._queries_changed(note.payload)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # the database restarted, most likely: listen again
+                log.warning("listening for query changes failed (%s); retrying", exc)
+                await asyncio.sleep(1.0)
+
+
+def announce_queries(db: Database, job_id: str) -> None:
+    with db.engine.begin() as c:
+        c.execute(text("SELECT pg_notify(:ch, :job)"), {"ch": CHANNEL, "job": job_id})
+
+
+# -- the worker process -----------------------------------------------------------------------
+def _orphans(db: Database) -> list[str]:
+    """Unfinished jobs with something to do — never started, a step cut short, or answers
+    not acted on — and no step queued or running for them."""
+    with db.session() as s:
+        newest = (select(func.max(AnswerRow.id)).where(AnswerRow.job_id == Job.id)
+                  .scalar_subquery())
+        pending = text("EXISTS (SELECT 1 FROM procrastinate_jobs p WHERE p.lock = jobs.id "
+                       "AND p.status IN ('todo', 'doing'))")
+        return list(s.scalars(select(Job.id).where(
+            Job.status.in_(UNFINISHED),
+            or_(Job.status.in_(("queued", "running")), newest > func.coalesce(Job.answers_seen, 0)),
+            ~pending)))
+
+
+def _ended(db: Database, job_ids: list[str]) -> list[str]:
+    if not job_ids:
+        return []
+    with db.session() as s:
+        still = set(s.scalars(select(Job.id).where(Job.id.in_(job_ids),
+                                                   Job.status.in_(UNFINISHED))))
+    return [j for j in job_ids if j not in still]
+
+
+async def _maintain(app: procrastinate.App, db: Database, steps: JobSteps,
+                    settings: Settings) -> None:
+    sweep_every = max(1, round(settings.worker_sweep_seconds))
+    tick = 0
+    while True:
+        try:
+            for job_id in await asyncio.to_thread(_ended, db, steps.active()):
+                log.info("job %s ended elsewhere: stopping its step", job_id)
+                steps.cancel(job_id)
+            if tick % sweep_every == 0:
+                await _requeue_stalled(app, settings)
+                for job_id in await asyncio.to_thread(_orphans, db):
+                    log.info("job %s has work and no step: enqueuing one", job_id)
+                    await _defer_async(app, job_id)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("worker maintenance failed; trying again")
+        tick += 1
+        await asyncio.sleep(1.0)
+
+
+async def _requeue_stalled(app: procrastinate.App, settings: Settings) -> None:
+    stalled = await app.job_manager.get_stalled_jobs(
+        task_name=TASK, seconds_since_heartbeat=settings.worker_stalled_seconds)
+    for job in stalled:
+        log.warning("step %s of job %s stalled (its worker stopped): retrying it", job.id,
+                    job.lock)
+        try:
+            await app.job_manager.retry_job(job)
+        except Exception:  # another step of the job is queued already: that one will do
+            await app.job_manager.finish_job_by_id_async(job.id, status=Status.FAILED,
+                                                         delete_job=False)
+
+
+@contextlib.contextmanager
+def _lower_priority(nice: int) -> Iterator[None]:
+    """Background learning yields the CPU to request handling on a shared machine."""
+    if nice:
+        with contextlib.suppress(OSError):
+            os.nice(nice)
+    yield
+
+
+def run_worker(settings: Settings, name: str | None = None) -> None:
+    """Run job steps until interrupted (SIGINT/SIGTERM finish the running step first)."""
+    db = Database(settings.resolved_database_url())
+    db.migrate()
+    ensure_queue_schema(db)
+    budget = StepBudget(seconds=settings.step_time_budget_s,
+                        memory_bytes=int(settings.step_memory_budget_mb * 2**20))
+    steps = JobSteps(db, StepGuard(budget),
+                     on_queries_changed=lambda job_id: announce_queries(db, job_id))
+    app = make_queue(db.url, sync=False)
+    name = name or f"{socket.gethostname()}-{os.getpid()}"
+
+    async def main() -> None:
+        async with app.open_async():
+            upkeep = asyncio.create_task(_maintain(app, db, steps, settings))
+            try:
+                await app.run_worker_async(
+                    queues=[QUEUE], name=name, concurrency=1, wait=True,
+                    additional_context={"steps": steps},
+                    update_heartbeat_interval=settings.worker_heartbeat_seconds,
+                    stalled_worker_timeout=settings.worker_stalled_seconds,
+                    delete_jobs="successful")
+            finally:
+                upkeep.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await upkeep
+                steps.guard.stop()
+
+    with _lower_priority(settings.worker_nice):
+        log.info("worker %s: taking job steps from %s", name, make_url(db.url).render_as_string())
+        asyncio.run(main())
