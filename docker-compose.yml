@@ -1,10 +1,19 @@
-# A team installation: the ATIG-DIRL server with PostgreSQL.
-# Set ATIG_ADMIN_TOKEN (and POSTGRES_PASSWORD) in the environment or an .env file.
+# A team installation: PostgreSQL, the ATIG-DIRL web server (it serves and enqueues job steps,
+# ATIG_EXECUTOR=procrastinate) and two workers that run the job steps (`atig worker`).
+# Set ATIG_ADMIN_TOKEN (and POSTGRES_PASSWORD) in the environment or an .env file, then
+#   docker compose up -d --build                  # more workers: --scale worker=4
 name: atig
+
+x-atig-image: &atig-image
+  build: .
+  image: atig-dirl:local
+
+x-atig-database: &atig-database
+  ATIG_DATABASE_URL: postgresql+psycopg://atig:${POSTGRES_PASSWORD:-atig}@db:5432/atig
 
 services:
   db:
-    image: postgres:16
+    image: postgres:15
     environment:
       POSTGRES_USER: atig
       POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-atig}
@@ -19,12 +28,14 @@ services:
     restart: unless-stopped
 
   server:
-    build: .
+    <<: *atig-image
+    command: ["atig", "serve", "--host", "0.0.0.0", "--port", "8000"]
     depends_on:
       db:
         condition: service_healthy
     environment:
-      ATIG_DATABASE_URL: postgresql+psycopg://atig:${POSTGRES_PASSWORD:-atig}@db:5432/atig
+      <<: *atig-database
+      ATIG_EXECUTOR: procrastinate
       ATIG_ADMIN_TOKEN: ${ATIG_ADMIN_TOKEN:?set ATIG_ADMIN_TOKEN}
     ports:
       - "8000:8000"
@@ -36,6 +47,28 @@ services:
       timeout: 5s
       retries: 12
       start_period: 30s
+    restart: unless-stopped
+
+  worker:
+    <<: *atig-image
+    command: ["atig", "worker"]
+    deploy:
+      replicas: 2
+    depends_on:
+      db:
+        condition: service_healthy
+    environment:
+      <<: *atig-database
+    # A worker serves no port: the container lives as long as `atig worker` (its PID 1) does,
+    # and this checks that the database it takes job steps from answers from here.
+    healthcheck:
+      test: ["CMD", "python", "-c", "import os, sqlalchemy as sa; e = sa.create_engine(os.environ['ATIG_DATABASE_URL'], connect_args={'connect_timeout': 3}); c = e.connect(); c.execute(sa.text('SELECT 1')); c.close()"]
+      interval: 15s
+      timeout: 10s
+      retries: 5
+      start_period: 30s
+    # SIGTERM first: a worker stops taking steps and finishes the one it runs
+    stop_grace_period: 60s
     restart: unless-stopped
 
 volumes:

@@ -91,3 +91,44 @@ def test_with_atig_require_postgres_a_missing_server_fails_them():
     assert "1 error" in r.stdout or "1 failed" in r.stdout, r.stdout[-2000:]
     assert "ATIG_REQUIRE_POSTGRES=1 but PGHOST is not set" in r.stdout, r.stdout[-2000:]
     assert "skipped" not in r.stdout
+
+
+# -- docker-compose.yml: the team install (scripts/test.sh validates it against the spec) -------
+def _compose() -> dict:
+    import yaml
+
+    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+def test_compose_runs_postgres_a_serving_web_process_and_two_workers_on_one_database():
+    services = _compose()["services"]
+    db, server = services["db"], services["server"]
+    assert db["image"] == "postgres:15" and "pg_isready" in " ".join(db["healthcheck"]["test"])
+    workers = {n: s for n, s in services.items() if s.get("command", [])[:2] == ["atig", "worker"]}
+    assert sum(s.get("deploy", {}).get("replicas", 1) for s in workers.values()) >= 2, workers
+    url = server["environment"]["ATIG_DATABASE_URL"]
+    assert url.startswith("postgresql+psycopg://") and "@db:5432/" in url
+    assert server["environment"]["ATIG_EXECUTOR"] == "procrastinate"
+    assert server["command"][:2] == ["atig", "serve"]
+    for name, s in [("server", server), *workers.items()]:
+        assert s["environment"]["ATIG_DATABASE_URL"] == url, name
+        assert s["depends_on"]["db"]["condition"] == "service_healthy", name
+        assert s["healthcheck"]["test"][0] in ("CMD", "CMD-SHELL"), name
+        assert s["image"] == server["image"], name  # one image, built once
+
+
+def _worker_healthcheck(url: str) -> int:
+    worker = next(s for s in _compose()["services"].values()
+                  if s.get("command", [])[:2] == ["atig", "worker"])
+    cmd = worker["healthcheck"]["test"]
+    assert cmd[:2] == ["CMD", "python"]
+    env = {**os.environ, "ATIG_DATABASE_URL": url}
+    return subprocess.run([sys.executable, *cmd[2:]], env=env, capture_output=True,
+                          timeout=60).returncode
+
+
+@pytest.mark.postgres
+def test_the_worker_healthcheck_passes_on_its_database_and_fails_without_it(postgres_url):
+    assert _worker_healthcheck(postgres_url) == 0
+    gone = make_url(postgres_url).set(database="atig_no_such_database")
+    assert _worker_healthcheck(gone.render_as_string(hide_password=False)) != 0
