@@ -1,0 +1,157 @@
+"""Job steps on Procrastinate workers over a real PostgreSQL: `atig serve` processes only serve
+and enqueue, `atig worker` processes run the steps. A worker SIGKILLed mid-training is replaced
+by another; two web processes with demonstrators racing on them answer each query once."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from service_helpers import ServeProcess, run_oracles, start_job, wait_finished
+from sqlalchemy import create_engine, text
+
+from client.api import AtigClient
+from client.oracle import ScriptedOracle
+from server.learning.dfa import DFA, load_task
+
+pytestmark = pytest.mark.postgres
+
+#: quick failure detection for the tests (the defaults are 2 s / 10 s / 5 s)
+FAST_FAILOVER = {"ATIG_WORKER_HEARTBEAT_SECONDS": "0.5", "ATIG_WORKER_STALLED_SECONDS": "3",
+                 "ATIG_WORKER_SWEEP_SECONDS": "1"}
+QUEUED = {"ATIG_EXECUTOR": "procrastinate"}
+PARAMS = {"max_steps": 60, "min_steps": 30}
+
+
+class WorkerProcess:
+    """`atig worker` on ``db_url``; its log goes to ``log``."""
+
+    def __init__(self, db_url: str, name: str, log: Path) -> None:
+        self.name = name
+        self.log = log
+        self.env = {**os.environ, "ATIG_DATABASE_URL": db_url, **FAST_FAILOVER}
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> WorkerProcess:
+        atig = str(Path(sys.executable).with_name("atig"))
+        with open(self.log, "ab") as out:
+            self.proc = subprocess.Popen([atig, "worker", "--name", self.name], env=self.env,
+                                         stdout=out, stderr=subprocess.STDOUT)
+        return self
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=30)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=30)
+
+
+def _scalar(db_url: str, sql: str, **params):
+    eng = create_engine(db_url)
+    try:
+        with eng.connect() as c:
+            return c.execute(text(sql), params).scalar()
+    finally:
+        eng.dispose()
+
+
+def _each_query_answered_once(db_url: str) -> None:
+    twice = _scalar(db_url, "SELECT COUNT(*) FROM (SELECT query_id FROM answers GROUP BY "
+                    "query_id HAVING COUNT(*) > 1) AS a")
+    same_key = _scalar(db_url, "SELECT COUNT(*) FROM (SELECT job_id, key FROM queries GROUP BY "
+                       "job_id, key HAVING COUNT(*) > 1) AS q")
+    answers = _scalar(db_url, "SELECT COUNT(*) FROM answers")
+    assert answers > 0  # the checks looked at something
+    assert twice == 0 and same_key == 0
+
+
+def test_a_worker_killed_mid_training_is_replaced_and_nothing_is_asked_twice(
+        postgres_url, admin_token, tmp_path):
+    srv = ServeProcess(postgres_url, admin_token, env=QUEUED, log=tmp_path / "serve.log").start()
+    workers = {n: WorkerProcess(postgres_url, n, tmp_path / f"{n}.log").start()
+               for n in ("w1", "w2")}
+    try:
+        admin, job = start_job(srv.url, admin_token, params=PARAMS)
+        _, threads = run_oracles(srv.url, job, "task1", retry_for=120.0)
+        # wait until a worker trains the job's reward, then SIGKILL the one that does
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            j = admin.job(job["id"])
+            assert j["status"] not in ("succeeded", "failed", "cancelled"), j
+            if "training" in j["phase"] and (j["success_ratio"] or 0) > 0:
+                step = _scalar(postgres_url, "SELECT id FROM procrastinate_jobs WHERE lock = :job "
+                               "AND status = 'doing'", job=job["id"])
+                holder = next((n for n, w in workers.items() if step is not None
+                               and f"advance_job[{step}]" in w.log.read_text()), None)
+                if holder is not None:
+                    break
+            time.sleep(0.05)
+        else:
+            pytest.fail("the job never trained")
+        answered_at_kill = j["questions_answered"]
+        workers[holder].kill()
+        final = wait_finished(admin, job["id"], timeout=300)
+        for t in threads:
+            t.join(timeout=30)
+        hyps = admin.hypotheses(job["id"])
+        events = [kind_data for _, kind, kind_data in admin.events(job["id"]) if kind == "status"]
+    finally:
+        for w in workers.values():
+            w.stop()
+        srv.stop()
+    assert final["status"] == "succeeded", final
+    assert DFA.from_json(hyps[-1]["dfa"]).equivalent(load_task("task1"))
+    assert final["questions_answered"] >= answered_at_kill
+    # the other worker took the step over: it restored the job from what was stored
+    assert any('"resuming"' in e for e in events), events
+    _each_query_answered_once(postgres_url)
+
+
+def test_two_web_processes_and_racing_demonstrators_answer_each_query_once(
+        postgres_url, admin_token, tmp_path):
+    web = [ServeProcess(postgres_url, admin_token, env=QUEUED, log=tmp_path / f"serve{i}.log").start()
+           for i in range(2)]
+    worker = WorkerProcess(postgres_url, "w", tmp_path / "w.log").start()
+    try:
+        admin, job = start_job(web[0].url, admin_token, params=PARAMS)
+        oracles, threads = [], []
+        for i in range(4):  # two demonstrators on each web process, racing for the same queries
+            client = AtigClient(web[i % 2].url, job["demonstrator_token"], retry_for=120.0,
+                                demonstrator=f"oracle-{i}")
+            o = ScriptedOracle(client, job["id"], load_task("task1"), seed=0)
+            t = threading.Thread(target=o.run, kwargs={"poll": 0.5}, daemon=True)
+            t.start()
+            oracles.append(o)
+            threads.append(t)
+        final = wait_finished(AtigClient(web[1].url, admin_token), job["id"], timeout=300)
+        for t in threads:
+            t.join(timeout=30)
+        # the other web process streams the job's events too (read from the database)
+        kinds = [kind for _, kind, _ in AtigClient(web[1].url, admin_token).events(job["id"])]
+        hyps = admin.hypotheses(job["id"])
+    finally:
+        worker.stop()
+        for w in web:
+            w.stop()
+    assert final["status"] == "succeeded", final
+    assert DFA.from_json(hyps[-1]["dfa"]).equivalent(load_task("task1"))
+    assert "finished" in kinds and "query" in kinds
+    # both web processes took answers (the race was real), and the server counted each once
+    by_process = [oracles[0].answered + oracles[2].answered, oracles[1].answered + oracles[3].answered]
+    assert min(by_process) > 0, by_process
+    assert sum(by_process) == _scalar(postgres_url, "SELECT COUNT(*) FROM answers")
+    _each_query_answered_once(postgres_url)
