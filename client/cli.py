@@ -1,4 +1,4 @@
-"""The `atig` command line: serve, run (the main job, embedded), oracle, jobs, reproduce."""
+"""The `atig` command line: serve, worker, run (the main job, embedded), oracle, jobs, reproduce."""
 
 from __future__ import annotations
 
@@ -43,6 +43,29 @@ def cmd_serve(args: argparse.Namespace) -> int:
     # open event streams would otherwise hold a SIGTERM off for as long as they stay open
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
                 timeout_graceful_shutdown=5)
+    return 0
+
+
+# -- worker ----------------------------------------------------------------------------------------
+def cmd_worker(args: argparse.Namespace) -> int:
+    import logging
+
+    from server.jobs.workers import run_worker
+    from server.settings import Settings
+
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    overrides = {"executor": "procrastinate"}
+    if args.database_url:
+        overrides["database_url"] = args.database_url
+    settings = Settings(**overrides)
+    try:
+        run_worker(settings, name=args.name)
+    except ValueError as exc:  # not a PostgreSQL database
+        console.print(f"[red]{exc}[/]")
+        return 2
+    except KeyboardInterrupt:
+        pass
     return 0
 
 
@@ -242,6 +265,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="SQLAlchemy URL (default: ATIG_DATABASE_URL, else a SQLite file)")
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("worker", help="run job steps from the queue (PostgreSQL; with "
+                       "ATIG_EXECUTOR=procrastinate servers)")
+    p.add_argument("--database-url", default=None,
+                   help="SQLAlchemy URL of the PostgreSQL database (default: ATIG_DATABASE_URL)")
+    p.add_argument("--name", default=None, help="the worker's name in logs (default host-pid)")
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=cmd_worker)
 
     p = sub.add_parser("run", help="the main job, embedded: server, job and scripted oracle")
     p.add_argument("--task", default="task3", help="task1, task2, task3 or a task file")

@@ -23,6 +23,7 @@ from .api.streams import EventHub
 from .db.session import Database
 from .jobs.budget import StepBudget
 from .jobs.runner import JobRunner
+from .jobs.workers import QueueDispatcher
 from .settings import Settings, get_settings
 
 log = logging.getLogger("atig")
@@ -45,7 +46,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         live: Settings = app.state.settings
         budget = StepBudget(seconds=live.step_time_budget_s,
                             memory_bytes=int(live.step_memory_budget_mb * 2**20))
-        runner = JobRunner(db, budget) if live.run_jobs else None
+        runner: JobRunner | QueueDispatcher | None
+        if live.executor == "procrastinate":
+            runner = QueueDispatcher(db)  # steps run in `atig worker` processes
+        else:
+            runner = JobRunner(db, budget) if live.run_jobs else None
         app.state.runner = runner
         if runner is not None:
             await runner.start()
