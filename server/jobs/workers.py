@@ -231,8 +231,9 @@ def _lower_priority(nice: int) -> Iterator[None]:
     yield
 
 
-def run_worker(settings: Settings, name: str | None = None) -> None:
-    """Run job steps until interrupted (SIGINT/SIGTERM finish the running step first)."""
+def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1) -> None:
+    """Run job steps until interrupted (SIGINT/SIGTERM finish the running step first),
+    ``concurrency`` at a time (each in its own thread; torch uses one thread each)."""
     db = Database(settings.resolved_database_url())
     db.migrate()
     ensure_queue_schema(db)
@@ -248,7 +249,7 @@ def run_worker(settings: Settings, name: str | None = None) -> None:
             upkeep = asyncio.create_task(_maintain(app, db, steps, settings))
             try:
                 await app.run_worker_async(
-                    queues=[QUEUE], name=name, concurrency=1, wait=True,
+                    queues=[QUEUE], name=name, concurrency=concurrency, wait=True,
                     additional_context={"steps": steps},
                     update_heartbeat_interval=settings.worker_heartbeat_seconds,
                     stalled_worker_timeout=settings.worker_stalled_seconds,
