@@ -67,26 +67,35 @@ def test_the_url_comes_from_the_pg_variables(monkeypatch):
     assert url.query == {"host": "/var/run/postgresql", "port": "6543"}
 
 
-def _probe(require: str | None) -> subprocess.CompletedProcess:
-    """Run one PostgreSQL test in a child pytest with no PG* variables at all."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PG")}
-    env.pop("ATIG_REQUIRE_POSTGRES", None)
-    if require is not None:
-        env["ATIG_REQUIRE_POSTGRES"] = require
+@pytest.fixture(scope="module")
+def probes() -> dict[str | None, subprocess.CompletedProcess]:
+    """One PostgreSQL test run in child pytests with no PG* variables at all, without and
+    with ATIG_REQUIRE_POSTGRES=1 (side by side: each pays pytest's start-up)."""
     test = f"{Path(__file__).name}::test_each_database_is_fresh_empty_and_its_own"
-    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-rsf", "-p", "no:cacheprovider",
-                           test], cwd=ROOT / "tests", env=env, capture_output=True, text=True,
-                          timeout=120)
+    running = {}
+    for require in (None, "1"):
+        env = {k: v for k, v in os.environ.items()
+               if not k.startswith("PG") and k != "ATIG_REQUIRE_POSTGRES"}
+        if require is not None:
+            env["ATIG_REQUIRE_POSTGRES"] = require
+        running[require] = subprocess.Popen(
+            [sys.executable, "-m", "pytest", "-q", "-rsf", "-p", "no:cacheprovider", test],
+            cwd=ROOT / "tests", env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    done = {}
+    for require, proc in running.items():
+        out, _ = proc.communicate(timeout=120)
+        done[require] = subprocess.CompletedProcess(proc.args, proc.returncode, out)
+    return done
 
 
-def test_without_postgresql_the_tests_skip_and_say_why():
-    r = _probe(None)
+def test_without_postgresql_the_tests_skip_and_say_why(probes):
+    r = probes[None]
     assert r.returncode == 0, r.stdout[-2000:]
     assert "1 skipped" in r.stdout and "PGHOST is not set" in r.stdout, r.stdout[-2000:]
 
 
-def test_with_atig_require_postgres_a_missing_server_fails_them():
-    r = _probe("1")
+def test_with_atig_require_postgres_a_missing_server_fails_them(probes):
+    r = probes["1"]
     assert r.returncode == 1, r.stdout[-2000:]
     assert "1 error" in r.stdout or "1 failed" in r.stdout, r.stdout[-2000:]
     assert "ATIG_REQUIRE_POSTGRES=1 but PGHOST is not set" in r.stdout, r.stdout[-2000:]
