@@ -104,6 +104,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             detail = f"request body is over the {app.state.settings.max_body_bytes}-byte limit"
         return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=headers)
 
+    from .api.errors import install as install_domain_errors
+    install_domain_errors(app)  # each domain error as its HTTP status
     app.include_router(maps.router)
     app.include_router(jobs.router)
     app.include_router(jobs.defaults_router)

@@ -1,23 +1,37 @@
-"""Shared request helpers: the database, the runner, 404s, path and id types."""
+"""Shared request dependencies: the database, the settings, the runner, the caller, and the
+path and id types. ``XDep`` names are ``Annotated`` types a route parameter takes as is."""
 
 from __future__ import annotations
 
-from typing import Annotated
+import asyncio
+from typing import Annotated, Protocol
 
-import numpy as np
-from fastapi import HTTPException, Path, Request, status
+from fastapi import Depends, Path, Request
 
-from ..db.models import Job, MapRow
 from ..db.session import Database
-from ..jobs.runner import JobRunner
-from ..learning.world import GridMap
 from ..settings import Settings
+from .auth import Principal, principal
 
 #: the largest integer a database column holds (ids, iterations); larger ones are refused
 MAX_DB_INT = 2**63 - 1
 ID_PATTERN = r"^[0-9A-Za-z_-]{1,64}$"
 #: a job's, a map's or a query's id as it appears in a path
 IdPath = Annotated[str, Path(min_length=1, max_length=64, pattern=ID_PATTERN)]
+
+
+class Runner(Protocol):
+    """What the routes ask of whatever runs job steps (``app.state.runner``): the in-process
+    ``JobRunner``, or the dispatcher that queues steps for workers."""
+
+    def submit(self, job_id: str) -> None: ...
+
+    def notify_answer(self, job_id: str) -> None: ...
+
+    def notify_cancel(self, job_id: str) -> None: ...
+
+    def queries_event(self, job_id: str) -> asyncio.Event:
+        """Set when the job's open queries change (a long poll waits on it)."""
+        ...
 
 
 def settings_of(request: Request) -> Settings:
@@ -28,23 +42,13 @@ def db_of(request: Request) -> Database:
     return request.app.state.db
 
 
-def runner_of(request: Request) -> JobRunner | None:
+def runner_of(request: Request) -> Runner | None:
     return request.app.state.runner
 
 
-def get_job(s, job_id: str) -> Job:
-    job = s.get(Job, job_id)
-    if job is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id!r}")
-    return job
-
-
-def get_map(s, map_id: str) -> MapRow:
-    m = s.get(MapRow, map_id)
-    if m is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no map {map_id!r}")
-    return m
-
-
-def world_of(m: MapRow) -> GridMap:
-    return GridMap(np.asarray(m.grid), slip=m.slip)
+SettingsDep = Annotated[Settings, Depends(settings_of)]
+DbDep = Annotated[Database, Depends(db_of)]
+#: None where this process runs no jobs
+RunnerDep = Annotated[Runner | None, Depends(runner_of)]
+#: who calls: the admin or a job's demonstrator token (401 without a known token)
+CallerDep = Annotated[Principal, Depends(principal)]

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException, Request, status
+from fastapi import APIRouter, status
 from sqlalchemy import select
 
 from ..db.models import Job, MapRow
+from ..errors import Forbidden, Invalid
+from ..jobs.service import get_map
 from ..learning.mapgen import GenerationError, generate_map
 from ..learning.world import OBJECTS, REGION_NAMES, GridMap
-from .auth import Principal, principal
-from .deps import IdPath, db_of, get_map
+from .deps import CallerDep, DbDep, IdPath
 from .schemas import ERRORS, MapCreate, MapOut
 
 router = APIRouter(prefix="/api/maps", tags=["maps"], responses=ERRORS)
@@ -26,19 +27,19 @@ def map_out(m: MapRow) -> MapOut:
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=MapOut,
              summary="Generate a map from a seed, or upload a grid")
-def create_map(body: MapCreate, request: Request, who: Principal = Depends(principal)) -> MapOut:
+def create_map(body: MapCreate, who: CallerDep, db: DbDep) -> MapOut:
     who.require_admin()
     if body.generate is not None:
         g = body.generate
         try:
             world = generate_map(g.height, g.width, g.seed, slip=body.slip)
         except (ValueError, GenerationError) as exc:
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+            raise Invalid(str(exc)) from None
         seed = g.seed
     else:
         world = GridMap(np.asarray(body.grid, dtype=np.int64), slip=body.slip)
         seed = None
-    with db_of(request).session() as s:
+    with db.session() as s:
         row = MapRow(height=world.height, width=world.width, grid=world.to_lists(),
                      slip=body.slip, seed=seed)
         s.add(row)
@@ -47,17 +48,17 @@ def create_map(body: MapCreate, request: Request, who: Principal = Depends(princ
 
 
 @router.get("", response_model=list[MapOut], summary="All maps")
-def list_maps(request: Request, who: Principal = Depends(principal)) -> list[MapOut]:
+def list_maps(who: CallerDep, db: DbDep) -> list[MapOut]:
     who.require_admin()
-    with db_of(request).session() as s:
+    with db.session() as s:
         return [map_out(m) for m in s.scalars(select(MapRow).order_by(MapRow.created_at))]
 
 
 @router.get("/{map_id}", response_model=MapOut, summary="One map with its region labels")
-def read_map(map_id: IdPath, request: Request, who: Principal = Depends(principal)) -> MapOut:
-    with db_of(request).session() as s:
+def read_map(map_id: IdPath, who: CallerDep, db: DbDep) -> MapOut:
+    with db.session() as s:
         if not who.admin:
             job = s.get(Job, who.job_id)
             if job is None or job.map_id != map_id:
-                raise HTTPException(status.HTTP_403_FORBIDDEN, "this token is for another job")
+                raise Forbidden("this token is for another job")
         return map_out(get_map(s, map_id))

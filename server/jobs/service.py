@@ -1,0 +1,241 @@
+"""Jobs as the API offers them: create, read, list, cancel, and what a job has produced
+(queries, demonstrations, hypotheses, its model, evaluations on other maps).
+
+Functions take the database and plain arguments and raise :mod:`server.errors`; the routers
+in ``server.api.jobs`` only parse, call these and shape the answer.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEvent, MapRow, ModelRow
+from ..db.models import Query as QueryRow
+from ..db.session import Database
+from ..errors import Conflict, Invalid, NotFound
+from ..learning.atig import memory_for
+from ..learning.dfa import DFA
+from ..learning.effort import Effort
+from ..learning.evaluate import policy_on, score, task_judge
+from ..learning.mapgen import generate_map
+from ..learning.training import TrainingState
+from ..learning.world import GridMap
+from .runner import cancel_job
+from .state import job_effort, params_from_job
+
+#: given a new job's id: the demonstrator token to hand out, and the digest stored for it
+TokenIssuer = Callable[[str], tuple[str, str]]
+
+
+# -- lookups ---------------------------------------------------------------------------------
+def get_job(s: Session, job_id: str) -> Job:
+    job = s.get(Job, job_id)
+    if job is None:
+        raise NotFound(f"no job {job_id!r}")
+    return job
+
+
+def get_map(s: Session, map_id: str) -> MapRow:
+    m = s.get(MapRow, map_id)
+    if m is None:
+        raise NotFound(f"no map {map_id!r}")
+    return m
+
+
+def world_of(m: MapRow) -> GridMap:
+    return GridMap(np.asarray(m.grid), slip=m.slip)
+
+
+def require_job(db: Database, job_id: str) -> None:
+    """NotFound unless the job exists."""
+    with db.session() as s:
+        get_job(s, job_id)
+
+
+# -- jobs ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class JobView:
+    """A job with what is counted from its queries and answers."""
+
+    job: Job
+    questions_asked: int
+    questions_answered: int
+    effort: Effort
+
+
+def view_of(s: Session, job: Job) -> JobView:
+    counts = dict(s.execute(select(QueryRow.status, func.count()).where(
+        QueryRow.job_id == job.id).group_by(QueryRow.status)).all())
+    answered = counts.get("answered", 0)
+    return JobView(job=job, questions_asked=answered + counts.get("open", 0),
+                   questions_answered=answered, effort=job_effort(s, job.id))
+
+
+def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
+               demonstrations_from: str | None, issue_token: TokenIssuer) -> tuple[JobView, str]:
+    """Store a queued job on ``map_id`` (borrowing ``demonstrations_from``'s, a job on the
+    same map); returns it and its demonstrator token."""
+    with db.session() as s:
+        get_map(s, map_id)
+        if demonstrations_from is not None:
+            src = get_job(s, demonstrations_from)
+            if src.map_id != map_id:
+                raise Invalid("demonstrations_from must be a job on the same map")
+        job = Job(map_id=map_id, method=method, params=params,
+                  demonstrations_from=demonstrations_from, token_hash="", history=[])
+        s.add(job)
+        s.flush()
+        token, job.token_hash = issue_token(job.id)
+        s.add(JobEvent(job_id=job.id, kind="status", data={"status": "queued", "phase": "queued"}))
+        s.flush()
+        return view_of(s, job), token
+
+
+def list_jobs(db: Database) -> list[JobView]:
+    """Every job, newest first."""
+    with db.session() as s:
+        return [view_of(s, j) for j in s.scalars(select(Job).order_by(Job.created_at.desc()))]
+
+
+def read_job(db: Database, job_id: str) -> JobView:
+    with db.session() as s:
+        return view_of(s, get_job(s, job_id))
+
+
+def cancel(db: Database, job_id: str) -> None:
+    """Cancel the job at any phase (one conditional update: never races the runner);
+    Conflict if it had already ended."""
+    if not cancel_job(db, job_id):
+        with db.session() as s:
+            job = get_job(s, job_id)
+            raise Conflict(f"the job has already {job.status}")
+
+
+# -- what a job produced ---------------------------------------------------------------------
+def queries_of(db: Database, job_id: str,
+               status: str | None = None) -> list[tuple[QueryRow, bool | None]]:
+    """The job's queries in the order asked (only those in ``status``, if given), each with
+    its answer's ``accepted`` (None while unanswered)."""
+    with db.session() as s:
+        get_job(s, job_id)
+        stmt = select(QueryRow, AnswerRow.accepted).outerjoin(
+            AnswerRow, AnswerRow.query_id == QueryRow.id).where(QueryRow.job_id == job_id)
+        if status is not None:
+            stmt = stmt.where(QueryRow.status == status)
+        return [(q, acc) for q, acc in s.execute(stmt.order_by(QueryRow.seq))]
+
+
+def demonstrations_of(db: Database, job_id: str) -> list[DemonstrationRow]:
+    with db.session() as s:
+        get_job(s, job_id)
+        return list(s.scalars(select(DemonstrationRow).where(DemonstrationRow.job_id == job_id)
+                              .order_by(DemonstrationRow.id)))
+
+
+def hypotheses_of(db: Database, job_id: str) -> list[HypothesisRow]:
+    with db.session() as s:
+        get_job(s, job_id)
+        return list(s.scalars(select(HypothesisRow).where(HypothesisRow.job_id == job_id)
+                              .order_by(HypothesisRow.iteration)))
+
+
+def hypothesis(db: Database, job_id: str, iteration: int) -> DFA:
+    """The job's hypothesis of ``iteration``; NotFound until it exists."""
+    with db.session() as s:
+        get_job(s, job_id)
+        h = s.scalar(select(HypothesisRow).where(HypothesisRow.job_id == job_id,
+                                                  HypothesisRow.iteration == iteration))
+        if h is None:
+            raise NotFound(f"no hypothesis {iteration} yet")
+        return DFA.from_json(h.dfa)
+
+
+def _final_model(s: Session, job: Job) -> tuple[ModelRow, DFA | None]:
+    row = s.scalar(select(ModelRow).where(ModelRow.job_id == job.id, ModelRow.done)
+                   .order_by(ModelRow.iteration.desc()))
+    if row is None:
+        raise Conflict("the job has no trained model yet")
+    dfa = None
+    h = s.scalar(select(HypothesisRow).where(HypothesisRow.job_id == job.id,
+                                              HypothesisRow.iteration == row.iteration))
+    if h is not None:
+        dfa = DFA.from_json(h.dfa)
+    return row, dfa
+
+
+def model_export(db: Database, job_id: str) -> dict[str, Any]:
+    """The trained reward network (a base64 ``torch.save`` of its state dict) and its DFA."""
+    with db.session() as s:
+        job = get_job(s, job_id)
+        row, dfa = _final_model(s, job)
+        state = TrainingState.from_bytes(row.state)
+        buf = io.BytesIO()
+        torch.save(state.net_state, buf)
+        return {
+            "job_id": job.id, "method": job.method, "iteration": row.iteration,
+            "memory": row.memory_kind, "dfa": dfa.to_json() if dfa is not None else None,
+            "gamma": params_from_job(job).training.gamma, "training_steps": state.step,
+            "success_curve": [list(p) for p in state.curve],
+            "architecture": "7x7x6 one-hot -> conv6 2x2 -> conv8 2x2 -> [200 | memory | action4]"
+                            " -> 214 -> 50 -> 1 (server.learning.reward_net.RewardNet)",
+            "state_dict_pt_base64": base64.b64encode(buf.getvalue()).decode(),
+        }
+
+
+@dataclass(frozen=True)
+class Generated:
+    """``count`` generated maps of one size, seeds ``seed``, ``seed + 1``, ..."""
+
+    height: int
+    width: int
+    seed: int
+    count: int
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    judged_by: str
+    results: list[dict[str, Any]]
+    mean: float
+
+
+def evaluate(db: Database, job_id: str, maps: Sequence[str], generated: Generated | None,
+             rollouts: int) -> Evaluation:
+    """The success ratio of the job's final policy on other maps, judged by its learned DFA
+    (a memoryless job's: its source job's)."""
+    with db.session() as s:
+        job = get_job(s, job_id)
+        row, dfa = _final_model(s, job)
+        state = TrainingState.from_bytes(row.state)
+        params = params_from_job(job)
+        judge_dfa = dfa
+        if judge_dfa is None and job.demonstrations_from:
+            src = s.scalar(select(HypothesisRow).where(HypothesisRow.job_id == job.demonstrations_from)
+                           .order_by(HypothesisRow.iteration.desc()))
+            judge_dfa = DFA.from_json(src.dfa) if src is not None else None
+        if judge_dfa is None:
+            raise Conflict("no learned DFA to judge success by")
+        worlds = [(m, world_of(get_map(s, m))) for m in maps]
+    if generated is not None:
+        g = generated
+        worlds += [(f"generated:{g.height}x{g.width}:seed={g.seed + i}",
+                    generate_map(g.height, g.width, g.seed + i)) for i in range(g.count)]
+    memory = memory_for(job.method, dfa)
+    judge = task_judge(judge_dfa)
+    results = []
+    for name, world in worlds:
+        mdp, pol = policy_on(world, memory, state.net_state, params.training.gamma)
+        beta = score(mdp, pol, judge, rollouts, np.random.default_rng(params.seed)).success_ratio
+        results.append({"map": name, "success_ratio": beta})
+    mean = float(np.mean([r["success_ratio"] for r in results]))
+    return Evaluation(judged_by="the job's learned DFA" if dfa is not None else
+                      "the source job's learned DFA", results=results, mean=mean)
