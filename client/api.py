@@ -13,6 +13,10 @@ RETRYABLE = (httpx.ConnectError, httpx.ReadError, httpx.WriteError, httpx.Remote
              httpx.ConnectTimeout, httpx.ReadTimeout, httpx.PoolTimeout)
 
 
+#: a job in one of these statuses is over: it asks nothing more and nothing changes it
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
 class ApiError(RuntimeError):
     def __init__(self, status: int, detail: Any) -> None:
         super().__init__(f"HTTP {status}: {detail}")

@@ -87,7 +87,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from server.learning.dfa import DFA, DFAFormatError, load_task
     from server.learning.svg import dfa_svg
 
-    from .api import AtigClient
+    from .api import FINISHED, AtigClient
     from .embedded import EmbeddedServer
     from .oracle import ScriptedOracle
 
@@ -118,7 +118,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         worker.start()
         state = job
         with Live(console=console, refresh_per_second=4, transient=True) as live:
-            while state["status"] not in ("succeeded", "failed", "cancelled"):
+            while state["status"] not in FINISHED:
                 time.sleep(0.25)
                 state = admin.job(job["id"])
                 sr = state["success_ratio"]

@@ -14,9 +14,7 @@ from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import DFA
 from server.learning.world import ACTIONS, GridMap
 
-from .api import ApiError, AtigClient, Lease
-
-FINISHED = ("succeeded", "failed", "cancelled")
+from .api import FINISHED, ApiError, AtigClient, Lease
 
 
 def demo_json(d) -> dict:
