@@ -60,7 +60,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         overrides["database_url"] = args.database_url
     settings = Settings(**overrides)
     try:
-        run_worker(settings, name=args.name)
+        run_worker(settings, name=args.name, concurrency=args.concurrency)
     except ValueError as exc:  # not a PostgreSQL database
         console.print(f"[red]{exc}[/]")
         return 2
@@ -271,6 +271,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--database-url", default=None,
                    help="SQLAlchemy URL of the PostgreSQL database (default: ATIG_DATABASE_URL)")
     p.add_argument("--name", default=None, help="the worker's name in logs (default host-pid)")
+    p.add_argument("--concurrency", type=int, default=1,
+                   help="job steps this process runs at once (one core each)")
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=cmd_worker)
 

@@ -1,0 +1,187 @@
+"""Scale-out: concurrent task-1 jobs on PostgreSQL, one worker against two.
+
+For each worker count: a fresh PostgreSQL database, one `atig serve` that only serves and
+enqueues (ATIG_EXECUTOR=procrastinate), that many `atig worker` processes, and ``--jobs``
+task-1 jobs (each on its own 16x16 map, service defaults) answered at once by scripted
+demonstrators over HTTP. Reported per row: the seconds from the first job created to the last
+one finished, and the p99 of `/api/health` while the jobs ran next to its p99 before they
+started (the reference, same processes, same run).
+
+Needs a PostgreSQL server the PG* variables name (a throwaway one:
+``pg_virtualenv -v 15 -- .venv/bin/python -m benchmarks.jobs_throughput --json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from client.api import FINISHED, AtigClient
+from client.oracle import ScriptedOracle
+from server.learning.dfa import load_task
+
+ATIG = str(Path(sys.executable).with_name("atig"))
+
+
+def _database() -> tuple[str, str]:
+    """A fresh database on the server the PG* variables name: (its name, SQLAlchemy URL)."""
+    import psycopg
+    from sqlalchemy.engine import URL
+
+    name = f"atig_bench_{secrets.token_hex(4)}"
+    with psycopg.connect(dbname=os.environ.get("PGDATABASE") or "postgres", autocommit=True) as c:
+        c.execute(f'CREATE DATABASE "{name}"')
+    host = os.environ.get("PGHOST", "localhost")
+    port = os.environ.get("PGPORT")
+    user, password = os.environ.get("PGUSER"), os.environ.get("PGPASSWORD")
+    if host.startswith("/"):
+        url = URL.create("postgresql+psycopg", user, password, None, None, name,
+                         {"host": host, **({"port": port} if port else {})})
+    else:
+        url = URL.create("postgresql+psycopg", user, password, host, int(port) if port else None, name)
+    return name, url.render_as_string(hide_password=False)
+
+
+def _drop(name: str) -> None:
+    import psycopg
+
+    with psycopg.connect(dbname=os.environ.get("PGDATABASE") or "postgres", autocommit=True) as c:
+        c.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _health(url: str, stop: threading.Event, interval: float, out: list[float]) -> None:
+    with httpx.Client(base_url=url, timeout=10) as http:
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            http.get("/api/health").raise_for_status()
+            out.append((time.perf_counter() - t0) * 1000)
+            stop.wait(interval)
+
+
+def _p99(xs: list[float]) -> float:
+    return round(float(np.percentile(xs, 99)), 2) if xs else float("nan")
+
+
+def run_row(workers: int, jobs: int, idle_s: float, interval: float) -> dict:
+    name, db_url = _database()
+    token = secrets.token_urlsafe(16)
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "ATIG_DATABASE_URL": db_url, "ATIG_EXECUTOR": "procrastinate",
+           "ATIG_ADMIN_TOKEN": token, "OMP_NUM_THREADS": "1"}
+    procs = [subprocess.Popen([ATIG, "serve", "--port", str(port), "--log-level", "warning"],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/api/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("atig serve did not start")
+            time.sleep(0.2)
+        procs += [subprocess.Popen([ATIG, "worker", "--name", f"w{i}", "--log-level", "warning"],
+                                   env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                  for i in range(workers)]
+        time.sleep(3)  # the workers connect and register
+        idle: list[float] = []
+        stop = threading.Event()
+        t = threading.Thread(target=_health, args=(url, stop, interval, idle), daemon=True)
+        t.start()
+        time.sleep(idle_s)
+        stop.set()
+        t.join()
+
+        admin = AtigClient(url, token, retry_for=120)
+        maps = [admin.generate_map(16, 16, seed)["id"] for seed in range(jobs)]
+        busy: list[float] = []
+        stop = threading.Event()
+        watch = threading.Thread(target=_health, args=(url, stop, interval, busy), daemon=True)
+        t0 = time.perf_counter()
+        created = [admin.create_job(m, "atig-dirl", {"seed": k}) for k, m in enumerate(maps)]
+        watch.start()
+        oracles = []
+        for job in created:
+            client = AtigClient(url, job["demonstrator_token"], retry_for=120)
+            o = ScriptedOracle(client, job["id"], load_task("task1"), seed=0)
+            th = threading.Thread(target=o.run, kwargs={"poll": 0.5}, daemon=True)
+            th.start()
+            oracles.append(th)
+        left = {j["id"] for j in created}
+        statuses = {}
+        while left:
+            for job_id in list(left):
+                j = admin.job(job_id)
+                if j["status"] in FINISHED:
+                    statuses[job_id] = j["status"]
+                    left.discard(job_id)
+            time.sleep(0.25)
+        seconds = time.perf_counter() - t0
+        stop.set()
+        watch.join()
+        for th in oracles:
+            th.join(timeout=30)
+        return {"workers": workers, "jobs": jobs, "seconds": round(seconds, 1),
+                "succeeded": sum(s == "succeeded" for s in statuses.values()),
+                "health_p99_ms": _p99(busy), "health_idle_p99_ms": _p99(idle)}
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        _drop(name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--jobs", type=int, default=8)
+    ap.add_argument("--idle-seconds", type=float, default=10.0,
+                    help="how long the idle reference is measured")
+    ap.add_argument("--interval", type=float, default=0.05, help="seconds between health probes")
+    ap.add_argument("--json", action="store_true", help="rows as JSON lines")
+    args = ap.parse_args(argv)
+    if not os.environ.get("PGHOST"):
+        ap.error("no PostgreSQL: set the PG* variables, or run it under pg_virtualenv")
+    rows = []
+    for w in args.workers:
+        print(f"{w} worker(s), {args.jobs} jobs ...", file=sys.stderr, flush=True)
+        row = run_row(w, args.jobs, args.idle_seconds, args.interval)
+        rows.append(row)
+        if args.json:
+            print(json.dumps(row), flush=True)
+    base = next((r for r in rows if r["workers"] == 1), None)
+    if not args.json:
+        print(f"{'workers':>7} {'jobs':>5} {'seconds':>8} {'speed-up':>8} {'health p99':>11} "
+              f"{'idle p99':>9}")
+        for r in rows:
+            speed = base["seconds"] / r["seconds"] if base else float("nan")
+            print(f"{r['workers']:7d} {r['jobs']:5d} {r['seconds']:8.1f} {speed:8.2f} "
+                  f"{r['health_p99_ms']:9.2f}ms {r['health_idle_p99_ms']:7.2f}ms")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
