@@ -75,6 +75,48 @@ def _health(url: str, stop: threading.Event, interval: float, out: list[float]) 
             stop.wait(interval)
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process (and its reaped children), from /proc."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return sum(int(x) for x in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+
+
+def _postgres_cpu() -> float:
+    total = 0.0
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/comm") as f:
+                    if f.read().strip() in ("postgres", "postmaster"):
+                        total += _cpu_seconds(int(d))
+            except OSError:
+                pass
+    return total
+
+
+def _wait_registered(db_url: str, workers: int, timeout: float = 120.0) -> None:
+    """Until ``workers`` workers have registered with the queue (and settled for a second)."""
+    from sqlalchemy import create_engine, text
+
+    eng = create_engine(db_url)
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with eng.connect() as c:
+                if c.scalar(text("SELECT to_regclass('procrastinate_workers')")) is not None and \
+                        c.scalar(text("SELECT COUNT(*) FROM procrastinate_workers")) >= workers:
+                    time.sleep(1.0)
+                    return
+            time.sleep(0.2)
+        raise RuntimeError(f"{workers} workers did not start within {timeout:.0f} s")
+    finally:
+        eng.dispose()
+
+
 def _p99(xs: list[float]) -> float:
     return round(float(np.percentile(xs, 99)), 2) if xs else float("nan")
 
@@ -102,7 +144,7 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float) -> dict:
         procs += [subprocess.Popen([ATIG, "worker", "--name", f"w{i}", "--log-level", "warning"],
                                    env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                   for i in range(workers)]
-        time.sleep(3)  # the workers connect and register
+        _wait_registered(db_url, workers)  # the idle reference starts once they all run
         idle: list[float] = []
         stop = threading.Event()
         t = threading.Thread(target=_health, args=(url, stop, interval, idle), daemon=True)
@@ -116,6 +158,7 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float) -> dict:
         busy: list[float] = []
         stop = threading.Event()
         watch = threading.Thread(target=_health, args=(url, stop, interval, busy), daemon=True)
+        cpu0 = [_cpu_seconds(p.pid) for p in procs], _cpu_seconds(os.getpid()), _postgres_cpu()
         t0 = time.perf_counter()
         created = [admin.create_job(m, "atig-dirl", {"seed": k}) for k, m in enumerate(maps)]
         watch.start()
@@ -123,26 +166,28 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float) -> dict:
         for job in created:
             client = AtigClient(url, job["demonstrator_token"], retry_for=120)
             o = ScriptedOracle(client, job["id"], load_task("task1"), seed=0)
-            th = threading.Thread(target=o.run, kwargs={"poll": 0.5}, daemon=True)
+            th = threading.Thread(target=o.run, daemon=True)  # the client's own long poll
             th.start()
             oracles.append(th)
-        left = {j["id"] for j in created}
-        statuses = {}
-        while left:
-            for job_id in list(left):
-                j = admin.job(job_id)
-                if j["status"] in FINISHED:
-                    statuses[job_id] = j["status"]
-                    left.discard(job_id)
-            time.sleep(0.25)
+        ids = {j["id"] for j in created}
+        statuses: dict[str, str] = {}
+        while len(statuses) < len(ids):  # one listing a second: the watcher stays light
+            statuses = {j["id"]: j["status"] for j in admin.jobs()
+                        if j["id"] in ids and j["status"] in FINISHED}
+            time.sleep(1.0)
         seconds = time.perf_counter() - t0
+        cpu = ([round(_cpu_seconds(p.pid) - c, 1) for p, c in zip(procs, cpu0[0], strict=True)],
+               round(_cpu_seconds(os.getpid()) - cpu0[1], 1), round(_postgres_cpu() - cpu0[2], 1))
         stop.set()
         watch.join()
         for th in oracles:
             th.join(timeout=30)
         return {"workers": workers, "jobs": jobs, "seconds": round(seconds, 1),
                 "succeeded": sum(s == "succeeded" for s in statuses.values()),
-                "health_p99_ms": _p99(busy), "health_idle_p99_ms": _p99(idle)}
+                "health_p99_ms": _p99(busy), "health_idle_p99_ms": _p99(idle),
+                # CPU seconds while the jobs ran: where the machine's time went
+                "cpu_s": {"web": cpu[0][0], "workers": cpu[0][1:], "demonstrators": cpu[1],
+                          "postgres": cpu[2]}}
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -160,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=8)
     ap.add_argument("--idle-seconds", type=float, default=10.0,
                     help="how long the idle reference is measured")
-    ap.add_argument("--interval", type=float, default=0.05, help="seconds between health probes")
+    ap.add_argument("--interval", type=float, default=0.1, help="seconds between health probes")
     ap.add_argument("--json", action="store_true", help="rows as JSON lines")
     args = ap.parse_args(argv)
     if not os.environ.get("PGHOST"):

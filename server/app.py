@@ -112,7 +112,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(queries.router)
 
     @app.get("/api/health", tags=["meta"], summary="Liveness (no token needed)")
-    def health() -> dict[str, str]:
+    async def health() -> dict[str, str]:  # on the event loop: no thread hop, nothing blocks
         return {"status": "ok"}
 
     if (WEB / "static").is_dir():

@@ -37,8 +37,11 @@ class Settings(BaseSettings):
     worker_stalled_seconds: float = Field(10.0, gt=0)
     #: how often a worker looks for stalled steps and for jobs with work but no step queued
     worker_sweep_seconds: float = Field(5.0, gt=0)
-    #: a worker lowers its CPU priority by this much (learning yields to request handling)
-    worker_nice: int = Field(5, ge=0, le=19)
+    #: a worker lowers its CPU priority by this much: learning is batch work and yields the
+    #: CPU to request handling where both share a machine (on a machine of its own it loses
+    #: nothing). ``benchmarks/jobs_throughput.py``: /api/health p99 with two workers training
+    #: was 2.5x idle at nice 10, and no slower than idle at 19
+    worker_nice: int = Field(19, ge=0, le=19)
     torch_threads: int = Field(1, ge=1)
 
     # -- limits: what one request, one demonstration and one learning step may cost ---------

@@ -59,7 +59,7 @@ def job_out(v: JobView) -> JobOut:
         iteration=job.iteration, success_ratio=job.success_ratio, history=job.history or [],
         hypothesis_id=job.hypothesis_id, questions_asked=v.questions_asked,
         questions_answered=v.questions_answered, effort=v.effort.to_dict(),
-        confirmed_by=((job.ledger or {}).get("finished") or {}).get("confirmed_by") or None,
+        confirmed_by=v.confirmed_by,
         error=job.error, params=job.params,
         demonstrations_from=job.demonstrations_from, created_at=job.created_at,
         updated_at=job.updated_at)

@@ -79,8 +79,9 @@ class Job(Base):
     #: for it to catch up, so a demonstrator never gets a query the job no longer needs
     answers_seen: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
-    #: the learning session's own decisions (AtigSession.export_ledger)
-    ledger: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    #: the learning session's own decisions (AtigSession.export_ledger); loaded only when read
+    #: (it grows with every answer, and most reads of a job are a lease or a status)
+    ledger: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True, deferred=True)
     token_hash: Mapped[str] = mapped_column(String(128))
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)

@@ -30,7 +30,7 @@ from ..learning.mapgen import generate_map
 from ..learning.training import TrainingState
 from ..learning.world import GridMap
 from .runner import cancel_job
-from .state import job_effort, params_from_job
+from .state import FINISHED, job_effort, params_from_job
 
 #: given a new job's id: the demonstrator token to hand out, and the digest stored for it
 TokenIssuer = Callable[[str], tuple[str, str]]
@@ -70,14 +70,20 @@ class JobView:
     questions_asked: int
     questions_answered: int
     effort: Effort
+    #: what a finished job's DFA rests on (None before it finished)
+    confirmed_by: str | None = None
 
 
 def view_of(s: Session, job: Job) -> JobView:
     counts = dict(s.execute(select(QueryRow.status, func.count()).where(
         QueryRow.job_id == job.id).group_by(QueryRow.status)).all())
     answered = counts.get("answered", 0)
+    confirmed_by = None
+    if job.status in FINISHED:  # the ledger is read only then: it is the largest column
+        confirmed_by = ((job.ledger or {}).get("finished") or {}).get("confirmed_by") or None
     return JobView(job=job, questions_asked=answered + counts.get("open", 0),
-                   questions_answered=answered, effort=job_effort(s, job.id))
+                   questions_answered=answered, effort=job_effort(s, job.id),
+                   confirmed_by=confirmed_by)
 
 
 def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
