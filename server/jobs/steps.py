@@ -293,9 +293,9 @@ class JobSteps:
             existing = {q.key: q for q in s.scalars(select(Query).where(Query.job_id == job_id))}
             seq = (s.scalar(select(func.max(Query.seq)).where(Query.job_id == job_id)) or 0)
             keys = set()
-            for key, kind, word, purpose, reason, n in wanted:
-                keys.add(key)
-                q = existing.get(key)
+            for spec in wanted:
+                keys.add(spec.key)
+                q = existing.get(spec.key)
                 if q is None:
                     seq += 1
                     hyp_id = None
@@ -303,12 +303,13 @@ class JobSteps:
                         hyp_id = s.scalar(select(HypothesisRow.id).where(
                             HypothesisRow.job_id == job_id,
                             HypothesisRow.iteration == step.iteration))
-                    s.add(Query(job_id=job_id, seq=seq, kind=kind, key=key, word=word,
-                                purpose=purpose, reason=reason, demonstrations_wanted=n,
-                                start=start if kind == "demonstrate" else None,
+                    s.add(Query(job_id=job_id, seq=seq, kind=spec.kind, key=spec.key,
+                                word=spec.word, purpose=spec.purpose, reason=spec.reason,
+                                demonstrations_wanted=spec.demonstrations_wanted,
+                                start=start if spec.kind == "demonstrate" else None,
                                 hypothesis_id=hyp_id))
-                    add_event(s, job_id, "query", {"key": key, "kind": kind, "word": word,
-                                                   "purpose": purpose})
+                    add_event(s, job_id, "query", {"key": spec.key, "kind": spec.kind,
+                                                   "word": spec.word, "purpose": spec.purpose})
                     changed = True
                 elif q.status == "obsolete":
                     changed |= _move_query(s, q.id, "obsolete", "open")
@@ -426,26 +427,38 @@ class JobSteps:
             end_job(s, job_id, "failed", {"error": error}, phase="failed", error=error)
 
 
-def _wanted_queries(step: Step) -> tuple[list[tuple[str, str, list[int] | None, str, str | None, int]],
-                                          str | None]:
-    """The queries ``step`` asks for — (key, kind, word, purpose, reason, demonstrations
-    wanted) each — and the job's phase while they are open (None: nothing is asked)."""
+@dataclass(frozen=True)
+class QuerySpec:
+    """One query a step asks for, as it is stored (``key`` names it across restarts)."""
+
+    key: str
+    kind: str
+    word: list[int] | None
+    purpose: str
+    reason: str | None
+    demonstrations_wanted: int
+
+
+def _wanted_queries(step: Step) -> tuple[list[QuerySpec], str | None]:
+    """The queries ``step`` asks for, and the job's phase while they are open (None: nothing
+    is asked)."""
     if isinstance(step, AskDemonstration):
         reason = None if step.start is None else (
             f"the policy fails from row {step.start[0]}, column {step.start[1]}: "
             "start there if you can")
-        return ([(f"d:{step.index}", "demonstrate", None, "free demonstration", reason,
-                  step.demonstrations_wanted)], "waiting for a demonstration")
+        return ([QuerySpec(f"d:{step.index}", "demonstrate", None, "free demonstration", reason,
+                           step.demonstrations_wanted)], "waiting for a demonstration")
     if isinstance(step, AskMembership):
-        return ([(f"m:{word_key(w)}", "membership", list(w), step.purpose, None,
-                  step.demonstrations_wanted) for w in step.words],
+        return ([QuerySpec(f"m:{word_key(w)}", "membership", list(w), step.purpose, None,
+                           step.demonstrations_wanted) for w in step.words],
                 f"waiting for answers ({step.purpose})")
     if isinstance(step, AskAlternative):
-        return ([(f"a:{step.index}", "alternative", None, "another way?",
-                  "is there a way to complete the task that this hypothesis misses? "
-                  "Show it, or say there is none", 1)], "waiting for an answer (another way?)")
+        return ([QuerySpec(f"a:{step.index}", "alternative", None, "another way?",
+                           "is there a way to complete the task that this hypothesis misses? "
+                           "Show it, or say there is none", 1)],
+                "waiting for an answer (another way?)")
     if isinstance(step, AskAgain):
-        return ([(f"c:{n}:{word_key(w)}", "confirm", list(w), "asked again", reason, 0)
+        return ([QuerySpec(f"c:{n}:{word_key(w)}", "confirm", list(w), "asked again", reason, 0)
                  for w, n, reason in zip(step.words, step.votes, step.reasons, strict=True)],
                 "waiting for answers (asked again)")
     return [], None  # training or finished: nothing to ask
