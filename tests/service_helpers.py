@@ -60,6 +60,24 @@ BOTH_BACKENDS = pytest.mark.parametrize(
     "backend", ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
 
 
+def kill_process(proc: subprocess.Popen | None) -> None:
+    """SIGKILL: no shutdown code runs (a crash, an OOM kill, a pulled plug)."""
+    assert proc is not None
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+
+
+def stop_process(proc: subprocess.Popen | None) -> None:
+    """SIGTERM, then SIGKILL if it has not ended within 30 s."""
+    if proc is not None and proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=30)
+
+
 # -- `atig serve` as a child process (its memory and CPU can be read from /proc) ----------
 class ServeProcess:
     """`atig serve` on a free loopback port, settings from ``env``. ``db`` is a database URL
@@ -118,19 +136,10 @@ class ServeProcess:
             eng.dispose()
 
     def kill(self) -> None:
-        """SIGKILL: no shutdown code runs (a crash, an OOM kill, a pulled plug)."""
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=30)
+        kill_process(self.proc)
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=30)
+        stop_process(self.proc)
 
     def restart(self) -> ServeProcess:
         self.stop()

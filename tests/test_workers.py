@@ -5,7 +5,6 @@ by another; two web processes with demonstrators racing on them answer each quer
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -13,7 +12,14 @@ import time
 from pathlib import Path
 
 import pytest
-from service_helpers import ServeProcess, run_oracles, start_job, wait_finished
+from service_helpers import (
+    ServeProcess,
+    kill_process,
+    run_oracles,
+    start_job,
+    stop_process,
+    wait_finished,
+)
 from sqlalchemy import create_engine, text
 
 from client.api import AtigClient
@@ -46,18 +52,10 @@ class WorkerProcess:
         return self
 
     def kill(self) -> None:
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=30)
+        kill_process(self.proc)
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=30)
+        stop_process(self.proc)
 
 
 def _scalar(db_url: str, sql: str, **params):
