@@ -319,9 +319,11 @@ class JobSteps:
                 if q.status == "open" and key not in keys:
                     changed |= _move_query(s, q.id, "open", "obsolete")
             job = s.get(Job, job_id)
+            # read before the update: an ORM update refreshes the loaded job in place
+            acted_on, shown = job.answers_seen or 0, (job.status, job.phase)
             seen = max(ctx.fed, default=0)
             values: dict[str, Any] = {"answers_seen": seen}
-            announce = phase is not None and (job.status, job.phase) != ("waiting", phase)
+            announce = phase is not None and shown != ("waiting", phase)
             if phase is not None:
                 values.update(status="waiting", phase=phase)
             if not transition(s, job_id, **values):
@@ -330,7 +332,7 @@ class JobSteps:
             if announce:
                 add_event(s, job_id, "status", {"status": "waiting", "phase": phase})
             # answers acted on: a lease held back until they were is free to go
-            changed |= seen != (job.answers_seen or 0)
+            changed |= seen != acted_on
         return changed
 
     def _persist(self, ctx: JobContext, step: Step) -> None:
