@@ -121,7 +121,12 @@ def _p99(xs: list[float]) -> float:
     return round(float(np.percentile(xs, 99)), 2) if xs else float("nan")
 
 
-def run_row(workers: int, jobs: int, idle_s: float, interval: float) -> dict:
+def _output(logs: Path | None, name: str):
+    return open(logs / f"{name}.log", "ab") if logs else subprocess.DEVNULL
+
+
+def run_row(workers: int, jobs: int, idle_s: float, interval: float,
+            logs: Path | None = None) -> dict:
     name, db_url = _database()
     token = secrets.token_urlsafe(16)
     port = _free_port()
@@ -129,7 +134,8 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float) -> dict:
     env = {**os.environ, "ATIG_DATABASE_URL": db_url, "ATIG_EXECUTOR": "procrastinate",
            "ATIG_ADMIN_TOKEN": token, "OMP_NUM_THREADS": "1"}
     procs = [subprocess.Popen([ATIG, "serve", "--port", str(port), "--log-level", "warning"],
-                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+                              env=env, stdout=_output(logs, f"serve-{workers}"),
+                              stderr=subprocess.STDOUT)]
     try:
         deadline = time.monotonic() + 60
         while True:
@@ -141,8 +147,10 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float) -> dict:
             if time.monotonic() > deadline:
                 raise RuntimeError("atig serve did not start")
             time.sleep(0.2)
-        procs += [subprocess.Popen([ATIG, "worker", "--name", f"w{i}", "--log-level", "warning"],
-                                   env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        procs += [subprocess.Popen([ATIG, "worker", "--name", f"w{i}", "--log-level",
+                                    "info" if logs else "warning"], env=env,
+                                   stdout=_output(logs, f"worker-{workers}-{i}"),
+                                   stderr=subprocess.STDOUT)
                   for i in range(workers)]
         _wait_registered(db_url, workers)  # the idle reference starts once they all run
         idle: list[float] = []
@@ -207,13 +215,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="how long the idle reference is measured")
     ap.add_argument("--interval", type=float, default=0.1, help="seconds between health probes")
     ap.add_argument("--json", action="store_true", help="rows as JSON lines")
+    ap.add_argument("--logs", type=Path, help="write each process's output to a file here")
     args = ap.parse_args(argv)
     if not os.environ.get("PGHOST"):
         ap.error("no PostgreSQL: set the PG* variables, or run it under pg_virtualenv")
     rows = []
     for w in args.workers:
         print(f"{w} worker(s), {args.jobs} jobs ...", file=sys.stderr, flush=True)
-        row = run_row(w, args.jobs, args.idle_seconds, args.interval)
+        if args.logs:
+            args.logs.mkdir(parents=True, exist_ok=True)
+        row = run_row(w, args.jobs, args.idle_seconds, args.interval, args.logs)
         rows.append(row)
         if args.json:
             print(json.dumps(row), flush=True)

@@ -59,9 +59,10 @@ class WorkerProcess:
 
 
 def _scalar(db_url: str, sql: str, **params):
+    """One statement in its own transaction (committed), and its first value."""
     eng = create_engine(db_url)
     try:
-        with eng.connect() as c:
+        with eng.begin() as c:
             return c.execute(text(sql), params).scalar()
     finally:
         eng.dispose()
@@ -153,3 +154,26 @@ def test_two_web_processes_and_racing_demonstrators_answer_each_query_once(
     assert min(by_process) > 0, by_process
     assert sum(by_process) == _scalar(postgres_url, "SELECT COUNT(*) FROM answers")
     _each_query_answered_once(postgres_url)
+
+
+def test_a_job_whose_step_was_lost_gets_one_from_a_worker(postgres_url, admin_token, tmp_path):
+    """The web process stored a new job but its enqueue never reached the queue (the process
+    died in between, say): a worker's sweep finds the job with work and no step, and runs it."""
+    srv = ServeProcess(postgres_url, admin_token, env=QUEUED, log=tmp_path / "serve.log").start()
+    worker = None
+    try:
+        admin, job = start_job(srv.url, admin_token, params=PARAMS)
+        lost = _scalar(postgres_url, "WITH gone AS (DELETE FROM procrastinate_jobs WHERE lock = :job "
+                       "RETURNING id) SELECT COUNT(*) FROM gone", job=job["id"])
+        assert lost == 1  # the step the server enqueued, now lost
+        worker = WorkerProcess(postgres_url, "w", tmp_path / "w.log").start()
+        _, threads = run_oracles(srv.url, job, "task1", retry_for=120.0)
+        final = wait_finished(admin, job["id"], timeout=300)
+        for t in threads:
+            t.join(timeout=30)
+    finally:
+        if worker is not None:
+            worker.stop()
+        srv.stop()
+    assert final["status"] == "succeeded", final
+    assert "has work and no step" in (tmp_path / "w.log").read_text()

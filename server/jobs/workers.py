@@ -170,12 +170,12 @@ def _orphans(db: Database) -> list[str]:
     with db.session() as s:
         newest = (select(func.max(AnswerRow.id)).where(AnswerRow.job_id == Job.id)
                   .scalar_subquery())
-        pending = text("EXISTS (SELECT 1 FROM procrastinate_jobs p WHERE p.lock = jobs.id "
+        no_step = text("NOT EXISTS (SELECT 1 FROM procrastinate_jobs p WHERE p.lock = jobs.id "
                        "AND p.status IN ('todo', 'doing'))")
         return list(s.scalars(select(Job.id).where(
             Job.status.in_(UNFINISHED),
             or_(Job.status.in_(("queued", "running")), newest > func.coalesce(Job.answers_seen, 0)),
-            ~pending)))
+            no_step)))
 
 
 def _ended(db: Database, job_ids: list[str]) -> list[str]:
