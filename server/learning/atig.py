@@ -66,8 +66,11 @@ class AtigParams:
     demonstration_agreement: float = 0.9
     #: before a DFA is final, ask about this many of the ways it accepts from where known
     #: prefixes leave it: an over-general hypothesis accepts ways the policy, trained on the
-    #: real ones, never takes. Off by default: in a task with many ways of doing it most of
-    #: these are a yes, and a careless demonstrator's yes costs several votes
+    #: real ones, never takes. Asked once the demonstrator has said there is no other way.
+    #: Off by default: in a task with many ways of doing it most of these are a yes, and a
+    #: careless demonstrator's yes costs several votes (at 8: 12 of 12 generated tasks exact
+    #: instead of 10, at 85 questions instead of 71; but task 2 asks 82 instead of 66 with a
+    #: perfect demonstrator, and 2.55x that with 5% slips)
     conformance_questions: int = 0
     #: before a DFA is final, ask the demonstrator for a way of doing the task it misses
     alternative_query: bool = True
@@ -497,14 +500,17 @@ class AtigSession:
             if it.success_ratio > p.kappa:
                 if self._audit(hyp):
                     return self.next()
+                # first "another way?" (a way it misses comes with its demonstration, a
+                # counterexample for free), then, once the demonstrator says there is none,
+                # whether the ways it accepts are ways (and the W-method, without the question)
+                step = self._alternative(hyp, it)
+                if step is not None:
+                    return step
                 step = self._conformance(hyp, it)
                 if step is not None:
                     return step
                 if it.closed:
                     continue  # one of the ways it accepts does not complete the task
-                step = self._alternative(hyp, it)
-                if step is not None:
-                    return step
                 return self._finish(hyp, it, "success ratio above kappa, no counterexample found")
             if self.free_requested < p.max_free_demonstrations and self._demonstrations_help():
                 return AskDemonstration(self.free_requested, p.demonstrations_per_request,
