@@ -22,6 +22,7 @@ from ..db.session import Database
 from .budget import StepBudget, StepGuard
 from .state import UNFINISHED, end_job
 from .steps import JobSteps, Outcome
+from .wakeups import QueryWakeups
 
 log = logging.getLogger("atig.runner")
 #: no step budget given: generous enough never to stop a real job
@@ -44,7 +45,7 @@ class JobRunner:
         self.loop: asyncio.AbstractEventLoop | None = None
         self.tasks: dict[str, asyncio.Task] = {}
         self._wake: dict[str, asyncio.Event] = {}
-        self._queries: dict[str, asyncio.Event] = {}
+        self.wakeups = QueryWakeups()
 
     # -- lifecycle --------------------------------------------------------------------------
     async def start(self) -> None:
@@ -83,19 +84,14 @@ class JobRunner:
 
     def queries_event(self, job_id: str) -> asyncio.Event:
         """An event set the next time this job's open queries change (for long polls)."""
-        return self._queries.setdefault(job_id, asyncio.Event())
+        return self.wakeups.event(job_id)
 
     def _wake_event(self, job_id: str) -> asyncio.Event:
         return self._wake.setdefault(job_id, asyncio.Event())
 
-    def _queries_changed(self, job_id: str) -> None:
-        ev = self._queries.pop(job_id, None)
-        if ev is not None:
-            ev.set()
-
     def _queries_changed_threadsafe(self, job_id: str) -> None:
         if self.loop is not None:
-            self.loop.call_soon_threadsafe(self._queries_changed, job_id)
+            self.loop.call_soon_threadsafe(self.wakeups.changed, job_id)
 
     # -- the job loop -----------------------------------------------------------------------
     async def _run(self, job_id: str) -> None:
@@ -104,7 +100,7 @@ class JobRunner:
             wake.clear()  # an answer stored while the step runs sets it again: not lost
             outcome = await asyncio.to_thread(self.steps.advance, job_id)
             if outcome is not Outcome.WAITING:
-                self._queries_changed(job_id)
+                self.wakeups.changed(job_id)
                 return
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(wake.wait(), timeout=RECHECK_SECONDS)

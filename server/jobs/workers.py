@@ -37,6 +37,7 @@ from ..settings import Settings
 from .budget import StepBudget, StepGuard
 from .state import UNFINISHED
 from .steps import JobSteps
+from .wakeups import QueryWakeups
 
 log = logging.getLogger("atig.workers")
 TASK = "atig.advance_job"
@@ -106,7 +107,7 @@ class QueueDispatcher:
     def __init__(self, db: Database) -> None:
         self.db = db
         self.app = make_queue(db.url, sync=True)
-        self._queries: dict[str, asyncio.Event] = {}
+        self.wakeups = QueryWakeups()
         self._listener: asyncio.Task | None = None
         self._stack = contextlib.ExitStack()
 
@@ -132,12 +133,7 @@ class QueueDispatcher:
         _defer(self.app, job_id)
 
     def queries_event(self, job_id: str) -> asyncio.Event:
-        return self._queries.setdefault(job_id, asyncio.Event())
-
-    def _queries_changed(self, job_id: str) -> None:
-        ev = self._queries.pop(job_id, None)
-        if ev is not None:
-            ev.set()
+        return self.wakeups.event(job_id)
 
     async def _listen(self) -> None:
         import psycopg
@@ -147,10 +143,9 @@ class QueueDispatcher:
                 async with await psycopg.AsyncConnection.connect(libpq_url(self.db.url),
                                                                  autocommit=True) as conn:
                     await conn.execute(f"LISTEN {CHANNEL}")
-                    for job_id in list(self._queries):  # missed while reconnecting: look again
-                        self._queries_changed(job_id)
+                    self.wakeups.all_changed()  # any missed while (re)connecting: look again
                     async for note in conn.notifies():
-                        self._queries_changed(note.payload)
+                        self.wakeups.changed(note.payload)
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # the database restarted, most likely: listen again
