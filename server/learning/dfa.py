@@ -262,29 +262,35 @@ class DFA:
             out.setdefault(int(self.transitions[q, a]), []).append(a)
         return out
 
-    def to_dot(self, symbol_names: Sequence[str] | None = None, title: str | None = None) -> str:
-        """Graphviz DOT: accepting states double circles, parallel edges merged into one label."""
+    def to_dot(self, symbol_names: Sequence[str] | None = None, title: str | None = None,
+               direction: str = "LR", graph_attrs: str = "", font_size: int | None = None) -> str:
+        """Graphviz DOT: accepting states double circles, parallel edges merged into one label.
+        Nodes are named by index (``n0``...) and labelled with the state's name, so any name
+        comes back intact; the start arrow comes from ``__start``."""
         sym = list(symbol_names) if symbol_names is not None else [
             f"R{a}" for a in range(self.n_symbols)]
-        lines = ["digraph DFA {", "  rankdir=LR;", '  node [shape=circle, fontname="Helvetica"];',
-                 '  edge [fontname="Helvetica"];', '  __start [shape=point, label=""];']
+        font = f'fontname="Helvetica"{f", fontsize={font_size}" if font_size else ""}'
+        lines = ["digraph DFA {", f"  rankdir={direction};"]
         if title:
-            lines.insert(1, f'  label="{_esc(title)}"; labelloc=t;')
+            lines.append(f"  label={dot_quote(title)}; labelloc=t;")
+        if graph_attrs:
+            lines.append(f"  graph [{graph_attrs}];")
+        lines += [f"  node [shape=circle, {font}];", f"  edge [{font}];",
+                  '  __start [shape=point, label=""];']
         for q in range(self.n_states):
             shape = "doublecircle" if q in self.accepting else "circle"
-            lines.append(f'  "{_esc(self.name(q))}" [shape={shape}];')
-        lines.append(f'  __start -> "{_esc(self.name(self.initial))}";')
+            lines.append(f"  n{q} [shape={shape}, label={dot_quote(self.name(q))}];")
+        lines.append(f"  __start -> n{self.initial};")
         for q in range(self.n_states):
             for r, syms in self.moves(q).items():
-                label = ",".join(sym[a] for a in syms)
-                lines.append(
-                    f'  "{_esc(self.name(q))}" -> "{_esc(self.name(r))}" [label="{label}"];')
+                lines.append(f"  n{q} -> n{r} [label={dot_quote(','.join(sym[a] for a in syms))}];")
         lines.append("}")
         return "\n".join(lines) + "\n"
 
 
-def _esc(s: str) -> str:
-    return s.replace("\\", "\\\\").replace('"', '\\"')
+def dot_quote(text: str) -> str:
+    """A DOT string literal that Graphviz shows as ``text`` (entities and escapes kept)."""
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"').replace("&", "&amp;") + '"'
 
 
 # -- the paper's tasks ----------------------------------------------------------------------

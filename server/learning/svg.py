@@ -65,32 +65,11 @@ def dot_available() -> bool:
     return shutil.which("dot") is not None
 
 
-def _dot_label(text: str) -> str:
-    """A DOT string literal that Graphviz shows as ``text`` (entities and escapes kept)."""
-    return '"' + text.replace("\\", "\\\\").replace('"', '\\"').replace("&", "&amp;") + '"'
-
-
 def _dot_source(dfa: DFA, names: list[str], direction: Direction) -> str:
-    """The graph of :meth:`DFA.to_dot` (double circles for accepting states, parallel moves
-    merged into one label), with nodes named by index (``n0``...) so that any state name
-    comes back intact."""
-    lines = [
-        "digraph DFA {",
-        f"  rankdir={direction};",
-        '  graph [bgcolor="transparent", pad="0.15", nodesep="0.35", ranksep="0.55"];',
-        '  node [shape=circle, fontname="Helvetica", fontsize=14];',
-        '  edge [fontname="Helvetica", fontsize=14];',
-        '  start [shape=point, label=""];',
-    ]
-    for q in range(dfa.n_states):
-        shape = "doublecircle" if q in dfa.accepting else "circle"
-        lines.append(f"  n{q} [shape={shape}, label={_dot_label(dfa.name(q))}];")
-    lines.append(f"  start -> n{dfa.initial};")
-    for q in range(dfa.n_states):
-        for r, syms in dfa.moves(q).items():
-            lines.append(f"  n{q} -> n{r} [label={_dot_label(','.join(names[a] for a in syms))}];")
-    lines.append("}")
-    return "\n".join(lines) + "\n"
+    """:meth:`DFA.to_dot`, sized and spaced for the pages."""
+    return dfa.to_dot(names, direction=direction, font_size=14,
+                      graph_attrs='bgcolor="transparent", pad="0.15", nodesep="0.35", '
+                                  'ranksep="0.55"')
 
 
 @functools.lru_cache(maxsize=256)
@@ -133,7 +112,8 @@ def _restructure(svg: str, states: tuple[str, ...], accepting: set[int]) -> str:
             q = int(node.group(1))
             g.set("class", "state accepting" if q in accepting else "state")
             g.set("data-state", states[q])
-        elif (cls == "node" and name == "start") or (cls == "edge" and name.startswith("start-")):
+        elif (cls == "node" and name == "__start") or (cls == "edge"
+                                                       and name.startswith("__start-")):
             g.set("class", "start")
     for parent in root.iter():
         for t in parent.findall(title_tag):
