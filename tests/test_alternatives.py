@@ -9,6 +9,7 @@ from service_helpers import wait_finished
 from client.api import ApiError, AtigClient
 from client.oracle import ScriptedOracle, demo_json
 from server.learning.atig import (
+    AlternativeAnswer,
     AskAlternative,
     AtigParams,
     AtigSession,
@@ -77,39 +78,69 @@ def test_a_way_the_policy_never_takes_is_found_by_asking(world):
         assert any(c.source.startswith("alternative") for c in result.counterexamples)
 
 
-def test_a_restart_while_another_way_is_asked_asks_nothing_twice(world):
-    task = load_task("task1")
-    d = ScriptedDemonstrator(world, task, seed=1)
-    s = AtigSession(world, QUICK)
-    events, trained = [], {}
+def _drive_until(world, task, stop):
+    """Run a session with a scripted demonstrator until ``stop(step)``; returns the session,
+    what it was given (in order), its training states and the step it stopped at."""
     from server.learning.atig import AskAgain, AskDemonstration, AskMembership, Train
     from server.learning.training import Trainer
 
+    d = ScriptedDemonstrator(world, task, seed=1)
+    s = AtigSession(world, QUICK)
+    given, trained = [], {}
     for _ in range(400):
         step = s.next()
-        if isinstance(step, AskAlternative):
-            break
+        if stop(step):
+            return s, given, trained, step
         if isinstance(step, AskDemonstration):
             demos = d.demonstrate(step.demonstrations_wanted)
             s.receive_free_demonstrations(demos)
-            events.append(FreeDemonstrations(tuple(demos)))
+            given.append(FreeDemonstrations(tuple(demos)))
         elif isinstance(step, AskMembership | AskAgain):
             for w in step.words:
                 if isinstance(step, AskAgain) or s.knowledge.lookup(w) is None:
                     a, demos = d.answer(w, 0)
                     s.receive_answer(a, demos)
-                    events.append(Vote(a, tuple(demos)))
+                    given.append(Vote(a, tuple(demos)))
+        elif isinstance(step, AskAlternative):
+            demos = tuple(d.alternative(step.hypothesis))
+            s.receive_alternative(step.index, demos)
+            given.append(AlternativeAnswer(step.index, demos))
         elif isinstance(step, Train):
             st = Trainer(world, step.memory, s.training_demonstrations(), QUICK.training,
                          s.judge(step.hypothesis)).run()
             s.receive_training(step.iteration, st)
             trained[step.iteration] = st
-    else:
-        pytest.fail("the session never asked for another way")
-    again = AtigSession.restore(world, QUICK, s.export_ledger(), events, trained)
+        else:
+            pytest.fail(f"the session ended before the step looked for: {step}")
+    pytest.fail("the session never reached the step looked for")
+
+
+def test_a_restart_while_another_way_is_asked_asks_nothing_twice(world):
+    s, given, trained, step = _drive_until(world, load_task("task1"),
+                                           lambda st: isinstance(st, AskAlternative))
+    again = AtigSession.restore(world, QUICK, s.export_ledger(), given, trained)
     step2 = again.next()
     assert isinstance(step2, AskAlternative) and step2.index == step.index
     assert step2.hypothesis.equivalent(step.hypothesis)
+    assert again.questions == s.questions
+
+
+def test_a_restart_mid_conformance_test_asks_nothing_twice(world):
+    from server.learning.atig import AskMembership
+
+    s, given, trained, step = _drive_until(
+        world, load_task("task2"),
+        lambda st: isinstance(st, AskMembership) and st.purpose == "conformance test")
+    assert len(step.words) > 1
+    first, *rest = step.words
+    a, _ = ScriptedDemonstrator(world, load_task("task2"), seed=1).answer(first, 0)
+    s.receive_answer(a)
+    given.append(Vote(a))
+    again = AtigSession.restore(world, QUICK, s.export_ledger(), given, trained)
+    assert again.ballot.expected_yes == s.ballot.expected_yes
+    step2 = again.next()
+    assert isinstance(step2, AskMembership) and step2.purpose == "conformance test"
+    assert list(step2.words) == rest  # the answered one is not asked again
     assert again.questions == s.questions
 
 
@@ -152,10 +183,30 @@ def test_the_conformance_test_asks_about_ways_a_wrongly_merged_state_accepts():
     task = sequences_task([(0, 1)])
     # the hypothesis merged "after 2" with the start: it accepts 2, 0, 1 too
     hyp = DFA(np.array([[1, 3, 0, 3], [3, 2, 3, 3], [2, 2, 2, 2], [3, 3, 3, 3]]), frozenset({2}))
-    ways = accepted_ways(hyp, [(0, 1), (2,), (3,)], lambda w: True)
-    assert (2, 0, 1) in ways and not accepts_permanently(task, (2, 0, 1))
+    ways = list(accepted_ways(hyp, [(0, 1), (2,), (3,)], lambda w: True))
+    # the first word tests the most surprising claim: "after 2" is the start
+    assert ways[0] == (2, 0, 1) and not accepts_permanently(task, (2, 0, 1))
     assert all(hyp.first_acceptance(w) == len(w) for w in ways)
-    assert ways == sorted(ways, key=lambda w: (len(w), w))
+    assert len(ways) == len(set(ways))
+    assert (2, 0, 1) not in accepted_ways(hyp, [(0, 1), (2,), (3,)], lambda w: w != (2, 0, 1))
+
+
+def test_the_accepted_ways_test_first_asks_merges_of_histories_that_entered_other_types():
+    # "either 0, 1 or all of 1, 2, 3": entering 0 twice ends the first way, so after 0, 0
+    # two more types are needed after 1; a hypothesis that takes "0, 0" for "3" accepts
+    # 0, 0, 1, 2, and tells it apart from every known answer
+    task = union(sequences_task([(0, 1)]), any_order_task([1, 2, 3]))
+    after_00, after_3 = task.run((0, 0)), task.run((3,))
+    moves = task.transitions.copy()
+    moves[task.run((0,)), 0] = after_3  # 0, 0 now leads where 3 does
+    wrong = DFA(moves, task.accepting).minimise()
+    assert not wrong.equivalent(task)
+    known = [(0, 1), (1, 2, 3), (2, 3, 1), (0, 0, 1)]
+    assert all(accepts_permanently(wrong, w) == accepts_permanently(task, w) for w in known)
+    first = next(accepted_ways(wrong, known, lambda w: True))
+    # shortest first would ask 1, 3, 2 and seven more ways that do complete the task
+    assert accepts_permanently(wrong, first) and not accepts_permanently(task, first), first
+    assert after_00 != after_3
 
 
 @pytest.mark.parametrize("family", FAMILIES)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from itertools import islice
 from typing import Any, Literal
 
 import numpy as np
@@ -71,7 +72,7 @@ class AtigParams:
     #: careless demonstrator's yes costs several votes (at 8: 12 of 12 generated tasks exact
     #: instead of 10, at 85 questions instead of 71; but task 2 asks 82 instead of 66 with a
     #: perfect demonstrator, and 2.55x that with 5% slips)
-    conformance_questions: int = 0
+    conformance_questions: int = 8
     #: before a DFA is final, ask the demonstrator for a way of doing the task it misses
     alternative_query: bool = True
     #: without that question: the W-method test for this many states more than the
@@ -563,12 +564,13 @@ class AtigSession:
         unknown = self.knowledge.lookup
         if it.ways_asked < p.conformance_questions:
             known = [*self.free_words, *self.knowledge.answers]
-            fresh = [w for w in accepted_ways(hyp, known, self.knowledge.is_executable)
-                     if unknown(w) is None and w not in it.conformance_asked]
-            fresh = fresh[:p.conformance_questions - it.ways_asked]
+            ways = (w for w in accepted_ways(hyp, known, self.knowledge.is_executable)
+                    if unknown(w) is None and w not in it.conformance_asked)
+            fresh = list(islice(ways, p.conformance_questions - it.ways_asked))
             if fresh:
                 it.ways_asked += len(fresh)
                 it.conformance_asked.extend(fresh)
+                self.ballot.expect_yes(fresh)
                 return self._ask(tuple(fresh), "conformance test")
         if p.alternative_query or it.suite_asked >= p.w_method_questions:
             return None
@@ -790,6 +792,7 @@ class AtigSession:
             "free_requested": self.free_requested,
             "searched": self.searched,
             "audited": [list(w) for w in sorted(self.ballot.audited)],
+            "expected_yes": [list(w) for w in sorted(self.ballot.expected_yes)],
             "agreements": self.agreements,
             "alternatives": [{"index": a.index, "iteration": a.iteration,
                               "hypothesis": a.hypothesis.to_json()} for a in self.alternatives],
@@ -837,6 +840,7 @@ class AtigSession:
         s.free_requested = max(s.free_requested, int(ledger.get("free_requested", 0)))
         s.searched = bool(ledger.get("searched", False))
         s.ballot.audit(tuple(w) for w in ledger.get("audited", []))
+        s.ballot.expect_yes(tuple(w) for w in ledger.get("expected_yes", []))
         s.agreements = [float(x) for x in ledger.get("agreements", [])]
         for d in ledger.get("alternatives", []):
             a = s._alternative_slot(int(d["index"]))

@@ -1,13 +1,13 @@
 """Conformance tests of a hypothesis DFA: words to ask before believing it is the task.
 
-Two suites, both shortest first:
+Two suites:
 
 * :func:`accepted_ways` — the ways the hypothesis completes the task from where each known
-  prefix leaves it. An over-general hypothesis (two stretches of history merged into one
-  state) accepts ways there that the task does not; the policy, trained on the real ways,
-  never takes them, so only asking shows them.
-* :func:`w_method` — Chow's W-method: access words x every word of up to ``extra + 1``
-  symbols x a characterising set. If the task's minimal DFA has at most ``extra`` states more
+  history leaves it, most telling first. An over-general hypothesis (two stretches of history
+  merged into one state) accepts ways there that the task does not; the policy, trained on
+  the real ways, never takes them, so only asking shows them.
+* :func:`w_method` — Chow's W-method, shortest first: access words x every word of up to
+  ``extra + 1`` symbols x a characterising set. If the task's minimal DFA has at most ``extra`` states more
   than the hypothesis, a hypothesis that agrees with the task on the whole suite *is* the
   task — the guarantee a budget may cut short (the session records which).
 """
@@ -15,7 +15,7 @@ Two suites, both shortest first:
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from itertools import product
 
 from .dfa import DFA
@@ -23,22 +23,44 @@ from .world import Word
 
 
 def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], bool]
-                  ) -> list[Word]:
-    """Words to test a hypothesis with: every prefix u of a known word, continued by the
-    shortest way the hypothesis completes the task from where u leaves it (u + v, first
-    accepted at its end), shortest first. Two stretches of history the hypothesis merged into
-    one state, wrongly, show here: from one of them v does not complete the task."""
+                  ) -> Iterator[Word]:
+    """Words to test a hypothesis with, most telling first: a history u (a prefix of a known
+    word, or one symbol past one) continued by the shortest way v the hypothesis completes the
+    task from where u leaves it (u + v, first accepted at its end), executable ones only.
+
+    Each such word tests a claim of the hypothesis: that u and the shortest word reaching the
+    same state ("its access word") are the same stretch of history. Two stretches of history
+    the hypothesis merged wrongly show here — from one of them v does not complete the task.
+    The order is what is most likely to split a state:
+
+    * claims between histories that entered different region types first (the more types
+      differ, the sooner): a task over regions keeps track of what was entered, so merging
+      "entered 0 twice" with "entered 3" needs checking more than "entered 1, 3" with
+      "entered 3, 1";
+    * one word per claim (state, types entered) before a second word of the same claim;
+    * then shorter words first.
+    """
     to_accept = _shortest_completions(hyp)
-    out: dict[Word, None] = {}
-    for w in known:
-        for k in range(len(w) + 1):
-            u = w[:k]
-            if hyp.first_acceptance(u) is not None:
-                break
-            v = to_accept.get(hyp.run(u))
-            if v is not None and executable((*u, *v)):
-                out.setdefault((*u, *v), None)
-    return sorted(out, key=lambda x: (len(x), x))
+    access = access_words(hyp)
+    histories = {w[:k] for w in known for k in range(len(w) + 1)}
+    histories |= {(*u, a) for u in histories for a in range(hyp.n_symbols)}
+    claims: dict[Word, tuple[int, tuple[int, frozenset[int]]]] = {}
+    for u in histories:
+        q = hyp.run(u)
+        v = to_accept.get(q)
+        if v is None or hyp.first_acceptance(u) is not None:
+            continue
+        surprise = len(set(u) ^ set(access[q]))
+        w = (*u, *v)
+        if w not in claims or surprise > claims[w][0]:
+            claims[w] = (surprise, (q, frozenset(u)))
+    tested: dict[tuple[int, frozenset[int]], int] = {}
+    ranked = []
+    for w in sorted(claims, key=lambda w: (-claims[w][0], len(w), w)):
+        surprise, claim = claims[w]
+        ranked.append((tested.get(claim, 0), -surprise, len(w), w))
+        tested[claim] = tested.get(claim, 0) + 1
+    return (w for *_, w in sorted(ranked) if executable(w))
 
 
 def _shortest_completions(hyp: DFA) -> dict[int, Word]:

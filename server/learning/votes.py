@@ -18,6 +18,9 @@ odds are the share of yes and no among the words already settled. What follows:
 * a word whose votes disagree is asked until one side leads by enough (at least two; at most
   :data:`MAX_VOTES` votes, then the majority, ties to the latest vote);
 * the empty word's ``yes`` (nothing needs doing at all) needs one vote more;
+* a ``yes`` to a word asked because a hypothesis under test accepts it (:meth:`Ballot.expect_yes`)
+  needs one vote less than another ``yes``: believing it leaves the hypothesis as it is, as
+  not asking would have;
 * a word put under audit (:meth:`Ballot.audit`: a ``no`` a hypothesis rests on that one slip
   would turn) needs at least two agreeing votes, more where a ``no`` is not the rule;
 * a word someone asked to check (:meth:`Ballot.check`: it is part of a contradiction) needs
@@ -72,6 +75,8 @@ class Ballot:
     disagreements: int = 0
     #: words under audit
     audited: set[Word] = field(default_factory=set)
+    #: words asked because a hypothesis under test accepts them
+    expected_yes: set[Word] = field(default_factory=set)
 
     def add(self, answer: Answer) -> None:
         earlier = self.votes.setdefault(answer.word, [])
@@ -88,6 +93,9 @@ class Ballot:
 
     def audit(self, words: Iterable[Word]) -> None:
         self.audited.update(words)
+
+    def expect_yes(self, words: Iterable[Word]) -> None:
+        self.expected_yes.update(words)
 
     @property
     def careful(self) -> bool:
@@ -133,6 +141,7 @@ class Ballot:
             need = n if abs(yes - no) >= max(2, o.lead(side)) else n + 1
         elif yes:
             need = max(2, o.lead(True)) if o.careful else 2
+            need -= w in self.expected_yes  # it changes nothing
             need += not w  # the empty word: the task would need nothing at all
         else:
             need = max(2, o.lead(False)) if w in self.audited else 1
