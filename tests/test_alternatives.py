@@ -234,8 +234,33 @@ def test_the_task_shapes_say_what_they_mean():
     assert accepts_permanently(either, (3, 3)) and accepts_permanently(either, (1, 0))
 
 
-def test_without_the_question_the_w_method_finds_the_way_the_policy_never_takes(world):
+def test_without_the_question_a_demonstration_from_a_hard_start_shows_the_other_way(world):
     params = AtigParams(training=QUICK.training, seed=0, alternative_query=False)
+    result = run_atig(world, ScriptedDemonstrator(world, EITHER, seed=1), params)
+    assert result.dfa is not None and result.dfa.equivalent(EITHER)
+    first, *later = [c for c in result.counterexamples if c.source == "free demonstration"]
+    # the first demonstration shows one way; a later one, from where the hypothesis of that
+    # one way is hardest, shows the other
+    assert later and not accepts_permanently(sequences_task([first.word]), later[0].word)
+
+
+def test_hard_starts_are_where_the_hypothesis_takes_longest(world):
+    from server.learning.demonstrator import shortest_completion
+    from server.learning.evaluate import completion_costs
+    from server.learning.planner import INF
+    from server.learning.product import ProductMDP, dfa_memory
+
+    hyp = sequences_task([(2, 2)])
+    costs = completion_costs(ProductMDP(world, dfa_memory(hyp)))
+    for c in range(0, world.n_cells, 5):
+        path = shortest_completion(world, hyp, world.cell(c))
+        assert costs[c] == (INF if path is None else len(path))
+    assert (costs == INF).any() and (costs < INF).any()
+
+
+def test_without_the_question_the_w_method_finds_the_way_the_policy_never_takes(world):
+    params = AtigParams(training=QUICK.training, seed=0, alternative_query=False,
+                        probe_demonstrations=0)
     result = run_atig(world, ScriptedDemonstrator(world, EITHER, seed=1), params)
     assert result.dfa is not None and result.dfa.equivalent(EITHER)
     assert "W-method" in result.confirmed_by

@@ -179,6 +179,9 @@ class JobParams(StrictModel):
     extra_states: int = Field(_S.extra_states, ge=0, le=4, description=(
         "without the alternative query: the W-method test covers this many states more"))
     w_method_questions: int = Field(_S.w_method_questions, ge=0, le=5000)
+    probe_demonstrations: int = Field(_S.probe_demonstrations, ge=0, le=20, description=(
+        "without the alternative query: free demonstrations asked per hypothesis from where "
+        "its way is hardest"))
     kappa: float = Field(_S.kappa, ge=0.0, le=1.0,
                          description="a job succeeds only with a final success ratio above it")
     max_iterations: int = Field(_S.max_iterations, ge=1, le=50)

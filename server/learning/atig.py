@@ -31,7 +31,7 @@ import numpy as np
 from .conformance import accepted_ways, w_method
 from .dfa import DFA
 from .effort import Effort
-from .evaluate import default_horizon, policy_on, rollout, success_ratio
+from .evaluate import completion_costs, default_horizon, policy_on, rollout, success_ratio
 from .knowledge import Answer, Conflict, Knowledge
 from .lstar import Conjecture, LStar, Questions
 from .planner import executable
@@ -79,6 +79,9 @@ class AtigParams:
     #: hypothesis, at most ``w_method_questions`` questions per hypothesis
     extra_states: int = 2
     w_method_questions: int = 150
+    #: without that question: free demonstrations asked per hypothesis from where its way is
+    #: hardest (:meth:`AtigSession._probe`)
+    probe_demonstrations: int = 3
     max_alternatives: int = 4
     search_questions: int = 20
     seed: int = 0
@@ -234,8 +237,13 @@ class Iteration:
     #: how many demonstrations the training used
     demonstrations_used: int = 0
     #: free-demonstration requests answered before it trained (an answer to one asked for
-    #: after it means training again; demonstrations that merely come with a yes do not)
+    #: after it means training again, unless it was a probe; demonstrations that merely come
+    #: with a yes do not)
     requests_used: int = 0
+    #: the first free-demonstration request that probed it (:meth:`AtigSession._probe`), and
+    #: how many probes were asked
+    probe_from: int | None = None
+    probes_asked: int = 0
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -423,15 +431,18 @@ class AtigSession:
 
     def _audit(self, hyp: DFA) -> bool:
         """Before a hypothesis is final: audit the ``no`` answers to words that contain a known
-        way of completing the task (a believed positive as a subsequence) — with one subgoal
-        more always, with any number more once this demonstrator has been seen to slip. In a
-        task whose completions tolerate extra subgoals those words are the positives a slip
-        turns into a missing path (a ``no`` makes every prefix ``no`` too), and no other
-        answer contradicts such a slip. True if it asked for anything."""
+        way of completing the task (a believed positive as a subsequence) — with any number of
+        subgoals more once this demonstrator has been seen to slip; before that, with one
+        more, and only without the "another way?" question (which asks for just the way such
+        a slip hides). In a task whose completions tolerate extra subgoals those words are the
+        positives a slip turns into a missing path (a ``no`` makes every prefix ``no`` too),
+        and no other answer contradicts such a slip. True if it asked for anything."""
+        if not self.ballot.careful and self.params.alternative_query:
+            return False
         known = [*self.free_words, *(w for w, a in self.knowledge.answers.items() if a.accepted)]
         # each as the hypothesis completes it (a yes to a longer word shows the shorter way)
         positives = {w[:k] if (k := hyp.first_acceptance(w)) is not None else w for w in known}
-        # one extra subgoal always; any number once the demonstrator has been seen to slip
+        # one extra subgoal; any number once the demonstrator has been seen to slip
         extra = len(max(self.knowledge.answers, key=len, default=())) if self.ballot.careful else 1
         words = [w for w, a in self.knowledge.answers.items()
                  if not a.accepted and w not in self.ballot.audited
@@ -504,7 +515,7 @@ class AtigSession:
                 # first "another way?" (a way it misses comes with its demonstration, a
                 # counterexample for free), then, once the demonstrator says there is none,
                 # whether the ways it accepts are ways (and the W-method, without the question)
-                step = self._alternative(hyp, it)
+                step = self._alternative(hyp, it) or self._probe(it)
                 if step is not None:
                     return step
                 step = self._conformance(hyp, it)
@@ -602,6 +613,36 @@ class AtigSession:
         self.alternatives.append(a)
         return AskAlternative(a.index, a.iteration, hyp)
 
+    def _probe(self, it: Iteration) -> AskDemonstration | None:
+        """Without the "another way?" question: demonstrations from where the hypothesis's way
+        is longest or can't be done at all (``probe_demonstrations`` per hypothesis). A
+        demonstrator who knows another way takes it there, and a way the hypothesis rejects
+        is a counterexample for free — the policy, trained on its own way, never shows it."""
+        p = self.params
+        if p.alternative_query or p.probe_demonstrations == 0:
+            return None
+        if it.probe_from is None:
+            it.probe_from = self.free_requested
+        k = self.free_requested - it.probe_from
+        starts = self._hard_starts(it)
+        if k >= min(p.probe_demonstrations, len(starts)):
+            return None
+        it.probes_asked = k + 1
+        return AskDemonstration(self.free_requested, p.demonstrations_per_request, starts[k])
+
+    def _hard_starts(self, it: Iteration) -> list[tuple[int, int]]:
+        """For each kind of start cell (off the regions, or on a region of one type): its cell
+        from which the hypothesis's way takes the most moves; hardest first."""
+        mdp, _, _ = self._policy(it)
+        cost = completion_costs(mdp)
+        labels = self.world.flat_labels
+        hardest = []
+        for kind in np.unique(labels):
+            cells = np.nonzero(labels == kind)[0]
+            c = int(cells[np.argmax(cost[cells])])
+            hardest.append((-int(cost[c]), c))
+        return [self.world.cell(c) for _, c in sorted(hardest)]
+
     def _confirmed_by(self, hyp: DFA) -> str:
         parts = ["the conjecture check (policy and exploration rollouts)"]
         it = self.iterations[-1] if self.iterations else None
@@ -646,7 +687,7 @@ class AtigSession:
     def _iteration_for(self, hyp: DFA) -> Iteration:
         if self.iterations and not self.iterations[-1].closed:
             last = self.iterations[-1]
-            more = self.free_requested > last.requests_used
+            more = self.free_requested > last.requests_used + last.probes_asked
             trained = last.training is not None and last.training.done
             if last.hypothesis is not None and last.hypothesis.equivalent(hyp) and \
                     not (trained and more):
@@ -817,7 +858,8 @@ class AtigSession:
                  "suite_left": it.suite_left,
                  "questions_before": it.questions_before, "closed": it.closed,
                  "demonstrations_used": it.demonstrations_used,
-                 "requests_used": it.requests_used}
+                 "requests_used": it.requests_used, "probe_from": it.probe_from,
+                 "probes_asked": it.probes_asked}
                 for it in self.iterations],
             "asked_for": [[list(w), p] for w, p in self.asked_for.items()],
             "finished": None if self._finished is None else {
@@ -868,7 +910,8 @@ class AtigSession:
                 conformance_asked=[tuple(w) for w in d.get("conformance_asked", [])],
                 demonstrations_used=d.get("demonstrations_used", 0),
                 requests_used=d.get("requests_used", 0), ways_asked=d.get("ways_asked", 0),
-                suite_asked=d.get("suite_asked", 0), suite_left=d.get("suite_left", False))
+                suite_asked=d.get("suite_asked", 0), suite_left=d.get("suite_left", False),
+                probe_from=d.get("probe_from"), probes_asked=d.get("probes_asked", 0))
             s.iterations.append(it)
         fin = ledger.get("finished")
         if fin:

@@ -22,6 +22,7 @@ import torch
 
 from .dfa import DFA
 from .irl import DemoPairs, Dynamics, IRLObjective
+from .planner import INF
 from .product import Memory, ProductMDP
 from .reward_net import RewardNet, neighbourhoods
 from .world import N_ACTIONS, NO_LABEL, GridMap, Word
@@ -114,6 +115,21 @@ def unlabelled_cells(mdp: ProductMDP) -> np.ndarray:
     """
     free = np.nonzero(mdp.world.flat_labels == NO_LABEL)[0]
     return free if len(free) else np.arange(mdp.n_cells)
+
+
+def completion_costs(mdp: ProductMDP) -> np.ndarray:
+    """For each start cell: the fewest moves that complete the memory's task from there
+    (``INF`` where none does), a breadth-first search backwards over intended moves from
+    every terminal product state at once."""
+    cost = np.where(mdp.terminal, 0, INF).astype(np.int64)
+    nxt = mdp.next_state
+    for _ in range(mdp.n_states):
+        new = np.minimum(cost, 1 + cost[nxt].min(axis=1))
+        new[mdp.terminal] = 0
+        if np.array_equal(new, cost):
+            break
+        cost = new
+    return np.minimum(cost[mdp.initial_states(np.arange(mdp.n_cells))], INF)
 
 
 @dataclass(frozen=True)
