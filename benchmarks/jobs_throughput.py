@@ -179,9 +179,11 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float,
             oracles.append(th)
         ids = {j["id"] for j in created}
         statuses: dict[str, str] = {}
+        answers = 0
         while len(statuses) < len(ids):  # one listing a second: the watcher stays light
-            statuses = {j["id"]: j["status"] for j in admin.jobs()
-                        if j["id"] in ids and j["status"] in FINISHED}
+            listing = [j for j in admin.jobs() if j["id"] in ids]
+            statuses = {j["id"]: j["status"] for j in listing if j["status"] in FINISHED}
+            answers = sum(j["questions_answered"] for j in listing)
             time.sleep(1.0)
         seconds = time.perf_counter() - t0
         cpu = ([round(_cpu_seconds(p.pid) - c, 1) for p, c in zip(procs, cpu0[0], strict=True)],
@@ -192,6 +194,9 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float,
             th.join(timeout=30)
         return {"workers": workers, "jobs": jobs, "seconds": round(seconds, 1),
                 "succeeded": sum(s == "succeeded" for s in statuses.values()),
+                # how many answers the jobs took: the web tier's and the database's work
+                # grows with it (it varies a little from run to run)
+                "answers": answers,
                 "health_p99_ms": _p99(busy), "health_idle_p99_ms": _p99(idle),
                 # CPU seconds while the jobs ran: where the machine's time went
                 "cpu_s": {"web": cpu[0][0], "workers": cpu[0][1:], "demonstrators": cpu[1],
