@@ -34,15 +34,17 @@ class Runner(Protocol):
         ...
 
 
-def settings_of(request: Request) -> Settings:
+# plain reads of the app's state: async, so FastAPI calls them on the event loop instead of
+# handing each to a worker thread
+async def settings_of(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def db_of(request: Request) -> Database:
+async def db_of(request: Request) -> Database:
     return request.app.state.db
 
 
-def runner_of(request: Request) -> Runner | None:
+async def runner_of(request: Request) -> Runner | None:
     return request.app.state.runner
 
 
