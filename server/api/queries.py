@@ -9,7 +9,6 @@ import urllib.parse
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
-from ..db.models import Query as QueryRow
 from ..errors import Invalid
 from ..jobs import queries
 from ..jobs.queries import GivenAnswer, GivenDemonstration
@@ -20,7 +19,7 @@ from .schemas import ERRORS, AnswerIn, AnswerOut, ErrorOut, LeaseOut
 router = APIRouter(prefix="/api", tags=["queries"], responses=ERRORS)
 
 
-def lease_out(q: QueryRow) -> LeaseOut:
+def lease_out(q: queries.LeasedQuery) -> LeaseOut:
     return LeaseOut(id=q.id, seq=q.seq, kind=q.kind, word=q.word,
                     demonstrations_wanted=q.demonstrations_wanted, start=q.start,
                     hypothesis_id=q.hypothesis_id,

@@ -14,12 +14,26 @@ import hashlib
 import json
 import time
 from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import partial
 from typing import Any, Protocol
 
 import anyio.to_thread
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import (
+    Connection,
+    Executable,
+    Select,
+    Update,
+    and_,
+    bindparam,
+    case,
+    exists,
+    func,
+    insert,
+    or_,
+    select,
+    update,
+)
 from sqlalchemy.orm import Session
 
 from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEvent, utcnow
@@ -30,7 +44,7 @@ from ..learning.atig import accepts_permanently
 from ..learning.dfa import DFA
 from ..learning.world import GridMap, Replay, ReplayError, check_demonstration
 from ..settings import Settings
-from .service import get_job, get_map, world_of
+from .service import world_for
 from .state import UNFINISHED
 
 #: demonstrations an answer may carry beyond those its query wants
@@ -69,69 +83,115 @@ def holder_of(who: Caller, demonstrator: str | None) -> str:
     return f"{who.name}/{demonstrator or 'default'}"
 
 
-def lease_once(db: Database, job_id: str, holder: str, ttl: float,
-               gated: bool) -> QueryRow | None:
-    """The holder's open lease, renewed, or the next free open query, claimed for ``ttl``
-    seconds; None when there is none (or, ``gated``, while the runner has answers it has
-    not acted on yet)."""
+#: a long poll looks again at least this often even when nothing wakes it (a lease handed
+#: back in another web process is the one change no wake-up announces)
+LEASE_RECHECK_SECONDS = 5.0
+#: without a runner in this process nothing wakes a long poll: it looks this often
+LEASE_POLL_SECONDS = 0.5
+
+
+@dataclass(frozen=True)
+class LeasedQuery:
+    """A query as its lease hands it out."""
+
+    id: str
+    seq: int
+    kind: str
+    word: list[int] | None
+    demonstrations_wanted: int
+    start: list[int] | None
+    hypothesis_id: int | None
+    lease_expires_at: dt.datetime
+    purpose: str
+    reason: str | None
+
+
+@dataclass(frozen=True)
+class LeaseAttempt:
+    """What one try at a lease found: the query leased, or why there was none."""
+
+    query: LeasedQuery | None = None
+    #: the job has ended: it will ask nothing more
+    over: bool = False
+    #: when the soonest lease someone else holds on one of the job's open queries runs out
+    next_free: dt.datetime | None = None
+
+
+def _lease_statements(gated: bool) -> tuple[Update, Select]:
+    """The lease's two statements, built once (building and keying a statement each time
+    cost more CPU than running it): the claim, and what to say when there was none to claim.
+    Parameters: ``b_job``, ``b_holder``, ``b_now``, ``b_expires``."""
+    q, j, a = QueryRow.__table__.c, Job.__table__.c, AnswerRow.__table__.c
+    job, holder, now = bindparam("b_job"), bindparam("b_holder"), bindparam("b_now")
+    mine = and_(q.lease_holder == holder, q.lease_expires_at > now)
+    free = or_(q.lease_expires_at.is_(None), q.lease_expires_at <= now)
+    takeable = and_(q.job_id == job, q.status == "open", or_(mine, free))
+    runs = and_(j.id == job, j.status.in_(UNFINISHED))
+    if gated:
+        newest = select(func.max(a.id)).where(a.job_id == job)
+        runs = and_(runs, func.coalesce(newest.scalar_subquery(), 0) <= j.answers_seen)
+    # the holder's own open lease first, then the lowest seq; on PostgreSQL a query another
+    # transaction holds is skipped, not waited for
+    pick = (select(q.id).where(takeable, exists().where(runs))
+            .order_by(case((mine, 0), else_=1), q.seq).limit(1)
+            .with_for_update(of=QueryRow.__table__, skip_locked=True))
+    claim = (update(QueryRow.__table__).where(q.id == pick.scalar_subquery(), takeable)
+             .values(lease_holder=holder, lease_expires_at=bindparam("b_expires"))
+             .returning(*(q[f.name] for f in fields(LeasedQuery))))
+    soonest = select(func.min(q.lease_expires_at)).where(
+        q.job_id == job, q.status == "open", q.lease_expires_at > now)
+    state = select(j.status, soonest.scalar_subquery()).where(j.id == job)
+    return claim, state
+
+
+_LEASE = {gated: _lease_statements(gated) for gated in (False, True)}
+
+
+def lease_once(db: Database, job_id: str, holder: str, ttl: float, gated: bool) -> LeaseAttempt:
+    """The holder's open lease, renewed, or else the next free open query, claimed for
+    ``ttl`` seconds — one conditional UPDATE, so two demonstrators never both win. Nothing
+    while the job has ended or, ``gated``, while the runner has answers it has not acted on
+    yet: a query open now may be implied or no longer needed once it has."""
+    claim, state = _LEASE[gated]
     now = utcnow()
-    expires = now + dt.timedelta(seconds=ttl)
-    with db.session() as s:
-        job = get_job(s, job_id)
-        if job.status not in UNFINISHED:
-            return None
-        if gated:
-            # Hand out nothing while the runner has answers it hasn't acted on: a query open
-            # now may be implied or no longer needed once it has.
-            newest = s.scalar(select(func.max(AnswerRow.id)).where(AnswerRow.job_id == job_id))
-            if newest is not None and newest > job.answers_seen:
-                return None
-        mine = s.scalar(select(QueryRow).where(
-            QueryRow.job_id == job_id, QueryRow.status == "open",
-            QueryRow.lease_holder == holder, QueryRow.lease_expires_at > now)
-            .order_by(QueryRow.seq).limit(1))
-        if mine is not None:
-            mine.lease_expires_at = expires  # asking again renews the lease
-            s.flush()
-            return mine
-        free = or_(QueryRow.lease_expires_at.is_(None), QueryRow.lease_expires_at <= now)
-        for _ in range(5):
-            cand = s.scalar(select(QueryRow.id).where(QueryRow.job_id == job_id,
-                                                      QueryRow.status == "open", free)
-                            .order_by(QueryRow.seq).limit(1))
-            if cand is None:
-                return None
-            # claim it only if nobody else did in between (one statement, atomic)
-            res = s.execute(update(QueryRow).where(and_(QueryRow.id == cand,
-                                                        QueryRow.status == "open", free))
-                            .values(lease_holder=holder, lease_expires_at=expires))
-            if res.rowcount == 1:
-                s.commit()
-                return s.get(QueryRow, cand)
-        return None
+    args = {"b_job": job_id, "b_holder": holder, "b_now": now,
+            "b_expires": now + dt.timedelta(seconds=ttl)}
+    with db.engine.begin() as c:
+        got = c.execute(claim, args).one_or_none()
+        if got is not None:
+            return LeaseAttempt(query=LeasedQuery(*got))
+        row = c.execute(state, args).one_or_none()  # none to take: may one come, and when?
+    if row is None:
+        raise NotFound(f"no job {job_id!r}")
+    status, next_free = row
+    return LeaseAttempt(over=status not in UNFINISHED, next_free=next_free)
 
 
 async def lease(db: Database, job_id: str, holder: str, limits: Settings, wait: float,
                 changed: Callable[[str], asyncio.Event] | None,
-                gone: Callable[[], Awaitable[bool]]) -> QueryRow | None:
+                gone: Callable[[], Awaitable[bool]]) -> LeasedQuery | None:
     """:func:`lease_once`, retried for up to ``wait`` seconds (at most the long-poll limit)
-    until a query is free. ``changed`` gives the runner's event set when the job's queries
-    change (None: no runner here, so poll); ``gone`` says the caller stopped waiting."""
+    until a query is free; None at once for a job that has ended. ``changed`` gives the
+    runner's event set when the job's queries change (None: no runner here, so poll);
+    ``gone`` says the caller stopped waiting."""
     deadline = time.monotonic() + min(wait, limits.max_long_poll_seconds)
     while True:
         ev = changed(job_id) if changed is not None else None
         got = await anyio.to_thread.run_sync(partial(
             lease_once, db, job_id, holder, limits.lease_ttl_seconds, changed is not None))
-        if got is not None:
-            return got
+        if got.query is not None:
+            return got.query
         left = deadline - time.monotonic()
-        if left <= 0 or await gone():
+        if got.over or left <= 0 or await gone():
             return None
+        pause = min(left, LEASE_RECHECK_SECONDS if ev is not None else LEASE_POLL_SECONDS)
+        if got.next_free is not None:  # nothing announces a lease running out: look then
+            pause = min(pause, max((got.next_free - utcnow()).total_seconds(), 0.0) + 0.01)
         try:
             if ev is not None:
-                await asyncio.wait_for(ev.wait(), timeout=min(left, 1.0))
+                await asyncio.wait_for(ev.wait(), timeout=pause)
             else:
-                await asyncio.sleep(min(left, 0.5))
+                await asyncio.sleep(pause)
         except TimeoutError:
             pass
 
@@ -204,6 +264,47 @@ def answer_digest(body: GivenAnswer) -> str:
     return hashlib.sha256(canon.encode()).hexdigest()
 
 
+@dataclass(frozen=True)
+class _Answering:
+    """What answering a query needs of it and of its job."""
+
+    id: str
+    job_id: str
+    kind: str
+    word: list[int] | None
+    status: str
+    demonstrations_wanted: int
+    hypothesis_id: int | None
+    job_status: str
+    map_id: str
+
+
+def _answer_statements() -> dict[str, Executable]:
+    """The answer's statements, built once (parameters ``b_query``, ``b_job``)."""
+    q, j, a = QueryRow.__table__.c, Job.__table__.c, AnswerRow.__table__.c
+    query, job = bindparam("b_query"), bindparam("b_job")
+    return {
+        "read": select(q.id, q.job_id, q.kind, q.word, q.status, q.demonstrations_wanted,
+                       q.hypothesis_id, j.status, j.map_id)
+        .join_from(QueryRow.__table__, Job.__table__, j.id == q.job_id).where(q.id == query),
+        "previous": select(a.accepted, a.completed_at, a.digest).where(a.query_id == query),
+        # of two answers racing for a query one takes it; the other waits for the row, then
+        # finds it taken
+        "take": update(QueryRow.__table__).where(q.id == query, q.status == "open")
+        .values(status="answered"),
+        "store": insert(AnswerRow.__table__).returning(a.id),
+        "demonstrations": insert(DemonstrationRow.__table__),
+        # counted only while the job still runs: a job that the runner finished meanwhile
+        # refuses the answer instead of gaining it after the end
+        "count": update(Job.__table__).where(j.id == job, j.status.in_(UNFINISHED))
+        .values(questions_answered=j.questions_answered + 1),
+        "event": insert(JobEvent.__table__),
+    }
+
+
+_ANSWER = _answer_statements()
+
+
 def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstrator: str | None,
            limits: Settings) -> AnswerTaken:
     """Check the answer against its query and the map (each demonstration replayed), store it
@@ -211,51 +312,60 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
     again is taken as it was; a different one is a Conflict."""
     d = answer_digest(body)
     n = len(body.demonstrations)
-    with db.session() as s:
-        q = _get_query(s, query_id, who)
+    ids = {"b_query": query_id}
+    with db.engine.begin() as c:
+        found = c.execute(_ANSWER["read"], ids).one_or_none()
+        if found is None:
+            raise NotFound(f"no query {query_id!r}")
+        q = _Answering(*found)
+        _require_job(who, q.job_id)
         if q.status == "answered":
-            prev = s.scalar(select(AnswerRow).where(AnswerRow.query_id == q.id))
-            if prev is not None and prev.digest == d:
-                return AnswerTaken(query_id=q.id, job_id=q.job_id, accepted=prev.accepted,
-                                   completed_at=prev.completed_at, demonstrations=n, new=False)
-            raise Conflict("this query was already answered differently")
-        job = s.get(Job, q.job_id)
-        if q.status == "obsolete" or job is None or job.status not in UNFINISHED:
+            return _answered_before(c, q, d, n)
+        if q.status == "obsolete" or q.job_status not in UNFINISHED:
             raise Conflict("this query is closed: the job no longer needs it")
         free = q.kind in ("demonstrate", "alternative")  # the demonstrator picks the word
         word = None if free else tuple(q.word or ())
         _check_answer(q, body, word)
-        world = world_of(get_map(s, job.map_id))
+        world = world_for(c, q.map_id)
         replays = [_replay(world, i, demo, word, limits)
                    for i, demo in enumerate(body.demonstrations)]
         if q.kind == "alternative":
-            _missed_by_hypothesis(s, q, replays)
-        ans = AnswerRow(query_id=q.id, job_id=q.job_id, accepted=body.accepted,
-                        completed_at=body.completed_at, digest=d,
-                        demonstrator=demonstrator or who.name)
-        s.add(ans)
-        s.flush()
-        for demo, rep in zip(body.demonstrations, replays, strict=True):
-            s.add(DemonstrationRow(job_id=q.job_id, answer_id=ans.id, start_row=demo.start[0],
-                                   start_col=demo.start[1],
-                                   actions=list(demo.actions),
-                                   word=list(rep.word)))
-        q.status = "answered"
-        # count the answer only while the job still runs, in one statement: a job that the
-        # runner finished meanwhile refuses the answer instead of gaining it after the end
-        res = s.execute(update(Job).where(Job.id == job.id, Job.status.in_(UNFINISHED))
-                        .values(questions_answered=Job.questions_answered + 1))
-        if res.rowcount != 1:
-            s.rollback()
-            raise Conflict("this query is closed: the job has ended")
-        s.add(JobEvent(job_id=q.job_id, kind="answer",
-                       data={"query_id": q.id, "kind": q.kind, "word": q.word,
-                             "accepted": body.accepted, "demonstrations": n}))
-        return AnswerTaken(query_id=q.id, job_id=q.job_id, accepted=body.accepted,
-                           completed_at=body.completed_at, demonstrations=n, new=True)
+            _missed_by_hypothesis(c, q, replays)
+        if c.execute(_ANSWER["take"], ids).rowcount != 1:
+            if c.execute(_ANSWER["read"], ids).one().status == "answered":
+                return _answered_before(c, q, d, n)
+            raise Conflict("this query is closed: the job no longer needs it")
+        answer_id = c.execute(_ANSWER["store"], {
+            "query_id": q.id, "job_id": q.job_id, "accepted": body.accepted,
+            "completed_at": body.completed_at, "digest": d,
+            "demonstrator": demonstrator or who.name}).scalar_one()
+        if body.demonstrations:
+            c.execute(_ANSWER["demonstrations"], [
+                {"job_id": q.job_id, "answer_id": answer_id, "start_row": demo.start[0],
+                 "start_col": demo.start[1], "actions": list(demo.actions),
+                 "word": list(rep.word)}
+                for demo, rep in zip(body.demonstrations, replays, strict=True)])
+        if c.execute(_ANSWER["count"], {"b_job": q.job_id}).rowcount != 1:
+            raise Conflict("this query is closed: the job has ended")  # rolls all this back
+        c.execute(_ANSWER["event"], {
+            "job_id": q.job_id, "kind": "answer",
+            "data": {"query_id": q.id, "kind": q.kind, "word": q.word,
+                     "accepted": body.accepted, "demonstrations": n}})
+    return AnswerTaken(query_id=q.id, job_id=q.job_id, accepted=body.accepted,
+                       completed_at=body.completed_at, demonstrations=n, new=True)
 
 
-def _check_answer(q: QueryRow, body: GivenAnswer, word: tuple[int, ...] | None) -> None:
+def _answered_before(c: Connection, q: _Answering, digest: str, n: int) -> AnswerTaken:
+    """The answer ``q`` holds, if it is the one given again (digest ``digest``); Conflict
+    for a different one."""
+    prev = c.execute(_ANSWER["previous"], {"b_query": q.id}).one_or_none()
+    if prev is not None and prev.digest == digest:
+        return AnswerTaken(query_id=q.id, job_id=q.job_id, accepted=prev.accepted,
+                           completed_at=prev.completed_at, demonstrations=n, new=False)
+    raise Conflict("this query was already answered differently")
+
+
+def _check_answer(q: _Answering, body: GivenAnswer, word: tuple[int, ...] | None) -> None:
     """The answer's fields against what the query's kind takes (Invalid when they don't)."""
     if q.kind == "alternative":
         if body.completed_at is not None:
@@ -294,9 +404,11 @@ def _check_answer(q: QueryRow, body: GivenAnswer, word: tuple[int, ...] | None) 
                       reason="confirmation needed")
 
 
-def _missed_by_hypothesis(s: Session, q: QueryRow, replays: list[Replay]) -> None:
+def _missed_by_hypothesis(c: Connection, q: _Answering, replays: list[Replay]) -> None:
     """An alternative must be a way the named hypothesis misses: Invalid for one it accepts."""
-    row = s.get(HypothesisRow, q.hypothesis_id) if q.hypothesis_id is not None else None
+    h = HypothesisRow.__table__.c
+    row = None if q.hypothesis_id is None else c.execute(
+        select(h.dfa, h.iteration).where(h.id == q.hypothesis_id)).one_or_none()
     if row is None:
         return
     hyp = DFA.from_json(row.dfa)

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import base64
 import io
+import threading
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
-from sqlalchemy import func, select
+from sqlalchemy import Connection, func, select
 from sqlalchemy.orm import Session
 
 from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEvent, MapRow, ModelRow
@@ -53,6 +55,39 @@ def get_map(s: Session, map_id: str) -> MapRow:
 
 def world_of(m: MapRow) -> GridMap:
     return GridMap(np.asarray(m.grid), slip=m.slip)
+
+
+class _Worlds:
+    """Maps as grid worlds, kept by id: a stored map never changes, and every answer
+    replays its demonstrations on one (no need to read and parse its grid and find its
+    regions again each time)."""
+
+    def __init__(self, size: int = 64) -> None:
+        self.size = size
+        self._worlds: OrderedDict[str, GridMap] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, s: Session | Connection, map_id: str) -> GridMap:
+        with self._lock:
+            world = self._worlds.get(map_id)
+            if world is not None:
+                self._worlds.move_to_end(map_id)
+                return world
+        m = MapRow.__table__.c
+        row = s.execute(select(m.grid, m.slip).where(m.id == map_id)).one_or_none()
+        if row is None:
+            raise NotFound(f"no map {map_id!r}")
+        world = GridMap(np.asarray(row.grid), slip=row.slip)
+        world.labels  # noqa: B018 - found once, here, not on the first replay of each answer
+        with self._lock:
+            self._worlds[map_id] = world
+            while len(self._worlds) > self.size:
+                self._worlds.popitem(last=False)
+        return world
+
+
+#: the world of a stored map (NotFound for an unknown id)
+world_for = _Worlds().get
 
 
 def require_job(db: Database, job_id: str) -> None:
