@@ -9,7 +9,7 @@ the session the service runs (service defaults) with the scripted demonstrator, 
 perfect equivalence oracle on the same task (its membership questions; needs
 ``bash scripts/setup.sh --bench``).
 
-    .venv/bin/python -m benchmarks.task_family --json            # 50 tasks
+    .venv/bin/python -m benchmarks.task_family --json --markdown docs/task_family.md  # 50 tasks
     .venv/bin/python -m benchmarks.task_family --tasks 10
 """
 
@@ -77,12 +77,34 @@ def lsharp_questions(task) -> int | None:
         return None
 
 
+def markdown(rows: list[dict], summary: list[dict], args: argparse.Namespace) -> str:
+    """The summary and every row, as the Markdown of ``docs/task_family.md``."""
+    out = [f"# `benchmarks/task_family.py --json --tasks {args.tasks} --seed {args.seed}`", "",
+           f"Service defaults; 16x16 maps ({MAPS} of them); L#: AALpy's L# with a perfect "
+           "equivalence oracle on the same task (its membership questions).", "",
+           "| alternative query | tasks | exact DFA | questions (mean) | L# questions (mean, "
+           "perfect equivalence oracle) | exact by family |", "|---|---|---|---|---|---|"]
+    for s in summary:
+        fams = ", ".join(f"{f} {v}" for f, v in s["by_family"].items())
+        out.append(f"| {'with' if s['with_alternative_query'] else 'without'} | {s['tasks']} | "
+                   f"{s['dfa_exact']} ({s['exact_share']:.0%}) | {s['questions_mean']} | "
+                   f"{s['lsharp_questions_mean']} | {fams} |")
+    out += ["", "| task | family | states | alternative query | questions | L# | exact | "
+            "what the DFA rests on |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['task']} | {r['family']} | {r['states']} | "
+                   f"{r['with_alternative_query']} | {r['questions']} | {r['lsharp_questions']} | "
+                   f"{r['dfa_exact']} | {r['confirmed_by']} |")
+    return "\n".join(out) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--markdown", metavar="FILE", help="also write the tables as Markdown here")
     args = ap.parse_args(argv)
     tasks = make_tasks(args.tasks, args.seed)
     jobs = [(k, ms, t, alt) for k, (ms, t) in enumerate(tasks) for alt in (True, False)]
@@ -117,7 +139,10 @@ def main(argv: list[str] | None = None) -> int:
         })
     if args.json:
         print(json.dumps({"summary": summary}))
-    else:
+    if args.markdown:
+        with open(args.markdown, "w") as f:
+            f.write(markdown(rows, summary, args))
+    if not args.json:
         for s in summary:
             print(s)
     return 0

@@ -126,22 +126,25 @@ def test_a_restart_while_another_way_is_asked_asks_nothing_twice(world):
 
 
 def test_a_restart_mid_conformance_test_asks_nothing_twice(world):
-    from server.learning.atig import AskMembership
+    from server.learning.atig import AskAgain, AskMembership
 
+    task = union(sequences_task([(0, 1)]), any_order_task([1, 2, 3]))
     s, given, trained, step = _drive_until(
-        world, load_task("task2"),
-        lambda st: isinstance(st, AskMembership) and st.purpose == "conformance test")
+        world, task, lambda st: isinstance(st, AskMembership) and st.purpose == "conformance test")
     assert len(step.words) > 1
     first, *rest = step.words
-    a, _ = ScriptedDemonstrator(world, load_task("task2"), seed=1).answer(first, 0)
+    a, _ = ScriptedDemonstrator(world, task, seed=1).answer(first, 0)
     s.receive_answer(a)
     given.append(Vote(a))
     again = AtigSession.restore(world, QUICK, s.export_ledger(), given, trained)
     assert again.ballot.expected_yes == s.ballot.expected_yes
     step2 = again.next()
-    assert isinstance(step2, AskMembership) and step2.purpose == "conformance test"
-    assert list(step2.words) == rest  # the answered one is not asked again
-    assert again.questions == s.questions
+    assert step2 == s.next() and again.questions == s.questions
+    if a.accepted:  # a yes the hypothesis predicted stands alone: the rest come next
+        assert isinstance(step2, AskMembership) and step2.purpose == "conformance test"
+        assert list(step2.words) == rest
+    else:  # a no that overturns the hypothesis is checked once more first
+        assert isinstance(step2, AskAgain) and step2.words == (first,)
 
 
 def test_over_http_an_alternative_the_hypothesis_accepts_gets_422(live_server, admin_token):

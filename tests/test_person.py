@@ -39,6 +39,35 @@ def test_a_no_stands_alone_and_a_yes_is_asked_once_more():
     assert b.disagreements == 0 and not b.careful
 
 
+def test_a_word_a_hypothesis_predicts_is_yes_turns_the_vote_rule_around():
+    b = Ballot()
+    for k in range(10):  # as in a task: most words asked are a no
+        b.add(Answer((3,) * (k + 1), False))
+    b.expect_yes([(0, 1), (0, 2)])
+    b.add(Answer((0, 1), True))  # it confirms the hypothesis: believed at once
+    b.add(Answer((0, 2), False))  # it overturns the hypothesis: asked once more
+    assert b.settled((0, 1)) and b.belief((0, 1)).accepted
+    assert b.unsettled() == [(0, 2)]
+    b.add(Answer((0, 2), False))
+    assert b.settled((0, 2)) and not b.belief((0, 2)).accepted
+
+
+def test_before_a_first_slip_the_audit_is_a_spot_check_when_another_way_is_asked(world):
+    from server.learning.atig import SPOT_CHECKS, accepts_permanently
+    from server.learning.taskgen import sequences_task, words_up_to
+
+    task = sequences_task([(0, 1)])  # exactly 0 then 1: every word with one more is a no
+    nos = [w for w in words_up_to(3) if not accepts_permanently(task, w)]
+    for query in (True, False):
+        s = AtigSession(world, AtigParams(alternative_query=query))
+        s.receive_free_demonstrations(ScriptedDemonstrator(world, task, seed=1).demonstrate(1))
+        for w in nos:
+            s.receive_answer(Answer(w, False))
+        s._audit(task)
+        audited = s.ballot.audited
+        assert audited and (len(audited) <= SPOT_CHECKS) == query, (query, len(audited))
+
+
 def test_disagreeing_votes_are_asked_until_one_side_leads():
     b = Ballot()
     b.add(Answer((3,), True))

@@ -41,6 +41,10 @@ from .votes import MAX_VOTES, Ballot
 from .world import N_SYMBOLS, GridMap, Word, replay
 
 Method = Literal["atig-dirl", "memoryless", "irl-ib"]
+
+#: ``no`` answers audited before a demonstrator's first slip when "another way?" follows
+#: (:meth:`AtigSession._audit`)
+SPOT_CHECKS = 4
 METHODS: tuple[str, ...] = ("atig-dirl", "memoryless", "irl-ib")
 
 
@@ -65,13 +69,11 @@ class AtigParams:
     #: a requested demonstration whose actions the current policy already takes with at least
     #: this mean probability would barely move the reward: no more are asked for
     demonstration_agreement: float = 0.9
-    #: before a DFA is final, ask about this many of the ways it accepts from where known
-    #: prefixes leave it: an over-general hypothesis accepts ways the policy, trained on the
-    #: real ones, never takes. Asked once the demonstrator has said there is no other way.
-    #: Off by default: in a task with many ways of doing it most of these are a yes, and a
-    #: careless demonstrator's yes costs several votes (at 8: 12 of 12 generated tasks exact
-    #: instead of 10, at 85 questions instead of 71; but task 2 asks 82 instead of 66 with a
-    #: perfect demonstrator, and 2.55x that with 5% slips)
+    #: before a DFA is final, ask about at most this many of the ways it accepts from where
+    #: known histories leave it (:func:`~.conformance.accepted_ways`: only merges of histories
+    #: that entered other types, and re-entries once a merge was found): an over-general
+    #: hypothesis accepts ways the policy, trained on the real ones, never takes. Asked once
+    #: the demonstrator has said there is no other way; a yes to one needs a vote less
     conformance_questions: int = 8
     #: before a DFA is final, ask the demonstrator for a way of doing the task it misses
     alternative_query: bool = True
@@ -432,21 +434,24 @@ class AtigSession:
     def _audit(self, hyp: DFA) -> bool:
         """Before a hypothesis is final: audit the ``no`` answers to words that contain a known
         way of completing the task (a believed positive as a subsequence) — with any number of
-        subgoals more once this demonstrator has been seen to slip; before that, with one
-        more, and only without the "another way?" question (which asks for just the way such
-        a slip hides). In a task whose completions tolerate extra subgoals those words are the
-        positives a slip turns into a missing path (a ``no`` makes every prefix ``no`` too),
-        and no other answer contradicts such a slip. True if it asked for anything."""
-        if not self.ballot.careful and self.params.alternative_query:
-            return False
+        subgoals more once this demonstrator has been seen to slip, with one more before that.
+        In a task whose completions tolerate extra subgoals those words are the positives a
+        slip turns into a missing path (a ``no`` makes every prefix ``no`` too), and no other
+        answer contradicts such a slip. Before a first slip, with the "another way?" question
+        to come (it asks for just the way such a slip hides), only the shortest
+        :data:`SPOT_CHECKS` are audited: a spot check of the demonstrator's care, not a
+        second vote on every answer. True if it asked for anything."""
         known = [*self.free_words, *(w for w, a in self.knowledge.answers.items() if a.accepted)]
         # each as the hypothesis completes it (a yes to a longer word shows the shorter way)
         positives = {w[:k] if (k := hyp.first_acceptance(w)) is not None else w for w in known}
-        # one extra subgoal; any number once the demonstrator has been seen to slip
-        extra = len(max(self.knowledge.answers, key=len, default=())) if self.ballot.careful else 1
+        careful = self.ballot.careful
+        extra = len(max(self.knowledge.answers, key=len, default=())) if careful else 1
         words = [w for w, a in self.knowledge.answers.items()
-                 if not a.accepted and w not in self.ballot.audited
+                 if not a.accepted
                  and any(0 < len(w) - len(q) <= extra and is_subsequence(q, w) for q in positives)]
+        if not careful and self.params.alternative_query:
+            words = sorted(words, key=len)[:SPOT_CHECKS]
+        words = [w for w in words if w not in self.ballot.audited]
         self.ballot.audit(words)
         for w in words:
             self.check_reasons.setdefault(
@@ -575,7 +580,8 @@ class AtigSession:
         unknown = self.knowledge.lookup
         if it.ways_asked < p.conformance_questions:
             known = [*self.free_words, *self.knowledge.answers]
-            ways = (w for w in accepted_ways(hyp, known, self.knowledge.is_executable)
+            finer = any(c.source == "conformance test" for c in self.counterexamples)
+            ways = (w for w in accepted_ways(hyp, known, self.knowledge.is_executable, finer)
                     if unknown(w) is None and w not in it.conformance_asked)
             fresh = list(islice(ways, p.conformance_questions - it.ways_asked))
             if fresh:

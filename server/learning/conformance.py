@@ -22,8 +22,8 @@ from .dfa import DFA
 from .world import Word
 
 
-def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], bool]
-                  ) -> Iterator[Word]:
+def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], bool],
+                  finer: bool = False) -> Iterator[Word]:
     """Words to test a hypothesis with, most telling first: a history u (a prefix of a known
     word, or one symbol past one) continued by the shortest way v the hypothesis completes the
     task from where u leaves it (u + v, first accepted at its end), executable ones only.
@@ -33,10 +33,15 @@ def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], 
     the hypothesis merged wrongly show here — from one of them v does not complete the task.
     The order is what is most likely to split a state:
 
-    * claims between histories that entered different region types first (the more types
-      differ, the sooner): a task over regions keeps track of what was entered, so merging
-      "entered 0 twice" with "entered 3" needs checking more than "entered 1, 3" with
-      "entered 3, 1";
+    * only claims between histories that entered different region types, the more types
+      differ the sooner: a task over regions keeps track of what was entered, so merging
+      "entered 0 twice" with "entered 3" needs checking, while "entered 1, 3" taken for
+      "entered 3, 1" is what L*'s own questions already weigh (asking those too cost the
+      paper's task 2 a fifth more questions, all of them a yes, and none found anything in 60
+      generated tasks);
+    * with ``finer`` (once such a merge was found in the job), after those: histories that
+      entered the same types but last entered another one (a re-entry, "0, 1, 0" taken for
+      "0, 1");
     * one word per claim (state, types entered) before a second word of the same claim;
     * then shorter words first.
     """
@@ -44,21 +49,24 @@ def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], 
     access = access_words(hyp)
     histories = {w[:k] for w in known for k in range(len(w) + 1)}
     histories |= {(*u, a) for u in histories for a in range(hyp.n_symbols)}
-    claims: dict[Word, tuple[int, tuple[int, frozenset[int]]]] = {}
+    claims: dict[Word, tuple[tuple[int, bool], tuple[int, frozenset[int]]]] = {}
     for u in histories:
         q = hyp.run(u)
         v = to_accept.get(q)
         if v is None or hyp.first_acceptance(u) is not None:
             continue
-        surprise = len(set(u) ^ set(access[q]))
+        p = access[q]
+        surprise = (len(set(u) ^ set(p)), bool(u and p and u[-1] != p[-1]))
+        if surprise[0] == 0 and not (finer and surprise[1]):
+            continue
         w = (*u, *v)
         if w not in claims or surprise > claims[w][0]:
             claims[w] = (surprise, (q, frozenset(u)))
     tested: dict[tuple[int, frozenset[int]], int] = {}
     ranked = []
-    for w in sorted(claims, key=lambda w: (-claims[w][0], len(w), w)):
-        surprise, claim = claims[w]
-        ranked.append((tested.get(claim, 0), -surprise, len(w), w))
+    for w in sorted(claims, key=lambda w: (-claims[w][0][0], -claims[w][0][1], len(w), w)):
+        (types, reentry), claim = claims[w]
+        ranked.append((tested.get(claim, 0), -types, -reentry, len(w), w))
         tested[claim] = tested.get(claim, 0) + 1
     return (w for *_, w in sorted(ranked) if executable(w))
 

@@ -18,9 +18,10 @@ odds are the share of yes and no among the words already settled. What follows:
 * a word whose votes disagree is asked until one side leads by enough (at least two; at most
   :data:`MAX_VOTES` votes, then the majority, ties to the latest vote);
 * the empty word's ``yes`` (nothing needs doing at all) needs one vote more;
-* a ``yes`` to a word asked because a hypothesis under test accepts it (:meth:`Ballot.expect_yes`)
-  needs one vote less than another ``yes``: believing it leaves the hypothesis as it is, as
-  not asking would have;
+* a word asked because a hypothesis under test accepts it (:meth:`Ballot.expect_yes`): a
+  ``yes`` needs one vote less than another ``yes`` — believing it leaves the hypothesis as it
+  is, as not asking would have — and a ``no``, which overturns the hypothesis, is checked like
+  an audited one;
 * a word put under audit (:meth:`Ballot.audit`: a ``no`` a hypothesis rests on that one slip
   would turn) needs at least two agreeing votes, more where a ``no`` is not the rule;
 * a word someone asked to check (:meth:`Ballot.check`: it is part of a contradiction) needs
@@ -143,8 +144,8 @@ class Ballot:
             need = max(2, o.lead(True)) if o.careful else 2
             need -= w in self.expected_yes  # it changes nothing
             need += not w  # the empty word: the task would need nothing at all
-        else:
-            need = max(2, o.lead(False)) if w in self.audited else 1
+        else:  # a no the hypothesis under test did not predict would overturn it
+            need = max(2, o.lead(False)) if w in self.audited or w in self.expected_yes else 1
         return min(MAX_VOTES, max(need, self.checks.get(w, 0)))
 
     def settled(self, w: Word, odds: _Odds | None = None) -> bool:
