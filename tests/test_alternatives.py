@@ -245,6 +245,7 @@ def test_without_the_question_a_demonstration_from_a_hard_start_shows_the_other_
     # the first demonstration shows one way; a later one, from where the hypothesis of that
     # one way is hardest, shows the other
     assert later and not accepts_permanently(sequences_task([first.word]), later[0].word)
+    assert "demonstrations from where its way is hardest" in result.confirmed_by
 
 
 def test_hard_starts_are_where_the_hypothesis_takes_longest(world):

@@ -41,11 +41,11 @@ from .votes import MAX_VOTES, Ballot
 from .world import N_SYMBOLS, GridMap, Word, replay
 
 Method = Literal["atig-dirl", "memoryless", "irl-ib"]
+METHODS: tuple[str, ...] = ("atig-dirl", "memoryless", "irl-ib")
 
 #: ``no`` answers audited before a demonstrator's first slip when "another way?" follows
 #: (:meth:`AtigSession._audit`)
 SPOT_CHECKS = 4
-METHODS: tuple[str, ...] = ("atig-dirl", "memoryless", "irl-ib")
 
 
 @dataclass(frozen=True)
@@ -654,6 +654,8 @@ class AtigSession:
         it = self.iterations[-1] if self.iterations else None
         if it is not None and it.ways_asked:
             parts.append(f"a conformance test of {it.ways_asked} accepted ways")
+        if it is not None and it.probes_asked:
+            parts.append(f"{it.probes_asked} demonstrations from where its way is hardest")
         if it is not None and not self.params.alternative_query and it.suite_asked:
             parts.append(f"W-method: {'budget spent after' if it.suite_left else 'complete up to'}"
                          f" {self.params.extra_states} extra states ({it.suite_asked} questions)")
