@@ -266,10 +266,15 @@ class JobSteps:
     def _feed(self, ctx: JobContext) -> bool:
         """Give the session the stored answers it has not seen; True if there were any."""
         with self.db.session() as s:
-            rows = self._answers(s, ctx.job_id)
-            new = [(a, q) for a, q in rows if a.id not in ctx.fed]
-            if not new:
+            # ids first (an answer committed late can carry a lower id than one already fed,
+            # so "ids above the last" would skip it), whole rows only for the new ones
+            ids = s.scalars(select(AnswerRow.id).where(AnswerRow.job_id == ctx.job_id)).all()
+            fresh = [i for i in ids if i not in ctx.fed]
+            if not fresh:
                 return False
+            new = list(s.execute(
+                select(AnswerRow, Query).join(Query, Query.id == AnswerRow.query_id)
+                .where(AnswerRow.id.in_(fresh)).order_by(AnswerRow.id)).all())
             demos = self._demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
             for a, q in new:
                 ctx.fed.add(a.id)
