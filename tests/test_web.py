@@ -318,8 +318,9 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
         # (selectors, not wait_for_function: the pages' CSP forbids the eval it relies on)
         page.wait_for_selector("#q-chart svg[data-answered]:not([data-answered='0'])", timeout=45_000)
         page.wait_for_selector("#guess[data-iteration]", timeout=45_000)
-        # the first hypothesis, while the job still runs (not once it is over)
-        assert page.get_attribute("#guess", "data-iteration") == "0"
+        # a hypothesis while the job still runs (not once it is over); on a loaded machine
+        # the first counterexample may already have moved it past iteration 0
+        assert page.get_attribute("#guess", "data-iteration").isdigit()
         assert page.get_attribute("#summary-card", "data-status") in ("running", "waiting")
         assert page.inner_text("#guess-text").startswith(("To complete", "Nothing completes", "There are"))
         page.wait_for_selector("#curve svg[data-points]:not([data-points='0'])", timeout=45_000)
