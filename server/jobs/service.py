@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from sqlalchemy import Connection, func, select
+from sqlalchemy import Connection, Row, func, select
 from sqlalchemy.orm import Session
 
 from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEvent, MapRow, ModelRow
@@ -53,7 +53,8 @@ def get_map(s: Session, map_id: str) -> MapRow:
     return m
 
 
-def world_of(m: MapRow) -> GridMap:
+def world_of(m: MapRow | Row) -> GridMap:
+    """A stored map (its row, or a row of its ``grid`` and ``slip``) as a grid world."""
     return GridMap(np.asarray(m.grid), slip=m.slip)
 
 
@@ -77,7 +78,7 @@ class _Worlds:
         row = s.execute(select(m.grid, m.slip).where(m.id == map_id)).one_or_none()
         if row is None:
             raise NotFound(f"no map {map_id!r}")
-        world = GridMap(np.asarray(row.grid), slip=row.slip)
+        world = world_of(row)
         world.labels  # noqa: B018 - found once, here, not on the first replay of each answer
         with self._lock:
             self._worlds[map_id] = world

@@ -218,10 +218,11 @@ class JobSteps:
         return ctx
 
     @staticmethod
-    def _answers(s, job_id: str) -> list[tuple[AnswerRow, Query]]:
+    def _answers(s, condition) -> list[tuple[AnswerRow, Query]]:
+        """Stored answers with their queries, in the order they were given."""
         return list(s.execute(
             select(AnswerRow, Query).join(Query, Query.id == AnswerRow.query_id)
-            .where(AnswerRow.job_id == job_id).order_by(AnswerRow.id)).all())
+            .where(condition).order_by(AnswerRow.id)).all())
 
     @staticmethod
     def _demonstrations(s, condition) -> dict[int, list[Demonstration]]:
@@ -233,7 +234,7 @@ class JobSteps:
         return demos
 
     def _inputs(self, s, job_id: str) -> tuple[list[SessionInput], set[int]]:
-        rows = self._answers(s, job_id)
+        rows = self._answers(s, AnswerRow.job_id == job_id)
         demos = self._demonstrations(s, DemonstrationRow.job_id == job_id)
         given = [self._as_input(ans, q, demos.get(ans.id, [])) for ans, q in rows]
         return given, {ans.id for ans, _ in rows}
@@ -272,9 +273,7 @@ class JobSteps:
             fresh = [i for i in ids if i not in ctx.fed]
             if not fresh:
                 return False
-            new = list(s.execute(
-                select(AnswerRow, Query).join(Query, Query.id == AnswerRow.query_id)
-                .where(AnswerRow.id.in_(fresh)).order_by(AnswerRow.id)).all())
+            new = self._answers(s, AnswerRow.id.in_(fresh))
             demos = self._demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
             for a, q in new:
                 ctx.fed.add(a.id)

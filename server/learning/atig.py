@@ -630,8 +630,10 @@ class AtigSession:
         if it.probe_from is None:
             it.probe_from = self.free_requested
         k = self.free_requested - it.probe_from
+        if k >= p.probe_demonstrations:
+            return None
         starts = self._hard_starts(it)
-        if k >= min(p.probe_demonstrations, len(starts)):
+        if k >= len(starts):
             return None
         it.probes_asked = k + 1
         return AskDemonstration(self.free_requested, p.demonstrations_per_request, starts[k])

@@ -124,12 +124,11 @@ def completion_costs(mdp: ProductMDP) -> np.ndarray:
     cost = np.where(mdp.terminal, 0, INF).astype(np.int64)
     nxt = mdp.next_state
     for _ in range(mdp.n_states):
-        new = np.minimum(cost, 1 + cost[nxt].min(axis=1))
-        new[mdp.terminal] = 0
+        new = np.minimum(cost, 1 + cost[nxt].min(axis=1))  # never above INF, 0 stays 0
         if np.array_equal(new, cost):
             break
         cost = new
-    return np.minimum(cost[mdp.initial_states(np.arange(mdp.n_cells))], INF)
+    return cost[mdp.initial_states(np.arange(mdp.n_cells))]
 
 
 @dataclass(frozen=True)
