@@ -212,10 +212,24 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float,
         _drop(name)
 
 
+def _speed_ups(rows: list[dict]) -> list[float]:
+    """Per round: the one-worker row's seconds over each other row's (rows of one round ran
+    back to back, so a machine that got slower or faster in between skews them least)."""
+    out = []
+    for r in sorted({row["round"] for row in rows}):
+        this = {row["workers"]: row["seconds"] for row in rows if row["round"] == r}
+        if 1 in this:
+            out += [round(this[1] / s, 2) for w, s in sorted(this.items()) if w != 1]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--jobs", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="measure every worker count this many times (the order turns round "
+                         "each time); the speed-up is the median over rounds")
     ap.add_argument("--idle-seconds", type=float, default=10.0,
                     help="how long the idle reference is measured")
     ap.add_argument("--interval", type=float, default=0.1, help="seconds between health probes")
@@ -224,23 +238,32 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not os.environ.get("PGHOST"):
         ap.error("no PostgreSQL: set the PG* variables, or run it under pg_virtualenv")
+    if args.logs:
+        args.logs.mkdir(parents=True, exist_ok=True)
     rows = []
-    for w in args.workers:
-        print(f"{w} worker(s), {args.jobs} jobs ...", file=sys.stderr, flush=True)
-        if args.logs:
-            args.logs.mkdir(parents=True, exist_ok=True)
-        row = run_row(w, args.jobs, args.idle_seconds, args.interval, args.logs)
-        rows.append(row)
-        if args.json:
-            print(json.dumps(row), flush=True)
-    base = next((r for r in rows if r["workers"] == 1), None)
-    if not args.json:
-        print(f"{'workers':>7} {'jobs':>5} {'seconds':>8} {'speed-up':>8} {'health p99':>11} "
-              f"{'idle p99':>9}")
-        for r in rows:
-            speed = base["seconds"] / r["seconds"] if base else float("nan")
-            print(f"{r['workers']:7d} {r['jobs']:5d} {r['seconds']:8.1f} {speed:8.2f} "
-                  f"{r['health_p99_ms']:9.2f}ms {r['health_idle_p99_ms']:7.2f}ms")
+    for r in range(args.rounds):
+        for w in args.workers if r % 2 == 0 else list(reversed(args.workers)):
+            print(f"round {r + 1}/{args.rounds}: {w} worker(s), {args.jobs} jobs ...",
+                  file=sys.stderr, flush=True)
+            row = {"round": r + 1, **run_row(w, args.jobs, args.idle_seconds, args.interval,
+                                             args.logs)}
+            rows.append(row)
+            if args.json:
+                print(json.dumps(row), flush=True)
+    speed_ups = _speed_ups(rows)
+    if args.json:
+        if speed_ups:
+            print(json.dumps({"speed_ups": speed_ups,
+                              "median_speed_up": float(np.median(speed_ups))}), flush=True)
+        return 0
+    print(f"{'round':>5} {'workers':>7} {'jobs':>5} {'seconds':>8} {'health p99':>11} "
+          f"{'idle p99':>9}")
+    for row in rows:
+        print(f"{row['round']:5d} {row['workers']:7d} {row['jobs']:5d} {row['seconds']:8.1f} "
+              f"{row['health_p99_ms']:9.2f}ms {row['health_idle_p99_ms']:7.2f}ms")
+    if speed_ups:
+        print(f"speed-up of the rows with more workers over one, per round: {speed_ups} "
+              f"(median {np.median(speed_ups):.2f})")
     return 0
 
 

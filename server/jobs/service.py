@@ -32,7 +32,7 @@ from ..learning.mapgen import generate_map
 from ..learning.training import TrainingState
 from ..learning.world import GridMap
 from .runner import cancel_job
-from .state import FINISHED, job_effort, params_from_job
+from .state import FINISHED, job_efforts, params_from_job
 
 #: given a new job's id: the demonstrator token to hand out, and the digest stored for it
 TokenIssuer = Callable[[str], tuple[str, str]]
@@ -110,16 +110,33 @@ class JobView:
     confirmed_by: str | None = None
 
 
+def views_of(s: Session, jobs: Sequence[Job]) -> list[JobView]:
+    """The jobs with what is counted from their queries and answers (a fixed number of
+    queries, however many jobs: a listing is read every second by a watching client)."""
+    ids = [j.id for j in jobs]
+    counts: dict[str, dict[str, int]] = {}
+    for job_id, status, n in s.execute(
+            select(QueryRow.job_id, QueryRow.status, func.count())
+            .where(QueryRow.job_id.in_(ids)).group_by(QueryRow.job_id, QueryRow.status)):
+        counts.setdefault(job_id, {})[status] = n
+    efforts = job_efforts(s, ids)
+    # of the ledger (the largest column) only the one field, and only of finished jobs
+    finished = [j.id for j in jobs if j.status in FINISHED]
+    confirmed_by = dict(s.execute(
+        select(Job.id, Job.ledger[("finished", "confirmed_by")].as_string())
+        .where(Job.id.in_(finished))).tuples().all()) if finished else {}
+    views = []
+    for job in jobs:
+        c = counts.get(job.id, {})
+        answered = c.get("answered", 0)
+        views.append(JobView(job=job, questions_asked=answered + c.get("open", 0),
+                             questions_answered=answered, effort=efforts[job.id],
+                             confirmed_by=confirmed_by.get(job.id) or None))
+    return views
+
+
 def view_of(s: Session, job: Job) -> JobView:
-    counts = dict(s.execute(select(QueryRow.status, func.count()).where(
-        QueryRow.job_id == job.id).group_by(QueryRow.status)).all())
-    answered = counts.get("answered", 0)
-    confirmed_by = None
-    if job.status in FINISHED:  # the ledger is read only then: it is the largest column
-        confirmed_by = ((job.ledger or {}).get("finished") or {}).get("confirmed_by") or None
-    return JobView(job=job, questions_asked=answered + counts.get("open", 0),
-                   questions_answered=answered, effort=job_effort(s, job.id),
-                   confirmed_by=confirmed_by)
+    return views_of(s, [job])[0]
 
 
 def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
@@ -145,7 +162,7 @@ def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
 def list_jobs(db: Database) -> list[JobView]:
     """Every job, newest first."""
     with db.session() as s:
-        return [view_of(s, j) for j in s.scalars(select(Job).order_by(Job.created_at.desc()))]
+        return views_of(s, list(s.scalars(select(Job).order_by(Job.created_at.desc()))))
 
 
 def read_job(db: Database, job_id: str) -> JobView:

@@ -6,6 +6,7 @@ Every status change is one conditional UPDATE (:func:`transition`), so a job tha
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Literal, get_args
 
 from sqlalchemy import func, select, update
@@ -46,14 +47,22 @@ def end_job(s, job_id: str, status: JobStatus, event: dict[str, Any], **values: 
     return True
 
 
+def job_efforts(s, job_ids: Sequence[str]) -> dict[str, Effort]:
+    """What each job has cost its demonstrator, counted by the database from the stored
+    answers and demonstrations (two aggregate queries, however many jobs)."""
+    answers = dict(s.execute(select(AnswerRow.job_id, func.count())
+                             .where(AnswerRow.job_id.in_(job_ids)).group_by(AnswerRow.job_id)).all())
+    demos = {j: (n, int(a or 0)) for j, n, a in s.execute(
+        select(DemonstrationRow.job_id, func.count(),
+               func.sum(func.json_array_length(DemonstrationRow.actions)))
+        .where(DemonstrationRow.job_id.in_(job_ids)).group_by(DemonstrationRow.job_id))}
+    return {j: Effort(answers=answers.get(j, 0), demonstrations=demos.get(j, (0, 0))[0],
+                      actions=demos.get(j, (0, 0))[1]) for j in job_ids}
+
+
 def job_effort(s, job_id: str) -> Effort:
     """What the job has cost its demonstrator, from the stored answers and demonstrations."""
-    answers = s.scalar(select(func.count()).select_from(AnswerRow)
-                       .where(AnswerRow.job_id == job_id)) or 0
-    actions = list(s.scalars(select(DemonstrationRow.actions)
-                             .where(DemonstrationRow.job_id == job_id)))
-    return Effort(answers=answers, demonstrations=len(actions),
-                  actions=sum(len(a) for a in actions))
+    return job_efforts(s, [job_id])[job_id]
 
 
 def word_key(word) -> str:

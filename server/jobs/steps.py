@@ -30,7 +30,15 @@ from typing import Any
 import numpy as np
 from sqlalchemy import func, select, update
 
-from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, MapRow, ModelRow, Query
+from ..db.models import (
+    AnswerRow,
+    DemonstrationRow,
+    HypothesisRow,
+    Job,
+    MapRow,
+    ModelRow,
+    Query,
+)
 from ..db.session import Database
 from ..learning.atig import (
     AlternativeAnswer,
@@ -388,15 +396,14 @@ class JobSteps:
             return cancel.is_set()
 
         def save(st: TrainingState) -> None:
+            blob = st.to_bytes()
             with guard.shield(), self.db.session() as s:
-                row = s.scalar(select(ModelRow).where(ModelRow.job_id == job_id,
-                                                      ModelRow.iteration == step.iteration))
-                blob = st.to_bytes()
-                if row is None:
+                # one UPDATE (the stored blob is never read back just to be replaced)
+                if s.execute(update(ModelRow).where(
+                        ModelRow.job_id == job_id, ModelRow.iteration == step.iteration)
+                        .values(step=st.step, done=st.done, state=blob)).rowcount == 0:
                     s.add(ModelRow(job_id=job_id, iteration=step.iteration, step=st.step,
                                    done=st.done, state=blob, memory_kind=step.memory.kind))
-                else:
-                    row.step, row.done, row.state = st.step, st.done, blob
 
         def progress(t: int, beta: float) -> None:
             with guard.shield(), self.db.session() as s:

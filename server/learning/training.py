@@ -41,7 +41,9 @@ class TrainingParams:
     rollouts: int = 500
     horizon: int | None = None
     vi_tol: float = 1e-4
-    checkpoint_every: int = 10
+    #: a checkpoint is ~0.7 MB (weights, Adam's moments, soft VI's warm start): every 50
+    #: steps is about a second of training at risk, for a few writes per run
+    checkpoint_every: int = 50
     seed: int = 0
 
 
