@@ -82,6 +82,9 @@ class Job(Base):
     #: the learning session's own decisions (AtigSession.export_ledger); loaded only when read
     #: (it grows with every answer, and most reads of a job are a lease or a status)
     ledger: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True, deferred=True)
+    #: counts the ledger's writes: a process's kept session is current while the stored
+    #: revision is the one its last write made (no need to read the ledger to know)
+    revision: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     token_hash: Mapped[str] = mapped_column(String(128))
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)

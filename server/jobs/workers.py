@@ -23,6 +23,7 @@ import contextlib
 import logging
 import os
 import socket
+import threading
 from collections.abc import Iterator
 
 import procrastinate
@@ -153,9 +154,37 @@ class QueueDispatcher:
                 await asyncio.sleep(1.0)
 
 
-def announce_queries(db: Database, job_id: str) -> None:
-    with db.engine.begin() as c:
-        c.execute(text("SELECT pg_notify(:ch, :job)"), {"ch": CHANNEL, "job": job_id})
+class Announcer:
+    """``NOTIFY atig_queries`` for a job, over one autocommit connection of its own: one
+    round trip, where a pooled connection would add a ping and a transaction each time.
+    Called from the worker's step threads; a connection that broke is opened again, and a
+    notice that could not be sent only delays the long polls to their next recheck."""
+
+    def __init__(self, database_url: str) -> None:
+        self.conninfo = libpq_url(database_url)
+        self._conn = None
+        self._lock = threading.Lock()
+
+    def __call__(self, job_id: str) -> None:
+        import psycopg
+
+        with self._lock:
+            for attempt in (1, 2):
+                try:
+                    if self._conn is None or self._conn.closed:
+                        self._conn = psycopg.connect(self.conninfo, autocommit=True)
+                    self._conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, job_id))
+                    return
+                except psycopg.OperationalError as exc:
+                    self._conn = None  # the database restarted, most likely: once more
+                    if attempt == 2:  # long polls look again on their own within seconds
+                        log.warning("announcing job %s's queries failed (%s)", job_id, exc)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None
 
 
 # -- the worker process -----------------------------------------------------------------------
@@ -234,8 +263,8 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
     ensure_queue_schema(db)
     budget = StepBudget(seconds=settings.step_time_budget_s,
                         memory_bytes=int(settings.step_memory_budget_mb * 2**20))
-    steps = JobSteps(db, StepGuard(budget),
-                     on_queries_changed=lambda job_id: announce_queries(db, job_id))
+    announce = Announcer(db.url)
+    steps = JobSteps(db, StepGuard(budget), on_queries_changed=announce)
     app = make_queue(db.url, sync=False)
     name = name or f"{socket.gethostname()}-{os.getpid()}"
 
@@ -254,6 +283,7 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
                 with contextlib.suppress(asyncio.CancelledError):
                     await upkeep
                 steps.guard.stop()
+                announce.close()
 
     with _lower_priority(settings.worker_nice):
         log.info("worker %s: taking job steps from %s", name, make_url(db.url).render_as_string())
