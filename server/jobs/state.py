@@ -22,12 +22,15 @@ UNFINISHED: tuple[JobStatus, ...] = ("queued", "running", "waiting")
 FINISHED: tuple[JobStatus, ...] = tuple(s for s in get_args(JobStatus) if s not in UNFINISHED)
 
 
-def transition(s, job_id: str, **values: Any) -> bool:
+def transition(s, job_id: str, *, returning: Any = None, **values: Any) -> Any:
     """Update the job only while it is unfinished (one conditional UPDATE, so a cancel is
-    never overwritten); False if it had already ended."""
-    res = s.execute(update(Job).where(Job.id == job_id, Job.status.in_(UNFINISHED))
-                    .values(updated_at=utcnow(), **values))
-    return res.rowcount == 1
+    never overwritten); False if it had already ended. With ``returning`` (a column), the
+    column's value after the update instead, None if it had ended."""
+    stmt = (update(Job).where(Job.id == job_id, Job.status.in_(UNFINISHED))
+            .values(updated_at=utcnow(), **values))
+    if returning is not None:
+        return s.execute(stmt.returning(returning)).scalar_one_or_none()
+    return s.execute(stmt).rowcount == 1
 
 
 def close_open_queries(s, job_id: str) -> None:

@@ -11,15 +11,15 @@ nothing, and any process may take the next step. Two executors run it, the in-pr
 one job never overlap (each executor keeps one lock per job).
 
 The session a step restores is kept in memory for the next step of the same job, and reused
-only if the stored ledger is still the one it wrote (another worker may have moved the job
-on meanwhile): a cache, never a source of truth.
+only if the job's stored revision (bumped with every write of its ledger) is still the one
+this process wrote (another worker may have moved the job on meanwhile): a cache, never a
+source of truth.
 """
 
 from __future__ import annotations
 
 import contextlib
 import enum
-import json
 import logging
 import threading
 import uuid
@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select, update
+from sqlalchemy import func, or_, select, update
 
 from ..db.models import (
     AnswerRow,
@@ -93,14 +93,12 @@ class JobContext:
     session: AtigSession
     #: ids of the stored answers the session has been given
     fed: set[int] = field(default_factory=set)
-    #: the ledger as this process last stored it (the cache's validity check)
-    ledger: str = ""
+    #: the job's revision as this process last stored it (the cache's validity check)
+    revision: int = 0
+    #: stored hypothesis rows by iteration
+    hypotheses: dict[int, int] = field(default_factory=dict)
     #: the session's last step asked a person, and nothing has been fed since
     waiting: bool = False
-
-
-def _canonical(ledger: Any) -> str:
-    return json.dumps(ledger, sort_keys=True, separators=(",", ":"))
 
 
 class JobSteps:
@@ -163,18 +161,21 @@ class JobSteps:
                     del self._cancel[job_id]
 
     def _advance(self, job_id: str) -> Outcome:
+        """Two transactions per session step in the common case: the step's outcome stored
+        (ledger, hypotheses, queries, status), and the answers that came meanwhile read."""
         cancel = self.cancel_flag(job_id)
-        ctx = self._guarded(job_id, "restoring the job", lambda: self._context(job_id))
-        if ctx is None:
+        resumed = self._guarded(job_id, "restoring the job", lambda: self._resume(job_id))
+        if resumed is None:
             return Outcome.ENDED
-        if not self._feed(ctx) and ctx.waiting:
+        ctx, fed = resumed
+        if not fed and ctx.waiting:
             return Outcome.WAITING  # woken for nothing new: what it asks is already stored
         while True:
             if cancel.is_set():
                 raise StepCancelled(job_id)
             step = self._guarded(job_id, "a learning step", ctx.session.next)
-            self._persist(ctx, step)
-            if self._sync_queries(ctx, step):
+            changed, fresh = self._store(ctx, step)
+            if changed:
                 self.on_queries_changed(job_id)
             if isinstance(step, Finished):
                 self._forget(job_id)
@@ -182,9 +183,11 @@ class JobSteps:
             if isinstance(step, Train):
                 self._train(ctx, step)
                 continue
-            if not self._feed(ctx):  # answers that arrived during the step come in now
+            if not fresh:
                 ctx.waiting = True
                 return Outcome.WAITING
+            with self.db.session() as s:  # answers that arrived during the step come in now
+                self._feed(s, ctx, fresh)
 
     def _guarded(self, job_id: str, label: str, fn):
         """``fn`` under the step budget, interrupted within a tick when the job is cancelled."""
@@ -194,36 +197,43 @@ class JobSteps:
         self._contexts.pop(job_id, None)
 
     # -- restoring --------------------------------------------------------------------------
-    def _context(self, job_id: str) -> JobContext | None:
-        """The job's session: the one kept from this process's last step if the stored ledger
-        is still what that step wrote, else rebuilt from what is stored."""
+    def _resume(self, job_id: str) -> tuple[JobContext, bool] | None:
+        """The job's session (the one kept from this process's last step if the stored job is
+        still at the revision that step wrote, else rebuilt from what is stored), fed the
+        stored answers it has not seen; and whether there were any. None if the job ended."""
         with self.db.session() as s:
             job = s.get(Job, job_id)
             if job is None or job.status not in UNFINISHED:
                 self._forget(job_id)
                 return None
-            kept = self._contexts.get(job_id)
-            if kept is not None and kept.ledger == _canonical(job.ledger):
-                return kept
-            m = s.get(MapRow, job.map_id)
-            world = GridMap(np.asarray(m.grid), slip=m.slip)
-            params = params_from_job(job)
-            given, fed = self._inputs(s, job_id)
-            training = {
-                r.iteration: TrainingState.from_bytes(r.state)
-                for r in s.scalars(select(ModelRow).where(ModelRow.job_id == job_id))
-            }
-            session = AtigSession.restore(world, params, job.ledger, given, training)
-            if job.demonstrations_from:
-                self._borrow(s, session, job.demonstrations_from)
-            if job.status != "waiting":  # new, or a step that was cut short: say so
-                phase = "resuming" if job.ledger else "starting"
-                if not transition(s, job_id, status="running", phase=phase):
-                    return None  # cancelled meanwhile
-                add_event(s, job_id, "status", {"status": "running", "phase": phase})
-            ctx = JobContext(job_id, world, params, session, fed, _canonical(job.ledger))
-        self._contexts[job_id] = ctx
-        return ctx
+            ctx = self._contexts.get(job_id)
+            if ctx is None or ctx.revision != job.revision:
+                ctx = self._restore(s, job)
+                if ctx is None:
+                    return None
+                self._contexts[job_id] = ctx
+            return ctx, self._feed(s, ctx, self._unseen(s, ctx))
+
+    def _restore(self, s, job: Job) -> JobContext | None:
+        job_id = job.id
+        world = GridMap(np.asarray((m := s.get(MapRow, job.map_id)).grid), slip=m.slip)
+        params = params_from_job(job)
+        given, fed = self._inputs(s, job_id)
+        training = {
+            r.iteration: TrainingState.from_bytes(r.state)
+            for r in s.scalars(select(ModelRow).where(ModelRow.job_id == job_id))
+        }
+        session = AtigSession.restore(world, params, job.ledger, given, training)
+        if job.demonstrations_from:
+            self._borrow(s, session, job.demonstrations_from)
+        if job.status != "waiting":  # new, or a step that was cut short: say so
+            phase = "resuming" if job.ledger else "starting"
+            if not transition(s, job_id, status="running", phase=phase):
+                return None  # cancelled meanwhile
+            add_event(s, job_id, "status", {"status": "running", "phase": phase})
+        hypotheses = dict(s.execute(select(HypothesisRow.iteration, HypothesisRow.id)
+                                    .where(HypothesisRow.job_id == job_id)).tuples().all())
+        return JobContext(job_id, world, params, session, fed, job.revision, hypotheses)
 
     @staticmethod
     def _answers(s, condition) -> list[tuple[AnswerRow, Query]]:
@@ -272,116 +282,121 @@ class JobSteps:
             session.reference = DFA.from_json(src.ledger["finished"]["dfa"])
 
     # -- feeding ----------------------------------------------------------------------------
-    def _feed(self, ctx: JobContext) -> bool:
-        """Give the session the stored answers it has not seen; True if there were any."""
-        with self.db.session() as s:
-            # ids first (an answer committed late can carry a lower id than one already fed,
-            # so "ids above the last" would skip it), whole rows only for the new ones
-            ids = s.scalars(select(AnswerRow.id).where(AnswerRow.job_id == ctx.job_id)).all()
-            fresh = [i for i in ids if i not in ctx.fed]
-            if not fresh:
-                return False
-            new = self._answers(s, AnswerRow.id.in_(fresh))
-            demos = self._demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
-            for a, q in new:
-                ctx.fed.add(a.id)
-                for conflict in ctx.session.receive(self._as_input(a, q, demos.get(a.id, []))):
-                    add_event(s, ctx.job_id, "conflict", {"reason": conflict.reason,
-                              "words": [list(w) for w in conflict.words]})
-            add_event(s, ctx.job_id, "effort", job_effort(s, ctx.job_id).to_dict())
+    @staticmethod
+    def _unseen(s, ctx: JobContext) -> list[int]:
+        """Ids of the stored answers the session has not been given. All ids are read: an
+        answer committed late can carry a lower id than one already fed, so "ids above the
+        last" would skip it."""
+        ids = s.scalars(select(AnswerRow.id).where(AnswerRow.job_id == ctx.job_id)).all()
+        return [i for i in ids if i not in ctx.fed]
+
+    def _feed(self, s, ctx: JobContext, fresh: list[int]) -> bool:
+        """Give the session the stored answers ``fresh`` names; True if there were any."""
+        if not fresh:
+            return False
+        new = self._answers(s, AnswerRow.id.in_(fresh))
+        demos = self._demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
+        for a, q in new:
+            ctx.fed.add(a.id)
+            for conflict in ctx.session.receive(self._as_input(a, q, demos.get(a.id, []))):
+                add_event(s, ctx.job_id, "conflict", {"reason": conflict.reason,
+                          "words": [list(w) for w in conflict.words]})
+        add_event(s, ctx.job_id, "effort", job_effort(s, ctx.job_id).to_dict())
         ctx.waiting = False
         return True
 
     # -- storing ----------------------------------------------------------------------------
-    def _sync_queries(self, ctx: JobContext, step: Step) -> bool:
-        """Make the open queries exactly what ``step`` asks (none for training or the end),
-        and mark every answer fed so far as acted on — in one transaction. True if the open
-        queries changed."""
+    def _store(self, ctx: JobContext, step: Step) -> tuple[bool, list[int]]:
+        """Store what ``step`` leaves — the ledger, new hypotheses, and either the job's end
+        or its open queries made exactly what the step asks (none for training), every answer
+        fed so far marked acted on — in one transaction. Returns whether the open queries
+        changed, and the answers stored meanwhile that the session has not seen."""
         job_id = ctx.job_id
-        wanted, phase = _wanted_queries(step)
-        start = list(step.start) if isinstance(step, AskDemonstration) and step.start else None
-        changed = False
+        sess = ctx.session
         with self.db.session() as s:
-            existing = {q.key: q for q in s.scalars(select(Query).where(Query.job_id == job_id))}
-            seq = (s.scalar(select(func.max(Query.seq)).where(Query.job_id == job_id)) or 0)
-            keys = set()
-            for spec in wanted:
-                keys.add(spec.key)
-                q = existing.get(spec.key)
-                if q is None:
-                    seq += 1
-                    hyp_id = None
-                    if isinstance(step, AskAlternative):
-                        hyp_id = s.scalar(select(HypothesisRow.id).where(
-                            HypothesisRow.job_id == job_id,
-                            HypothesisRow.iteration == step.iteration))
-                    s.add(Query(job_id=job_id, seq=seq, kind=spec.kind, key=spec.key,
-                                word=spec.word, purpose=spec.purpose, reason=spec.reason,
-                                demonstrations_wanted=spec.demonstrations_wanted,
-                                start=start if spec.kind == "demonstrate" else None,
-                                hypothesis_id=hyp_id))
-                    add_event(s, job_id, "query", {"key": spec.key, "kind": spec.kind,
-                                                   "word": spec.word, "purpose": spec.purpose})
-                    changed = True
-                elif q.status == "obsolete":
-                    changed |= _move_query(s, q.id, "obsolete", "open")
-            # open questions the session no longer needs (implied since) go away; an answer
-            # may arrive meanwhile, so each move is conditional on the status read here
-            for key, q in existing.items():
-                if q.status == "open" and key not in keys:
-                    changed |= _move_query(s, q.id, "open", "obsolete")
-            job = s.get(Job, job_id)
-            # read before the update: an ORM update refreshes the loaded job in place
+            job = s.get(Job, job_id)  # its small columns (the ledger is deferred)
+            if job is None or job.status not in UNFINISHED:
+                raise JobEnded(job_id)
+            # read before any update: an ORM update refreshes the loaded job in place
             acted_on, shown = job.answers_seen or 0, (job.status, job.phase)
+            values: dict[str, Any] = {"ledger": sess.export_ledger(), "history": sess.history(),
+                                      "iteration": len(sess.iterations)}
+            for it in sess.iterations:
+                if it.hypothesis is not None and it.index not in ctx.hypotheses:
+                    row = HypothesisRow(job_id=job_id, iteration=it.index,
+                                        dfa=it.hypothesis.to_json())
+                    s.add(row)
+                    s.flush()
+                    ctx.hypotheses[it.index] = values["hypothesis_id"] = row.id
+                    add_event(s, job_id, "hypothesis", {"iteration": it.index,
+                              "id": row.id, "states": it.hypothesis.n_states})
+            if isinstance(step, Finished):
+                ok = step.succeeded
+                if not end_job(s, job_id, "succeeded" if ok else "failed", {
+                        "success_ratio": step.success_ratio, "reason": step.reason,
+                        "confirmed_by": step.confirmed_by,
+                        "effort": job_effort(s, job_id).to_dict(),
+                        "dfa": step.dfa.to_json() if step.dfa is not None else None},
+                        error=None if ok else step.reason, phase="finished: " + step.reason,
+                        success_ratio=step.success_ratio, revision=Job.revision + 1, **values):
+                    raise JobEnded(job_id)
+                return True, []
+            last = sess.iterations[-1] if sess.iterations else None
+            if last is not None and last.success_ratio is not None:
+                values["success_ratio"] = last.success_ratio
+            changed, phase = self._sync_queries(s, ctx, step)
             seen = max(ctx.fed, default=0)
-            values: dict[str, Any] = {"answers_seen": seen}
+            values["answers_seen"] = seen
             announce = phase is not None and shown != ("waiting", phase)
             if phase is not None:
                 values.update(status="waiting", phase=phase)
-            if not transition(s, job_id, **values):
+            revision = transition(s, job_id, returning=Job.revision,
+                                  revision=Job.revision + 1, **values)
+            if revision is None:
                 s.rollback()  # no new queries for a job that has ended
                 raise JobEnded(job_id)
+            ctx.revision = revision
             if announce:
                 add_event(s, job_id, "status", {"status": "waiting", "phase": phase})
             # answers acted on: a lease held back until they were is free to go
             changed |= seen != acted_on
-        return changed
+            return changed, self._unseen(s, ctx)
 
-    def _persist(self, ctx: JobContext, step: Step) -> None:
-        sess = ctx.session
-        with self.db.session() as s:
-            if not transition(s, ctx.job_id):  # takes the write lock: no cancel in between
-                raise JobEnded(ctx.job_id)
-            job = s.get(Job, ctx.job_id)
-            ledger = sess.export_ledger()
-            job.ledger = ledger
-            job.history = sess.history()
-            job.iteration = len(sess.iterations)
-            for it in sess.iterations:
-                if it.hypothesis is not None and s.scalar(select(HypothesisRow.id).where(
-                        HypothesisRow.job_id == ctx.job_id,
-                        HypothesisRow.iteration == it.index)) is None:
-                    row = HypothesisRow(job_id=ctx.job_id, iteration=it.index,
-                                        dfa=it.hypothesis.to_json())
-                    s.add(row)
-                    s.flush()
-                    job.hypothesis_id = row.id
-                    add_event(s, ctx.job_id, "hypothesis", {"iteration": it.index,
-                              "id": row.id, "states": it.hypothesis.n_states})
-            if isinstance(step, Finished):
-                ok = step.succeeded
-                end_job(s, ctx.job_id, "succeeded" if ok else "failed", {
-                    "success_ratio": step.success_ratio, "reason": step.reason,
-                    "confirmed_by": step.confirmed_by,
-                    "effort": job_effort(s, ctx.job_id).to_dict(),
-                    "dfa": step.dfa.to_json() if step.dfa is not None else None},
-                    error=None if ok else step.reason, phase="finished: " + step.reason,
-                    success_ratio=step.success_ratio)
-            else:
-                last = sess.iterations[-1] if sess.iterations else None
-                if last is not None and last.success_ratio is not None:
-                    job.success_ratio = last.success_ratio
-        ctx.ledger = _canonical(ledger)
+    def _sync_queries(self, s, ctx: JobContext, step: Step) -> tuple[bool, str | None]:
+        """Make the job's open queries exactly what ``step`` asks; whether they changed, and
+        the job's phase while they are open (None: nothing is asked)."""
+        job_id = ctx.job_id
+        wanted, phase = _wanted_queries(step)
+        start = list(step.start) if isinstance(step, AskDemonstration) and step.start else None
+        keys = {spec.key for spec in wanted}
+        # only the queries this can change: the open ones, and the wanted ones (any status)
+        existing = {q.key: q for q in s.scalars(select(Query).where(
+            Query.job_id == job_id, or_(Query.status == "open", Query.key.in_(keys))))}
+        changed = False
+        seq: int | None = None
+        for spec in wanted:
+            q = existing.get(spec.key)
+            if q is None:
+                if seq is None:
+                    seq = s.scalar(select(func.max(Query.seq)).where(Query.job_id == job_id)) or 0
+                seq += 1
+                s.add(Query(job_id=job_id, seq=seq, kind=spec.kind, key=spec.key,
+                            word=spec.word, purpose=spec.purpose, reason=spec.reason,
+                            demonstrations_wanted=spec.demonstrations_wanted,
+                            start=start if spec.kind == "demonstrate" else None,
+                            hypothesis_id=ctx.hypotheses.get(step.iteration)
+                            if isinstance(step, AskAlternative) else None))
+                add_event(s, job_id, "query", {"key": spec.key, "kind": spec.kind,
+                                               "word": spec.word, "purpose": spec.purpose})
+                changed = True
+            elif q.status == "obsolete":
+                changed |= _move_query(s, q.id, "obsolete", "open")
+        # open questions the session no longer needs (implied since) go away; an answer
+        # may arrive meanwhile, so each move is conditional on the status read here
+        for key, q in existing.items():
+            if q.status == "open" and key not in keys:
+                changed |= _move_query(s, q.id, "open", "obsolete")
+        return changed, phase
 
     # -- training ---------------------------------------------------------------------------
     def _train(self, ctx: JobContext, step: Train) -> None:
