@@ -26,8 +26,10 @@ def transition(s, job_id: str, *, returning: Any = None, **values: Any) -> Any:
     """Update the job only while it is unfinished (one conditional UPDATE, so a cancel is
     never overwritten); False if it had already ended. With ``returning`` (a column), the
     column's value after the update instead, None if it had ended."""
+    # jobs loaded in the session keep the values they were read with (no in-place refresh)
     stmt = (update(Job).where(Job.id == job_id, Job.status.in_(UNFINISHED))
-            .values(updated_at=utcnow(), **values))
+            .values(updated_at=utcnow(), **values)
+            .execution_options(synchronize_session=False))
     if returning is not None:
         return s.execute(stmt.returning(returning)).scalar_one_or_none()
     return s.execute(stmt).rowcount == 1

@@ -202,13 +202,13 @@ class JobSteps:
         still at the revision that step wrote, else rebuilt from what is stored), fed the
         stored answers it has not seen; and whether there were any. None if the job ended."""
         with self.db.session() as s:
-            job = s.get(Job, job_id)
-            if job is None or job.status not in UNFINISHED:
+            now = s.execute(select(Job.status, Job.revision).where(Job.id == job_id)).one_or_none()
+            if now is None or now.status not in UNFINISHED:
                 self._forget(job_id)
                 return None
             ctx = self._contexts.get(job_id)
-            if ctx is None or ctx.revision != job.revision:
-                ctx = self._restore(s, job)
+            if ctx is None or ctx.revision != now.revision:
+                ctx = self._restore(s, s.get(Job, job_id))
                 if ctx is None:
                     return None
                 self._contexts[job_id] = ctx
@@ -314,10 +314,10 @@ class JobSteps:
         job_id = ctx.job_id
         sess = ctx.session
         with self.db.session() as s:
-            job = s.get(Job, job_id)  # its small columns (the ledger is deferred)
+            job = s.execute(select(Job.status, Job.phase, Job.answers_seen)
+                            .where(Job.id == job_id)).one_or_none()
             if job is None or job.status not in UNFINISHED:
                 raise JobEnded(job_id)
-            # read before any update: an ORM update refreshes the loaded job in place
             acted_on, shown = job.answers_seen or 0, (job.status, job.phase)
             values: dict[str, Any] = {"ledger": sess.export_ledger(), "history": sess.history(),
                                       "iteration": len(sess.iterations)}
