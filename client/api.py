@@ -122,8 +122,35 @@ class AtigClient:
     def model(self, job_id: str) -> dict[str, Any]:
         return self._json("GET", f"/api/jobs/{job_id}/model")
 
-    def evaluate(self, job_id: str, **body) -> dict[str, Any]:
-        return self._json("POST", f"/api/jobs/{job_id}/evaluations", json=body)
+    def evaluate(self, job_id: str, wait: float = 20.0, poll: float = 0.5,
+                 timeout: float = 3600.0, **body) -> dict[str, Any]:
+        """Evaluate the job's policy on other maps (``maps``, ``generate`` with ``count``,
+        ``rollouts``) and return the finished evaluation (``status`` ``done`` or ``failed``):
+        the server waits up to ``wait`` s, and a 202 (still pending) is followed by polling
+        its ``Location`` every ``poll`` s, for ``timeout`` s at most."""
+        # the request may take ``wait`` s on the server: a read timeout shorter than that
+        # would retry the POST and store a second evaluation
+        r = self.request("POST", f"/api/jobs/{job_id}/evaluations", json=body,
+                         params={"wait": wait}, timeout=self.http.timeout.read + wait
+                         if self.http.timeout.read is not None else None)
+        if r.status_code not in (200, 202):
+            raise ApiError(r.status_code, _detail(r))
+        ev = r.json()
+        where = r.headers.get("Location") or f"/api/jobs/{job_id}/evaluations/{ev['id']}"
+        deadline = time.monotonic() + timeout
+        while ev["status"] == "pending":
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"evaluation {ev['id']} still pending after {timeout:g} s")
+            time.sleep(poll)
+            ev = self._json("GET", where)
+        return ev
+
+    def evaluations(self, job_id: str) -> list[dict[str, Any]]:
+        """The job's evaluations, newest first (pending ones included)."""
+        return self._json("GET", f"/api/jobs/{job_id}/evaluations")
+
+    def evaluation(self, job_id: str, evaluation_id: str) -> dict[str, Any]:
+        return self._json("GET", f"/api/jobs/{job_id}/evaluations/{evaluation_id}")
 
     def events(self, job_id: str, after: int = 0) -> Iterator[tuple[int, str, str]]:
         """(id, event, data) from the job's Server-Sent Events stream, until it ends."""

@@ -15,11 +15,13 @@ from server.learning.evaluate import (
     policy_on,
     rollout,
     score,
+    success_on,
     success_ratio,
     task_judge,
 )
 from server.learning.mapgen import generate_map
 from server.learning.product import dfa_memory
+from server.learning.reward_net import RewardNet
 from server.learning.training import Trainer, TrainingParams, plan_policy
 
 words = st.lists(st.lists(st.integers(0, 3), max_size=8).map(tuple), max_size=40)
@@ -78,3 +80,25 @@ def test_policy_on_a_trained_state_is_the_trained_policy():
     ro = rollout(mdp2, p2, 30, np.random.default_rng(5))
     assert got.rollouts.words == ro.words
     assert got.success_ratio == success_ratio(ro.words, task_judge(task))
+
+
+def test_success_on_is_policy_on_and_score_per_map_with_a_fresh_rng_each():
+    """What evaluations on other maps report: each map's figure as if it were measured alone."""
+    torch.set_num_threads(1)
+    memory = dfa_memory(load_task("task1"))
+    torch.manual_seed(0)
+    reward = RewardNet(memory.feature_dim).state_dict()  # untrained: figures strictly inside (0, 1)
+
+    def judge(w):  # "the first region visited is a tree"
+        return w[:1] == (1,)
+
+    worlds = [generate_map(9, 11, seed=4), generate_map(10, 10, seed=8), generate_map(10, 10, seed=3)]
+    expected = []
+    for w in worlds:
+        mdp, pol = policy_on(w, memory, reward, 0.9)
+        expected.append(score(mdp, pol, judge, 60, np.random.default_rng(11)).success_ratio)
+    assert len(set(expected)) == 3  # the maps are told apart, so order is visible
+    assert list(success_on(iter(worlds), memory, reward, 0.9, judge, 60, 11)) == expected
+    # order does not matter: every map's rollouts come from a fresh rng
+    assert list(success_on(worlds[::-1], memory, reward, 0.9, judge, 60, 11)) == expected[::-1]
+    assert list(success_on([], memory, reward, 0.9, judge, 60, 11)) == []

@@ -177,3 +177,63 @@ def test_a_job_whose_step_was_lost_gets_one_from_a_worker(postgres_url, admin_to
         srv.stop()
     assert final["status"] == "succeeded", final
     assert "has work and no step" in (tmp_path / "w.log").read_text()
+
+
+def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
+        postgres_url, admin_token, tmp_path):
+    """With no worker running, a POST of an evaluation is stored and queued but not computed
+    (202, pending, however long it waits); a worker then computes it, and one whose enqueue
+    was lost as well (found by the worker's sweep). The same request gives the same numbers."""
+    srv = ServeProcess(postgres_url, admin_token, env=QUEUED, log=tmp_path / "serve.log").start()
+    trainer = WorkerProcess(postgres_url, "trainer", tmp_path / "trainer.log").start()
+    worker = None
+    try:
+        admin, job = start_job(srv.url, admin_token, params=PARAMS)
+        _, threads = run_oracles(srv.url, job, "task1", retry_for=120.0)
+        final = wait_finished(admin, job["id"], timeout=300)
+        for t in threads:
+            t.join(timeout=30)
+        trainer.stop()  # no worker from here on: whatever computes now is the web process
+        slippery = admin.generate_map(14, 14, 6, slip=0.5)
+        body = {"maps": [slippery["id"], job["map_id"]],
+                "generate": {"height": 10, "width": 10, "seed": 3}, "count": 1, "rollouts": 100}
+        posted = []
+        for _ in range(2):
+            r = admin.http.post(f"/api/jobs/{job['id']}/evaluations", json=body,
+                                params={"wait": 2})
+            assert r.status_code == 202, r.text
+            assert r.json()["status"] == "pending" and r.json()["results"] is None
+            posted.append(r.json()["id"])
+        queued, lost = posted
+        task = _scalar(postgres_url, "SELECT id FROM procrastinate_jobs WHERE lock = :lock AND "
+                       "status = 'todo' AND task_name = 'atig.evaluate'",
+                       lock=f"evaluation:{queued}")
+        assert task is not None  # the web process enqueued it
+        gone = _scalar(postgres_url, "WITH gone AS (DELETE FROM procrastinate_jobs WHERE lock = "
+                       ":lock RETURNING id) SELECT COUNT(*) FROM gone", lock=f"evaluation:{lost}")
+        assert gone == 1  # the second one's enqueue, now lost
+        assert admin.evaluation(job["id"], queued)["status"] == "pending"
+        worker = WorkerProcess(postgres_url, "w", tmp_path / "w.log").start()
+        done = {}
+        deadline = time.monotonic() + 120
+        while len(done) < 2 and time.monotonic() < deadline:
+            for ev_id in posted:
+                ev = admin.evaluation(job["id"], ev_id)
+                if ev["status"] != "pending":
+                    done[ev_id] = ev
+            time.sleep(0.2)
+        # with a worker running, the client's evaluate waits for the result
+        again = admin.evaluate(job["id"], **body)
+    finally:
+        if worker is not None:
+            worker.stop()
+        trainer.stop()
+        srv.stop()
+    assert final["status"] in ("succeeded", "failed")
+    assert sorted(done) == sorted(posted), done
+    assert all(ev["status"] == "done" for ev in done.values()), done
+    assert done[queued]["results"] == done[lost]["results"] == again["results"]
+    assert len(again["results"]) == 3 and 0 < again["results"][0]["success_ratio"] < 1
+    log = (tmp_path / "w.log").read_text()
+    assert f"evaluate[{task}]" in log  # the worker ran the task the web process queued
+    assert f"evaluation {lost} is pending and not queued" in log

@@ -29,6 +29,10 @@ class Runner(Protocol):
 
     def notify_cancel(self, job_id: str) -> None: ...
 
+    def submit_evaluation(self, evaluation_id: str) -> None:
+        """Run a stored pending evaluation (in this process's runner, or on a worker)."""
+        ...
+
     def queries_event(self, job_id: str) -> asyncio.Event:
         """Set when the job's open queries change (a long poll waits on it)."""
         ...

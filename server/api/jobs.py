@@ -1,8 +1,10 @@
-"""Jobs: start, monitor (REST and Server-Sent Events), cancel, results. The rules are in
-``server.jobs.service``; these routes parse, call it and shape the answer."""
+"""Jobs: start, monitor (REST and Server-Sent Events), cancel, results, evaluations. The rules
+are in ``server.jobs.service`` and ``server.jobs.evaluations``; these routes parse, call them
+and shape the answer."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import re
 from collections.abc import AsyncIterator
@@ -13,9 +15,11 @@ from fastapi.responses import Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from starlette.concurrency import run_in_threadpool
 
-from ..db.models import HypothesisRow
-from ..jobs import service
-from ..jobs.service import Generated, JobView
+from ..db.models import EvaluationRow, HypothesisRow
+from ..db.session import Database
+from ..jobs import evaluations, service
+from ..jobs.evaluations import Generated
+from ..jobs.service import JobView
 from ..learning.describe import describe
 from ..learning.dfa import DFA
 from ..learning.svg import dfa_svg
@@ -182,14 +186,87 @@ def read_model(job_id: IdPath, who: CallerDep, db: DbDep) -> dict:
     return service.model_export(db, job_id)
 
 
+#: how often a POST of an evaluation looks at it while it waits
+EVALUATION_POLL_SECONDS = 0.2
+#: evaluations run here when this process has no runner (held, so they are not collected)
+_unrun: set[asyncio.Task] = set()
+
+
+def evaluation_out(row: EvaluationRow) -> EvaluationOut:
+    return EvaluationOut(id=row.id, job_id=row.job_id, status=row.status, request=row.request,
+                         judged_by=row.judged_by, results=row.results, mean=row.mean,
+                         error=row.error, created_at=row.created_at,
+                         finished_at=row.finished_at)
+
+
+def evaluation_path(job_id: str, evaluation_id: str) -> str:
+    return f"/api/jobs/{job_id}/evaluations/{evaluation_id}"
+
+
 @router.post("/{job_id}/evaluations", response_model=EvaluationOut,
-             summary="Success ratio of the job's policy on other maps")
-def evaluate(job_id: IdPath, body: EvaluationIn, who: CallerDep, db: DbDep) -> EvaluationOut:
+             summary="Success ratio of the job's policy on other maps",
+             responses={202: {"model": EvaluationOut,
+                              "description": "still running after `wait` s: the evaluation, "
+                                             "`pending`; its `Location` says where to read it"}},
+             description="Stores the evaluation and hands it to whatever runs job work (a "
+                         "worker, or this server's runner), then waits up to `wait` seconds: "
+                         "200 with it `done` (or `failed`, with `error`), else 202 with it "
+                         "`pending` and a `Location` to poll "
+                         "(`GET /api/jobs/{job_id}/evaluations/{evaluation_id}`).")
+async def evaluate(job_id: IdPath, body: EvaluationIn, request: Request, response: Response,
+                   who: CallerDep, db: DbDep, runner: RunnerDep,
+                   wait: float = Query(60.0, ge=0.0, le=300.0,
+                                       description="seconds to wait for the result"),
+                   ) -> EvaluationOut:
     who.require_admin()
     g = body.generate
     generated = None if g is None else Generated(g.height, g.width, g.seed, body.count)
-    ev = service.evaluate(db, job_id, body.maps, generated, body.rollouts)
-    return EvaluationOut(judged_by=ev.judged_by, results=ev.results, mean=ev.mean)
+    evaluation_id = await run_in_threadpool(evaluations.request_evaluation, db, job_id,
+                                            body.maps, generated, body.rollouts)
+    if runner is not None:
+        try:
+            await run_in_threadpool(runner.submit_evaluation, evaluation_id)
+        except Exception:  # stored pending: a worker's sweep enqueues it after all
+            log.exception("could not enqueue evaluation %s", evaluation_id)
+    else:  # nothing runs job work in this process: run it here, so it never stays pending
+        task = asyncio.create_task(_run_here(db, evaluation_id))
+        _unrun.add(task)
+        task.add_done_callback(_unrun.discard)
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + wait
+    while True:
+        row = await run_in_threadpool(evaluations.read_evaluation, db, job_id, evaluation_id)
+        left = deadline - loop.time()
+        if row.status != "pending" or left <= 0 or await request.is_disconnected():
+            break
+        await asyncio.sleep(min(EVALUATION_POLL_SECONDS, left))
+    if row.status == "pending":
+        response.status_code = status.HTTP_202_ACCEPTED
+        response.headers["Location"] = evaluation_path(job_id, evaluation_id)
+        response.headers["Retry-After"] = "1"
+    return evaluation_out(row)
+
+
+async def _run_here(db: Database, evaluation_id: str) -> None:
+    try:
+        await run_in_threadpool(evaluations.run_evaluation, db, evaluation_id)
+    except Exception:  # the database, most likely; the row says pending
+        log.exception("evaluation %s could not be run", evaluation_id)
+
+
+@router.get("/{job_id}/evaluations", response_model=list[EvaluationOut],
+            summary="The job's evaluations, newest first")
+def list_evaluations(job_id: IdPath, who: CallerDep, db: DbDep) -> list[EvaluationOut]:
+    who.require_admin()
+    return [evaluation_out(r) for r in evaluations.list_evaluations(db, job_id)]
+
+
+@router.get("/{job_id}/evaluations/{evaluation_id}", response_model=EvaluationOut,
+            summary="One evaluation (poll it while it is pending)")
+def read_evaluation(job_id: IdPath, evaluation_id: IdPath, who: CallerDep,
+                    db: DbDep) -> EvaluationOut:
+    who.require_admin()
+    return evaluation_out(evaluations.read_evaluation(db, job_id, evaluation_id))
 
 
 async def _events_from(job_id: IdPath, request: Request, who: CallerDep, db: DbDep,

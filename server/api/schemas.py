@@ -348,7 +348,26 @@ class EvaluationIn(StrictModel):
         return self
 
 
+class EvaluationResult(BaseModel):
+    #: the map's id, or ``generated:HxW:seed=N``
+    map: str
+    success_ratio: float
+
+
 class EvaluationOut(BaseModel):
-    judged_by: str
-    results: list[dict[str, Any]]
-    mean: float
+    """An evaluation: ``pending`` while a worker (or the server's runner) computes it, then
+    ``done`` with ``results`` and ``mean``, or ``failed`` with ``error``."""
+
+    id: str
+    job_id: str
+    status: Literal["pending", "done", "failed"]
+    #: what was asked: ``maps``, ``generate``, ``count``, ``rollouts``
+    request: dict[str, Any]
+    #: which DFA judged success (null until done)
+    judged_by: str | None
+    #: one per map, in the order asked (null until done)
+    results: list[EvaluationResult] | None
+    mean: float | None
+    error: str | None
+    created_at: UTCDatetime
+    finished_at: UTCDatetime | None

@@ -175,3 +175,25 @@ class JobEvent(Base):
     kind: Mapped[str] = mapped_column(String(32))
     data: Mapped[dict[str, Any]] = mapped_column(JSON)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class EvaluationRow(Base):
+    """An evaluation of a job's trained policy on other maps: stored ``pending`` when asked,
+    run as job work (the in-process runner or a worker), then ``done`` with its results or
+    ``failed`` with why."""
+
+    __tablename__ = "evaluations"
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    #: what was asked, as given: ``maps`` (ids), ``generate`` (spec or null), ``count``,
+    #: ``rollouts``
+    request: Mapped[dict[str, Any]] = mapped_column(JSON)
+    #: "pending" | "done" | "failed"
+    status: Mapped[str] = mapped_column(String(16), default="pending", index=True)
+    judged_by: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    #: one ``{"map", "success_ratio"}`` per map, in the order asked (null until done)
+    results: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+    mean: Mapped[float | None] = mapped_column(Float, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)

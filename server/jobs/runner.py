@@ -6,6 +6,10 @@ thinks. Training runs one job at a time, so requests stay fast. Everything is re
 database when the process (re)starts, so a server killed at any moment picks every unfinished
 job up where it was (:mod:`server.jobs.steps`). With PostgreSQL and several processes, use
 the Procrastinate workers instead (:mod:`server.jobs.workers`).
+
+Evaluations (:mod:`server.jobs.evaluations`) are heavy CPU too: one task runs them one at a
+time, in a thread, under the same training lock, so a request never waits behind one; those
+left pending by a server that was killed run again at start.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from sqlalchemy import select
 from ..db.models import Job
 from ..db.session import Database
 from .budget import StepBudget, StepGuard
-from .state import UNFINISHED, end_job
+from .evaluations import pending_evaluations, run_evaluation
+from .state import UNFINISHED
 from .steps import JobSteps, Outcome
 from .wakeups import QueryWakeups
 
@@ -33,19 +38,25 @@ RECHECK_SECONDS = 30.0
 
 class JobRunner:
     """Runs job steps in this process; the web tier tells it what happened through
-    :meth:`submit`, :meth:`notify_answer` and :meth:`notify_cancel`, and long polls wait on
-    :meth:`queries_event`."""
+    :meth:`submit`, :meth:`notify_answer`, :meth:`notify_cancel` and
+    :meth:`submit_evaluation`, and long polls wait on :meth:`queries_event`."""
 
     def __init__(self, db: Database, budget: StepBudget = UNBOUNDED) -> None:
         self.db = db
         self.guard = StepGuard(budget)
-        training = threading.Lock()
-        self.steps = JobSteps(db, self.guard, training_slot=lambda: training,
+        #: one heavy CPU task at a time: a training run or an evaluation
+        self.training = threading.Lock()
+        self.steps = JobSteps(db, self.guard, training_slot=lambda: self.training,
                               on_queries_changed=self._queries_changed_threadsafe)
         self.loop: asyncio.AbstractEventLoop | None = None
         self.tasks: dict[str, asyncio.Task] = {}
         self._wake: dict[str, asyncio.Event] = {}
         self.wakeups = QueryWakeups()
+        # evaluations: ids waiting (None: stop), those queued, the task that runs them
+        self._evaluations: asyncio.Queue[str | None] = asyncio.Queue()
+        self._queued: set[str] = set()
+        self._evaluator: asyncio.Task | None = None
+        self._stopping = threading.Event()
 
     # -- lifecycle --------------------------------------------------------------------------
     async def start(self) -> None:
@@ -55,8 +66,17 @@ class JobRunner:
                             .order_by(Job.created_at)).all()
         for job_id in ids:
             self._spawn(job_id)
+        self._evaluator = asyncio.create_task(self._run_evaluations(), name="evaluations")
+        for evaluation_id in pending_evaluations(self.db):  # left by a server that was killed
+            self._queue_evaluation(evaluation_id)
 
     async def stop(self) -> None:
+        self._stopping.set()  # a running evaluation is interrupted and stays pending
+        if self._evaluator is not None:
+            self._evaluations.put_nowait(None)
+            await asyncio.wait({self._evaluator}, timeout=10)
+            self._evaluator.cancel()
+            await asyncio.gather(self._evaluator, return_exceptions=True)
         for job_id in self.tasks:
             self.steps.cancel(job_id)
         for t in self.tasks.values():
@@ -82,6 +102,11 @@ class JobRunner:
         self.steps.cancel(job_id)
         self.notify_answer(job_id)
 
+    def submit_evaluation(self, evaluation_id: str) -> None:
+        """Run a stored pending evaluation (after those submitted before it)."""
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self._queue_evaluation, evaluation_id)
+
     def queries_event(self, job_id: str) -> asyncio.Event:
         """An event set the next time this job's open queries change (for long polls)."""
         return self.wakeups.event(job_id)
@@ -105,8 +130,28 @@ class JobRunner:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(wake.wait(), timeout=RECHECK_SECONDS)
 
+    # -- evaluations ------------------------------------------------------------------------
+    def _queue_evaluation(self, evaluation_id: str) -> None:
+        if evaluation_id not in self._queued:
+            self._queued.add(evaluation_id)
+            self._evaluations.put_nowait(evaluation_id)
 
-def cancel_job(db: Database, job_id: str) -> bool:
-    """Mark a job cancelled and close its open queries; False if it had already ended."""
-    with db.session() as s:
-        return end_job(s, job_id, "cancelled", {}, phase="cancelled", cancel_requested=True)
+    async def _run_evaluations(self) -> None:
+        """One at a time, each in a thread: at most one thread waits for the training lock."""
+        while (evaluation_id := await self._evaluations.get()) is not None:
+            self._queued.discard(evaluation_id)
+            try:
+                await asyncio.to_thread(self._evaluate, evaluation_id)
+            except Exception:  # the database, most likely: it stays pending until a restart
+                log.exception("evaluation %s could not be run", evaluation_id)
+
+    def _evaluate(self, evaluation_id: str) -> None:
+        while not self.training.acquire(timeout=0.5):
+            if self._stopping.is_set():
+                return
+        try:
+            if not self._stopping.is_set():
+                status = run_evaluation(self.db, evaluation_id, self.guard, self._stopping)
+                log.info("evaluation %s: %s", evaluation_id, status)
+        finally:
+            self.training.release()

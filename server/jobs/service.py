@@ -1,5 +1,6 @@
 """Jobs as the API offers them: create, read, list, cancel, and what a job has produced
-(queries, demonstrations, hypotheses, its model, evaluations on other maps).
+(queries, demonstrations, hypotheses, its model; evaluations on other maps are in
+:mod:`server.jobs.evaluations`).
 
 Functions take the database and plain arguments and raise :mod:`server.errors`; the routers
 in ``server.api.jobs`` only parse, call these and shape the answer.
@@ -24,15 +25,11 @@ from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEven
 from ..db.models import Query as QueryRow
 from ..db.session import Database
 from ..errors import Conflict, Invalid, NotFound
-from ..learning.atig import memory_for
 from ..learning.dfa import DFA
 from ..learning.effort import Effort
-from ..learning.evaluate import policy_on, score, task_judge
-from ..learning.mapgen import generate_map
 from ..learning.training import TrainingState
 from ..learning.world import GridMap
-from .runner import cancel_job
-from .state import FINISHED, job_efforts, params_from_job
+from .state import FINISHED, end_job, job_efforts, params_from_job
 
 #: given a new job's id: the demonstrator token to hand out, and the digest stored for it
 TokenIssuer = Callable[[str], tuple[str, str]]
@@ -170,6 +167,12 @@ def read_job(db: Database, job_id: str) -> JobView:
         return view_of(s, get_job(s, job_id))
 
 
+def cancel_job(db: Database, job_id: str) -> bool:
+    """Mark a job cancelled and close its open queries; False if it had already ended."""
+    with db.session() as s:
+        return end_job(s, job_id, "cancelled", {}, phase="cancelled", cancel_requested=True)
+
+
 def cancel(db: Database, job_id: str) -> None:
     """Cancel the job at any phase (one conditional update: never races the runner);
     Conflict if it had already ended."""
@@ -248,53 +251,3 @@ def model_export(db: Database, job_id: str) -> dict[str, Any]:
                             " -> 214 -> 50 -> 1 (server.learning.reward_net.RewardNet)",
             "state_dict_pt_base64": base64.b64encode(buf.getvalue()).decode(),
         }
-
-
-@dataclass(frozen=True)
-class Generated:
-    """``count`` generated maps of one size, seeds ``seed``, ``seed + 1``, ..."""
-
-    height: int
-    width: int
-    seed: int
-    count: int
-
-
-@dataclass(frozen=True)
-class Evaluation:
-    judged_by: str
-    results: list[dict[str, Any]]
-    mean: float
-
-
-def evaluate(db: Database, job_id: str, maps: Sequence[str], generated: Generated | None,
-             rollouts: int) -> Evaluation:
-    """The success ratio of the job's final policy on other maps, judged by its learned DFA
-    (a memoryless job's: its source job's)."""
-    with db.session() as s:
-        job = get_job(s, job_id)
-        row, dfa = _final_model(s, job)
-        state = TrainingState.from_bytes(row.state)
-        params = params_from_job(job)
-        judge_dfa = dfa
-        if judge_dfa is None and job.demonstrations_from:
-            src = s.scalar(select(HypothesisRow).where(HypothesisRow.job_id == job.demonstrations_from)
-                           .order_by(HypothesisRow.iteration.desc()))
-            judge_dfa = DFA.from_json(src.dfa) if src is not None else None
-        if judge_dfa is None:
-            raise Conflict("no learned DFA to judge success by")
-        worlds = [(m, world_of(get_map(s, m))) for m in maps]
-    if generated is not None:
-        g = generated
-        worlds += [(f"generated:{g.height}x{g.width}:seed={g.seed + i}",
-                    generate_map(g.height, g.width, g.seed + i)) for i in range(g.count)]
-    memory = memory_for(job.method, dfa)
-    judge = task_judge(judge_dfa)
-    results = []
-    for name, world in worlds:
-        mdp, pol = policy_on(world, memory, state.net_state, params.training.gamma)
-        beta = score(mdp, pol, judge, rollouts, np.random.default_rng(params.seed)).success_ratio
-        results.append({"map": name, "success_ratio": beta})
-    mean = float(np.mean([r["success_ratio"] for r in results]))
-    return Evaluation(judged_by="the job's learned DFA" if dfa is not None else
-                      "the source job's learned DFA", results=results, mean=mean)

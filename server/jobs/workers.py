@@ -14,6 +14,12 @@ running (its enqueue was lost with the process that stored its answer) gets one;
 whose job was cancelled elsewhere is stopped within a second. Open queries that a step
 changed are announced with ``NOTIFY atig_queries`` so that long polls in every web process
 wake at once.
+
+Evaluations of a job's policy on other maps (:mod:`server.jobs.evaluations`) are a second
+task, :data:`EVALUATE_TASK`, on the same queue, locked by ``evaluation:<id>``: the web tier
+stores the request and enqueues it, a worker computes it. The maintenance loop treats them
+like steps: a stalled one is retried, and a pending evaluation with nothing queued or running
+for it gets enqueued.
 """
 
 from __future__ import annotations
@@ -32,16 +38,18 @@ from procrastinate.jobs import Status
 from sqlalchemy import func, or_, select, text
 from sqlalchemy.engine import make_url
 
-from ..db.models import AnswerRow, Job
+from ..db.models import AnswerRow, EvaluationRow, Job
 from ..db.session import Database
 from ..settings import Settings
 from .budget import StepBudget, StepGuard
+from .evaluations import run_evaluation
 from .state import UNFINISHED
 from .steps import JobSteps
 from .wakeups import QueryWakeups
 
 log = logging.getLogger("atig.workers")
 TASK = "atig.advance_job"
+EVALUATE_TASK = "atig.evaluate"
 QUEUE = "atig-jobs"
 CHANNEL = "atig_queries"
 #: the advisory lock held while a process creates or upgrades the queue's schema
@@ -58,7 +66,7 @@ def libpq_url(database_url: str) -> str:
 
 
 def make_queue(database_url: str, *, sync: bool) -> procrastinate.App:
-    """The Procrastinate app with the one task, over a sync connector (web processes: they
+    """The Procrastinate app with its two tasks, over a sync connector (web processes: they
     enqueue from request threads) or an async one (workers)."""
     conninfo = libpq_url(database_url)
     connector = (procrastinate.SyncPsycopgConnector(conninfo=conninfo) if sync
@@ -70,6 +78,12 @@ def make_queue(database_url: str, *, sync: bool) -> procrastinate.App:
         steps: JobSteps = context.additional_context["steps"]
         outcome = steps.advance(job_id)
         log.info("job %s: step done (%s)", job_id, outcome)
+
+    @app.task(name=EVALUATE_TASK, queue=QUEUE, pass_context=True)
+    def evaluate(context: procrastinate.JobContext, evaluation_id: str) -> None:
+        steps: JobSteps = context.additional_context["steps"]
+        status = run_evaluation(steps.db, evaluation_id, steps.guard)
+        log.info("evaluation %s: %s", evaluation_id, status)
 
     return app
 
@@ -98,6 +112,25 @@ def _defer(app: procrastinate.App, job_id: str) -> None:
 async def _defer_async(app: procrastinate.App, job_id: str) -> None:
     with contextlib.suppress(AlreadyEnqueued):
         await app.configure_task(TASK, lock=job_id, queueing_lock=job_id).defer_async(job_id=job_id)
+
+
+def evaluation_lock(evaluation_id: str) -> str:
+    """The lock (and queueing lock) of an evaluation's task: never a job's id."""
+    return f"evaluation:{evaluation_id}"
+
+
+def _defer_evaluation(app: procrastinate.App, evaluation_id: str) -> None:
+    lock = evaluation_lock(evaluation_id)
+    with contextlib.suppress(AlreadyEnqueued):
+        app.configure_task(EVALUATE_TASK, lock=lock, queueing_lock=lock).defer(
+            evaluation_id=evaluation_id)
+
+
+async def _defer_evaluation_async(app: procrastinate.App, evaluation_id: str) -> None:
+    lock = evaluation_lock(evaluation_id)
+    with contextlib.suppress(AlreadyEnqueued):
+        await app.configure_task(EVALUATE_TASK, lock=lock, queueing_lock=lock).defer_async(
+            evaluation_id=evaluation_id)
 
 
 class QueueDispatcher:
@@ -132,6 +165,9 @@ class QueueDispatcher:
     def notify_cancel(self, job_id: str) -> None:
         # the cancel is stored already; a worker running a step of it stops within a sweep
         _defer(self.app, job_id)
+
+    def submit_evaluation(self, evaluation_id: str) -> None:
+        _defer_evaluation(self.app, evaluation_id)
 
     def queries_event(self, job_id: str) -> asyncio.Event:
         return self.wakeups.event(job_id)
@@ -202,6 +238,18 @@ def _orphans(db: Database) -> list[str]:
             no_step)))
 
 
+def _orphan_evaluations(db: Database) -> list[str]:
+    """Pending evaluations with no task queued or running for them (the web process that
+    stored one died before enqueuing it, or its task failed)."""
+    with db.session() as s:
+        no_task = text("NOT EXISTS (SELECT 1 FROM procrastinate_jobs p "
+                       "WHERE p.lock = 'evaluation:' || evaluations.id "
+                       "AND p.status IN ('todo', 'doing'))")
+        return list(s.scalars(select(EvaluationRow.id).where(EvaluationRow.status == "pending",
+                                                             no_task)
+                              .order_by(EvaluationRow.created_at)))
+
+
 def _ended(db: Database, job_ids: list[str]) -> list[str]:
     if not job_ids:
         return []
@@ -225,6 +273,10 @@ async def _maintain(app: procrastinate.App, db: Database, steps: JobSteps,
                 for job_id in await asyncio.to_thread(_orphans, db):
                     log.info("job %s has work and no step: enqueuing one", job_id)
                     await _defer_async(app, job_id)
+                for evaluation_id in await asyncio.to_thread(_orphan_evaluations, db):
+                    log.info("evaluation %s is pending and not queued: enqueuing it",
+                             evaluation_id)
+                    await _defer_evaluation_async(app, evaluation_id)
         except asyncio.CancelledError:
             raise
         except Exception:
@@ -234,14 +286,18 @@ async def _maintain(app: procrastinate.App, db: Database, steps: JobSteps,
 
 
 async def _requeue_stalled(app: procrastinate.App, settings: Settings) -> None:
+    """Steps and evaluations of workers whose heartbeat stopped go back to the queue."""
     stalled = await app.job_manager.get_stalled_jobs(
-        task_name=TASK, seconds_since_heartbeat=settings.worker_stalled_seconds)
+        queue=QUEUE, seconds_since_heartbeat=settings.worker_stalled_seconds)
     for job in stalled:
-        log.warning("step %s of job %s stalled (its worker stopped): retrying it", job.id,
-                    job.lock)
+        if job.task_name == EVALUATE_TASK:
+            log.warning("%s %s stalled (its worker stopped): retrying it", job.lock, job.id)
+        else:
+            log.warning("step %s of job %s stalled (its worker stopped): retrying it", job.id,
+                        job.lock)
         try:
             await app.job_manager.retry_job(job)
-        except Exception:  # another step of the job is queued already: that one will do
+        except Exception:  # another task of the same lock is queued already: that one will do
             await app.job_manager.finish_job_by_id_async(job.id, status=Status.FAILED,
                                                          delete_job=False)
 

@@ -14,7 +14,7 @@ few distinct words; each is judged once, a DFA judge all at once (:class:`TaskJu
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -241,3 +241,18 @@ def score(mdp: ProductMDP, policy: np.ndarray, judge: Judge, n: int, rng: np.ran
     """``n`` rollouts of ``policy`` on ``mdp`` and the fraction whose words ``judge`` accepts."""
     ro = rollout(mdp, policy, n, rng, horizon)
     return Score(success_ratio(ro.words, judge), ro)
+
+
+def success_on(worlds: Iterable[GridMap], memory: Memory,
+               reward: RewardNet | Mapping[str, torch.Tensor], gamma: float, judge: Judge,
+               n: int, seed: int) -> Iterator[float]:
+    """The success ratio of a learned reward's soft-optimal policy on each of ``worlds``, in
+    turn: ``n`` rollouts each, judged by ``judge``, every map's drawn from a fresh
+    ``default_rng(seed)`` (a map gets the same figure wherever it sits in the list).
+
+    A generator, so that ``worlds`` may be built lazily and a caller can do something between
+    two maps (restart a step's clock, say)."""
+    net = reward if isinstance(reward, RewardNet) else _net_from_state(memory, reward)
+    for world in worlds:
+        mdp, pol = policy_on(world, memory, net, gamma)
+        yield score(mdp, pol, judge, n, np.random.default_rng(seed)).success_ratio

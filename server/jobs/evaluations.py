@@ -1,0 +1,229 @@
+"""Evaluations: a job's trained policy measured on other maps, run as job work.
+
+The web tier stores what was asked (:func:`request_evaluation`, which checks in the request
+everything that can fail cheaply) and hands the id to the executor; whatever runs job work —
+the in-process runner (:mod:`server.jobs.runner`) or a Procrastinate worker
+(:mod:`server.jobs.workers`) — computes it (:func:`run_evaluation`: soft value iteration
+and rollouts on every map, seconds of CPU each on a large one) and stores the outcome. The
+web tier only reads the stored row (:func:`read_evaluation`), so it never plans or rolls out.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from ..db.models import EvaluationRow, HypothesisRow, Job, MapRow, utcnow
+from ..db.session import Database
+from ..errors import Conflict, DomainError, Invalid, NotFound
+from ..learning.atig import memory_for
+from ..learning.dfa import DFA
+from ..learning.evaluate import success_on, task_judge
+from ..learning.mapgen import GenerationError, generate_map
+from ..learning.training import TrainingState
+from ..learning.world import GridMap
+from .budget import BudgetExceeded, StepCancelled, StepGuard
+from .service import _final_model, get_job, get_map, world_of
+from .state import params_from_job
+
+log = logging.getLogger("atig.evaluations")
+EvaluationStatus = Literal["pending", "done", "failed"]
+#: the longest error message stored on a failed evaluation
+MAX_ERROR = 500
+
+
+@dataclass(frozen=True)
+class Generated:
+    """``count`` generated maps of one size, seeds ``seed``, ``seed + 1``, ..."""
+
+    height: int
+    width: int
+    seed: int
+    count: int
+
+
+# -- the web tier's side ---------------------------------------------------------------------
+def request_evaluation(db: Database, job_id: str, maps: Sequence[str], generated: Generated | None,
+                       rollouts: int) -> str:
+    """Store a pending evaluation of the job's final policy on ``maps`` (ids) and the
+    ``generated`` ones; returns its id. NotFound for an unknown job or map, Conflict while the
+    job has no trained model or no DFA to judge by."""
+    if not maps and (generated is None or generated.count < 1):
+        raise Invalid("nothing to evaluate on: give map ids or a count of generated maps")
+    with db.session() as s:
+        job = get_job(s, job_id)
+        _, dfa = _final_model(s, job)
+        _judge_dfa(s, job, dfa)
+        known = set(s.scalars(select(MapRow.id).where(MapRow.id.in_(list(maps)))))
+        missing = next((m for m in maps if m not in known), None)
+        if missing is not None:
+            raise NotFound(f"no map {missing!r}")
+        g = generated
+        row = EvaluationRow(job_id=job.id, status="pending", request={
+            "maps": list(maps), "generate": None if g is None else
+            {"height": g.height, "width": g.width, "seed": g.seed},
+            "count": 0 if g is None else g.count, "rollouts": rollouts})
+        s.add(row)
+        s.flush()
+        return row.id
+
+
+def read_evaluation(db: Database, job_id: str, evaluation_id: str) -> EvaluationRow:
+    """One evaluation of the job; NotFound if there is none of that id for this job."""
+    with db.session() as s:
+        get_job(s, job_id)
+        row = s.get(EvaluationRow, evaluation_id)
+        if row is None or row.job_id != job_id:
+            raise NotFound(f"no evaluation {evaluation_id!r} of job {job_id!r}")
+        return row
+
+
+def list_evaluations(db: Database, job_id: str) -> list[EvaluationRow]:
+    """The job's evaluations, newest first."""
+    with db.session() as s:
+        get_job(s, job_id)
+        return list(s.scalars(select(EvaluationRow).where(EvaluationRow.job_id == job_id)
+                              .order_by(EvaluationRow.created_at.desc(),
+                                        EvaluationRow.id.desc())))
+
+
+def pending_evaluations(db: Database) -> list[str]:
+    """Every evaluation not run yet, oldest first (an executor at start runs them)."""
+    with db.session() as s:
+        return list(s.scalars(select(EvaluationRow.id).where(EvaluationRow.status == "pending")
+                              .order_by(EvaluationRow.created_at)))
+
+
+# -- the executor's side ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Plan:
+    """What one evaluation needs, read from the database before the compute starts."""
+
+    names: list[str]
+    worlds: list[GridMap]
+    generate: dict[str, int] | None
+    count: int
+    rollouts: int
+    method: str
+    dfa: DFA | None
+    judge_dfa: DFA
+    judged_by: str
+    state: TrainingState
+    gamma: float
+    seed: int
+
+    def all_worlds(self) -> Iterator[GridMap]:
+        """The stored maps, then the generated ones, each generated when it is reached."""
+        g = self.generate
+        made = () if g is None else (generate_map(g["height"], g["width"], g["seed"] + i)
+                                     for i in range(self.count))
+        return itertools.chain(self.worlds, made)
+
+
+def run_evaluation(db: Database, evaluation_id: str, guard: StepGuard | None = None,
+                   cancel: threading.Event | None = None) -> EvaluationStatus | None:
+    """Compute a pending evaluation and store it ``done`` (results, mean) or ``failed`` (a
+    short error); a row that is not pending (or not there) is left alone. With ``guard``
+    each map runs under the step budget; a ``cancel`` (a ``threading.Event``) set meanwhile
+    leaves the row pending for the next executor. Returns the stored status."""
+    try:
+        plan = _plan(db, evaluation_id)
+        if plan is None:
+            with db.session() as s:
+                row = s.get(EvaluationRow, evaluation_id)
+                return None if row is None else row.status  # type: ignore[return-value]
+
+        def measure() -> list[dict[str, Any]]:
+            memory = memory_for(plan.method, plan.dfa)
+            figures = success_on(plan.all_worlds(), memory, plan.state.net_state, plan.gamma,
+                                 task_judge(plan.judge_dfa), plan.rollouts, plan.seed)
+            results = []
+            for name, beta in zip(_names(plan), figures, strict=True):
+                results.append({"map": name, "success_ratio": beta})
+                if guard is not None:
+                    guard.rearm()  # the budget is per map
+            return results
+
+        results = (guard.call(measure, f"evaluation {evaluation_id}", cancel)
+                   if guard is not None else measure())
+    except StepCancelled:
+        log.info("evaluation %s interrupted; it stays pending", evaluation_id)
+        return "pending"
+    except (DomainError, BudgetExceeded, GenerationError) as exc:
+        return _finish(db, evaluation_id, "failed", error=_message(exc))
+    except Exception as exc:
+        log.exception("evaluation %s failed", evaluation_id)
+        return _finish(db, evaluation_id, "failed",
+                       error=f"the evaluation failed ({type(exc).__name__}); "
+                             "the server's log has the details")
+    mean = float(np.mean([r["success_ratio"] for r in results]))
+    return _finish(db, evaluation_id, "done", judged_by=plan.judged_by, results=results,
+                   mean=mean)
+
+
+def _plan(db: Database, evaluation_id: str) -> _Plan | None:
+    """What the pending evaluation needs (None if it is not pending); raises a domain error
+    if it can no longer run (its job's model, DFA or a map went away)."""
+    with db.session() as s:
+        row = s.get(EvaluationRow, evaluation_id)
+        if row is None or row.status != "pending":
+            return None
+        req = row.request
+        job = get_job(s, row.job_id)
+        model, dfa = _final_model(s, job)
+        judge_dfa, judged_by = _judge_dfa(s, job, dfa)
+        params = params_from_job(job)
+        maps = [str(m) for m in req.get("maps") or []]
+        return _Plan(names=maps, worlds=[world_of(get_map(s, m)) for m in maps],
+                     generate=req.get("generate"), count=int(req.get("count") or 0),
+                     rollouts=int(req["rollouts"]), method=job.method, dfa=dfa,
+                     judge_dfa=judge_dfa, judged_by=judged_by,
+                     state=TrainingState.from_bytes(model.state),
+                     gamma=params.training.gamma, seed=params.seed)
+
+
+def _names(plan: _Plan) -> list[str]:
+    g = plan.generate
+    made = [] if g is None else [f"generated:{g['height']}x{g['width']}:seed={g['seed'] + i}"
+                                 for i in range(plan.count)]
+    return [*plan.names, *made]
+
+
+def _judge_dfa(s: Session, job: Job, dfa: DFA | None) -> tuple[DFA, str]:
+    """The DFA that judges success, and what it is: the job's own learned one, else (a
+    memoryless job's) its source job's newest. Conflict if there is none."""
+    if dfa is not None:
+        return dfa, "the job's learned DFA"
+    if job.demonstrations_from and job.method != "atig-dirl":  # its model needs its own DFA
+        src = s.scalar(select(HypothesisRow).where(HypothesisRow.job_id == job.demonstrations_from)
+                       .order_by(HypothesisRow.iteration.desc()))
+        if src is not None:
+            return DFA.from_json(src.dfa), "the source job's learned DFA"
+    raise Conflict("no learned DFA to judge success by")
+
+
+def _message(exc: Exception) -> str:
+    text = exc.message if isinstance(exc, DomainError) else str(exc)
+    return text if len(text) <= MAX_ERROR else text[: MAX_ERROR - 3] + "..."
+
+
+def _finish(db: Database, evaluation_id: str, status: EvaluationStatus,
+            **values: Any) -> EvaluationStatus | None:
+    """Store the outcome, only while the row is still pending (one conditional UPDATE: two
+    executors that both ran it store one outcome); returns the row's status after."""
+    with db.session() as s:
+        s.execute(update(EvaluationRow).where(EvaluationRow.id == evaluation_id,
+                                              EvaluationRow.status == "pending")
+                  .values(status=status, finished_at=utcnow(), **values))
+        now = s.scalar(select(EvaluationRow.status).where(EvaluationRow.id == evaluation_id))
+    if status == "failed":
+        log.warning("evaluation %s failed: %s", evaluation_id, values.get("error"))
+    return now  # type: ignore[return-value]
