@@ -182,8 +182,29 @@ def test_votes_and_audits_survive_a_restore(world):
                 events.append(Vote(a, tuple(demos)))
     pending = s.next()
     again = AtigSession.restore(world, QUICK, s.export_ledger(), events, {})
-    assert type(again.next()) is type(pending)
+    nxt = again.next()
+    assert type(nxt) is type(pending)
+    assert getattr(nxt, "words", None) == getattr(pending, "words", None)
     assert again.ballot.votes == s.ballot.votes and again.ballot.checks == s.ballot.checks
+    # what it believes and why it asks again: settled once from the ledger after the replay
+    assert again.knowledge.answers == s.knowledge.answers
+    assert again.check_reasons == s.check_reasons
+
+
+def test_a_contradiction_and_its_re_asks_survive_a_restore(world):
+    """Answers that contradict each other (a word said to complete the task at its first
+    subgoal, then that subgoal alone said not to) send their words back; a restore, which
+    settles once from the ledger after replaying the answers, believes and asks the same."""
+    s = AtigSession(world, QUICK)
+    yes = Vote(Answer((0, 1), True, 1), ())  # a yes is believed on its second vote
+    events = [yes, yes, Vote(Answer((0,), False), ()), Vote(Answer((2,), False), ())]
+    conflicts = [c for e in events for c in s.receive(e)]
+    assert conflicts and s.ballot.checks and s.check_reasons
+    again = AtigSession.restore(world, QUICK, s.export_ledger(), events, {})
+    assert again.ballot.checks == s.ballot.checks
+    assert again.check_reasons == s.check_reasons
+    assert again.knowledge.answers == s.knowledge.answers
+    assert getattr(again.next(), "words", None) == getattr(s.next(), "words", None)
 
 
 # -- the outcome rule --------------------------------------------------------------------------

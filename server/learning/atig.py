@@ -307,6 +307,8 @@ class AtigSession:
         self.reference: DFA | None = None
         self._check_cache: dict[int, tuple[list[Word], list[tuple[Word, str]]]] = {}
         self._finished: Finished | None = None
+        #: a restore is feeding the stored inputs back (see :meth:`restore`)
+        self._replaying = False
 
     # -- feeding --------------------------------------------------------------------------
     def receive(self, given: SessionInput) -> list[Conflict]:
@@ -357,6 +359,8 @@ class AtigSession:
     def _settle(self, rebuild: bool = False) -> list[Conflict]:
         """Bring the knowledge in line with the ballot's beliefs; contradictions send their
         words back to the demonstrator (one more vote each)."""
+        if self._replaying:
+            return []
         found: list[Conflict] = []
         for _ in range(4 * MAX_VOTES):  # each round either ends or adds a vote requirement
             beliefs = self.ballot.beliefs()
@@ -885,9 +889,15 @@ class AtigSession:
         """Rebuild a session from its ledger and the inputs it was given, in their order;
         ``training`` maps iteration -> state."""
         s = cls(world, params)
+        # what was believed and asked again is settled once, from the ledger, after the
+        # replay: settling after each input (as a live session does) would only be undone by
+        # that, at a cost that grows with the square of the answers
+        s._replaying = True
         for g in given:
             s.receive(g)
+        s._replaying = False
         if not ledger:
+            s._settle(rebuild=True)
             return s
         s.free_requested = max(s.free_requested, int(ledger.get("free_requested", 0)))
         s.searched = bool(ledger.get("searched", False))
