@@ -119,7 +119,8 @@ class Trainer:
         self.optimiser = torch.optim.Adam(self.net.parameters(), lr=params.learning_rate)
         if state is not None:
             self.net.load_state_dict(state.net_state)
-            self.optimiser.load_state_dict(state.optimiser_state)
+            if state.optimiser_state:  # (a finished run's checkpoint has none)
+                self.optimiser.load_state_dict(state.optimiser_state)
             self.state = state
             if state.q is not None:
                 self.objective._q = state.q.clone()
@@ -134,7 +135,9 @@ class Trainer:
 
     def _snapshot(self) -> None:
         self.state.net_state = {k: v.clone() for k, v in self.net.state_dict().items()}
-        self.state.optimiser_state = copy.deepcopy(self.optimiser.state_dict())
+        # Adam's moments are two thirds of a checkpoint, and a finished run never resumes
+        self.state.optimiser_state = ({} if self.state.done
+                                      else copy.deepcopy(self.optimiser.state_dict()))
         q = self.objective._q
         self.state.q = None if q is None else q.clone()
 
