@@ -212,15 +212,28 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float,
         _drop(name)
 
 
-def _speed_ups(rows: list[dict]) -> list[float]:
+def _cpu_total(row: dict) -> float:
+    c = row["cpu_s"]
+    return c["web"] + sum(c["workers"]) + c["demonstrators"] + c["postgres"]
+
+
+def _speed_ups(rows: list[dict]) -> tuple[list[float], list[float]]:
     """Per round: the one-worker row's seconds over each other row's (rows of one round ran
-    back to back, so a machine that got slower or faster in between skews them least)."""
-    out = []
+    back to back, so a machine that got slower or faster in between skews them least), and
+    the most that row could have reached: its run can't end before the machine's cores have
+    done all of its CPU work (every process's, the web tier's and the database's too)."""
+    cores = os.cpu_count() or 1
+    ups, bounds = [], []
     for r in sorted({row["round"] for row in rows}):
-        this = {row["workers"]: row["seconds"] for row in rows if row["round"] == r}
-        if 1 in this:
-            out += [round(this[1] / s, 2) for w, s in sorted(this.items()) if w != 1]
-    return out
+        this = {row["workers"]: row for row in rows if row["round"] == r}
+        if 1 not in this:
+            continue
+        for w, row in sorted(this.items()):
+            if w != 1:
+                ups.append(round(this[1]["seconds"] / row["seconds"], 2))
+                floor = _cpu_total(row) / cores
+                bounds.append(round(this[1]["seconds"] / floor, 2))
+    return ups, bounds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -250,11 +263,12 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
             if args.json:
                 print(json.dumps(row), flush=True)
-    speed_ups = _speed_ups(rows)
+    speed_ups, bounds = _speed_ups(rows)
     if args.json:
         if speed_ups:
             print(json.dumps({"speed_ups": speed_ups,
-                              "median_speed_up": float(np.median(speed_ups))}), flush=True)
+                              "median_speed_up": float(np.median(speed_ups)),
+                              "cpu_bound_speed_ups": bounds}), flush=True)
         return 0
     print(f"{'round':>5} {'workers':>7} {'jobs':>5} {'seconds':>8} {'health p99':>11} "
           f"{'idle p99':>9}")
@@ -263,7 +277,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{row['health_p99_ms']:9.2f}ms {row['health_idle_p99_ms']:7.2f}ms")
     if speed_ups:
         print(f"speed-up of the rows with more workers over one, per round: {speed_ups} "
-              f"(median {np.median(speed_ups):.2f})")
+              f"(median {np.median(speed_ups):.2f}); the most their CPU seconds allow on "
+              f"{os.cpu_count()} cores: {bounds}")
     return 0
 
 
