@@ -237,3 +237,37 @@ def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
     log = (tmp_path / "w.log").read_text()
     assert f"evaluate[{task}]" in log  # the worker ran the task the web process queued
     assert f"evaluation {lost} is pending and not queued" in log
+
+
+def test_a_released_lock_wakes_idle_workers(postgres_url):
+    """A step deferred while its job's previous step ran becomes runnable when that step
+    ends; idle workers hear of it then (Procrastinate itself announces only inserts)."""
+    import psycopg
+
+    from server.db.session import Database
+    from server.jobs.workers import QUEUE, TASK, ensure_queue_schema, libpq_url
+
+    db = Database(postgres_url)
+    db.migrate()
+    ensure_queue_schema(db)
+    ensure_queue_schema(db)  # idempotent: every process runs it at start
+    db.engine.dispose()
+    conninfo = libpq_url(postgres_url)
+    insert = ("INSERT INTO procrastinate_jobs (queue_name, task_name, lock, args, status) "
+              "VALUES (%s, %s, %s, '{}', %s) RETURNING id")
+    with psycopg.connect(conninfo, autocommit=True) as listen, \
+            psycopg.connect(conninfo, autocommit=True) as c:
+        listen.execute("LISTEN procrastinate_any_queue_v1")
+
+        def notices() -> list[str]:
+            return [n.payload for n in listen.notifies(timeout=0.5)]
+
+        running = c.execute(insert, (QUEUE, TASK, "job-a", "doing")).fetchone()[0]
+        alone = c.execute(insert, (QUEUE, TASK, "job-b", "doing")).fetchone()[0]
+        c.execute(insert, (QUEUE, TASK, "job-a", "todo"))
+        assert len(notices()) == 1  # Procrastinate's own, for the insert
+        c.execute("DELETE FROM procrastinate_jobs WHERE id = %s", (alone,))
+        assert notices() == []  # nothing waits on job-b's lock
+        c.execute("DELETE FROM procrastinate_jobs WHERE id = %s", (running,))  # a success
+        woken = notices()
+        assert len(woken) == 1 and '"job_inserted"' in woken[0]

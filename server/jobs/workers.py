@@ -88,9 +88,45 @@ def make_queue(database_url: str, *, sync: bool) -> procrastinate.App:
     return app
 
 
+#: Procrastinate wakes idle workers when a job is inserted, not when a job's lock is released:
+#: a step deferred while the job's previous step still ran would wait for an idle worker's
+#: next poll (5 s) unless the worker that ran that step happened to take it. This trigger
+#: sends the same notice as an insert when a finished (or requeued) job leaves a job of its
+#: lock waiting. Idempotent: it runs at every start.
+LOCK_RELEASED_SQL = (
+    """
+    CREATE OR REPLACE FUNCTION atig_notify_lock_released() RETURNS trigger
+    LANGUAGE plpgsql AS $$
+    DECLARE
+        payload TEXT;
+    BEGIN
+        IF OLD.lock IS NOT NULL AND EXISTS (
+                SELECT 1 FROM procrastinate_jobs j WHERE j.lock = OLD.lock AND j.status = 'todo')
+        THEN
+            payload := json_build_object('type', 'job_inserted', 'job_id', OLD.id)::text;
+            PERFORM pg_notify('procrastinate_queue_v1#' || OLD.queue_name, payload);
+            PERFORM pg_notify('procrastinate_any_queue_v1', payload);
+        END IF;
+        RETURN NULL;
+    END;
+    $$
+    """,
+    """
+    CREATE OR REPLACE TRIGGER atig_lock_released_on_delete AFTER DELETE ON procrastinate_jobs
+    FOR EACH ROW WHEN (OLD.status = 'doing') EXECUTE FUNCTION atig_notify_lock_released()
+    """,
+    """
+    CREATE OR REPLACE TRIGGER atig_lock_released_on_update AFTER UPDATE OF status
+    ON procrastinate_jobs FOR EACH ROW
+    WHEN (OLD.status = 'doing' AND NEW.status <> 'doing')
+    EXECUTE FUNCTION atig_notify_lock_released()
+    """,
+)
+
+
 def ensure_queue_schema(db: Database) -> None:
-    """Create Procrastinate's tables once (under an advisory lock: several processes may start
-    at the same moment)."""
+    """Create Procrastinate's tables once, and the lock-release notice (under an advisory
+    lock: several processes may start at the same moment)."""
     with db.engine.connect() as c:
         c.execute(text("SELECT pg_advisory_lock(:k)"), {"k": SCHEMA_LOCK})
         try:
@@ -99,6 +135,9 @@ def ensure_queue_schema(db: Database) -> None:
                 with app.open():
                     app.schema_manager.apply_schema()
                 log.info("created the job queue's tables")
+            for statement in LOCK_RELEASED_SQL:
+                c.exec_driver_sql(statement)
+            c.commit()
         finally:
             c.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": SCHEMA_LOCK})
             c.commit()
