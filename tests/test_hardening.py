@@ -383,6 +383,22 @@ def test_integers_past_64_bits_get_4xx_not_500(shared):
     assert admin.cancel(job["id"])["status"] == "cancelled"
 
 
+def test_ids_in_bodies_are_ids_a_nul_byte_included(shared):
+    """An id in a body is checked like one in a path: PostgreSQL refuses a NUL byte in text
+    with an error, so it must never reach a query."""
+    admin = shared.client()
+    m = admin.generate_map(8, 8, 4)
+    job = admin.create_job(m["id"])
+    h = admin.http
+    for body in ({"map_id": "a\x00b"}, {"map_id": m["id"], "demonstrations_from": "a\x00b"},
+                 {"map_id": "no such map!"}):
+        r = h.post("/api/jobs", json=body)
+        assert r.status_code == 422, (body, r.text)
+    r = h.post(f"/api/jobs/{job['id']}/evaluations", json={"maps": ["a\x00b"]})
+    assert r.status_code == 422 and "maps" in r.text, r.text
+    assert admin.cancel(job["id"])["status"] == "cancelled"
+
+
 def test_every_405_names_the_allowed_methods(shared):
     h = shared.client().http
     for method, path, must in (("DELETE", "/api/jobs/abc", {"GET"}),

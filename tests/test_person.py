@@ -207,6 +207,25 @@ def test_a_contradiction_and_its_re_asks_survive_a_restore(world):
     assert getattr(again.next(), "words", None) == getattr(s.next(), "words", None)
 
 
+def test_answers_stored_after_the_ledger_are_taken_as_the_live_session_took_them(world):
+    """A step that takes new answers restores the session from the ledger of the step before
+    and every stored answer: those the ledger reflects are replayed and settled once, the
+    rest taken one by one after it, as the live session took them (counted too)."""
+    s = AtigSession(world, QUICK)
+    yes = Vote(Answer((0, 1), True, 1), ())
+    before = [yes, yes, Vote(Answer((2,), False), ())]
+    for e in before:
+        s.receive(e)
+    ledger = s.export_ledger()  # the last stored step
+    after = [Vote(Answer((0,), False), ()), Vote(Answer((1,), False), ())]  # a contradiction
+    assert [c for e in after for c in s.receive(e)]
+    again = AtigSession.restore(world, QUICK, ledger, before + after, {})
+    assert again.questions == s.questions == 5
+    assert again.ballot.checks == s.ballot.checks and again.check_reasons == s.check_reasons
+    assert again.knowledge.answers == s.knowledge.answers
+    assert getattr(again.next(), "words", None) == getattr(s.next(), "words", None)
+
+
 # -- the outcome rule --------------------------------------------------------------------------
 def test_a_job_below_kappa_fails_and_says_why(world):
     task = load_task("task3")

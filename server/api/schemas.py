@@ -12,6 +12,7 @@ from ..jobs.state import JobStatus
 from ..learning.atig import AtigParams
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
 from ..learning.training import TrainingParams
+from .deps import ID_PATTERN
 
 ActionName = Literal["up", "down", "left", "right"]
 MethodName = Literal["atig-dirl", "memoryless", "irl-ib"]
@@ -216,10 +217,10 @@ class EffortOut(BaseModel):
 
 
 class JobCreate(StrictModel):
-    map_id: str = Field(min_length=1, max_length=64)
+    map_id: str = Field(min_length=1, max_length=64, pattern=ID_PATTERN)
     method: MethodName = "atig-dirl"
     params: JobParams = Field(default_factory=JobParams)
-    demonstrations_from: str | None = Field(None, min_length=1, max_length=64)
+    demonstrations_from: str | None = Field(None, min_length=1, max_length=64, pattern=ID_PATTERN)
 
 
 class JobOut(BaseModel):
@@ -336,7 +337,8 @@ class EvaluationIn(StrictModel):
         {"required": ["generate", "count"],
          "properties": {"generate": {"type": "object"}, "count": {"minimum": 1}}}]})
 
-    maps: list[str] = Field(default_factory=list, max_length=20, fail_fast=True)
+    maps: list[Annotated[str, Field(min_length=1, max_length=64, pattern=ID_PATTERN)]] = Field(
+        default_factory=list, max_length=20, fail_fast=True)
     generate: GenerateSpec | None = None
     count: int = Field(0, ge=0, le=20)
     rollouts: int = Field(200, ge=10, le=5000)

@@ -107,9 +107,18 @@ class JobView:
     confirmed_by: str | None = None
 
 
+#: job ids per IN list (a database takes at most 32,767 or 65,535 bound values)
+VIEW_CHUNK = 2000
+
+
 def views_of(s: Session, jobs: Sequence[Job]) -> list[JobView]:
-    """The jobs with what is counted from their queries and answers (a fixed number of
-    queries, however many jobs: a listing is read every second by a watching client)."""
+    """The jobs with what is counted from their queries and answers (a few queries per
+    thousands of jobs: a listing is read every second by a watching client)."""
+    return [v for i in range(0, len(jobs), VIEW_CHUNK)
+            for v in _views_of(s, jobs[i:i + VIEW_CHUNK])]
+
+
+def _views_of(s: Session, jobs: Sequence[Job]) -> list[JobView]:
     ids = [j.id for j in jobs]
     counts: dict[str, dict[str, int]] = {}
     for job_id, status, n in s.execute(

@@ -22,10 +22,20 @@ UNFINISHED: tuple[JobStatus, ...] = ("queued", "running", "waiting")
 FINISHED: tuple[JobStatus, ...] = tuple(s for s in get_args(JobStatus) if s not in UNFINISHED)
 
 
+#: the phase column's width
+PHASE_LENGTH: int = Job.__table__.c.phase.type.length
+
+
+def _fit(text: str, width: int) -> str:
+    return text if len(text) <= width else text[:width - 1] + "…"
+
+
 def transition(s, job_id: str, *, returning: Any = None, **values: Any) -> Any:
     """Update the job only while it is unfinished (one conditional UPDATE, so a cancel is
     never overwritten); False if it had already ended. With ``returning`` (a column), the
     column's value after the update instead, None if it had ended."""
+    if isinstance(values.get("phase"), str):  # a phase is a short line; reasons go elsewhere
+        values["phase"] = _fit(values["phase"], PHASE_LENGTH)
     # jobs loaded in the session keep the values they were read with (no in-place refresh)
     stmt = (update(Job).where(Job.id == job_id, Job.status.in_(UNFINISHED))
             .values(updated_at=utcnow(), **values)
@@ -45,6 +55,10 @@ def end_job(s, job_id: str, status: JobStatus, event: dict[str, Any], **values: 
     """Finish an unfinished job with ``status`` in one transaction: the conditional update,
     its open queries closed, and its ``finished`` event. False if it had already ended."""
     assert status in FINISHED
+    # rows in the order every other writer takes them (a step or an answer: queries, then
+    # the job), or a cancel racing one of them deadlocks on PostgreSQL
+    s.execute(select(Query.id).where(Query.job_id == job_id, Query.status == "open")
+              .order_by(Query.id).with_for_update())
     if not transition(s, job_id, status=status, **values):
         return False
     close_open_queries(s, job_id)

@@ -167,8 +167,8 @@ class JobSteps:
         resumed = self._guarded(job_id, "restoring the job", lambda: self._resume(job_id))
         if resumed is None:
             return Outcome.ENDED
-        ctx, fed = resumed
-        if not fed and ctx.waiting:
+        ctx, fed, waiting = resumed
+        if not fed and ctx.waiting and waiting:
             return Outcome.WAITING  # woken for nothing new: what it asks is already stored
         while True:
             if cancel.is_set():
@@ -197,10 +197,12 @@ class JobSteps:
         self._contexts.pop(job_id, None)
 
     # -- restoring --------------------------------------------------------------------------
-    def _resume(self, job_id: str) -> tuple[JobContext, bool] | None:
+    def _resume(self, job_id: str) -> tuple[JobContext, bool, bool] | None:
         """The job's session (the one kept from this process's last step if the stored job is
         still at the revision that step wrote, else rebuilt from what is stored), fed the
-        stored answers it has not seen; and whether there were any. None if the job ended."""
+        stored answers it has not seen; whether there were any; and whether the stored job
+        says it waits (not so after another process's restore was cut short: its status
+        must be stored again). None if the job ended."""
         with self.db.session() as s:
             now = s.execute(select(Job.status, Job.revision).where(Job.id == job_id)).one_or_none()
             if now is None or now.status not in UNFINISHED:
@@ -212,7 +214,7 @@ class JobSteps:
                 if ctx is None:
                     return None
                 self._contexts[job_id] = ctx
-            return ctx, self._feed(s, ctx, self._unseen(s, ctx))
+            return ctx, self._feed(s, ctx, self._unseen(s, ctx)), now.status == "waiting"
 
     def _restore(self, s, job: Job) -> JobContext | None:
         job_id = job.id

@@ -307,6 +307,9 @@ class AtigSession:
         self.reference: DFA | None = None
         self._check_cache: dict[int, tuple[list[Word], list[tuple[Word, str]]]] = {}
         self._finished: Finished | None = None
+        #: inputs received (answers, free demonstrations, alternatives): the ledger says how
+        #: many it reflects
+        self.inputs = 0
         #: a restore is feeding the stored inputs back (see :meth:`restore`)
         self._replaying = False
 
@@ -327,6 +330,7 @@ class AtigSession:
         demonstrations when it is positive. Returns the contradictions it revealed; their
         words are asked again before anything else."""
         self.questions += 1
+        self.inputs += 1
         self.ballot.add(answer)
         if answer.accepted:
             for d in demos:
@@ -336,6 +340,7 @@ class AtigSession:
     def receive_free_demonstrations(self, demos: Sequence[Demonstration]) -> None:
         """Free demonstrations: each one's event word completes the task."""
         self.free_requested += 1
+        self.inputs += 1
         last = self.iterations[-1] if self.iterations else None
         if self.free_requested > 1 and last is not None and last.hypothesis is not None \
                 and last.training is not None and last.training.done and demos:
@@ -676,6 +681,7 @@ class AtigSession:
     def receive_alternative(self, index: int, demos: Sequence[Demonstration]) -> None:
         """The answer to alternative question ``index``: demonstrations of ways the named
         hypothesis misses (each a positive and a counterexample), or none ("no other way")."""
+        self.inputs += 1
         a = self._alternative_slot(index)
         a.answered = True
         a.none = not demos
@@ -844,6 +850,7 @@ class AtigSession:
         """The session's own decisions, JSON-able (answers, demonstrations and training
         states are kept by whoever feeds them and handed back to :meth:`restore`)."""
         return {
+            "inputs": self.inputs,
             "free_requested": self.free_requested,
             "searched": self.searched,
             "audited": [list(w) for w in sorted(self.ballot.audited)],
@@ -889,11 +896,17 @@ class AtigSession:
         """Rebuild a session from its ledger and the inputs it was given, in their order;
         ``training`` maps iteration -> state."""
         s = cls(world, params)
-        # what was believed and asked again is settled once, from the ledger, after the
-        # replay: settling after each input (as a live session does) would only be undone by
-        # that, at a cost that grows with the square of the answers
-        s._replaying = True
-        for g in given:
+        # The inputs the ledger reflects are replayed first, and what was believed and asked
+        # again is settled once, from the ledger: settling after each of them (as the live
+        # session did) would only be undone by that, at a cost that grows with the square of
+        # the answers. Inputs that came after the ledger was stored are then taken as the
+        # live session would have taken them. (A ledger that doesn't say how many inputs it
+        # reflects, from before it did: every input replayed, each settled.)
+        reflected = len(given) if not ledger else ledger.get("inputs")
+        quiet = reflected is not None
+        reflected = len(given) if reflected is None else min(int(reflected), len(given))
+        s._replaying = quiet
+        for g in given[:reflected]:
             s.receive(g)
         s._replaying = False
         if not ledger:
@@ -938,6 +951,8 @@ class AtigSession:
             s._finished = Finished(DFA.from_json(fin["dfa"]) if fin["dfa"] else None,
                                    fin["success_ratio"], fin["reason"],
                                    bool(fin.get("succeeded", False)), fin.get("confirmed_by", ""))
+        for g in given[reflected:]:
+            s.receive(g)
         return s
 
     def effort(self) -> Effort:
