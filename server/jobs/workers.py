@@ -247,7 +247,9 @@ class Announcer:
             for attempt in (1, 2):
                 try:
                     if self._conn is None or self._conn.closed:
-                        self._conn = psycopg.connect(self.conninfo, autocommit=True)
+                        # bounded: an unreachable database must not hold the step
+                        self._conn = psycopg.connect(self.conninfo, autocommit=True,
+                                                     connect_timeout=5)
                     self._conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, job_id))
                     return
                 except psycopg.OperationalError as exc:
