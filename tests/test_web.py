@@ -349,6 +349,10 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     assert page.locator("#events li").count() > 5
     # the questions over the job: every question put and answered, each hypothesis marked
     queries = client.queries(job["id"])
+    # the chart counts the answer events as the stream brings them: the last ones may still be
+    # on their way when the DFA and the curve are drawn
+    page.wait_for_selector(f"#q-chart svg[data-answered='{final['questions_answered']}']",
+                           state="attached")
     chart = page.locator("#q-chart svg")
     assert int(chart.get_attribute("data-answered")) == final["questions_answered"]
     assert int(chart.get_attribute("data-asked")) >= len(queries)
