@@ -8,7 +8,7 @@ from sqlalchemy import select
 
 from ..db.models import Job, MapRow
 from ..errors import Forbidden, Invalid
-from ..jobs.service import get_map
+from ..jobs.service import get_map, world_of
 from ..learning.mapgen import GenerationError, generate_map
 from ..learning.world import OBJECTS, REGION_NAMES, GridMap
 from .deps import CallerDep, DbDep, IdPath
@@ -18,7 +18,7 @@ router = APIRouter(prefix="/api/maps", tags=["maps"], responses=ERRORS)
 
 
 def map_out(m: MapRow) -> MapOut:
-    world = GridMap(np.asarray(m.grid), slip=m.slip)
+    world = world_of(m)
     return MapOut(id=m.id, height=m.height, width=m.width, grid=world.to_lists(),
                   labels=world.labels_lists(), objects=list(OBJECTS),
                   regions=[f"R{k} {n}" for k, n in enumerate(REGION_NAMES)], slip=m.slip,

@@ -27,7 +27,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 from sqlalchemy import func, or_, select, update
 
 from ..db.models import (
@@ -60,6 +59,7 @@ from ..learning.knowledge import Answer
 from ..learning.training import Demonstration, Trainer, TrainingState
 from ..learning.world import GridMap
 from .budget import BudgetExceeded, StepCancelled, StepGuard
+from .service import world_of
 from .state import (
     UNFINISHED,
     add_event,
@@ -218,7 +218,7 @@ class JobSteps:
 
     def _restore(self, s, job: Job) -> JobContext | None:
         job_id = job.id
-        world = GridMap(np.asarray((m := s.get(MapRow, job.map_id)).grid), slip=m.slip)
+        world = world_of(s.get(MapRow, job.map_id))
         params = params_from_job(job)
         given, fed = self._inputs(s, job_id)
         training = {

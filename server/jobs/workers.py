@@ -143,33 +143,21 @@ def ensure_queue_schema(db: Database) -> None:
             c.commit()
 
 
-def _defer(app: procrastinate.App, job_id: str) -> None:
-    with contextlib.suppress(AlreadyEnqueued):  # one is waiting already: it will see this too
-        app.configure_task(TASK, lock=job_id, queueing_lock=job_id).defer(job_id=job_id)
-
-
-async def _defer_async(app: procrastinate.App, job_id: str) -> None:
-    with contextlib.suppress(AlreadyEnqueued):
-        await app.configure_task(TASK, lock=job_id, queueing_lock=job_id).defer_async(job_id=job_id)
-
-
 def evaluation_lock(evaluation_id: str) -> str:
     """The lock (and queueing lock) of an evaluation's task: never a job's id."""
     return f"evaluation:{evaluation_id}"
 
 
-def _defer_evaluation(app: procrastinate.App, evaluation_id: str) -> None:
-    lock = evaluation_lock(evaluation_id)
+def _defer(app: procrastinate.App, task: str, lock: str, **args: str) -> None:
+    """Enqueue ``task`` under ``lock`` (also its queueing lock: while one waits in the queue,
+    another would be redundant; the waiting one will see what this one would)."""
     with contextlib.suppress(AlreadyEnqueued):
-        app.configure_task(EVALUATE_TASK, lock=lock, queueing_lock=lock).defer(
-            evaluation_id=evaluation_id)
+        app.configure_task(task, lock=lock, queueing_lock=lock).defer(**args)
 
 
-async def _defer_evaluation_async(app: procrastinate.App, evaluation_id: str) -> None:
-    lock = evaluation_lock(evaluation_id)
+async def _defer_async(app: procrastinate.App, task: str, lock: str, **args: str) -> None:
     with contextlib.suppress(AlreadyEnqueued):
-        await app.configure_task(EVALUATE_TASK, lock=lock, queueing_lock=lock).defer_async(
-            evaluation_id=evaluation_id)
+        await app.configure_task(task, lock=lock, queueing_lock=lock).defer_async(**args)
 
 
 class QueueDispatcher:
@@ -197,16 +185,17 @@ class QueueDispatcher:
         self._stack.close()
 
     def submit(self, job_id: str) -> None:
-        _defer(self.app, job_id)
+        _defer(self.app, TASK, job_id, job_id=job_id)
 
     notify_answer = submit
 
     def notify_cancel(self, job_id: str) -> None:
         # the cancel is stored already; a worker running a step of it stops within a sweep
-        _defer(self.app, job_id)
+        _defer(self.app, TASK, job_id, job_id=job_id)
 
     def submit_evaluation(self, evaluation_id: str) -> None:
-        _defer_evaluation(self.app, evaluation_id)
+        _defer(self.app, EVALUATE_TASK, evaluation_lock(evaluation_id),
+               evaluation_id=evaluation_id)
 
     def queries_event(self, job_id: str) -> asyncio.Event:
         return self.wakeups.event(job_id)
@@ -313,11 +302,12 @@ async def _maintain(app: procrastinate.App, db: Database, steps: JobSteps,
                 await _requeue_stalled(app, settings)
                 for job_id in await asyncio.to_thread(_orphans, db):
                     log.info("job %s has work and no step: enqueuing one", job_id)
-                    await _defer_async(app, job_id)
+                    await _defer_async(app, TASK, job_id, job_id=job_id)
                 for evaluation_id in await asyncio.to_thread(_orphan_evaluations, db):
                     log.info("evaluation %s is pending and not queued: enqueuing it",
                              evaluation_id)
-                    await _defer_evaluation_async(app, evaluation_id)
+                    await _defer_async(app, EVALUATE_TASK, evaluation_lock(evaluation_id),
+                                       evaluation_id=evaluation_id)
         except asyncio.CancelledError:
             raise
         except Exception:
