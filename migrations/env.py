@@ -1,14 +1,18 @@
-"""Alembic environment: the models' metadata, batch mode for SQLite (ALTER support)."""
+"""Alembic environment: the models' metadata, batch mode for SQLite (ALTER support), and on
+PostgreSQL one upgrade at a time: web processes and workers all upgrade the schema as they
+start, and two that start together on a fresh database would both create its tables."""
 
 from __future__ import annotations
 
 from alembic import context
-from sqlalchemy import engine_from_config, pool
+from sqlalchemy import engine_from_config, pool, text
 
 from server.db.models import Base
 
 config = context.config
 target_metadata = Base.metadata
+#: the transaction-scoped advisory lock an upgrade holds on PostgreSQL ("atig" + 1)
+MIGRATION_LOCK = 0x61746968
 
 
 def run_migrations_offline() -> None:
@@ -39,6 +43,10 @@ def _run(connection) -> None:
     context.configure(connection=connection, target_metadata=target_metadata,
                       render_as_batch=True, compare_type=True)
     with context.begin_transaction():
+        if connection.dialect.name == "postgresql":
+            # held to the commit (DDL is transactional here): whoever waited finds the schema
+            # at head and has nothing to do
+            connection.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": MIGRATION_LOCK})
         context.run_migrations()
 
 

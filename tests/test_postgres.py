@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -141,3 +142,39 @@ def test_the_worker_healthcheck_passes_on_its_database_and_fails_without_it(post
     assert _worker_healthcheck(postgres_url) == 0
     gone = make_url(postgres_url).set(database="atig_no_such_database")
     assert _worker_healthcheck(gone.render_as_string(hide_password=False)) != 0
+
+
+#: a process that upgrades the schema once told to go (so that several go at the same moment)
+_MIGRATE_ON_GO = """
+import sys
+import time
+from server.db.session import Database
+db = Database(sys.argv[1])
+sys.stdin.readline()
+db.migrate()
+"""
+
+
+@pytest.mark.postgres
+def test_processes_starting_together_on_a_fresh_database_upgrade_it_once(postgres_databases):
+    # web processes and workers all upgrade the schema as they start (docker compose starts
+    # them together); without the upgrade lock two of them would both create the tables and
+    # one would fail on a duplicate type (three fresh databases, six processes each: one
+    # round alone does not always race)
+    for url in [postgres_databases() for _ in range(3)]:
+        procs = [subprocess.Popen([sys.executable, "-c", _MIGRATE_ON_GO, url], cwd=ROOT,
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True) for _ in range(6)]
+        time.sleep(4.0)  # all have imported everything and wait on stdin
+        for p in procs:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+        outs = [p.communicate(timeout=120)[0] for p in procs]
+        assert [p.returncode for p in procs] == [0] * 6, "\n".join(o[-1500:] for o in outs)
+        eng = create_engine(url)
+        try:
+            with eng.connect() as c:
+                assert c.scalar(text("SELECT COUNT(*) FROM alembic_version")) == 1
+                assert "jobs" in inspect(c).get_table_names()
+        finally:
+            eng.dispose()
