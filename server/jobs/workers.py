@@ -40,6 +40,7 @@ from sqlalchemy.engine import make_url
 
 from ..db.models import AnswerRow, EvaluationRow, Job
 from ..db.session import Database
+from ..learning.training import warm_up
 from ..settings import Settings
 from .budget import StepBudget, StepGuard
 from .evaluations import run_evaluation
@@ -348,6 +349,7 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
     db = Database(settings.resolved_database_url())
     db.migrate()
     ensure_queue_schema(db)
+    warm_up()
     budget = StepBudget(seconds=settings.step_time_budget_s,
                         memory_bytes=int(settings.step_memory_budget_mb * 2**20))
     announce = Announcer(db.url)

@@ -98,6 +98,13 @@ def build_net(memory: Memory, seed: int) -> RewardNet:
     return net
 
 
+def warm_up() -> None:
+    """Load what torch loads only on a process's first optimiser: its compiler stack, over a
+    second of CPU that the first training run would otherwise spend (a worker calls this
+    before it takes work, so a person's first wait doesn't include it)."""
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+
+
 class Trainer:
     """Trains one reward network on one product MDP from given demonstrations."""
 
