@@ -23,7 +23,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from server.api.auth import ensure_admin_token
-    from server.app import create_app
+    from server.app import HTTP_PROTOCOL, create_app
     from server.settings import Settings
 
     overrides = {}
@@ -42,7 +42,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     console.print(f"ATIG-DIRL on http://{args.host}:{args.port}  (API docs at /docs)")
     # open event streams would otherwise hold a SIGTERM off for as long as they stay open
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
-                timeout_graceful_shutdown=5)
+                timeout_graceful_shutdown=5, http=HTTP_PROTOCOL)
     return 0
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import uvicorn
 
-from server.app import create_app
+from server.app import HTTP_PROTOCOL, create_app
 from server.settings import Settings
 
 
@@ -28,7 +28,7 @@ class EmbeddedServer:
         settings = Settings(data_dir=data_dir, admin_token=admin_token, run_jobs=run_jobs)
         self.app = create_app(settings)
         config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
-                                lifespan="on")
+                                lifespan="on", http=HTTP_PROTOCOL)
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, name="atig-server", daemon=True)
 

@@ -28,6 +28,10 @@ from .settings import Settings, get_settings
 
 log = logging.getLogger("atig")
 WEB = Path(__file__).resolve().parents[1] / "web"
+#: the HTTP protocol uvicorn serves the app with, by name: left to choose, it takes httptools
+#: wherever that is installed, and httptools answers a malformed request itself, in plain
+#: text, where the API promises JSON (the request gate's 400s and 413s)
+HTTP_PROTOCOL = "h11"
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
