@@ -271,3 +271,64 @@ def test_a_released_lock_wakes_idle_workers(postgres_url):
         c.execute("DELETE FROM procrastinate_jobs WHERE id = %s", (running,))  # a success
         woken = notices()
         assert len(woken) == 1 and '"job_inserted"' in woken[0]
+
+
+def test_a_free_worker_takes_a_step_of_a_job_whose_session_it_holds_first(postgres_url):
+    """Of the runnable steps a worker takes those of the jobs it holds at their stored
+    revision before ones queued a moment ago (the others would restore their job from the
+    database first), and otherwise the oldest; a step whose job's lock is taken stays."""
+    import asyncio
+
+    import psycopg
+
+    from server.db.models import MapRow
+    from server.db.session import Database
+    from server.jobs import service
+    from server.jobs.workers import QUEUE, TASK, ensure_queue_schema, libpq_url, make_queue
+    from server.learning.mapgen import generate_map
+
+    db = Database(postgres_url)
+    db.migrate()
+    ensure_queue_schema(db)
+    with db.session() as s:
+        g = generate_map(10, 10, 1)
+        m = MapRow(height=10, width=10, grid=g.grid.tolist(), slip=0.0, seed=1)
+        s.add(m)
+        s.flush()
+        map_id = m.id
+    a, b = (service.create_job(db, map_id, "atig-dirl", {}, None, lambda j: ("t", "h"))[0].job.id
+            for _ in range(2))
+    db.engine.dispose()
+    held: dict[str, int] = {}
+    with psycopg.connect(libpq_url(postgres_url), autocommit=True) as c:
+        worker = c.execute("INSERT INTO procrastinate_workers DEFAULT VALUES RETURNING id").fetchone()[0]
+        insert = ("INSERT INTO procrastinate_jobs (queue_name, task_name, lock, args, status) "
+                  "VALUES (%s, %s, %s, '{}', %s) RETURNING id")
+        step_a = c.execute(insert, (QUEUE, TASK, a, "todo")).fetchone()[0]
+        step_b = c.execute(insert, (QUEUE, TASK, b, "todo")).fetchone()[0]
+        c.execute("UPDATE jobs SET revision = 7 WHERE id = %s", (b,))
+
+        async def take() -> int | None:
+            app = make_queue(postgres_url, sync=False, held=lambda: dict(held))
+            async with app.open_async():
+                job = await app.job_manager.fetch_job(queues=[QUEUE], worker_id=worker)
+            if job is None:
+                return None
+            c.execute("UPDATE procrastinate_jobs SET status = 'todo', worker_id = NULL "
+                      "WHERE id = %s", (job.id,))  # back in the queue for the next look
+            return job.id
+
+        assert asyncio.run(take()) == step_a  # holding nothing: the oldest
+        held[b] = 7
+        assert asyncio.run(take()) == step_b  # b's session, at b's stored revision
+        held[b] = 6
+        assert asyncio.run(take()) == step_a  # a session another worker has moved on since
+        held[b] = 7
+        c.execute("UPDATE procrastinate_events SET at = now() - interval '1 minute' "
+                  "WHERE job_id = %s", (step_a,))
+        assert asyncio.run(take()) == step_a  # a has waited long enough: the oldest again
+        c.execute("UPDATE procrastinate_events SET at = now() WHERE job_id = %s", (step_a,))
+        c.execute(insert, (QUEUE, TASK, b, "doing"))  # b's previous step still runs
+        assert asyncio.run(take()) == step_a
+        c.execute("DELETE FROM procrastinate_jobs WHERE id = %s", (step_a,))
+        assert asyncio.run(take()) is None  # b's step waits for b's lock

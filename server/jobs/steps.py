@@ -127,6 +127,11 @@ class JobSteps:
         """Stop the job's running step (if any) within a tick; its stored status says why."""
         self.cancel_flag(job_id).set()
 
+    def held(self) -> dict[str, int]:
+        """The jobs whose sessions this process holds, with the revision it stored of each
+        (a session is current while the stored job is still at that revision)."""
+        return {job_id: ctx.revision for job_id, ctx in list(self._contexts.items())}
+
     def active(self) -> list[str]:
         """Jobs with a step running in this process now."""
         with self._lock:
@@ -213,6 +218,8 @@ class JobSteps:
                 ctx = self._restore(s, s.get(Job, job_id))
                 if ctx is None:
                     return None
+                log.info("job %s: restored from the database (revision %s)", job_id,
+                         ctx.revision)
                 self._contexts[job_id] = ctx
             return ctx, self._feed(s, ctx, self._unseen(s, ctx)), now.status == "waiting"
 

@@ -30,11 +30,13 @@ import logging
 import os
 import socket
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 
 import procrastinate
 from procrastinate.exceptions import AlreadyEnqueued
+from procrastinate.jobs import Job as ProcrastinateJob
 from procrastinate.jobs import Status
+from procrastinate.manager import JobManager
 from sqlalchemy import func, or_, select, text
 from sqlalchemy.engine import make_url
 
@@ -66,13 +68,17 @@ def libpq_url(database_url: str) -> str:
     return url.set(drivername="postgresql").render_as_string(hide_password=False)
 
 
-def make_queue(database_url: str, *, sync: bool) -> procrastinate.App:
+def make_queue(database_url: str, *, sync: bool,
+               held: Callable[[], dict[str, int]] | None = None) -> procrastinate.App:
     """The Procrastinate app with its two tasks, over a sync connector (web processes: they
-    enqueue from request threads) or an async one (workers)."""
+    enqueue from request threads) or an async one (workers, which say with ``held`` whose
+    sessions they hold: see :data:`AFFINITY_SECONDS`)."""
     conninfo = libpq_url(database_url)
     connector = (procrastinate.SyncPsycopgConnector(conninfo=conninfo) if sync
                  else procrastinate.PsycopgConnector(conninfo=conninfo))
     app = procrastinate.App(connector=connector)
+    if held is not None:
+        app.job_manager = AffinityJobManager(connector, held)
 
     @app.task(name=TASK, queue=QUEUE, pass_context=True)
     def advance_job(context: procrastinate.JobContext, job_id: str) -> None:
@@ -125,9 +131,112 @@ LOCK_RELEASED_SQL = (
 )
 
 
+#: How long a step waits in the queue for the worker that holds its job's session in memory
+#: before any worker takes it. A worker that takes a step of a job another worker last
+#: advanced restores the job from the database first (its inputs replayed, its checkpoints
+#: loaded); with several workers that was every other step. So a free worker takes, of the
+#: runnable steps, those of the jobs it holds (at the revision it wrote) before others that
+#: were queued less than this long ago, and otherwise the oldest, as Procrastinate does.
+AFFINITY_SECONDS = 0.25
+
+#: Procrastinate's ``procrastinate_fetch_job_v2`` (3.10) with that preference: among the
+#: first runnable steps in Procrastinate's order (a bounded look, however long the queue),
+#: the held job's; the one chosen is then claimed as Procrastinate claims a step (the same
+#: conditions, rechecked), and if another worker claimed it meanwhile, Procrastinate's own
+#: fetch decides.
+FETCH_SQL = """
+CREATE OR REPLACE FUNCTION atig_fetch_job(
+    target_queue_names character varying[], p_worker_id bigint,
+    held_ids text[], held_revisions integer[], patience interval)
+    RETURNS procrastinate_jobs
+    LANGUAGE plpgsql
+AS $$
+DECLARE
+    chosen bigint;
+    found_jobs procrastinate_jobs;
+BEGIN
+    SELECT c.id INTO chosen FROM (
+        SELECT pj.id, pj.priority, pj.lock
+            FROM procrastinate_jobs AS pj
+            WHERE pj.status = 'todo'
+                AND (target_queue_names IS NULL OR pj.queue_name = ANY(target_queue_names))
+                AND (pj.scheduled_at IS NULL OR pj.scheduled_at <= now())
+                AND NOT EXISTS (
+                    SELECT 1 FROM procrastinate_jobs AS other
+                        WHERE pj.lock IS NOT NULL AND other.lock = pj.lock
+                            AND (other.status = 'doing'
+                                 OR (other.status = 'todo'
+                                     AND (other.priority > pj.priority
+                                          OR (other.priority = pj.priority
+                                              AND other.id < pj.id)))))
+            ORDER BY pj.priority DESC, pj.id ASC
+            LIMIT 32
+    ) AS c
+    ORDER BY c.priority DESC,
+        CASE WHEN EXISTS (
+                SELECT 1 FROM unnest(held_ids, held_revisions) AS h(id, revision)
+                    JOIN jobs ON jobs.id = h.id AND jobs.revision = h.revision
+                    WHERE h.id = c.lock) THEN 0
+             WHEN (SELECT min(e.at) FROM procrastinate_events AS e
+                       WHERE e.job_id = c.id AND e.type = 'deferred') <= now() - patience
+                 THEN 0
+             ELSE 1 END,
+        c.id ASC
+    LIMIT 1;
+    IF chosen IS NOT NULL THEN
+        UPDATE procrastinate_jobs SET status = 'doing', worker_id = p_worker_id
+            WHERE id = (
+                SELECT pj.id FROM procrastinate_jobs AS pj
+                    WHERE pj.id = chosen AND pj.status = 'todo'
+                        AND NOT EXISTS (
+                            SELECT 1 FROM procrastinate_jobs AS other
+                                WHERE pj.lock IS NOT NULL AND other.lock = pj.lock
+                                    AND other.id <> pj.id
+                                    AND (other.status = 'doing'
+                                         OR (other.status = 'todo'
+                                             AND (other.priority > pj.priority
+                                                  OR (other.priority = pj.priority
+                                                      AND other.id < pj.id)))))
+                    FOR UPDATE SKIP LOCKED)
+            RETURNING * INTO found_jobs;
+    END IF;
+    IF found_jobs.id IS NULL THEN
+        found_jobs := procrastinate_fetch_job_v2(target_queue_names, p_worker_id);
+    END IF;
+    RETURN found_jobs;
+END;
+$$
+"""
+#: what Procrastinate's own fetch selects from the job it claimed
+_FETCH_QUERY = (
+    "SELECT id, status, task_name, priority, lock, queueing_lock, args, scheduled_at, "
+    "queue_name, attempts, worker_id FROM atig_fetch_job(%(queues)s::varchar[], "
+    "%(worker_id)s, %(held_ids)s::text[], %(held_revisions)s::integer[], "
+    "make_interval(secs => %(patience)s))")
+
+
+class AffinityJobManager(JobManager):
+    """A worker's job manager: fetches with :data:`FETCH_SQL`'s preference for the jobs whose
+    sessions ``held()`` names (job id -> the revision this process stored)."""
+
+    def __init__(self, connector, held: Callable[[], dict[str, int]],
+                 patience: float = AFFINITY_SECONDS) -> None:
+        super().__init__(connector)
+        self.held = held
+        self.patience = patience
+
+    async def fetch_job(self, queues: Iterable[str] | None, worker_id: int) -> ProcrastinateJob | None:
+        held = self.held()
+        row = await self.connector.execute_query_one_async(
+            query=_FETCH_QUERY, queues=None if queues is None else list(queues),
+            worker_id=worker_id, held_ids=list(held), held_revisions=list(held.values()),
+            patience=self.patience)
+        return None if row["id"] is None else ProcrastinateJob.from_row(row)
+
+
 def ensure_queue_schema(db: Database) -> None:
-    """Create Procrastinate's tables once, and the lock-release notice (under an advisory
-    lock: several processes may start at the same moment)."""
+    """Create Procrastinate's tables once, the lock-release notice and the workers' fetch
+    (under an advisory lock: several processes may start at the same moment)."""
     with db.engine.connect() as c:
         c.execute(text("SELECT pg_advisory_lock(:k)"), {"k": SCHEMA_LOCK})
         try:
@@ -136,7 +245,7 @@ def ensure_queue_schema(db: Database) -> None:
                 with app.open():
                     app.schema_manager.apply_schema()
                 log.info("created the job queue's tables")
-            for statement in LOCK_RELEASED_SQL:
+            for statement in (*LOCK_RELEASED_SQL, FETCH_SQL):
                 c.exec_driver_sql(statement)
             c.commit()
         finally:
@@ -354,7 +463,7 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
                         memory_bytes=int(settings.step_memory_budget_mb * 2**20))
     announce = Announcer(db.url)
     steps = JobSteps(db, StepGuard(budget), on_queries_changed=announce)
-    app = make_queue(db.url, sync=False)
+    app = make_queue(db.url, sync=False, held=steps.held)
     name = name or f"{socket.gethostname()}-{os.getpid()}"
 
     async def main() -> None:
