@@ -3,9 +3,9 @@
 For each worker count: a fresh PostgreSQL database, one `atig serve` that only serves and
 enqueues (ATIG_EXECUTOR=procrastinate), that many `atig worker` processes, and ``--jobs``
 task-1 jobs (each on its own 16x16 map, service defaults) answered at once by scripted
-demonstrators over HTTP. Reported per row: the seconds from the first job created to the last
-one finished, and the p99 of `/api/health` while the jobs ran next to its p99 before they
-started (the reference, same processes, same run).
+demonstrators over HTTP. Reported per row: the seconds from the first job created to the
+moment the last one ended (as stored), and the p99 of `/api/health` while the jobs ran next
+to its p99 before they started (the reference, same processes, same run).
 
 Needs a PostgreSQL server the PG* variables name (a throwaway one:
 ``pg_virtualenv -v 15 -- .venv/bin/python -m benchmarks.jobs_throughput --json``).
@@ -14,6 +14,7 @@ Needs a PostgreSQL server the PG* variables name (a throwaway one:
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 import os
 import secrets
@@ -32,6 +33,8 @@ from client.oracle import ScriptedOracle
 from server.learning.dfa import load_task
 
 ATIG = str(Path(sys.executable).with_name("atig"))
+#: how long a row's jobs may take before the row counts as failed
+JOBS_TIMEOUT_S = 900
 
 
 def _database() -> tuple[str, str]:
@@ -167,7 +170,7 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float,
         stop = threading.Event()
         watch = threading.Thread(target=_health, args=(url, stop, interval, busy), daemon=True)
         cpu0 = [_cpu_seconds(p.pid) for p in procs], _cpu_seconds(os.getpid()), _postgres_cpu()
-        t0 = time.perf_counter()
+        t0 = dt.datetime.now(dt.UTC)
         created = [admin.create_job(m, "atig-dirl", {"seed": k}) for k, m in enumerate(maps)]
         watch.start()
         oracles = []
@@ -177,21 +180,24 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float,
             th = threading.Thread(target=o.run, daemon=True)  # the client's own long poll
             th.start()
             oracles.append(th)
-        ids = {j["id"] for j in created}
-        statuses: dict[str, str] = {}
-        answers = 0
-        while len(statuses) < len(ids):  # one listing a second: the watcher stays light
-            listing = [j for j in admin.jobs() if j["id"] in ids]
-            statuses = {j["id"]: j["status"] for j in listing if j["status"] in FINISHED}
-            answers = sum(j["questions_answered"] for j in listing)
-            time.sleep(1.0)
-        seconds = time.perf_counter() - t0
+        # each demonstrator returns once its job has ended (the watcher adds no load)
+        deadline = time.monotonic() + JOBS_TIMEOUT_S
+        for th in oracles:
+            th.join(timeout=max(deadline - time.monotonic(), 0.0))
         cpu = ([round(_cpu_seconds(p.pid) - c, 1) for p, c in zip(procs, cpu0[0], strict=True)],
                round(_cpu_seconds(os.getpid()) - cpu0[1], 1), round(_postgres_cpu() - cpu0[2], 1))
         stop.set()
         watch.join()
-        for th in oracles:
-            th.join(timeout=30)
+        ids = {j["id"] for j in created}
+        listing = [j for j in admin.jobs() if j["id"] in ids]
+        statuses = {j["id"]: j["status"] for j in listing if j["status"] in FINISHED}
+        if len(statuses) < len(ids):
+            raise RuntimeError(f"{len(ids) - len(statuses)} of {len(ids)} jobs did not end "
+                               f"within {JOBS_TIMEOUT_S} s (a demonstrator failed?)")
+        answers = sum(j["questions_answered"] for j in listing)
+        # the stored moment the last job ended (its last update), on the same clock as t0
+        ended = max(dt.datetime.fromisoformat(j["updated_at"]) for j in listing)
+        seconds = (ended.astimezone(dt.UTC) - t0).total_seconds()
         return {"workers": workers, "jobs": jobs, "seconds": round(seconds, 1),
                 "succeeded": sum(s == "succeeded" for s in statuses.values()),
                 # how many answers the jobs took: the web tier's and the database's work
