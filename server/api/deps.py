@@ -3,12 +3,12 @@ path and id types. ``XDep`` names are ``Annotated`` types a route parameter take
 
 from __future__ import annotations
 
-import asyncio
 from typing import Annotated, Protocol
 
 from fastapi import Depends, Path, Request
 
 from ..db.session import Database
+from ..jobs.wakeups import QueryWakeups
 from ..settings import Settings
 from .auth import Principal, principal
 
@@ -25,7 +25,9 @@ class Runner(Protocol):
 
     def submit(self, job_id: str) -> None: ...
 
-    def notify_answer(self, job_id: str) -> None: ...
+    def notify_answer(self, job_id: str, answer_id: int | None = None) -> None:
+        """The job has a new answer (``answer_id``, stored through this process)."""
+        ...
 
     def notify_cancel(self, job_id: str) -> None: ...
 
@@ -33,9 +35,8 @@ class Runner(Protocol):
         """Run a stored pending evaluation (in this process's runner, or on a worker)."""
         ...
 
-    def queries_event(self, job_id: str) -> asyncio.Event:
-        """Set when the job's open queries change (a long poll waits on it)."""
-        ...
+    #: what long polls wait on
+    wakeups: QueryWakeups
 
 
 # plain reads of the app's state: async, so FastAPI calls them on the event loop instead of

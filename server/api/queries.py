@@ -37,7 +37,7 @@ async def lease(job_id: IdPath, request: Request, who: CallerDep, db: DbDep,
                 ) -> LeaseOut | Response:
     who.require_job(job_id)
     got = await queries.lease(db, job_id, queries.holder_of(who, demonstrator), settings, wait,
-                              runner.queries_event if runner is not None else None,
+                              runner.wakeups if runner is not None else None,
                               request.is_disconnected)
     if got is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -55,7 +55,7 @@ def answer(query_id: IdPath, body: AnswerIn, who: CallerDep, db: DbDep, settings
                         confirmed=body.confirmed)
     taken = queries.answer(db, query_id, given, who, demonstrator, settings)
     if taken.new and runner is not None:
-        runner.notify_answer(taken.job_id)
+        runner.notify_answer(taken.job_id, taken.answer_id)
     return AnswerOut(query_id=taken.query_id, accepted=taken.accepted,
                      completed_at=taken.completed_at, demonstrations=taken.demonstrations,
                      status="answered")

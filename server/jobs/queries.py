@@ -46,6 +46,7 @@ from ..learning.world import GridMap, Replay, ReplayError, check_demonstration
 from ..settings import Settings
 from .service import world_for
 from .state import UNFINISHED
+from .wakeups import QueryWakeups
 
 #: demonstrations an answer may carry beyond those its query wants
 MORE_DEMONSTRATIONS = 10
@@ -168,17 +169,22 @@ def lease_once(db: Database, job_id: str, holder: str, ttl: float, gated: bool) 
 
 
 async def lease(db: Database, job_id: str, holder: str, limits: Settings, wait: float,
-                changed: Callable[[str], asyncio.Event] | None,
+                wakeups: QueryWakeups | None,
                 gone: Callable[[], Awaitable[bool]]) -> LeasedQuery | None:
     """:func:`lease_once`, retried for up to ``wait`` seconds (at most the long-poll limit)
-    until a query is free; None at once for a job that has ended. ``changed`` gives the
-    runner's event set when the job's queries change (None: no runner here, so poll);
-    ``gone`` says the caller stopped waiting."""
+    until a query is free; None at once for a job that has ended. ``wakeups`` are the
+    runner's (None: no runner here, so poll); ``gone`` says the caller stopped waiting."""
     deadline = time.monotonic() + min(wait, limits.max_long_poll_seconds)
+    timed_out = False
     while True:
-        ev = changed(job_id) if changed is not None else None
-        got = await anyio.to_thread.run_sync(partial(
-            lease_once, db, job_id, holder, limits.lease_ttl_seconds, changed is not None))
+        ev = wakeups.event(job_id) if wakeups is not None else None
+        if ev is not None and not timed_out and wakeups.unacted(job_id):
+            # an answer stored here is not acted on yet, so the gate is shut: wait for the
+            # step's announcement (after a wait that heard none, the database decides)
+            got = LeaseAttempt()
+        else:
+            got = await anyio.to_thread.run_sync(partial(
+                lease_once, db, job_id, holder, limits.lease_ttl_seconds, ev is not None))
         if got.query is not None:
             return got.query
         left = deadline - time.monotonic()
@@ -187,13 +193,14 @@ async def lease(db: Database, job_id: str, holder: str, limits: Settings, wait: 
         pause = min(left, LEASE_RECHECK_SECONDS if ev is not None else LEASE_POLL_SECONDS)
         if got.next_free is not None:  # nothing announces a lease running out: look then
             pause = min(pause, max((got.next_free - utcnow()).total_seconds(), 0.0) + 0.01)
+        timed_out = False
         try:
             if ev is not None:
                 await asyncio.wait_for(ev.wait(), timeout=pause)
             else:
                 await asyncio.sleep(pause)
         except TimeoutError:
-            pass
+            timed_out = True
 
 
 def release(db: Database, query_id: str, who: Caller, demonstrator: str | None) -> None:
@@ -250,6 +257,8 @@ class AnswerTaken:
     completed_at: int | None
     demonstrations: int
     new: bool
+    #: the stored answer's id (the order the job takes its answers in); None for a repeat
+    answer_id: int | None = None
 
 
 def answer_digest(body: GivenAnswer) -> str:
@@ -352,7 +361,8 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
             "data": {"query_id": q.id, "kind": q.kind, "word": q.word,
                      "accepted": body.accepted, "demonstrations": n}})
     return AnswerTaken(query_id=q.id, job_id=q.job_id, accepted=body.accepted,
-                       completed_at=body.completed_at, demonstrations=n, new=True)
+                       completed_at=body.completed_at, demonstrations=n, new=True,
+                       answer_id=answer_id)
 
 
 def _answered_before(c: Connection, q: _Answering, digest: str, n: int) -> AnswerTaken:

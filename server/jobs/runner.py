@@ -39,7 +39,7 @@ RECHECK_SECONDS = 30.0
 class JobRunner:
     """Runs job steps in this process; the web tier tells it what happened through
     :meth:`submit`, :meth:`notify_answer`, :meth:`notify_cancel` and
-    :meth:`submit_evaluation`, and long polls wait on :meth:`queries_event`."""
+    :meth:`submit_evaluation`, and long polls wait on :attr:`wakeups`."""
 
     def __init__(self, db: Database, budget: StepBudget = UNBOUNDED) -> None:
         self.db = db
@@ -94,8 +94,10 @@ class JobRunner:
         if self.loop is not None:
             self.loop.call_soon_threadsafe(self._spawn, job_id)
 
-    def notify_answer(self, job_id: str) -> None:
+    def notify_answer(self, job_id: str, answer_id: int | None = None) -> None:
         if self.loop is not None:
+            if answer_id is not None:
+                self.loop.call_soon_threadsafe(self.wakeups.answered, job_id, answer_id)
             self.loop.call_soon_threadsafe(self._wake_event(job_id).set)
 
     def notify_cancel(self, job_id: str) -> None:
@@ -107,16 +109,12 @@ class JobRunner:
         if self.loop is not None:
             self.loop.call_soon_threadsafe(self._queue_evaluation, evaluation_id)
 
-    def queries_event(self, job_id: str) -> asyncio.Event:
-        """An event set the next time this job's open queries change (for long polls)."""
-        return self.wakeups.event(job_id)
-
     def _wake_event(self, job_id: str) -> asyncio.Event:
         return self._wake.setdefault(job_id, asyncio.Event())
 
-    def _queries_changed_threadsafe(self, job_id: str) -> None:
+    def _queries_changed_threadsafe(self, job_id: str, acted_on: int) -> None:
         if self.loop is not None:
-            self.loop.call_soon_threadsafe(self.wakeups.changed, job_id)
+            self.loop.call_soon_threadsafe(self.wakeups.changed, job_id, acted_on)
 
     # -- the job loop -----------------------------------------------------------------------
     async def _run(self, job_id: str) -> None:

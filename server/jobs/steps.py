@@ -104,12 +104,14 @@ class JobContext:
 class JobSteps:
     """Advances jobs. ``training_slot`` bounds how many training runs share this process (the
     in-process executor trains one at a time so requests stay fast; a worker runs one step
-    at a time anyway). ``on_queries_changed(job_id)`` is called after a step changed a job's
-    open queries, from the step's thread."""
+    at a time anyway). ``on_queries_changed(job_id, acted_on)`` is called after a step changed
+    a job's open queries (or acted on answers: ``acted_on`` is the newest answer id it has),
+    from the step's thread."""
 
     def __init__(self, db: Database, guard: StepGuard,
                  training_slot: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
-                 on_queries_changed: Callable[[str], None] = lambda job_id: None) -> None:
+                 on_queries_changed: Callable[[str, int], None] = lambda job_id, acted_on: None,
+                 ) -> None:
         self.db = db
         self.guard = guard
         self.training_slot = training_slot
@@ -181,7 +183,7 @@ class JobSteps:
             step = self._guarded(job_id, "a learning step", ctx.session.next)
             changed, fresh = self._store(ctx, step)
             if changed:
-                self.on_queries_changed(job_id)
+                self.on_queries_changed(job_id, max(ctx.fed, default=0))
             if isinstance(step, Finished):
                 self._forget(job_id)
                 return Outcome.FINISHED

@@ -279,10 +279,12 @@ class QueueDispatcher:
         self.db = db
         self.app = make_queue(db.url, sync=True)
         self.wakeups = QueryWakeups()
+        self.loop: asyncio.AbstractEventLoop | None = None
         self._listener: asyncio.Task | None = None
         self._stack = contextlib.ExitStack()
 
     async def start(self) -> None:
+        self.loop = asyncio.get_running_loop()
         await asyncio.to_thread(ensure_queue_schema, self.db)
         self._stack.enter_context(self.app.open())
         self._listener = asyncio.create_task(self._listen(), name="atig-listen")
@@ -297,7 +299,10 @@ class QueueDispatcher:
     def submit(self, job_id: str) -> None:
         _defer(self.app, TASK, job_id, job_id=job_id)
 
-    notify_answer = submit
+    def notify_answer(self, job_id: str, answer_id: int | None = None) -> None:
+        if answer_id is not None and self.loop is not None:
+            self.loop.call_soon_threadsafe(self.wakeups.answered, job_id, answer_id)
+        self.submit(job_id)
 
     def notify_cancel(self, job_id: str) -> None:
         # the cancel is stored already; a worker running a step of it stops within a sweep
@@ -306,9 +311,6 @@ class QueueDispatcher:
     def submit_evaluation(self, evaluation_id: str) -> None:
         _defer(self.app, EVALUATE_TASK, evaluation_lock(evaluation_id),
                evaluation_id=evaluation_id)
-
-    def queries_event(self, job_id: str) -> asyncio.Event:
-        return self.wakeups.event(job_id)
 
     async def _listen(self) -> None:
         import psycopg
@@ -320,12 +322,24 @@ class QueueDispatcher:
                     await conn.execute(f"LISTEN {CHANNEL}")
                     self.wakeups.all_changed()  # any missed while (re)connecting: look again
                     async for note in conn.notifies():
-                        self.wakeups.changed(note.payload)
+                        self.wakeups.changed(*parse_notice(note.payload))
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # the database restarted, most likely: listen again
                 log.warning("listening for query changes failed (%s); retrying", exc)
                 await asyncio.sleep(1.0)
+
+
+def notice(job_id: str, acted_on: int) -> str:
+    """What ``NOTIFY atig_queries`` says of a job: its id, and the newest answer id its step
+    has acted on."""
+    return f"{job_id} {acted_on}"
+
+
+def parse_notice(payload: str) -> tuple[str, int | None]:
+    """A notice's job id and acted-on answer id (None where it doesn't say)."""
+    job_id, _, acted_on = payload.partition(" ")
+    return job_id, int(acted_on) if acted_on.isdigit() else None
 
 
 class Announcer:
@@ -339,7 +353,7 @@ class Announcer:
         self._conn = None
         self._lock = threading.Lock()
 
-    def __call__(self, job_id: str) -> None:
+    def __call__(self, job_id: str, acted_on: int) -> None:
         import psycopg
 
         with self._lock:
@@ -349,7 +363,8 @@ class Announcer:
                         # bounded: an unreachable database must not hold the step
                         self._conn = psycopg.connect(self.conninfo, autocommit=True,
                                                      connect_timeout=5)
-                    self._conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, job_id))
+                    self._conn.execute("SELECT pg_notify(%s, %s)",
+                                       (CHANNEL, notice(job_id, acted_on)))
                     return
                 except psycopg.OperationalError as exc:
                     self._conn = None  # the database restarted, most likely: once more
