@@ -42,6 +42,10 @@ class Settings(BaseSettings):
     #: nothing). ``benchmarks/jobs_throughput.py``: /api/health p99 with two workers training
     #: was 2.5x idle at nice 10, and no slower than idle at 19
     worker_nice: int = Field(19, ge=0, le=19)
+    #: how long a step waits in the queue for the worker that holds its job's session before
+    #: any free worker takes it (and restores the job from the database first); 0: the
+    #: oldest step always goes first (``server/jobs/workers.py``, ``FETCH_SQL``)
+    worker_affinity_seconds: float = Field(0.25, ge=0, le=60)
     torch_threads: int = Field(1, ge=1)
 
     # -- limits: what one request, one demonstration and one learning step may cost ---------

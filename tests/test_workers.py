@@ -309,7 +309,7 @@ def test_a_free_worker_takes_a_step_of_a_job_whose_session_it_holds_first(postgr
         c.execute("UPDATE jobs SET revision = 7 WHERE id = %s", (b,))
 
         async def take() -> int | None:
-            app = make_queue(postgres_url, sync=False, held=lambda: dict(held))
+            app = make_queue(postgres_url, sync=False, held=lambda: dict(held), patience=0.25)
             async with app.open_async():
                 job = await app.job_manager.fetch_job(queues=[QUEUE], worker_id=worker)
             if job is None:

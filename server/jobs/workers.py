@@ -69,16 +69,18 @@ def libpq_url(database_url: str) -> str:
 
 
 def make_queue(database_url: str, *, sync: bool,
-               held: Callable[[], dict[str, int]] | None = None) -> procrastinate.App:
+               held: Callable[[], dict[str, int]] | None = None,
+               patience: float = 0.0) -> procrastinate.App:
     """The Procrastinate app with its two tasks, over a sync connector (web processes: they
     enqueue from request threads) or an async one (workers, which say with ``held`` whose
-    sessions they hold: see :data:`AFFINITY_SECONDS`)."""
+    sessions they hold and with ``patience`` how long a step waits for them: see
+    :data:`FETCH_SQL`)."""
     conninfo = libpq_url(database_url)
     connector = (procrastinate.SyncPsycopgConnector(conninfo=conninfo) if sync
                  else procrastinate.PsycopgConnector(conninfo=conninfo))
     app = procrastinate.App(connector=connector)
     if held is not None:
-        app.job_manager = AffinityJobManager(connector, held)
+        app.job_manager = AffinityJobManager(connector, held, patience)
 
     @app.task(name=TASK, queue=QUEUE, pass_context=True)
     def advance_job(context: procrastinate.JobContext, job_id: str) -> None:
@@ -131,15 +133,12 @@ LOCK_RELEASED_SQL = (
 )
 
 
-#: How long a step waits in the queue for the worker that holds its job's session in memory
-#: before any worker takes it. A worker that takes a step of a job another worker last
-#: advanced restores the job from the database first (its inputs replayed, its checkpoints
-#: loaded); with several workers that was every other step. So a free worker takes, of the
-#: runnable steps, those of the jobs it holds (at the revision it wrote) before others that
-#: were queued less than this long ago, and otherwise the oldest, as Procrastinate does.
-AFFINITY_SECONDS = 0.25
-
-#: Procrastinate's ``procrastinate_fetch_job_v2`` (3.10) with that preference: among the
+#: A worker that takes a step of a job another worker last advanced restores the job from
+#: the database first (its inputs replayed, its checkpoints loaded); with two workers that
+#: was nearly every other step. So a free worker takes, of the runnable steps, those of the
+#: jobs whose sessions it holds (at the revision it stored) before others queued less than
+#: ``worker_affinity_seconds`` ago, and otherwise the oldest, as Procrastinate does.
+#: This is Procrastinate's ``procrastinate_fetch_job_v2`` (3.10) with that preference: among the
 #: first runnable steps in Procrastinate's order (a bounded look, however long the queue),
 #: the held job's; the one chosen is then claimed as Procrastinate claims a step (the same
 #: conditions, rechecked), and if another worker claimed it meanwhile, Procrastinate's own
@@ -217,10 +216,10 @@ _FETCH_QUERY = (
 
 class AffinityJobManager(JobManager):
     """A worker's job manager: fetches with :data:`FETCH_SQL`'s preference for the jobs whose
-    sessions ``held()`` names (job id -> the revision this process stored)."""
+    sessions ``held()`` names (job id -> the revision this process stored), over steps
+    queued less than ``patience`` seconds ago."""
 
-    def __init__(self, connector, held: Callable[[], dict[str, int]],
-                 patience: float = AFFINITY_SECONDS) -> None:
+    def __init__(self, connector, held: Callable[[], dict[str, int]], patience: float) -> None:
         super().__init__(connector)
         self.held = held
         self.patience = patience
@@ -478,7 +477,8 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
                         memory_bytes=int(settings.step_memory_budget_mb * 2**20))
     announce = Announcer(db.url)
     steps = JobSteps(db, StepGuard(budget), on_queries_changed=announce)
-    app = make_queue(db.url, sync=False, held=steps.held)
+    app = make_queue(db.url, sync=False, held=steps.held,
+                     patience=settings.worker_affinity_seconds)
     name = name or f"{socket.gethostname()}-{os.getpid()}"
 
     async def main() -> None:
