@@ -130,7 +130,7 @@ def _views_of(s: Session, jobs: Sequence[Job]) -> list[JobView]:
     finished = [j.id for j in jobs if j.status in FINISHED]
     confirmed_by = dict(s.execute(
         select(Job.id, Job.ledger[("finished", "confirmed_by")].as_string())
-        .where(Job.id.in_(finished))).tuples().all()) if finished else {}
+        .where(Job.id.in_(finished))).all()) if finished else {}
     views = []
     for job in jobs:
         c = counts.get(job.id, {})

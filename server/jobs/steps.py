@@ -243,7 +243,7 @@ class JobSteps:
                 return None  # cancelled meanwhile
             add_event(s, job_id, "status", {"status": "running", "phase": phase})
         hypotheses = dict(s.execute(select(HypothesisRow.iteration, HypothesisRow.id)
-                                    .where(HypothesisRow.job_id == job_id)).tuples().all())
+                                    .where(HypothesisRow.job_id == job_id)).all())
         return JobContext(job_id, world, params, session, fed, job.revision, hypotheses)
 
     @staticmethod
