@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import functools
+import ssl
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
+import certifi
 import httpx
 
 RETRYABLE = (httpx.ConnectError, httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError,
@@ -40,12 +43,21 @@ class Lease:
     hypothesis_id: int | None = None
 
 
+@functools.cache
+def _tls() -> ssl.SSLContext:
+    """One TLS context for every client of the process: httpx builds one per client
+    otherwise (loading the system's certificates, tens of milliseconds of CPU), even for
+    plain HTTP, and a scripted run opens a client per job. The same trust store as httpx's
+    own default (certifi's)."""
+    return ssl.create_default_context(cafile=certifi.where())
+
+
 class AtigClient:
     """``retry_for`` seconds of retries with backoff ride out a server restart."""
 
     def __init__(self, url: str, token: str, timeout: float = 30.0, retry_for: float = 60.0,
                  demonstrator: str | None = None) -> None:
-        self.http = httpx.Client(base_url=url.rstrip("/"), timeout=timeout,
+        self.http = httpx.Client(base_url=url.rstrip("/"), timeout=timeout, verify=_tls(),
                                  headers={"Authorization": f"Bearer {token}"})
         self.retry_for = retry_for
         self.demonstrator = demonstrator
