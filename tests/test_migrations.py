@@ -1,10 +1,11 @@
 """Alembic: upgrade -> downgrade -> upgrade on an empty database (SQLite and PostgreSQL);
 models match migrations."""
 
+import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from service_helpers import BOTH_BACKENDS
-from sqlalchemy import create_engine, inspect
+from sqlalchemy import create_engine, inspect, text
 
 from server.db.models import Base
 from server.db.session import downgrade, upgrade
@@ -26,3 +27,20 @@ def test_upgrade_downgrade_upgrade_and_models_match(database_url):
                                 Base.metadata)
     engine.dispose()
     assert diff == []
+
+
+@pytest.mark.postgres
+def test_checkpoints_are_stored_without_a_compression_attempt_on_postgresql(postgres_url):
+    # pglz can't shrink float tensors, and trying cost four times the write itself
+    upgrade(postgres_url)
+    engine = create_engine(postgres_url)
+    storage = ("SELECT attstorage FROM pg_attribute "
+               "WHERE attrelid = 'models'::regclass AND attname = 'state'")
+    try:
+        with engine.connect() as c:
+            assert c.scalar(text(storage)) == "e"  # EXTERNAL
+        downgrade(postgres_url, "0005")
+        with engine.connect() as c:
+            assert c.scalar(text(storage)) == "x"  # EXTENDED, bytea's own
+    finally:
+        engine.dispose()
