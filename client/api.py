@@ -9,7 +9,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-import certifi
 import httpx
 
 RETRYABLE = (httpx.ConnectError, httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError,
@@ -46,10 +45,10 @@ class Lease:
 @functools.cache
 def _tls() -> ssl.SSLContext:
     """One TLS context for every client of the process: httpx builds one per client
-    otherwise (loading the system's certificates, tens of milliseconds of CPU), even for
-    plain HTTP, and a scripted run opens a client per job. The same trust store as httpx's
-    own default (certifi's)."""
-    return ssl.create_default_context(cafile=certifi.where())
+    otherwise (loading a trust store, tens of milliseconds of CPU), even for plain HTTP, and
+    a scripted run opens a client per job. Built as httpx builds its default (certifi's
+    store, or SSL_CERT_FILE / SSL_CERT_DIR where set)."""
+    return httpx.create_ssl_context()
 
 
 class AtigClient:

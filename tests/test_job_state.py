@@ -118,3 +118,16 @@ def test_a_cancel_racing_an_answer_neither_deadlocks_nor_loses_either(db):
     with db.session() as s:
         assert s.get(Job, job_id).status == "cancelled"
         assert s.get(Query, query_id).status == "answered"
+
+
+@BOTH_BACKENDS
+def test_a_step_of_an_ended_job_tells_the_long_polls_it_asks_nothing_more(db):
+    # a worker's announcement is the web processes' only prompt news that a job cancelled
+    # elsewhere is over: with none, their long polls would learn it at their next recheck
+    heard: list[tuple[str, int | None]] = []
+    steps = JobSteps(db, StepGuard(UNBOUNDED),
+                     on_queries_changed=lambda job_id, acted_on: heard.append((job_id, acted_on)))
+    job_id = _job(db)
+    assert service.cancel_job(db, job_id)
+    assert steps.advance(job_id) is Outcome.ENDED
+    assert heard == [(job_id, None)]

@@ -6,6 +6,7 @@ once, when the step has acted on the answer (not once before, to find the gate s
 from __future__ import annotations
 
 import asyncio
+import time
 
 from service_helpers import BOTH_BACKENDS
 from sqlalchemy import event
@@ -72,3 +73,28 @@ def test_the_lease_after_an_answer_asks_the_database_once(live_server, admin_tok
             assert len(claims) == 1, len(claims)
     finally:
         event.remove(engine, "before_cursor_execute", count)
+
+
+def test_an_answer_counts_as_unacted_only_for_a_while(monkeypatch):
+    # an announcement may be lost (the database restarted as the step sent it)
+    monkeypatch.setattr("server.jobs.wakeups.UNACTED_SECONDS", 0.05)
+    w = QueryWakeups()
+    w.answered("j", 1)
+    assert 0 < w.unacted("j") <= 0.05
+    time.sleep(0.1)
+    assert w.unacted("j") == 0
+
+
+def test_a_lease_that_cannot_wait_asks_the_database_even_after_an_answer(live_server,
+                                                                         admin_token):
+    admin = AtigClient(live_server.url, admin_token)
+    job = admin.create_job(admin.generate_map(10, 10, 3)["id"], "atig-dirl", {"seed": 0})
+    client = AtigClient(live_server.url, job["demonstrator_token"])
+    first = client.lease(job["id"], wait=30)
+    assert first is not None
+    assert client.request("POST", f"/api/queries/{first.id}/release").status_code == 204
+    runner = live_server.app.state.runner
+    # as if this process had stored an answer whose announcement never came
+    runner.loop.call_soon_threadsafe(runner.wakeups.answered, job["id"], 10**9)
+    again = client.lease(job["id"], wait=0)
+    assert again is not None and again.id == first.id

@@ -178,19 +178,27 @@ async def lease(db: Database, job_id: str, holder: str, limits: Settings, wait: 
     timed_out = False
     while True:
         ev = wakeups.event(job_id) if wakeups is not None else None
-        if ev is not None and not timed_out and wakeups.unacted(job_id):
+        unacted = wakeups.unacted(job_id) if wakeups is not None else 0.0
+        left = deadline - time.monotonic()
+        if unacted and left > 0 and not timed_out:
             # an answer stored here is not acted on yet, so the gate is shut: wait for the
-            # step's announcement (after a wait that heard none, the database decides)
+            # step's announcement a while (the database decides after a wait that heard
+            # none, and whenever the caller can't wait)
             got = LeaseAttempt()
         else:
+            unacted = 0.0
             got = await anyio.to_thread.run_sync(partial(
                 lease_once, db, job_id, holder, limits.lease_ttl_seconds, ev is not None))
-        if got.query is not None:
-            return got.query
-        left = deadline - time.monotonic()
-        if got.over or left <= 0 or await gone():
+            if got.query is not None:
+                return got.query
+            left = deadline - time.monotonic()
+            if got.over or left <= 0:
+                return None
+        if await gone():
             return None
         pause = min(left, LEASE_RECHECK_SECONDS if ev is not None else LEASE_POLL_SECONDS)
+        if unacted:
+            pause = min(pause, unacted)
         if got.next_free is not None:  # nothing announces a lease running out: look then
             pause = min(pause, max((got.next_free - utcnow()).total_seconds(), 0.0) + 0.01)
         timed_out = False

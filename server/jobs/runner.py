@@ -112,7 +112,7 @@ class JobRunner:
     def _wake_event(self, job_id: str) -> asyncio.Event:
         return self._wake.setdefault(job_id, asyncio.Event())
 
-    def _queries_changed_threadsafe(self, job_id: str, acted_on: int) -> None:
+    def _queries_changed_threadsafe(self, job_id: str, acted_on: int | None) -> None:
         if self.loop is not None:
             self.loop.call_soon_threadsafe(self.wakeups.changed, job_id, acted_on)
 

@@ -105,12 +105,13 @@ class JobSteps:
     """Advances jobs. ``training_slot`` bounds how many training runs share this process (the
     in-process executor trains one at a time so requests stay fast; a worker runs one step
     at a time anyway). ``on_queries_changed(job_id, acted_on)`` is called after a step changed
-    a job's open queries (or acted on answers: ``acted_on`` is the newest answer id it has),
-    from the step's thread."""
+    a job's open queries (or acted on answers: ``acted_on`` is the newest answer id it has;
+    None once the job is over), from the step's thread."""
 
     def __init__(self, db: Database, guard: StepGuard,
                  training_slot: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
-                 on_queries_changed: Callable[[str, int], None] = lambda job_id, acted_on: None,
+                 on_queries_changed: Callable[[str, int | None], None] = (
+                     lambda job_id, acted_on: None),
                  ) -> None:
         self.db = db
         self.guard = guard
@@ -143,6 +144,12 @@ class JobSteps:
     def advance(self, job_id: str) -> Outcome:
         """Advance ``job_id`` as far as it goes without a person; never raises for the job's
         own failures (they fail the job, with a reason its demonstrators may read)."""
+        outcome = self._advance_or_end(job_id)
+        if outcome is Outcome.ENDED:  # its long polls learn at once that it asks nothing more
+            self.on_queries_changed(job_id, None)
+        return outcome
+
+    def _advance_or_end(self, job_id: str) -> Outcome:
         try:
             return self._advance(job_id)
         except (StepCancelled, JobEnded):
@@ -182,8 +189,9 @@ class JobSteps:
                 raise StepCancelled(job_id)
             step = self._guarded(job_id, "a learning step", ctx.session.next)
             changed, fresh = self._store(ctx, step)
-            if changed:
-                self.on_queries_changed(job_id, max(ctx.fed, default=0))
+            if changed:  # (a finished job's answers all count as acted on: it takes no more)
+                self.on_queries_changed(job_id, None if isinstance(step, Finished)
+                                        else max(ctx.fed, default=0))
             if isinstance(step, Finished):
                 self._forget(job_id)
                 return Outcome.FINISHED

@@ -9,23 +9,28 @@ A job's queries can't be leased while it has answers it has not acted on (the le
 and the step that acts on them announces it, with the newest answer id acted on. So a long
 poll right after an answer this process stored (a demonstrator answers, then leases the next
 question at once) can wait for that announcement instead of asking the database first, which
-would only find the gate shut.
+would only find the gate shut. Only for a while: an announcement can be lost (the database
+restarted as the step sent it), and after :data:`UNACTED_SECONDS` the database decides again.
 """
 
 from __future__ import annotations
 
 import asyncio
+import time
 from collections import OrderedDict
 
-#: how many jobs' newest acted-on answer ids a process remembers
+#: how many jobs a process remembers answers and announcements of
 REMEMBERED_JOBS = 10_000
+#: how long an answer stored here counts as not acted on without an announcement saying so
+UNACTED_SECONDS = 1.0
 
 
 class QueryWakeups:
     def __init__(self) -> None:
         self._events: dict[str, asyncio.Event] = {}
-        #: job -> the newest answer id stored through this process and not known acted on
-        self._stored: dict[str, int] = {}
+        #: job -> the newest answer id stored through this process and not known acted on,
+        #: and when (monotonic seconds)
+        self._stored: OrderedDict[str, tuple[int, float]] = OrderedDict()
         #: job -> the newest answer id announced as acted on
         self._acted: OrderedDict[str, int] = OrderedDict()
 
@@ -36,11 +41,23 @@ class QueryWakeups:
     def answered(self, job_id: str, answer_id: int) -> None:
         """This process stored answer ``answer_id`` of the job."""
         if self._acted.get(job_id, 0) < answer_id:
-            self._stored[job_id] = max(answer_id, self._stored.get(job_id, 0))
+            before = self._stored.pop(job_id, (0, 0.0))[0]
+            self._stored[job_id] = (max(answer_id, before), time.monotonic())
+            while len(self._stored) > REMEMBERED_JOBS:
+                self._stored.popitem(last=False)
 
-    def unacted(self, job_id: str) -> bool:
-        """Whether the job has an answer stored here that no announcement has covered yet."""
-        return job_id in self._stored
+    def unacted(self, job_id: str) -> float:
+        """How much longer the job's newest answer stored here counts as not acted on (0:
+        none does: no such answer, an announcement covered it, or it has waited long
+        enough)."""
+        stored = self._stored.get(job_id)
+        if stored is None:
+            return 0.0
+        left = stored[1] + UNACTED_SECONDS - time.monotonic()
+        if left <= 0:
+            del self._stored[job_id]
+            return 0.0
+        return left
 
     def changed(self, job_id: str, acted_on: int | None = None) -> None:
         """The job's queries changed; ``acted_on``: the newest answer id its step had acted
@@ -52,7 +69,7 @@ class QueryWakeups:
             self._acted.move_to_end(job_id)
             while len(self._acted) > REMEMBERED_JOBS:
                 self._acted.popitem(last=False)
-            if self._stored.get(job_id, 0) <= acted_on:
+            if self._stored.get(job_id, (0, 0.0))[0] <= acted_on:
                 self._stored.pop(job_id, None)
         ev = self._events.pop(job_id, None)
         if ev is not None:

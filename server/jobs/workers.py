@@ -176,8 +176,9 @@ BEGIN
                 SELECT 1 FROM unnest(held_ids, held_revisions) AS h(id, revision)
                     JOIN jobs ON jobs.id = h.id AND jobs.revision = h.revision
                     WHERE h.id = c.lock) THEN 0
-             WHEN (SELECT min(e.at) FROM procrastinate_events AS e
-                       WHERE e.job_id = c.id AND e.type = 'deferred') <= now() - patience
+             WHEN COALESCE((SELECT min(e.at) FROM procrastinate_events AS e
+                                WHERE e.job_id = c.id AND e.type = 'deferred'),
+                           '-infinity') <= now() - patience
                  THEN 0
              ELSE 1 END,
         c.id ASC
@@ -299,13 +300,20 @@ class QueueDispatcher:
         _defer(self.app, TASK, job_id, job_id=job_id)
 
     def notify_answer(self, job_id: str, answer_id: int | None = None) -> None:
-        if answer_id is not None and self.loop is not None:
-            self.loop.call_soon_threadsafe(self.wakeups.answered, job_id, answer_id)
         self.submit(job_id)
+        if answer_id is not None:
+            self._on_loop(self.wakeups.answered, job_id, answer_id)
 
     def notify_cancel(self, job_id: str) -> None:
         # the cancel is stored already; a worker running a step of it stops within a sweep
         _defer(self.app, TASK, job_id, job_id=job_id)
+        self._on_loop(self.wakeups.changed, job_id)  # this process's long polls: at once
+
+    def _on_loop(self, fn, *args) -> None:
+        """``fn(*args)`` on the event loop (from a request's thread; not once it closed)."""
+        if self.loop is not None:
+            with contextlib.suppress(RuntimeError):
+                self.loop.call_soon_threadsafe(fn, *args)
 
     def submit_evaluation(self, evaluation_id: str) -> None:
         _defer(self.app, EVALUATE_TASK, evaluation_lock(evaluation_id),
@@ -329,10 +337,10 @@ class QueueDispatcher:
                 await asyncio.sleep(1.0)
 
 
-def notice(job_id: str, acted_on: int) -> str:
+def notice(job_id: str, acted_on: int | None) -> str:
     """What ``NOTIFY atig_queries`` says of a job: its id, and the newest answer id its step
-    has acted on."""
-    return f"{job_id} {acted_on}"
+    has acted on (left out once the job is over)."""
+    return job_id if acted_on is None else f"{job_id} {acted_on}"
 
 
 def parse_notice(payload: str) -> tuple[str, int | None]:
@@ -352,7 +360,7 @@ class Announcer:
         self._conn = None
         self._lock = threading.Lock()
 
-    def __call__(self, job_id: str, acted_on: int) -> None:
+    def __call__(self, job_id: str, acted_on: int | None) -> None:
         import psycopg
 
         with self._lock:
