@@ -133,6 +133,15 @@ LOCK_RELEASED_SQL = (
 )
 
 
+#: a todo step ``pj`` may start: no step of its lock runs, and none waits ahead of it
+_RUNNABLE = """NOT EXISTS (
+        SELECT 1 FROM procrastinate_jobs AS other
+            WHERE pj.lock IS NOT NULL AND other.lock = pj.lock
+                AND (other.status = 'doing'
+                     OR (other.status = 'todo'
+                         AND (other.priority > pj.priority
+                              OR (other.priority = pj.priority AND other.id < pj.id)))))"""
+
 #: A worker that takes a step of a job another worker last advanced restores the job from
 #: the database first (its inputs replayed, its checkpoints loaded); with two workers that
 #: was nearly every other step. So a free worker takes, of the runnable steps, those of the
@@ -160,14 +169,7 @@ BEGIN
             WHERE pj.status = 'todo'
                 AND (target_queue_names IS NULL OR pj.queue_name = ANY(target_queue_names))
                 AND (pj.scheduled_at IS NULL OR pj.scheduled_at <= now())
-                AND NOT EXISTS (
-                    SELECT 1 FROM procrastinate_jobs AS other
-                        WHERE pj.lock IS NOT NULL AND other.lock = pj.lock
-                            AND (other.status = 'doing'
-                                 OR (other.status = 'todo'
-                                     AND (other.priority > pj.priority
-                                          OR (other.priority = pj.priority
-                                              AND other.id < pj.id)))))
+                AND {runnable}
             ORDER BY pj.priority DESC, pj.id ASC
             LIMIT 32
     ) AS c
@@ -188,15 +190,7 @@ BEGIN
             WHERE id = (
                 SELECT pj.id FROM procrastinate_jobs AS pj
                     WHERE pj.id = chosen AND pj.status = 'todo'
-                        AND NOT EXISTS (
-                            SELECT 1 FROM procrastinate_jobs AS other
-                                WHERE pj.lock IS NOT NULL AND other.lock = pj.lock
-                                    AND other.id <> pj.id
-                                    AND (other.status = 'doing'
-                                         OR (other.status = 'todo'
-                                             AND (other.priority > pj.priority
-                                                  OR (other.priority = pj.priority
-                                                      AND other.id < pj.id)))))
+                        AND {runnable}
                     FOR UPDATE SKIP LOCKED)
             RETURNING * INTO found_jobs;
     END IF;
@@ -206,7 +200,7 @@ BEGIN
     RETURN found_jobs;
 END;
 $$
-"""
+""".replace("{runnable}", _RUNNABLE)
 #: what Procrastinate's own fetch selects from the job it claimed
 _FETCH_QUERY = (
     "SELECT id, status, task_name, priority, lock, queueing_lock, args, scheduled_at, "
