@@ -121,9 +121,8 @@ class JobRunner:
         wake = self._wake_event(job_id)
         while True:
             wake.clear()  # an answer stored while the step runs sets it again: not lost
-            outcome = await asyncio.to_thread(self.steps.advance, job_id)
-            if outcome is not Outcome.WAITING:
-                self.wakeups.changed(job_id)
+            # (a step that ends the job tells the long polls itself, as on a worker)
+            if await asyncio.to_thread(self.steps.advance, job_id) is not Outcome.WAITING:
                 return
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(wake.wait(), timeout=RECHECK_SECONDS)
