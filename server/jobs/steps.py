@@ -100,6 +100,11 @@ class JobContext:
     #: the session's last step asked a person, and nothing has been fed since
     waiting: bool = False
 
+    @property
+    def acted_on(self) -> int:
+        """The newest stored answer id the session has been given (0: none)."""
+        return max(self.fed, default=0)
+
 
 class JobSteps:
     """Advances jobs. ``training_slot`` bounds how many training runs share this process (the
@@ -191,7 +196,7 @@ class JobSteps:
             changed, fresh = self._store(ctx, step)
             if changed:  # (a finished job's answers all count as acted on: it takes no more)
                 self.on_queries_changed(job_id, None if isinstance(step, Finished)
-                                        else max(ctx.fed, default=0))
+                                        else ctx.acted_on)
             if isinstance(step, Finished):
                 self._forget(job_id)
                 return Outcome.FINISHED
@@ -364,7 +369,7 @@ class JobSteps:
             if last is not None and last.success_ratio is not None:
                 values["success_ratio"] = last.success_ratio
             changed, phase = self._sync_queries(s, ctx, step)
-            seen = max(ctx.fed, default=0)
+            seen = ctx.acted_on
             values["answers_seen"] = seen
             announce = phase is not None and shown != ("waiting", phase)
             if phase is not None:
