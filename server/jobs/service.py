@@ -230,7 +230,9 @@ def hypothesis(db: Database, job_id: str, iteration: int) -> DFA:
         return DFA.from_json(h.dfa)
 
 
-def _final_model(s: Session, job: Job) -> tuple[ModelRow, DFA | None]:
+def final_model(s: Session, job: Job) -> tuple[ModelRow, DFA | None]:
+    """The job's newest finished training checkpoint and the DFA it was trained for (None
+    for a memoryless job); Conflict before one is trained."""
     row = s.scalar(select(ModelRow).where(ModelRow.job_id == job.id, ModelRow.done)
                    .order_by(ModelRow.iteration.desc()))
     if row is None:
@@ -247,7 +249,7 @@ def model_export(db: Database, job_id: str) -> dict[str, Any]:
     """The trained reward network (a base64 ``torch.save`` of its state dict) and its DFA."""
     with db.session() as s:
         job = get_job(s, job_id)
-        row, dfa = _final_model(s, job)
+        row, dfa = final_model(s, job)
         state = TrainingState.from_bytes(row.state)
         buf = io.BytesIO()
         torch.save(state.net_state, buf)
