@@ -31,7 +31,7 @@ from ..learning.mapgen import GenerationError, generate_map
 from ..learning.training import TrainingState
 from ..learning.world import GridMap
 from .budget import BudgetExceeded, StepCancelled, StepGuard
-from .service import _final_model, get_job, get_map, world_of
+from .service import final_model, get_job, get_map, world_of
 from .state import params_from_job
 
 log = logging.getLogger("atig.evaluations")
@@ -60,7 +60,7 @@ def request_evaluation(db: Database, job_id: str, maps: Sequence[str], generated
         raise Invalid("nothing to evaluate on: give map ids or a count of generated maps")
     with db.session() as s:
         job = get_job(s, job_id)
-        _, dfa = _final_model(s, job)
+        _, dfa = final_model(s, job)
         _judge_dfa(s, job, dfa)
         known = set(s.scalars(select(MapRow.id).where(MapRow.id.in_(list(maps)))))
         missing = next((m for m in maps if m not in known), None)
@@ -120,12 +120,20 @@ class _Plan:
     gamma: float
     seed: int
 
+    def _generated(self) -> list[tuple[int, int, int]]:
+        """(height, width, seed) of each generated map, in order."""
+        g = self.generate
+        return [] if g is None else [(g["height"], g["width"], g["seed"] + i)
+                                     for i in range(self.count)]
+
     def all_worlds(self) -> Iterator[GridMap]:
         """The stored maps, then the generated ones, each generated when it is reached."""
-        g = self.generate
-        made = () if g is None else (generate_map(g["height"], g["width"], g["seed"] + i)
-                                     for i in range(self.count))
-        return itertools.chain(self.worlds, made)
+        return itertools.chain(self.worlds, (generate_map(*hws) for hws in self._generated()))
+
+    def all_names(self) -> list[str]:
+        """What each of :meth:`all_worlds` is called in the results."""
+        return [*self.names, *(f"generated:{h}x{w}:seed={seed}"
+                               for h, w, seed in self._generated())]
 
 
 def run_evaluation(db: Database, evaluation_id: str, guard: StepGuard | None = None,
@@ -146,7 +154,7 @@ def run_evaluation(db: Database, evaluation_id: str, guard: StepGuard | None = N
             figures = success_on(plan.all_worlds(), memory, plan.state.net_state, plan.gamma,
                                  task_judge(plan.judge_dfa), plan.rollouts, plan.seed)
             results = []
-            for name, beta in zip(_names(plan), figures, strict=True):
+            for name, beta in zip(plan.all_names(), figures, strict=True):
                 results.append({"map": name, "success_ratio": beta})
                 if guard is not None:
                     guard.rearm()  # the budget is per map
@@ -178,7 +186,7 @@ def _plan(db: Database, evaluation_id: str) -> _Plan | None:
             return None
         req = row.request
         job = get_job(s, row.job_id)
-        model, dfa = _final_model(s, job)
+        model, dfa = final_model(s, job)
         judge_dfa, judged_by = _judge_dfa(s, job, dfa)
         params = params_from_job(job)
         maps = [str(m) for m in req.get("maps") or []]
@@ -188,13 +196,6 @@ def _plan(db: Database, evaluation_id: str) -> _Plan | None:
                      judge_dfa=judge_dfa, judged_by=judged_by,
                      state=TrainingState.from_bytes(model.state),
                      gamma=params.training.gamma, seed=params.seed)
-
-
-def _names(plan: _Plan) -> list[str]:
-    g = plan.generate
-    made = [] if g is None else [f"generated:{g['height']}x{g['width']}:seed={g['seed'] + i}"
-                                 for i in range(plan.count)]
-    return [*plan.names, *made]
 
 
 def _judge_dfa(s: Session, job: Job, dfa: DFA | None) -> tuple[DFA, str]:
