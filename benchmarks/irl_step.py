@@ -7,8 +7,9 @@ One gradient step = soft value iteration + likelihood gradient + backward pass t
 reward network + optimiser step (Adam), on the product of an N x N map and a 7-state task DFA
 (task1 or task3), with 30 shortest demonstrations of the task from random start cells.
 
-* ours: :class:`server.learning.irl.IRLObjective` with the paper's CNN reward network, as
-  the trainer runs it (gamma 0.95, vi_tol from :class:`TrainingParams`, Adam lr 5e-3). Steps
+* ours: the service's IRL solver (``server.learning.irl.make_solver``) with the paper's CNN
+  reward network, as the trainer runs it (gamma, vi_tol and Adam's learning rate from
+  :class:`TrainingParams`; imitation runs at ``GAMMA``). Steps
   are timed after warm-up steps, because in training soft VI is warm-started from the
   previous step; the figure is the median over the timed steps.
 * imitation: imitation 1.0.1's tabular MCE IRL (``imitation.algorithms.mce_irl.MCEIRL``, one
@@ -144,28 +145,27 @@ def imitation_bytes(size: int, n_memory: int, n_actions: int = 4) -> int:
 def run_ours(size: int, task: str, seed: int, warmup: int, steps: int) -> dict:
     import torch
 
-    from server.learning.irl import DemoPairs, Dynamics, IRLObjective
-    from server.learning.reward_net import RewardNet, neighbourhoods
+    from server.learning.irl import DemoPairs, make_solver
+    from server.learning.reward_net import RewardNet
     from server.learning.training import TrainingParams
 
     base = _peak_mib()
-    world, memory, mdp, pairs = build_problem(size, task, seed)
+    _, memory, mdp, pairs = build_problem(size, task, seed)
     params = TrainingParams()
     torch.manual_seed(seed)
     net = RewardNet(memory.feature_dim)
-    obj = IRLObjective(Dynamics(mdp), neighbourhoods(world), torch.from_numpy(memory.features),
-                       DemoPairs.from_arrays(pairs), gamma=params.gamma, vi_tol=params.vi_tol)
+    solver = make_solver(mdp, DemoPairs.from_arrays(pairs), params.gamma, params.vi_tol)
     opt = torch.optim.Adam(net.parameters(), lr=params.learning_rate)
     times, iters = [], []
     for i in range(warmup + steps):
         t0 = time.perf_counter()
         opt.zero_grad()
-        g = obj.accumulate_gradient(net)
+        g = solver.accumulate_gradient(net)
         opt.step()
         dt = time.perf_counter() - t0
         if i >= warmup:
             times.append(dt)
-            iters.append(g.vi_iterations)
+            iters.append(g.iterations)
     peak = _peak_mib()
     reference = machine_reference_ms()  # after the peak is read: it must not count there
     return {"seconds_per_step": statistics.median(times), "times": times,

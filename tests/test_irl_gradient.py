@@ -1,16 +1,18 @@
 """The exact likelihood gradient (signed occupancy + one backward) against autograd through
-unrolled soft value iteration, in float64."""
+unrolled soft value iteration and against the dense reference solver, in float64."""
 
 import numpy as np
 import pytest
 import torch
 
 from server.learning.dfa import task2
-from server.learning.irl import DemoPairs, Dynamics, IRLObjective
+from server.learning.irl import DemoPairs, IRLObjective
+from server.learning.irl_reference import DenseSoftVI
 from server.learning.mapgen import generate_map
 from server.learning.planner import plan
 from server.learning.product import ProductMDP, dfa_memory, visited_bits
 from server.learning.reward_net import RewardNet, map_from_patches, neighbourhoods
+from server.learning.soft_bellman import Dynamics
 from server.learning.world import GridMap, parse_action
 
 
@@ -33,6 +35,16 @@ def _flat_grad(net):
     return torch.cat([p.grad.reshape(-1) for p in net.parameters()]).clone()
 
 
+def _unrolled_soft_vi(mdp: ProductMDP, r: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Q after 500 plain soft VI sweeps from the successor table, differentiable in ``r``."""
+    nxt, probs = torch.from_numpy(mdp.next_state), torch.from_numpy(mdp.direction_probs)
+    live = torch.from_numpy(~mdp.terminal).double()
+    q = r
+    for _ in range(500):
+        q = r + gamma * (torch.logsumexp(q, 1) * live)[nxt] @ probs.T
+    return q
+
+
 @pytest.mark.parametrize("slip", [0.0, 0.2])
 @pytest.mark.parametrize("memory", [dfa_memory(task2()), visited_bits()], ids=["dfa", "irl-ib"])
 def test_gradient_matches_autograd_through_unrolled_soft_vi(slip, memory):
@@ -48,17 +60,74 @@ def test_gradient_matches_autograd_through_unrolled_soft_vi(slip, memory):
     ours = _flat_grad(net)
 
     net.zero_grad()
-    r = obj.reward_table(net)
-    q = r
-    for _ in range(500):
-        v = torch.logsumexp(q, 1) * obj.dyn.live
-        q = r + obj.gamma * obj.dyn.expected_next(v)
+    r = DenseSoftVI(obj.dyn.mdp, obj.demos, obj.gamma).reward_table(net)
+    q = _unrolled_soft_vi(obj.dyn.mdp, r, obj.gamma)
     logp = q - torch.logsumexp(q, 1, keepdim=True)
     (-logp[obj.demos.z, obj.demos.a].sum()).backward()
     reference = _flat_grad(net)
 
     assert reference.norm() > 1e-3
     assert float((ours - reference).abs().max()) < 1e-8
+
+
+def _small_problem(slip: float, memory, n_demos: int = 40):
+    """A 6 x 7 map (small enough for the reference's dense solve over all (z, a)) and random
+    demonstrated pairs, some of them at terminal states (both solvers drop those)."""
+    world = GridMap(generate_map(8, 8, seed=1).grid[:6, :7], slip=slip)
+    mdp = ProductMDP(world, memory)
+    rng = np.random.default_rng(0)
+    z, a = rng.integers(0, mdp.n_states, n_demos), rng.integers(0, 4, n_demos)
+    return mdp, DemoPairs(torch.from_numpy(z), torch.from_numpy(a))
+
+
+def _scaled_net(memory) -> RewardNet:
+    torch.manual_seed(0)
+    net = RewardNet(memory.feature_dim).double()
+    with torch.no_grad():  # some scale, so the policy is far from uniform
+        for p in net.parameters():
+            p.mul_(3.0)
+    return net
+
+
+@pytest.mark.parametrize(("memory", "slip", "gamma"), [
+    (dfa_memory(task2()), 0.0, 0.9), (dfa_memory(task2()), 0.2, 0.9),
+    (dfa_memory(task2()), 0.0, 0.995), (dfa_memory(task2()), 0.2, 0.995),
+    (visited_bits(), 0.0, 0.9), (visited_bits(), 0.2, 0.9),
+], ids=["dfa-0.9", "dfa-slip-0.9", "dfa-0.995", "dfa-slip-0.995", "irl-ib-0.9", "irl-ib-slip-0.9"])
+def test_policy_and_gradient_match_the_dense_reference(memory, slip, gamma):
+    mdp, demos = _small_problem(slip, memory)
+    ours = IRLObjective.for_product(mdp, demos, gamma, 1e-13, dtype=torch.float64)
+    ours.occ_tol = 1e-15
+    ref = DenseSoftVI(mdp, demos, gamma)
+    net = _scaled_net(memory)
+    steps, grads = [], []
+    for solver in (ours, ref):
+        net.zero_grad()
+        steps.append(solver.accumulate_gradient(net))
+        grads.append(_flat_grad(net))
+    scale = float(grads[1].abs().max())
+    assert grads[1].norm() > 1e-3
+    assert float((grads[0] - grads[1]).abs().max()) < 1e-9 * max(1.0, scale)
+    ll = steps[1].log_likelihood
+    assert abs(steps[0].log_likelihood - ll) < 1e-10 * max(1.0, abs(ll))
+    assert float((steps[0].policy - steps[1].policy).abs().max()) < 1e-10
+    assert float((ours.policy(net) - ref.policy(net)).abs().max()) < 1e-10
+
+
+def test_reference_gradient_is_autograd_through_unrolled_soft_vi():
+    """The oracle itself: its dense solve for dL/dR against autograd through 500 plain sweeps."""
+    memory = dfa_memory(task2())
+    mdp, demos = _small_problem(0.2, memory)
+    ref = DenseSoftVI(mdp, demos, 0.9)
+    net = _scaled_net(memory)
+    net.zero_grad()
+    ref.accumulate_gradient(net)
+    dense = _flat_grad(net)
+    net.zero_grad()
+    q = _unrolled_soft_vi(mdp, ref.reward_table(net), 0.9)
+    logp = q - torch.logsumexp(q, 1, keepdim=True)
+    (-logp[ref.demo_z, ref.demo_a].sum()).backward()
+    assert float((dense - _flat_grad(net)).abs().max()) < 1e-10 * float(dense.abs().max())
 
 
 def test_table_equals_per_sample_network():

@@ -1,14 +1,16 @@
-"""Soft value iteration and the signed occupancy against plain dense references (float64)."""
+"""Soft value iteration and the signed occupancy against the dense reference solver (float64)."""
 
 import numpy as np
 import pytest
 import torch
 
-from server.learning import irl
+from server.learning import soft_bellman
 from server.learning.dfa import task2
-from server.learning.irl import Dynamics, signed_occupancy, soft_value_iteration
+from server.learning.irl import DemoPairs
+from server.learning.irl_reference import DenseSoftVI
 from server.learning.mapgen import generate_map
 from server.learning.product import ProductMDP, dfa_memory
+from server.learning.soft_bellman import Dynamics, signed_occupancy, soft_value_iteration
 from server.learning.world import GridMap
 
 
@@ -17,24 +19,13 @@ def _dynamics(slip: float, seed: int = 1, size: int = 9) -> Dynamics:
     return Dynamics(ProductMDP(world, dfa_memory(task2())), torch.float64)
 
 
-def _jacobi_vi(dyn: Dynamics, r: torch.Tensor, gamma: float, sweeps: int = 2000) -> torch.Tensor:
-    v = torch.zeros(dyn.n_states, dtype=r.dtype)
-    for _ in range(sweeps):
-        v = torch.logsumexp(r + gamma * dyn.expected_next(v), 1) * dyn.live
-    return v
+def _reference(dyn: Dynamics, gamma: float) -> DenseSoftVI:
+    return DenseSoftVI(dyn.mdp, DemoPairs.from_arrays([]), gamma)
 
 
-def _dense_transitions(dyn: Dynamics) -> np.ndarray:
-    """P[z, a, z'] with rows of terminal states zero (the episode is over there)."""
-    z_n, a_n = dyn.n_states, dyn.n_actions
-    p = np.zeros((z_n, a_n, z_n))
-    nxt, probs = dyn.mdp.next_state, dyn.mdp.direction_probs
-    for a in range(a_n):
-        for d in range(nxt.shape[1]):
-            np.add.at(p, (np.arange(z_n), a, nxt[:, d]), probs[a, d])
-    p[dyn.mdp.terminal] = 0.0
-    p[:, :, dyn.mdp.terminal] = 0.0
-    return p
+def _jacobi_vi(ref: DenseSoftVI, r: torch.Tensor) -> torch.Tensor:
+    """V of the reward table ``r`` by the reference's plain soft VI."""
+    return torch.logsumexp(ref.solve(r.double())[0], 1) * ref.live
 
 
 @pytest.mark.parametrize("slip", [0.0, 0.2])
@@ -44,15 +35,16 @@ def test_gauss_seidel_anderson_vi_reaches_the_jacobi_fixed_point(slip, warm):
     gen = torch.Generator().manual_seed(0)
     r = 3.0 * torch.randn(dyn.n_states, dyn.n_actions, generator=gen, dtype=torch.float64) - 1.0
     gamma = 0.9
-    reference = _jacobi_vi(dyn, r, gamma)
+    ref = _reference(dyn, gamma)
+    reference = _jacobi_vi(ref, r)
     q0 = None
     if warm is not None:  # a warm start far off, in some states only
-        q0 = r + gamma * dyn.expected_next(reference) + warm * (torch.arange(
+        q0 = r + gamma * ref.expected_next(reference) + warm * (torch.arange(
             dyn.n_states, dtype=torch.float64) % 3 == 0)[:, None]
     out = soft_value_iteration(dyn, r, gamma, q0=q0, tol=1e-12)
     assert float((out.v - reference).abs().max()) < 1e-10
-    expected_q = r + gamma * dyn.expected_next(reference)
-    live = dyn.live.bool()
+    expected_q = r + gamma * ref.expected_next(reference)
+    live = ref.live.bool()
     assert float((out.q[live] - expected_q[live]).abs().max()) < 1e-10
     assert out.iterations < 200
 
@@ -60,11 +52,11 @@ def test_gauss_seidel_anderson_vi_reaches_the_jacobi_fixed_point(slip, warm):
 def test_shifted_backup_falls_back_when_the_shift_is_far_off(monkeypatch):
     """Shifting every backup by the previous values, from a start 1000 off, still converges to
     the right values: backups whose exponents would overflow or underflow are redone."""
-    monkeypatch.setattr(irl, "SHIFT_BELOW", float("inf"))
+    monkeypatch.setattr(soft_bellman, "SHIFT_BELOW", float("inf"))
     dyn = _dynamics(0.0)
     gen = torch.Generator().manual_seed(1)
     r = 2.0 * torch.randn(dyn.n_states, dyn.n_actions, generator=gen, dtype=torch.float64)
-    reference = _jacobi_vi(dyn, r, 0.9)
+    reference = _jacobi_vi(_reference(dyn, 0.9), r)
     for offset in (1000.0, -1000.0):
         q0 = r + offset
         out = soft_value_iteration(dyn, r, 0.9, q0=q0, tol=1e-12)
@@ -78,7 +70,7 @@ def test_float32_vi_stops_and_is_accurate_at_large_reward_scale():
     r = 40.0 * torch.randn(dyn.n_states, dyn.n_actions, generator=gen) - 60.0
     out = soft_value_iteration(dyn, r, 0.95, tol=1e-4, max_iter=5000)
     assert out.iterations < 5000
-    ref = _jacobi_vi(Dynamics(dyn.mdp, torch.float64), r.double(), 0.95, sweeps=3000)
+    ref = _jacobi_vi(_reference(dyn, 0.95), r)
     assert float((out.v.double() - ref).abs().max()) < 1e-3 * float(ref.abs().max())
 
 
@@ -95,14 +87,9 @@ def test_signed_occupancy_solves_the_linear_system(slip):
     gamma = 0.9
     rho = signed_occupancy(dyn, pi, demo_z, demo_a, gamma, tol=1e-15)
 
-    s0 = np.zeros((dyn.n_states, dyn.n_actions))
-    np.add.at(s0, (demo_z.numpy(), demo_a.numpy()), 1.0)
-    np.add.at(s0, demo_z.numpy(), -pi.numpy()[demo_z.numpy()])
-    p = _dense_transitions(dyn)
-    # rho(z', a') = s0(z', a') + pi(a'|z') gamma sum_{z, a} rho(z, a) P(z' | z, a)
-    big = np.einsum("zay,yb->zayb", p, pi.numpy()).reshape(s0.size, s0.size)
-    expected = np.linalg.solve(np.eye(s0.size) - gamma * big.T, s0.reshape(-1))
-    assert np.abs(rho.numpy().reshape(-1) - expected).max() < 1e-10
+    # rho(z', a') = s0(z', a') + pi(a'|z') gamma sum_{z, a} rho(z, a) P(z' | z, a): dL/dR
+    expected = DenseSoftVI(dyn.mdp, DemoPairs(demo_z, demo_a), gamma).reward_gradient(pi)
+    assert float((rho - expected).abs().max()) < 1e-10
 
 
 @pytest.mark.parametrize("slip", [0.0, 0.2])

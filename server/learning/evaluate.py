@@ -21,10 +21,10 @@ import numpy as np
 import torch
 
 from .dfa import DFA
-from .irl import DemoPairs, Dynamics, IRLObjective
+from .irl import DemoPairs, make_solver
 from .planner import INF
 from .product import Memory, ProductMDP
-from .reward_net import RewardNet, neighbourhoods
+from .reward_net import RewardNet
 from .world import N_ACTIONS, NO_LABEL, GridMap, Word
 
 Judge = Callable[[Word], bool]
@@ -210,17 +210,14 @@ def policy_on(world: GridMap, memory: Memory, reward: RewardNet | Mapping[str, t
     (Z x A) action probabilities.
 
     ``reward`` is the network or its state dict (what a :class:`~.training.TrainingState`
-    keeps). ``warm_q`` (a training state's ``q``) warm-starts soft VI where the reward was
+    keeps). ``warm_q`` (a training state's ``q``) warm-starts the solver where the reward was
     trained; with it and the training tolerance this is the trained policy exactly.
     """
     net = reward if isinstance(reward, RewardNet) else _net_from_state(memory, reward)
     mdp = ProductMDP(world, memory)
-    objective = IRLObjective(Dynamics(mdp), neighbourhoods(world),
-                             torch.from_numpy(memory.features), DemoPairs.from_arrays([]),
-                             gamma=gamma, vi_tol=tol)
-    if warm_q is not None:
-        objective._q = warm_q.clone()
-    return mdp, objective.policy(net).numpy()
+    solver = make_solver(mdp, DemoPairs.from_arrays([]), gamma, tol)
+    solver.set_warm_start(warm_q)
+    return mdp, solver.policy(net).numpy()
 
 
 def _net_from_state(memory: Memory, state: Mapping[str, torch.Tensor]) -> RewardNet:

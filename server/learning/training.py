@@ -16,9 +16,9 @@ import numpy as np
 import torch
 
 from .evaluate import CachedJudge, Word, default_horizon, policy_on, score
-from .irl import DemoPairs, Dynamics, IRLObjective
+from .irl import DemoPairs, make_solver
 from .product import Memory, ProductMDP
-from .reward_net import RewardNet, neighbourhoods
+from .reward_net import RewardNet
 from .world import GridMap, parse_action
 
 
@@ -61,6 +61,13 @@ class Demonstration:
 
 @dataclass
 class TrainingState:
+    """A training run as a checkpoint keeps it (:meth:`to_bytes`).
+
+    The checkpoint format is stable (stored jobs resume from it): ``torch.save`` of a dict with
+    the keys net, opt, step, curve, ll, done and q, the last the solver's warm start in the
+    format of :mod:`.irl` (or None).
+    """
+
     net_state: dict
     optimiser_state: dict
     step: int = 0
@@ -68,8 +75,8 @@ class TrainingState:
     curve: list[tuple[int, float]] = field(default_factory=list)
     log_likelihood: list[tuple[int, float]] = field(default_factory=list)
     done: bool = False
-    #: soft VI's last Q, the warm start of the next step: with it a resumed run repeats an
-    #: uninterrupted one exactly
+    #: the solver's warm start (:meth:`~.irl.SoftBellmanSolver.warm_start`): with it a
+    #: resumed run repeats an uninterrupted one exactly
     q: torch.Tensor | None = None
 
     def to_bytes(self) -> bytes:
@@ -119,9 +126,7 @@ class Trainer:
         self.mdp = ProductMDP(world, memory)
         pairs = [self.mdp.project(d.start, list(d.actions)) for d in demos]
         self.demos = DemoPairs.from_arrays([p for p in pairs if len(p[0])])
-        self.objective = IRLObjective(
-            Dynamics(self.mdp), neighbourhoods(world), torch.from_numpy(memory.features),
-            self.demos, gamma=params.gamma, vi_tol=params.vi_tol)
+        self.solver = make_solver(self.mdp, self.demos, params.gamma, params.vi_tol)
         self.net = build_net(memory, params.seed)
         self.optimiser = torch.optim.Adam(self.net.parameters(), lr=params.learning_rate)
         if state is not None:
@@ -129,8 +134,7 @@ class Trainer:
             if state.optimiser_state:  # (a finished run's checkpoint has none)
                 self.optimiser.load_state_dict(state.optimiser_state)
             self.state = state
-            if state.q is not None:
-                self.objective._q = state.q.clone()
+            self.solver.set_warm_start(state.q)
         else:
             self.state = TrainingState(self.net.state_dict(), self.optimiser.state_dict())
         self.horizon = params.horizon or default_horizon(self.mdp)
@@ -145,8 +149,7 @@ class Trainer:
         # Adam's moments are two thirds of a checkpoint, and a finished run never resumes
         self.state.optimiser_state = ({} if self.state.done
                                       else copy.deepcopy(self.optimiser.state_dict()))
-        q = self.objective._q
-        self.state.q = None if q is None else q.clone()
+        self.state.q = self.solver.warm_start()
 
     def run(self, on_checkpoint: Callable[[TrainingState], None] | None = None,
             should_stop: Callable[[], bool] | None = None,
@@ -164,7 +167,7 @@ class Trainer:
             if should_stop is not None and should_stop():
                 break
             self.optimiser.zero_grad()
-            g = self.objective.accumulate_gradient(self.net)
+            g = self.solver.accumulate_gradient(self.net)
             if st.step % p.eval_every == 0:
                 beta = self.evaluate(g.policy, st.step)
                 st.curve.append((st.step, beta))
@@ -178,7 +181,7 @@ class Trainer:
                 self.optimiser.step()
                 st.step += 1
                 if st.step >= p.max_steps:
-                    pol = self.objective.policy(self.net)
+                    pol = self.solver.policy(self.net)
                     st.curve.append((st.step, self.evaluate(pol, st.step)))
                     st.done = True
             if on_checkpoint is not None and (st.done or st.step % p.checkpoint_every == 0):
@@ -188,7 +191,7 @@ class Trainer:
         return st
 
     def policy(self) -> torch.Tensor:
-        return self.objective.policy(self.net)
+        return self.solver.policy(self.net)
 
 
 def plan_policy(net: RewardNet, world: GridMap, memory: Memory, gamma: float,
