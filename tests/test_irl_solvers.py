@@ -6,10 +6,18 @@ import torch
 
 from server.learning import soft_bellman
 from server.learning.dfa import task2
-from server.learning.irl import DemoPairs
+from server.learning.irl import (
+    DEFAULT_SOLVER,
+    SOLVERS,
+    DemoPairs,
+    IRLObjective,
+    SoftBellmanSolver,
+    make_solver,
+)
 from server.learning.irl_reference import DenseSoftVI
 from server.learning.mapgen import generate_map
 from server.learning.product import ProductMDP, dfa_memory
+from server.learning.reward_net import RewardNet
 from server.learning.soft_bellman import Dynamics, signed_occupancy, soft_value_iteration
 from server.learning.world import GridMap
 
@@ -101,3 +109,72 @@ def test_push_matrix_is_the_push_of_a_policy_flow(slip):
     by_matrix = dyn.push_matrix(pi, 0.5) @ mu
     by_scatter = 0.5 * dyn.push_live(pi * mu[None, :])
     assert torch.allclose(by_matrix, by_scatter, atol=1e-12)
+
+
+def _solvers(slip: float, gamma: float = 0.9):
+    """The service's solver and the reference on one small product, with demonstrations."""
+    mdp = ProductMDP(GridMap(generate_map(8, 8, seed=1).grid[:6, :7], slip=slip),
+                     dfa_memory(task2()))
+    rng = np.random.default_rng(5)
+    live = np.flatnonzero(~mdp.terminal)
+    demos = DemoPairs(torch.from_numpy(rng.choice(live, 30)),
+                      torch.from_numpy(rng.integers(0, 4, 30)))
+    torch.manual_seed(0)
+    net = RewardNet(mdp.memory.feature_dim).double()
+    return (mdp, demos, net, IRLObjective.for_product(mdp, demos, gamma, 1e-12, torch.float64),
+            DenseSoftVI(mdp, demos, gamma))
+
+
+def test_solvers_are_soft_bellman_solvers_picked_by_name():
+    mdp, demos, _, ours, ref = _solvers(0.0)
+    assert isinstance(ours, SoftBellmanSolver) and isinstance(ref, SoftBellmanSolver)
+    made = make_solver(mdp, demos, 0.9, 1e-4)
+    assert DEFAULT_SOLVER in SOLVERS and isinstance(made, IRLObjective)
+    assert made.dyn.dtype == torch.float32 and made.gamma == 0.9 and made.vi_tol == 1e-4
+    with pytest.raises(ValueError, match="unknown IRL solver 'nope'"):
+        make_solver(mdp, demos, 0.9, 1e-4, kind="nope")
+
+
+@pytest.mark.parametrize("slip", [0.0, 0.2])
+def test_warm_start_is_the_last_q_and_carries_from_one_solver_to_another(slip):
+    mdp, demos, net, ours, ref = _solvers(slip)
+    assert ours.warm_start() is None and ref.warm_start() is None
+    policy = ours.policy(net)
+    q = ours.warm_start()
+    assert q.shape == (mdp.n_states, 4) and q.dtype == torch.float64
+    assert not q[torch.from_numpy(mdp.terminal)].any()  # zero at terminal states
+    with torch.no_grad():
+        expected, _ = ref.solve(ref.reward_table(net))
+    live = torch.from_numpy(~mdp.terminal)
+    assert float((q[live] - expected[live]).abs().max()) < 1e-9
+    # each solver continues from the other's table, to the same policy
+    ref.set_warm_start(q)
+    assert float((ref.policy(net) - policy).abs().max()) < 1e-10
+    other = IRLObjective.for_product(mdp, demos, 0.9, 1e-12, torch.float64)
+    other.set_warm_start(ref.warm_start())
+    assert float((other.policy(net) - policy).abs().max()) < 1e-10
+    # a table of another shape (another map's) is a cold start
+    other.set_warm_start(q[:-1])
+    assert other.warm_start() is None
+
+
+def test_a_solver_resumed_from_its_warm_start_repeats_the_run_exactly():
+    """What a checkpoint relies on: after warm_start(), the solver and a fresh one given that
+    table compute the same next steps bit for bit (the extrapolation history is dropped)."""
+    mdp, demos, net, ours, _ = _solvers(0.2, gamma=0.995)
+    opt = torch.optim.Adam(net.parameters(), lr=5e-3)
+    for _ in range(3):
+        opt.zero_grad()
+        ours.accumulate_gradient(net)
+        opt.step()
+    resumed = IRLObjective.for_product(mdp, demos, 0.995, 1e-12, torch.float64)
+    resumed.set_warm_start(ours.warm_start())
+    for _ in range(3):
+        steps = []
+        for solver in (ours, resumed):
+            opt.zero_grad()
+            steps.append((solver.accumulate_gradient(net), [p.grad.clone() for p in net.parameters()]))
+        (a, grad_a), (b, grad_b) = steps
+        assert a.iterations == b.iterations and a.log_likelihood == b.log_likelihood
+        assert all(torch.equal(x, y) for x, y in zip(grad_a, grad_b, strict=True))
+        opt.step()
