@@ -1,5 +1,7 @@
 """Soft value iteration and the signed occupancy against the dense reference solver (float64)."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -18,13 +20,32 @@ from server.learning.irl_reference import DenseSoftVI
 from server.learning.mapgen import generate_map
 from server.learning.product import ProductMDP, dfa_memory
 from server.learning.reward_net import RewardNet
-from server.learning.soft_bellman import Dynamics, signed_occupancy, soft_value_iteration
+from server.learning.soft_bellman import Dynamics, signed_occupancy_live, soft_vi_live
 from server.learning.world import GridMap
 
 
 def _dynamics(slip: float, seed: int = 1, size: int = 9) -> Dynamics:
     world = GridMap(generate_map(size, size, seed=seed).grid, slip=slip)
     return Dynamics(ProductMDP(world, dfa_memory(task2())), torch.float64)
+
+
+def soft_value_iteration(dyn: Dynamics, r: torch.Tensor, gamma: float,
+                         q0: torch.Tensor | None = None, tol: float = 1e-6,
+                         max_iter: int = 5000) -> SimpleNamespace:
+    """The live-state soft VI on (Z, A) tables, warm-started from ``q0``'s soft values: q
+    (zero at terminal states), v and the sweeps."""
+    v0 = None if q0 is None else torch.logsumexp(q0[dyn.live_states], dim=1)
+    q, v, it = soft_vi_live(dyn, dyn.to_live(r), gamma, v0, tol, max_iter)
+    return SimpleNamespace(q=dyn.from_live(q), v=dyn.from_live(v[None, :])[:, 0], iterations=it)
+
+
+def signed_occupancy(dyn: Dynamics, pi: torch.Tensor, demo_z: torch.Tensor,
+                     demo_a: torch.Tensor, gamma: float, tol: float) -> torch.Tensor:
+    """rho (Z, A) from a (Z, A) policy, the demonstrated pairs at terminal states left out."""
+    li = dyn.live_index[demo_z]
+    keep = li >= 0
+    return dyn.from_live(signed_occupancy_live(dyn, dyn.to_live(pi), li[keep], demo_a[keep],
+                                               gamma, tol, 5000))
 
 
 def _reference(dyn: Dynamics, gamma: float) -> DenseSoftVI:

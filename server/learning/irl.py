@@ -1,5 +1,5 @@
-"""Deep maximum-entropy IRL on a product MDP: the exact likelihood gradient, and the contract of
-the solvers that compute it.
+"""Deep maximum-entropy IRL on a product MDP: the exact likelihood gradient and the solvers'
+contract.
 
 Soft value iteration gives Q(z,a) = R(z,a) + gamma * E_{z'}[V(z')], V = logsumexp_a Q
 (V = 0 at terminal product states) and the soft-Bellman policy pi = softmax(Q). The
@@ -13,17 +13,9 @@ signed discounted occupancy of "demonstrated action minus policy" pushed forward
 the dynamics. One forward propagation gives rho, one backward pass through the reward
 network gives the gradient; dQ/dtheta itself is never formed.
 
-A solver (:class:`SoftBellmanSolver`) does this for one product MDP, discount and set of
-demonstrations: the policy of a reward network, the gradient, and the warm start it carries
-from one gradient step to the next. :data:`SOLVERS` names them and :func:`make_solver` builds
-one; training and evaluation use nothing else. ``"soft-vi"`` (:class:`IRLObjective`, on the
-kernels of :mod:`.soft_bellman`) is the service's; :mod:`.irl_reference` is the dense oracle
-the tests hold solvers to.
-
-The warm start's format is the same for every solver, and checkpoints store it
-(``TrainingState.q``): Q of the last solve as a (Z, A) tensor of the solver's dtype, indexed
-z = m * S + s, zero at terminal states. A solver that carries more between steps rebuilds
-it from that table, so a checkpoint of one solver warm-starts another.
+Training and evaluation use a solver only through :class:`SoftBellmanSolver`, built by
+:func:`make_solver`. Its warm start, which checkpoints store (``TrainingState.q``), has one
+format for every solver: Q of the last solve, (Z, A), z = m * S + s, zero at terminal states.
 """
 
 from __future__ import annotations
@@ -51,8 +43,8 @@ from .soft_bellman import (
 
 @dataclass
 class GradientStep:
-    """What one gradient step saw: the log-likelihood, the solver's iterations and the policy
-    (built on first use: a table over every state, which training reads every few steps)."""
+    """What one gradient step saw; the policy is built on first use (training reads it only
+    every few steps)."""
 
     log_likelihood: float
     iterations: int
@@ -60,7 +52,6 @@ class GradientStep:
 
     @cached_property
     def policy(self) -> torch.Tensor:
-        """pi as (Z, A), uniform at terminal states."""
         return self.build_policy()
 
 
@@ -81,11 +72,9 @@ class DemoPairs:
 
 @runtime_checkable
 class SoftBellmanSolver(Protocol):
-    """The soft Bellman equation of one product MDP, solved for a reward network's reward.
-
-    The discount, the tolerance and the demonstrations are fixed when the solver is built
-    (see :data:`SolverFactory`). Policies are (Z, A) tensors, uniform at terminal states.
-    """
+    """The soft Bellman equation of one product MDP (discount, tolerance and demonstrations
+    fixed when built, :data:`SolverFactory`) for a reward network's reward. Policies are (Z, A),
+    uniform at terminal states."""
 
     def policy(self, net: RewardNet) -> torch.Tensor:
         """The soft-optimal policy of the network's reward."""
@@ -96,14 +85,12 @@ class SoftBellmanSolver(Protocol):
         ...
 
     def warm_start(self) -> torch.Tensor | None:
-        """The warm start in the checkpoint format (see the module docstring), a new tensor;
-        None before the first solve. The solver then continues from exactly this table (it
-        forgets anything else it carried), so a run resumed from it repeats this one."""
+        """The warm start (a new tensor, None before the first solve). The solver continues
+        from exactly this table, so a run resumed from it repeats this one."""
         ...
 
     def set_warm_start(self, q: torch.Tensor | None) -> None:
-        """Continue from a table :meth:`warm_start` gave; None, or a table of another shape
-        (another map's), starts cold."""
+        """Continue from a :meth:`warm_start`; None or another shape (map): a cold start."""
         ...
 
 
@@ -133,7 +120,6 @@ class IRLObjective:
     @classmethod
     def for_product(cls, mdp: ProductMDP, demos: DemoPairs, gamma: float, vi_tol: float,
                     dtype: torch.dtype = torch.float32) -> IRLObjective:
-        """The solver of ``mdp``: its tensors, the map's patches and the memory's features."""
         return cls(Dynamics(mdp, dtype), neighbourhoods(mdp.world, dtype),
                    torch.from_numpy(mdp.memory.features).to(dtype), demos, gamma=gamma,
                    vi_tol=vi_tol)

@@ -1,19 +1,13 @@
-"""The reference IRL solver: dense float64 tensors, plain soft value iteration, and the exact
-gradient from one dense linear solve.
+"""The reference IRL solver, the oracle the tests hold the service's solvers to (as
+:mod:`.planner_reference` is for the planner; nothing in the service uses it): a
+:class:`~.irl.SoftBellmanSolver` on the dense float64 tensor P[z, a, z'] and the network's
+per-sample forward, for small maps only.
 
-It is the oracle the tests hold the service's solvers to (as :mod:`.planner_reference` is for
-the planner); nothing in the service uses it. It is a :class:`~.irl.SoftBellmanSolver`, built
-like one (:data:`~.irl.SolverFactory`), and it shares no code with them: the dynamics are the
-dense tensor P[z, a, z'] (|Z| x |A| x |Z|), the reward the network's plain per-sample
-forward, so it is for small maps only.
-
-* Soft VI: V <- live * logsumexp_a(R + gamma P V) from V = 0 (or the warm start) until
-  successive V differ by less than ``tol`` times max(1, |V|) in the sup norm. P has zero
-  rows and columns at terminal states: V is 0 there and nothing moves from there.
-* Gradient: with pi = softmax(Q), dL/dQ = s0 (the demonstrated action's one-hot minus pi, at
-  each demonstrated live state), and differentiating Q = R + gamma P V gives
-  dQ = dR + gamma M dQ with M[(z,a), (z',a')] = P[z,a,z'] pi(a'|z'), so
-  dL/dR = s0 (I - gamma M)^-1: one dense solve, then one backward through the network.
+* Soft VI: V <- live * logsumexp_a(R + gamma P V) until successive V differ by less than
+  ``tol`` max(1, |V|); P's rows and columns at terminal states are zero (V = 0 there).
+* Gradient: dL/dQ = s0 (demonstrated one-hot minus pi), and Q = R + gamma P V gives
+  dQ = dR + gamma M dQ, M[(z,a), (z',a')] = P[z,a,z'] pi(a'|z'), so dL/dR = s0 (I - gamma M)^-1:
+  one dense solve, then one backward through the network.
 """
 
 from __future__ import annotations
@@ -86,10 +80,8 @@ class DenseSoftVI:
 
     def reward_gradient(self, pi: torch.Tensor) -> torch.Tensor:
         """dL/dR (Z, A) at the policy ``pi``."""
-        n = pi.numel()
-        s0 = torch.zeros_like(pi)
-        s0.index_put_((self.demo_z, self.demo_a), torch.ones(len(self.demo_z),
-                                                              dtype=torch.float64), accumulate=True)
+        n, ones = pi.numel(), torch.ones(len(self.demo_z), dtype=torch.float64)
+        s0 = torch.zeros_like(pi).index_put_((self.demo_z, self.demo_a), ones, accumulate=True)
         s0.index_add_(0, self.demo_z, -pi[self.demo_z])
         m = (self.p[:, :, :, None] * pi[None, None, :, :]).reshape(n, n)
         return torch.linalg.solve((torch.eye(n, dtype=torch.float64) - self.gamma * m).T,

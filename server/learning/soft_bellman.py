@@ -37,7 +37,6 @@ from __future__ import annotations
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -67,13 +66,6 @@ def no_subnormals() -> Iterator[None]:
         yield
     finally:
         torch.set_flush_denormal(False)
-
-
-@dataclass
-class SoftVIResult:
-    q: torch.Tensor  # (Z, A)
-    v: torch.Tensor  # (Z,)
-    iterations: int
 
 
 class Dynamics:
@@ -344,22 +336,6 @@ def soft_vi_live(
     return q, v, it
 
 
-def soft_value_iteration(
-    dyn: Dynamics, r: torch.Tensor, gamma: float, q0: torch.Tensor | None = None,
-    tol: float = 1e-6, max_iter: int = 5000,
-) -> SoftVIResult:
-    """Soft VI until successive V differ by less than ``tol`` (sup norm), warm-started from
-    ``q0`` (its soft values) when given. r, q0 and the result's q are (Z, A); at terminal
-    states q is r and v is 0 (the episode is over there)."""
-    v0 = None if q0 is None else torch.logsumexp(q0[dyn.live_states], dim=1)
-    q_l, v_l, it = soft_vi_live(dyn, dyn.to_live(r), gamma, v0, tol, max_iter)
-    q = r.clone()
-    q[dyn.live_states] = q_l.T
-    v = torch.zeros(dyn.n_states, dtype=r.dtype)
-    v[dyn.live_states] = v_l
-    return SoftVIResult(q, v, it)
-
-
 def signed_occupancy_live(
     dyn: Dynamics, pi: torch.Tensor, demo_l: torch.Tensor, demo_a: torch.Tensor, gamma: float,
     tol: float, max_iter: int,
@@ -387,20 +363,6 @@ def signed_occupancy_live(
             if float(term.abs().sum()) < stop:
                 break
     return s0.addcmul_(pi, mu[None, :])
-
-
-def signed_occupancy(
-    dyn: Dynamics, pi: torch.Tensor, demo_z: torch.Tensor, demo_a: torch.Tensor, gamma: float,
-    tol: float = 1e-8, max_iter: int = 5000,
-) -> torch.Tensor:
-    """rho = s0 (I - gamma P_pi)^-1 (Z, A), by forward propagation until the flow still
-    moving is below ``tol`` times the L1 mass of s0. Demonstrated pairs at terminal states
-    carry nothing (the episode is over there) and are left out."""
-    li = dyn.live_index[demo_z]
-    keep = li >= 0
-    rho_l = signed_occupancy_live(dyn, dyn.to_live(pi), li[keep], demo_a[keep], gamma, tol,
-                                   max_iter)
-    return dyn.from_live(rho_l)
 
 
 def drop_small(x: torch.Tensor, rel: float) -> torch.Tensor:
