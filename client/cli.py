@@ -248,10 +248,13 @@ def cmd_jobs(args: argparse.Namespace) -> int:
 
 
 # -- reproduce -------------------------------------------------------------------------------------
-def _reproduce_module():
-    from experiments import reproduce
-
-    return reproduce
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    try:
+        from experiments import reproduce
+    except ImportError:  # pragma: no cover
+        console.print("[red]reproduce is not available[/]")
+        return 2
+    return reproduce.main(args)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -311,11 +314,13 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_jobs)
 
     p = sub.add_parser("reproduce", help="the paper's table: 3 tasks x 3 methods x unseen maps")
-    try:
-        _reproduce_module().add_arguments(p)
-        p.set_defaults(func=lambda a: _reproduce_module().main(a))
+    try:  # the options only: the experiment (and torch) is imported when it runs
+        from experiments.reproduce_args import add_arguments
     except ImportError:  # pragma: no cover
-        p.set_defaults(func=lambda a: (console.print("[red]reproduce is not available[/]"), 2)[1])
+        pass
+    else:
+        add_arguments(p)
+    p.set_defaults(func=cmd_reproduce)
 
     args = parser.parse_args(argv)
     return int(args.func(args) or 0)

@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from experiments.reproduce_args import TASKS as TASKS  # re-exported: the experiment's tasks
+from experiments.reproduce_args import add_arguments
 from server.learning.atig import AtigParams, memory_for, run_atig
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import DFA, load_task
@@ -50,7 +52,6 @@ from server.learning.world import GridMap
 
 METHODS: tuple[str, ...] = ("atig-dirl", "irl-ib", "memoryless")
 METHOD_LABELS = {"atig-dirl": "ATIG-DIRL", "irl-ib": "IRL-IB", "memoryless": "Memoryless IRL"}
-TASKS: tuple[str, ...] = ("task1", "task2", "task3")
 
 #: The paper's table: mean and standard deviation of the success ratio on 10 test maps.
 PAPER: dict[str, dict[str, tuple[float, float]]] = {
@@ -905,31 +906,6 @@ def discussion(results: dict[str, Any], tasks: Sequence[str]) -> str:
 
 
 # -- command line -------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tasks", default=",".join(TASKS),
-                        help="comma-separated task names or task files (default: %(default)s)")
-    parser.add_argument("--test-maps", type=int, default=None,
-                        help="unseen test maps (default: 10, or 1 with --quick)")
-    parser.add_argument("--training-maps", type=int, default=None,
-                        help="training maps per task (default: 3, or 1 with --quick)")
-    parser.add_argument("--robustness-maps", type=int, default=None,
-                        help="further training maps for ATIG-DIRL alone, a check of its "
-                             "headline number (default: 6, or 0 with --quick)")
-    parser.add_argument("--seed", type=int, default=0, help="experiment seed (default: 0)")
-    parser.add_argument("--gamma", type=float, default=None,
-                        help="discount of soft value iteration, for training and planning "
-                             "(default: 0.995, or 0.95 with --quick)")
-    parser.add_argument("--compare-gamma", default=None, metavar="G|none",
-                        help="run everything again with this discount and report it next to "
-                             "the main one (default: 0.95, the core's default; none with "
-                             "--quick)")
-    parser.add_argument("--quick", action="store_true",
-                        help="short budgets and one test map (a smoke test, not a result)")
-    parser.add_argument("--out", type=Path, default=Path("docs"),
-                        help="output folder (default: %(default)s)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-
-
 def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]

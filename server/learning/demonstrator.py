@@ -12,8 +12,7 @@ import numpy as np
 from .dfa import DFA
 from .knowledge import Answer
 from .planner import plan, planner_for
-from .training import Demonstration
-from .world import ACTIONS, GridMap, Word, emits
+from .world import ACTIONS, Demonstration, GridMap, Word, emits
 
 
 class ScriptedDemonstrator:

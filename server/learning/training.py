@@ -19,7 +19,7 @@ from .evaluate import CachedJudge, Word, default_horizon, policy_on, score
 from .irl import DemoPairs, Dynamics, IRLObjective
 from .product import Memory, ProductMDP
 from .reward_net import RewardNet, neighbourhoods
-from .world import GridMap, parse_action
+from .world import Demonstration, GridMap
 
 
 @dataclass(frozen=True)
@@ -45,18 +45,6 @@ class TrainingParams:
     #: steps is about a second of training at risk, for a few writes per run
     checkpoint_every: int = 50
     seed: int = 0
-
-
-@dataclass(frozen=True)
-class Demonstration:
-    """A demonstration as stored: start cell and action indices."""
-
-    start: tuple[int, int]
-    actions: tuple[int, ...]
-
-    @classmethod
-    def of(cls, start: Sequence[int], actions: Sequence[str | int]) -> Demonstration:
-        return cls((int(start[0]), int(start[1])), tuple(parse_action(a) for a in actions))
 
 
 @dataclass

@@ -205,6 +205,18 @@ def parse_action(action: str | int) -> int:
 
 
 @dataclass(frozen=True)
+class Demonstration:
+    """A demonstration as stored: start cell and action indices."""
+
+    start: tuple[int, int]
+    actions: tuple[int, ...]
+
+    @classmethod
+    def of(cls, start: Sequence[int], actions: Sequence[str | int]) -> Demonstration:
+        return cls((int(start[0]), int(start[1])), tuple(parse_action(a) for a in actions))
+
+
+@dataclass(frozen=True)
 class Replay:
     states: tuple[Cell, ...]
     word: Word
