@@ -66,6 +66,7 @@ def test_the_shortest_missed_way_completes_the_task_and_the_hypothesis_rejects_i
     assert shortest_missed_way(world, EITHER, EITHER) is None
 
 
+@pytest.mark.slow
 def test_a_way_the_policy_never_takes_is_found_by_asking(world):
     demonstrator = ScriptedDemonstrator(world, EITHER, seed=1)
     result = run_atig(world, demonstrator, QUICK)
@@ -115,6 +116,7 @@ def _drive_until(world, task, stop):
     pytest.fail("the session never reached the step looked for")
 
 
+@pytest.mark.slow
 def test_a_restart_while_another_way_is_asked_asks_nothing_twice(world):
     s, given, trained, step = _drive_until(world, load_task("task1"),
                                            lambda st: isinstance(st, AskAlternative))
@@ -125,6 +127,7 @@ def test_a_restart_while_another_way_is_asked_asks_nothing_twice(world):
     assert again.questions == s.questions
 
 
+@pytest.mark.slow
 def test_a_restart_mid_conformance_test_asks_nothing_twice(world):
     from server.learning.atig import AskAgain, AskMembership
 
@@ -147,6 +150,7 @@ def test_a_restart_mid_conformance_test_asks_nothing_twice(world):
         assert isinstance(step2, AskAgain) and step2.words == (first,)
 
 
+@pytest.mark.slow
 def test_over_http_an_alternative_the_hypothesis_accepts_gets_422(live_server, admin_token):
     admin = AtigClient(live_server.url, admin_token)
     m = admin.generate_map(12, 12, 5)
@@ -237,6 +241,7 @@ def test_the_task_shapes_say_what_they_mean():
     assert accepts_permanently(either, (3, 3)) and accepts_permanently(either, (1, 0))
 
 
+@pytest.mark.slow
 def test_without_the_question_a_demonstration_from_a_hard_start_shows_the_other_way(world):
     params = AtigParams(training=QUICK.training, seed=0, alternative_query=False)
     result = run_atig(world, ScriptedDemonstrator(world, EITHER, seed=1), params)
@@ -262,6 +267,7 @@ def test_hard_starts_are_where_the_hypothesis_takes_longest(world):
     assert (costs == INF).any() and (costs < INF).any()
 
 
+@pytest.mark.slow
 def test_without_the_question_the_w_method_finds_the_way_the_policy_never_takes(world):
     params = AtigParams(training=QUICK.training, seed=0, alternative_query=False,
                         probe_demonstrations=0)

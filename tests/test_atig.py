@@ -18,6 +18,7 @@ def world():
 PARAMS = AtigParams(training=TrainingParams(max_steps=60), seed=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task_name", ["task1", "task2", "task3"])
 def test_atig_learns_the_task_and_a_policy(world, task_name):
     task = load_task(task_name)

@@ -29,6 +29,8 @@ from server.learning.mapgen import generate_map
 from server.learning.product import dfa_memory
 from server.learning.world import GridMap
 
+pytestmark = pytest.mark.slow  # every test reads a job trained to its end
+
 #: small training; a seed of its own, so that the rollouts' seed is seen to be the job's
 PARAMS = {"max_steps": 60, "min_steps": 30, "seed": 7}
 

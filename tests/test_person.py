@@ -125,6 +125,7 @@ class SlipsOn:
         return self.truth.demonstrate(n, start=start)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task_name", ["task1", "task3"])
 def test_slipped_answers_are_caught_and_the_task_is_still_learned(world, task_name):
     task = load_task(task_name)
@@ -140,6 +141,7 @@ def test_slipped_answers_are_caught_and_the_task_is_still_learned(world, task_na
     assert result.effort.answers > clean.effort.answers
 
 
+@pytest.mark.slow
 def test_a_noisy_demonstrator_never_makes_the_session_loop(world):
     task = load_task("task3")
     demonstrator = ScriptedDemonstrator(world, task, seed=4, noise=0.2)
@@ -227,6 +229,7 @@ def test_answers_stored_after_the_ledger_are_taken_as_the_live_session_took_them
 
 
 # -- the outcome rule --------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_job_below_kappa_fails_and_says_why(world):
     task = load_task("task3")
     params = replace(QUICK, kappa=1.0)  # no success ratio is above 1
@@ -255,6 +258,7 @@ def test_flat_params_reach_the_session_and_the_trainer():
     assert p.explore_rollouts == 5 and p.search_questions == 3 and p.kappa == 0.5
 
 
+@pytest.mark.slow
 def test_over_http_a_noisy_oracle_a_job_with_default_params_and_its_effort(live_server, admin_token):
     admin = AtigClient(live_server.url, admin_token)
     defaults = admin.http.get("/api/params").json()

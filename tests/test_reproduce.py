@@ -41,6 +41,7 @@ def _without_times(x):
     return x
 
 
+@pytest.mark.slow
 def test_a_rerun_with_the_same_seeds_gives_the_same_results(quick_run, tmp_path):
     """Rerun in a fresh process, with another string-hash seed (set and dict orders of
     strings change with it) and another torch thread setting in the environment."""
@@ -53,6 +54,7 @@ def test_a_rerun_with_the_same_seeds_gives_the_same_results(quick_run, tmp_path)
     assert _without_times(again) == _without_times(first)
 
 
+@pytest.mark.slow
 def test_quick_run_writes_results_of_the_right_shape(quick_run):
     data = json.loads((quick_run / "results.json").read_text())
     for task in reproduce.TASKS:
@@ -82,6 +84,7 @@ def test_quick_run_writes_results_of_the_right_shape(quick_run):
     assert not set(meta["training_map_seeds"]) & set(meta["test_map_seeds"])
 
 
+@pytest.mark.slow
 def test_quick_run_writes_report_and_small_figures(quick_run):
     md = (quick_run / "results.md").read_text()
     assert "ATIG-DIRL" in md and "IRL-IB" in md and "paper" in md

@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import time
 
+import pytest
 from service_helpers import BOTH_BACKENDS, ServeProcess, run_oracles, start_job, wait_finished
 from sqlalchemy import create_engine, text
 
 from client.api import AtigClient
 from server.learning.dfa import DFA, load_task
+
+pytestmark = pytest.mark.slow
 
 PARAMS = {"max_steps": 60, "min_steps": 30}
 

@@ -20,6 +20,7 @@ from server.learning.planner import plan
 from server.learning.world import GridMap
 
 
+@pytest.mark.slow
 @BOTH_BACKENDS
 def test_task1_job_answered_over_http_ends_with_the_right_dfa(live_server, admin_token):
     admin, job = start_job(live_server.url, admin_token)
@@ -45,6 +46,7 @@ def test_task1_job_answered_over_http_ends_with_the_right_dfa(live_server, admin
     assert [e[0] for e in later] == [e[0] for e in events[len(events) // 2 + 1:]]
 
 
+@pytest.mark.slow
 @BOTH_BACKENDS
 def test_eight_racing_oracles_answer_every_query_exactly_once(live_server, admin_token):
     admin, job = start_job(live_server.url, admin_token, params={"max_steps": 20})
