@@ -8,22 +8,14 @@ from service_helpers import wait_finished
 
 from client.api import ApiError, AtigClient
 from client.oracle import ScriptedOracle, demo_json
-from server.learning.atig import (
-    AlternativeAnswer,
-    AskAlternative,
-    AtigParams,
-    AtigSession,
-    FreeDemonstrations,
-    Vote,
-    accepted_ways,
-    accepts_permanently,
-    run_atig,
-)
-from server.learning.conformance import w_method
+from server.learning.atig import AtigSession, run_atig
+from server.learning.conformance import accepted_ways, w_method
 from server.learning.demonstrator import ScriptedDemonstrator, shortest_missed_way
 from server.learning.dfa import DFA, load_task, random_dfa
 from server.learning.mapgen import generate_map
+from server.learning.params import AtigParams
 from server.learning.planner import executable, plan
+from server.learning.protocol import AlternativeAnswer, AskAlternative, FreeDemonstrations, Vote
 from server.learning.taskgen import (
     FAMILIES,
     MAX_STATES,
@@ -59,7 +51,7 @@ def test_the_shortest_missed_way_completes_the_task_and_the_hypothesis_rejects_i
         if w is None:
             continue
         found += 1
-        assert accepts_permanently(task, w) and not accepts_permanently(hyp, w)
+        assert task.completes(w) and not hyp.completes(w)
         assert task.first_acceptance(w) == len(w)  # it stops where the task completes
         assert executable(world, w) and plan(world, w) is not None
     assert found >= 5
@@ -81,7 +73,7 @@ def test_a_way_the_policy_never_takes_is_found_by_asking(world):
 def _drive_until(world, task, stop):
     """Run a session with a scripted demonstrator until ``stop(step)``; returns the session,
     what it was given (in order), its training states and the step it stopped at."""
-    from server.learning.atig import AskAgain, AskDemonstration, AskMembership, Train
+    from server.learning.protocol import AskAgain, AskDemonstration, AskMembership, Train
     from server.learning.training import Trainer
 
     d = ScriptedDemonstrator(world, task, seed=1)
@@ -126,7 +118,7 @@ def test_a_restart_while_another_way_is_asked_asks_nothing_twice(world):
 
 
 def test_a_restart_mid_conformance_test_asks_nothing_twice(world):
-    from server.learning.atig import AskAgain, AskMembership
+    from server.learning.protocol import AskAgain, AskMembership
 
     task = union(sequences_task([(0, 1)]), any_order_task([1, 2, 3]))
     s, given, trained, step = _drive_until(
@@ -137,7 +129,7 @@ def test_a_restart_mid_conformance_test_asks_nothing_twice(world):
     s.receive_answer(a)
     given.append(Vote(a))
     again = AtigSession.restore(world, QUICK, s.export_ledger(), given, trained)
-    assert again.ballot.expected_yes == s.ballot.expected_yes
+    assert again.beliefs.ballot.expected_yes == s.beliefs.ballot.expected_yes
     step2 = again.next()
     assert step2 == s.next() and again.questions == s.questions
     if a.accepted:  # a yes the hypothesis predicted stands alone: the rest come next
@@ -164,7 +156,7 @@ def test_over_http_an_alternative_the_hypothesis_accepts_gets_422(live_server, a
             hyp = next(DFA.from_json(h["dfa"]) for h in demo_client.hypotheses(job["id"])
                        if h["id"] == lease.hypothesis_id)
             free = demo_client.demonstrations(job["id"])[0]  # the hypothesis accepts its word
-            assert accepts_permanently(hyp, free["word"])
+            assert hyp.completes(free["word"])
             with pytest.raises(ApiError) as err:
                 demo_client.answer(lease.id, True, None,
                                    [{"start": free["start"], "actions": free["actions"]}])
@@ -188,7 +180,7 @@ def test_the_conformance_test_asks_about_ways_a_wrongly_merged_state_accepts():
     hyp = DFA(np.array([[1, 3, 0, 3], [3, 2, 3, 3], [2, 2, 2, 2], [3, 3, 3, 3]]), frozenset({2}))
     ways = list(accepted_ways(hyp, [(0, 1), (2,), (3,)], lambda w: True))
     # the first word tests the most surprising claim: "after 2" is the start
-    assert ways[0] == (2, 0, 1) and not accepts_permanently(task, (2, 0, 1))
+    assert ways[0] == (2, 0, 1) and not task.completes((2, 0, 1))
     assert all(hyp.first_acceptance(w) == len(w) for w in ways)
     assert len(ways) == len(set(ways))
     assert (2, 0, 1) not in accepted_ways(hyp, [(0, 1), (2,), (3,)], lambda w: w != (2, 0, 1))
@@ -205,10 +197,10 @@ def test_the_accepted_ways_test_first_asks_merges_of_histories_that_entered_othe
     wrong = DFA(moves, task.accepting).minimise()
     assert not wrong.equivalent(task)
     known = [(0, 1), (1, 2, 3), (2, 3, 1), (0, 0, 1)]
-    assert all(accepts_permanently(wrong, w) == accepts_permanently(task, w) for w in known)
+    assert all(wrong.completes(w) == task.completes(w) for w in known)
     first = next(accepted_ways(wrong, known, lambda w: True))
     # shortest first would ask 1, 3, 2 and seven more ways that do complete the task
-    assert accepts_permanently(wrong, first) and not accepts_permanently(task, first), first
+    assert wrong.completes(first) and not task.completes(first), first
     assert after_00 != after_3
 
 
@@ -219,7 +211,7 @@ def test_generated_tasks_are_complete_small_and_completable(family):
         t = generate_task(rng, family)
         assert t.family == family and t.dfa.n_states <= MAX_STATES
         assert t.dfa.transitions.shape[1] == 4 and t.dfa.accepting
-        done = [w for w in words_up_to(6) if accepts_permanently(t.dfa, w)]
+        done = [w for w in words_up_to(6) if t.dfa.completes(w)]
         assert done, t.description  # some short way completes it
         for q in t.dfa.accepting:  # completion is permanent
             assert all(int(r) == q for r in t.dfa.transitions[q]) or \
@@ -227,14 +219,14 @@ def test_generated_tasks_are_complete_small_and_completable(family):
 
 
 def test_the_task_shapes_say_what_they_mean():
-    assert accepts_permanently(any_order_task([0, 2]), (2, 1, 0))
-    assert not accepts_permanently(any_order_task([0, 2], forbidden=[1]), (2, 1, 0))
-    assert accepts_permanently(counting_task(1, 2, 3), (1, 0, 1, 3))
-    assert not accepts_permanently(counting_task(1, 2, 3), (1, 3))
-    assert not accepts_permanently(avoid_until_task(0, 1, 2), (0, 1, 2))
-    assert accepts_permanently(avoid_until_task(0, 1, 2), (1, 0, 2))
+    assert any_order_task([0, 2]).completes((2, 1, 0))
+    assert not any_order_task([0, 2], forbidden=[1]).completes((2, 1, 0))
+    assert counting_task(1, 2, 3).completes((1, 0, 1, 3))
+    assert not counting_task(1, 2, 3).completes((1, 3))
+    assert not avoid_until_task(0, 1, 2).completes((0, 1, 2))
+    assert avoid_until_task(0, 1, 2).completes((1, 0, 2))
     either = union(sequences_task([(3, 3)]), any_order_task([0, 1]))
-    assert accepts_permanently(either, (3, 3)) and accepts_permanently(either, (1, 0))
+    assert either.completes((3, 3)) and either.completes((1, 0))
 
 
 def test_without_the_question_a_demonstration_from_a_hard_start_shows_the_other_way(world):
@@ -244,7 +236,7 @@ def test_without_the_question_a_demonstration_from_a_hard_start_shows_the_other_
     first, *later = [c for c in result.counterexamples if c.source == "free demonstration"]
     # the first demonstration shows one way; a later one, from where the hypothesis of that
     # one way is hardest, shows the other
-    assert later and not accepts_permanently(sequences_task([first.word]), later[0].word)
+    assert later and not sequences_task([first.word]).completes(later[0].word)
     assert "demonstrations from where its way is hardest" in result.confirmed_by
 
 

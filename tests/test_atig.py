@@ -2,11 +2,12 @@
 
 import pytest
 
-from server.learning.atig import AtigParams, AtigSession, run_atig
+from server.learning.atig import AtigSession, run_atig
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import load_task
 from server.learning.evaluate import task_judge
 from server.learning.mapgen import generate_map
+from server.learning.params import AtigParams
 from server.learning.training import Trainer, TrainingParams
 
 
@@ -51,7 +52,7 @@ def test_session_restored_from_its_records_asks_nothing_again(world):
     pending = session.next()
     rebuilt = AtigSession(world, PARAMS)
     rebuilt.receive_free_demonstrations(
-        [d for d, w in session.demonstrations if w in session.free_words])
+        [d for d, w in session.demonstrations if w in session.beliefs.free_words])
     for ans, demos in answered:
         rebuilt.receive_answer(ans, demos)
     again = rebuilt.next()

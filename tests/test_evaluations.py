@@ -22,10 +22,10 @@ from client.api import AtigClient
 from server.db.models import EvaluationRow
 from server.db.session import Database
 from server.jobs.evaluations import run_evaluation
-from server.learning.atig import AtigParams
 from server.learning.dfa import DFA
 from server.learning.evaluate import policy_on, score, task_judge
 from server.learning.mapgen import generate_map
+from server.learning.params import AtigParams
 from server.learning.product import dfa_memory
 from server.learning.world import GridMap
 

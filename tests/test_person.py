@@ -10,11 +10,13 @@ from service_helpers import wait_finished
 from client.api import AtigClient
 from client.oracle import ScriptedOracle
 from server.api.schemas import JobParams
-from server.learning.atig import AskAgain, AtigParams, AtigSession, FreeDemonstrations, Vote, run_atig
+from server.learning.atig import AtigSession, run_atig
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import load_task
 from server.learning.knowledge import Answer
 from server.learning.mapgen import generate_map
+from server.learning.params import AtigParams
+from server.learning.protocol import AskAgain, FreeDemonstrations, Vote
 from server.learning.training import TrainingParams
 from server.learning.votes import MAX_VOTES, Ballot
 
@@ -53,18 +55,18 @@ def test_a_word_a_hypothesis_predicts_is_yes_turns_the_vote_rule_around():
 
 
 def test_before_a_first_slip_the_audit_is_a_spot_check_when_another_way_is_asked(world):
-    from server.learning.atig import SPOT_CHECKS, accepts_permanently
+    from server.learning.final_checks import SPOT_CHECKS
     from server.learning.taskgen import sequences_task, words_up_to
 
     task = sequences_task([(0, 1)])  # exactly 0 then 1: every word with one more is a no
-    nos = [w for w in words_up_to(3) if not accepts_permanently(task, w)]
+    nos = [w for w in words_up_to(3) if not task.completes(w)]
     for query in (True, False):
         s = AtigSession(world, AtigParams(alternative_query=query))
         s.receive_free_demonstrations(ScriptedDemonstrator(world, task, seed=1).demonstrate(1))
         for w in nos:
             s.receive_answer(Answer(w, False))
-        s._audit(task)
-        audited = s.ballot.audited
+        s.final.audit(task)
+        audited = s.beliefs.ballot.audited
         assert audited and (len(audited) <= SPOT_CHECKS) == query, (query, len(audited))
 
 
@@ -185,10 +187,11 @@ def test_votes_and_audits_survive_a_restore(world):
     nxt = again.next()
     assert type(nxt) is type(pending)
     assert getattr(nxt, "words", None) == getattr(pending, "words", None)
-    assert again.ballot.votes == s.ballot.votes and again.ballot.checks == s.ballot.checks
+    assert again.beliefs.ballot.votes == s.beliefs.ballot.votes
+    assert again.beliefs.ballot.checks == s.beliefs.ballot.checks
     # what it believes and why it asks again: settled once from the ledger after the replay
     assert again.knowledge.answers == s.knowledge.answers
-    assert again.check_reasons == s.check_reasons
+    assert again.beliefs.check_reasons == s.beliefs.check_reasons
 
 
 def test_a_contradiction_and_its_re_asks_survive_a_restore(world):
@@ -199,10 +202,10 @@ def test_a_contradiction_and_its_re_asks_survive_a_restore(world):
     yes = Vote(Answer((0, 1), True, 1), ())  # a yes is believed on its second vote
     events = [yes, yes, Vote(Answer((0,), False), ()), Vote(Answer((2,), False), ())]
     conflicts = [c for e in events for c in s.receive(e)]
-    assert conflicts and s.ballot.checks and s.check_reasons
+    assert conflicts and s.beliefs.ballot.checks and s.beliefs.check_reasons
     again = AtigSession.restore(world, QUICK, s.export_ledger(), events, {})
-    assert again.ballot.checks == s.ballot.checks
-    assert again.check_reasons == s.check_reasons
+    assert again.beliefs.ballot.checks == s.beliefs.ballot.checks
+    assert again.beliefs.check_reasons == s.beliefs.check_reasons
     assert again.knowledge.answers == s.knowledge.answers
     assert getattr(again.next(), "words", None) == getattr(s.next(), "words", None)
 
@@ -221,7 +224,8 @@ def test_answers_stored_after_the_ledger_are_taken_as_the_live_session_took_them
     assert [c for e in after for c in s.receive(e)]
     again = AtigSession.restore(world, QUICK, ledger, before + after, {})
     assert again.questions == s.questions == 5
-    assert again.ballot.checks == s.ballot.checks and again.check_reasons == s.check_reasons
+    assert again.beliefs.ballot.checks == s.beliefs.ballot.checks
+    assert again.beliefs.check_reasons == s.beliefs.check_reasons
     assert again.knowledge.answers == s.knowledge.answers
     assert getattr(again.next(), "words", None) == getattr(s.next(), "words", None)
 
@@ -304,7 +308,7 @@ def test_a_failing_policy_asks_for_demonstrations_from_where_it_fails_and_retrai
     assert tuple(first.start) == starts[1], "the demonstration starts where it was asked to"
     used = [it["demonstrations_used"] for it in result.iterations]
     assert used == sorted(used) and used[-1] == WEAK.max_free_demonstrations  # retrained each time
-    assert len(session.agreements) == WEAK.max_free_demonstrations - 1
+    assert len(session.policies.agreements) == WEAK.max_free_demonstrations - 1
 
 
 def test_no_more_demonstrations_once_the_policy_already_does_what_they_show(world):

@@ -9,9 +9,8 @@ from typing import Annotated, Any, Literal, Union, get_args, get_origin
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from ..jobs.state import JobStatus
-from ..learning.atig import AtigParams
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
-from ..learning.training import TrainingParams
+from ..learning.params import AtigParams, TrainingParams
 from .deps import ID_PATTERN
 
 ActionName = Literal["up", "down", "left", "right"]

@@ -40,7 +40,6 @@ from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEven
 from ..db.models import Query as QueryRow
 from ..db.session import Database
 from ..errors import Conflict, Forbidden, Invalid, NotFound
-from ..learning.atig import accepts_permanently
 from ..learning.dfa import DFA
 from ..learning.world import GridMap, Replay, ReplayError, check_demonstration
 from ..settings import Settings
@@ -431,7 +430,7 @@ def _missed_by_hypothesis(c: Connection, q: _Answering, replays: list[Replay]) -
         return
     hyp = DFA.from_json(row.dfa)
     for i, rep in enumerate(replays):
-        if accepts_permanently(hyp, rep.word):
+        if hyp.completes(rep.word):
             raise Invalid(f"demonstration {i}: visiting {list(rep.word)} completes the task "
                           f"in hypothesis {row.iteration} too; show a way it misses, or "
                           "answer accepted=false if there is none",

@@ -12,8 +12,8 @@ from typing import Any, Literal, get_args
 from sqlalchemy import func, select, update
 
 from ..db.models import AnswerRow, DemonstrationRow, Job, JobEvent, Query, utcnow
-from ..learning.atig import AtigParams
 from ..learning.effort import Effort
+from ..learning.params import AtigParams
 
 JobStatus = Literal["queued", "running", "waiting", "succeeded", "failed", "cancelled"]
 #: a job in one of these still has work to do (a step to run or an answer to wait for)

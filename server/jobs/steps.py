@@ -39,14 +39,16 @@ from ..db.models import (
     Query,
 )
 from ..db.session import Database
-from ..learning.atig import (
+from ..learning.atig import AtigSession
+from ..learning.dfa import DFA
+from ..learning.knowledge import Answer
+from ..learning.params import AtigParams
+from ..learning.protocol import (
     AlternativeAnswer,
     AskAgain,
     AskAlternative,
     AskDemonstration,
     AskMembership,
-    AtigParams,
-    AtigSession,
     Finished,
     FreeDemonstrations,
     SessionInput,
@@ -54,8 +56,6 @@ from ..learning.atig import (
     Train,
     Vote,
 )
-from ..learning.dfa import DFA
-from ..learning.knowledge import Answer
 from ..learning.training import Demonstration, Trainer, TrainingState
 from ..learning.world import GridMap
 from .budget import BudgetExceeded, StepCancelled, StepGuard

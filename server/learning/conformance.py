@@ -53,7 +53,7 @@ def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], 
     for u in histories:
         q = hyp.run(u)
         v = to_accept.get(q)
-        if v is None or hyp.first_acceptance(u) is not None:
+        if v is None or hyp.completes(u):
             continue
         p = access[q]
         surprise = (len(set(u) ^ set(p)), bool(u and p and u[-1] != p[-1]))

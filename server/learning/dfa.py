@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -88,6 +88,18 @@ class DFA:
             if q in self.accepting:
                 return i + 1
         return None
+
+    def completes(self, word: Sequence[int]) -> bool:
+        """Whether ``word`` completes the task this DFA describes: completion is permanent,
+        so some prefix of it is accepted."""
+        return self.first_acceptance(word) is not None
+
+    def first_disagreement(self, words: Iterable[Word],
+                           truth: Callable[[Word], bool | None]) -> Word | None:
+        """The first of ``words`` whose known judgement (``truth``; None where unknown) is
+        not whether this DFA says it completes the task; None if there is none."""
+        return next((w for w in words if (t := truth(w)) is not None and t != self.completes(w)),
+                    None)
 
     @property
     def accepting_mask(self) -> np.ndarray:

@@ -138,7 +138,7 @@ class TaskJudge:
     task: DFA
 
     def __call__(self, word: Sequence[int]) -> bool:
-        return self.task.first_acceptance(word) is not None
+        return self.task.completes(word)
 
     def many(self, words: Sequence[Word]) -> np.ndarray:
         """The judgement of every word at once: the DFA run over the words side by side."""

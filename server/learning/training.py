@@ -17,34 +17,10 @@ import torch
 
 from .evaluate import CachedJudge, Word, default_horizon, policy_on, score
 from .irl import DemoPairs, Dynamics, IRLObjective
+from .params import TrainingParams
 from .product import Memory, ProductMDP
 from .reward_net import RewardNet, neighbourhoods
 from .world import GridMap, parse_action
-
-
-@dataclass(frozen=True)
-class TrainingParams:
-    """The trainer's budget; these defaults are the service's (every entry point reads them).
-
-    gamma 0.995 so that a terminal goal outweighs lingering in a patch of slightly better
-    reward, and at least 100 steps so that the reward grows the scale that makes the soft
-    policy decisive on maps it never saw: with them one demonstration transfers (the stopping
-    rule alone would stop at step 30; see docs/results.md, "Budget").
-    """
-
-    gamma: float = 0.995
-    learning_rate: float = 5e-3
-    max_steps: int = 150
-    min_steps: int = 100
-    eval_every: int = 10
-    epsilon: float = 0.01
-    rollouts: int = 500
-    horizon: int | None = None
-    vi_tol: float = 1e-4
-    #: a checkpoint is ~0.7 MB (weights, Adam's moments, soft VI's warm start): every 50
-    #: steps is about a second of training at risk, for a few writes per run
-    checkpoint_every: int = 50
-    seed: int = 0
 
 
 @dataclass(frozen=True)

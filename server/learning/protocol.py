@@ -1,0 +1,103 @@
+"""What a session is given and what it asks for: the steps of :meth:`.atig.AtigSession.next`
+and the inputs :meth:`.atig.AtigSession.receive` takes, for whoever drives it (the
+in-process :func:`.atig.run_atig`, the service's job steps)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .dfa import DFA
+from .knowledge import Answer
+from .product import Memory
+from .training import Demonstration
+from .world import Word
+
+
+# -- what the session is given ----------------------------------------------------------------
+@dataclass(frozen=True)
+class FreeDemonstrations:
+    """The answer to a free-demonstration request: demonstrations of the task, any way."""
+
+    demonstrations: tuple[Demonstration, ...]
+
+
+@dataclass(frozen=True)
+class Vote:
+    """One answer to a word (asked for the first time or again), with the demonstrations that
+    came with a ``yes``."""
+
+    answer: Answer
+    demonstrations: tuple[Demonstration, ...] = ()
+
+
+@dataclass(frozen=True)
+class AlternativeAnswer:
+    """The answer to alternative question ``index``: ways the hypothesis misses, or none."""
+
+    index: int
+    demonstrations: tuple[Demonstration, ...] = ()
+
+
+#: everything a demonstrator gives a session, in the order it was given
+SessionInput = FreeDemonstrations | Vote | AlternativeAnswer
+
+
+# -- what the session asks for ----------------------------------------------------------------
+@dataclass(frozen=True)
+class AskDemonstration:
+    """A free demonstration: "show me the task done, any way you like"."""
+
+    index: int
+    demonstrations_wanted: int
+    #: where the learner would like it to start (a cell from which the policy fails), or None
+    start: tuple[int, int] | None = None
+
+
+@dataclass(frozen=True)
+class AskMembership:
+    words: tuple[Word, ...]
+    demonstrations_wanted: int
+    purpose: str  # "task inference" | "conjecture check" | "counterexample search"
+
+
+@dataclass(frozen=True)
+class AskAgain:
+    """Words to put to the demonstrator once more; each answer is one more vote
+    (:mod:`server.learning.votes`). ``votes[i]`` is the number the new vote on ``words[i]``
+    will have (2 for a second answer), which keys the question."""
+
+    words: tuple[Word, ...]
+    votes: tuple[int, ...]
+    reasons: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Train:
+    iteration: int
+    hypothesis: DFA | None  # None for the memory baselines
+    memory: Memory
+
+
+@dataclass(frozen=True)
+class Finished:
+    dfa: DFA | None
+    success_ratio: float
+    reason: str
+    #: the outcome rule, in one place: a job succeeds only when its final success ratio is
+    #: above kappa (and, for ATIG-DIRL, it has a DFA); otherwise it fails, with ``reason``
+    succeeded: bool = False
+    #: what the DFA rests on beyond the conjecture check, in words
+    confirmed_by: str = ""
+
+
+@dataclass(frozen=True)
+class AskAlternative:
+    """"Is there a way to complete the task that this hypothesis misses? Show it, or say
+    there is none." ``iteration`` names the hypothesis (its DFA is ``hypothesis``)."""
+
+    index: int
+    iteration: int
+    hypothesis: DFA
+
+
+Step = AskDemonstration | AskMembership | AskAgain | AskAlternative | Train | Finished
