@@ -1,0 +1,178 @@
+"""A job's learning session, restored from what is stored and kept for the job's next step.
+
+The session a step restores is kept in memory for the next step of the same job, and reused
+only if the job's stored revision (bumped with every write of its ledger) is still the one
+this process wrote (another worker may have moved the job on meanwhile): a cache, never a
+source of truth.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+from sqlalchemy import select
+
+from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, MapRow, ModelRow, Query
+from ..db.session import Database
+from ..learning.atig import AtigSession
+from ..learning.dfa import DFA
+from ..learning.knowledge import Answer
+from ..learning.params import AtigParams
+from ..learning.protocol import AlternativeAnswer, FreeDemonstrations, SessionInput, Vote
+from ..learning.training import Demonstration, TrainingState
+from ..learning.world import GridMap
+from .service import world_of
+from .state import UNFINISHED, add_event, job_effort, params_from_job, transition
+
+log = logging.getLogger("atig.steps")
+
+
+@dataclass
+class JobContext:
+    job_id: str
+    world: GridMap
+    params: AtigParams
+    session: AtigSession
+    #: ids of the stored answers the session has been given
+    fed: set[int] = field(default_factory=set)
+    #: the job's revision as this process last stored it (the cache's validity check)
+    revision: int = 0
+    #: stored hypothesis rows by iteration
+    hypotheses: dict[int, int] = field(default_factory=dict)
+    #: the session's last step asked a person, and nothing has been fed since
+    waiting: bool = False
+
+    @property
+    def acted_on(self) -> int:
+        """The newest stored answer id the session has been given (0: none)."""
+        return max(self.fed, default=0)
+
+
+class JobSessions:
+    """The sessions this process holds, by job (:attr:`JobContext.revision` says whether one
+    is still current), and the feeding of stored answers to them."""
+
+    def __init__(self, db: Database) -> None:
+        self.db = db
+        self._contexts: dict[str, JobContext] = {}
+
+    def held(self) -> dict[str, int]:
+        """The jobs whose sessions this process holds, with the revision it stored of each
+        (a session is current while the stored job is still at that revision)."""
+        return {job_id: ctx.revision for job_id, ctx in list(self._contexts.items())}
+
+    def forget(self, job_id: str) -> None:
+        self._contexts.pop(job_id, None)
+
+    def resume(self, job_id: str) -> tuple[JobContext, bool, bool] | None:
+        """The job's session (the one kept from this process's last step if the stored job is
+        still at the revision that step wrote, else rebuilt from what is stored), fed the
+        stored answers it has not seen; whether there were any; and whether the stored job
+        says it waits (not so after another process's restore was cut short: its status
+        must be stored again). None if the job ended."""
+        with self.db.session() as s:
+            now = s.execute(select(Job.status, Job.revision).where(Job.id == job_id)).one_or_none()
+            if now is None or now.status not in UNFINISHED:
+                self.forget(job_id)
+                return None
+            ctx = self._contexts.get(job_id)
+            if ctx is None or ctx.revision != now.revision:
+                ctx = self._restore(s, s.get(Job, job_id))
+                if ctx is None:
+                    return None
+                log.info("job %s: restored from the database (revision %s)", job_id,
+                         ctx.revision)
+                self._contexts[job_id] = ctx
+            return ctx, self.feed(s, ctx, self.unseen(s, ctx)), now.status == "waiting"
+
+    def _restore(self, s, job: Job) -> JobContext | None:
+        job_id = job.id
+        world = world_of(s.get(MapRow, job.map_id))
+        params = params_from_job(job)
+        given, fed = _inputs(s, job_id)
+        training = {
+            r.iteration: TrainingState.from_bytes(r.state)
+            for r in s.scalars(select(ModelRow).where(ModelRow.job_id == job_id))
+        }
+        session = AtigSession.restore(world, params, job.ledger, given, training)
+        if job.demonstrations_from:
+            self._borrow(s, session, job.demonstrations_from)
+        if job.status != "waiting":  # new, or a step that was cut short: say so
+            phase = "resuming" if job.ledger else "starting"
+            if not transition(s, job_id, status="running", phase=phase):
+                return None  # cancelled meanwhile
+            add_event(s, job_id, "status", {"status": "running", "phase": phase})
+        hypotheses = dict(s.execute(select(HypothesisRow.iteration, HypothesisRow.id)
+                                    .where(HypothesisRow.job_id == job_id)).all())
+        return JobContext(job_id, world, params, session, fed, job.revision, hypotheses)
+
+    def _borrow(self, s, session: AtigSession, source_id: str) -> None:
+        """A baseline trained on another job's demonstrations, judged by its final DFA."""
+        src = s.get(Job, source_id)
+        given, _ = _inputs(s, source_id)
+        for g in given:
+            if isinstance(g, FreeDemonstrations):
+                session.borrowed.extend(g.demonstrations)
+            elif isinstance(g, Vote):
+                session.knowledge.record(g.answer)
+                if g.answer.accepted:
+                    session.borrowed.extend(g.demonstrations)
+        if src is not None and src.ledger and (src.ledger.get("finished") or {}).get("dfa"):
+            session.reference = DFA.from_json(src.ledger["finished"]["dfa"])
+
+    @staticmethod
+    def unseen(s, ctx: JobContext) -> list[int]:
+        """Ids of the stored answers the session has not been given. All ids are read: an
+        answer committed late can carry a lower id than one already fed, so "ids above the
+        last" would skip it."""
+        ids = s.scalars(select(AnswerRow.id).where(AnswerRow.job_id == ctx.job_id)).all()
+        return [i for i in ids if i not in ctx.fed]
+
+    def feed(self, s, ctx: JobContext, fresh: list[int]) -> bool:
+        """Give the session the stored answers ``fresh`` names; True if there were any."""
+        if not fresh:
+            return False
+        new = _answers(s, AnswerRow.id.in_(fresh))
+        demos = _demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
+        for a, q in new:
+            ctx.fed.add(a.id)
+            for conflict in ctx.session.receive(_as_input(a, q, demos.get(a.id, []))):
+                add_event(s, ctx.job_id, "conflict", {"reason": conflict.reason,
+                          "words": [list(w) for w in conflict.words]})
+        add_event(s, ctx.job_id, "effort", job_effort(s, ctx.job_id).to_dict())
+        ctx.waiting = False
+        return True
+
+
+def _answers(s, condition) -> list[tuple[AnswerRow, Query]]:
+    """Stored answers with their queries, in the order they were given."""
+    return list(s.execute(
+        select(AnswerRow, Query).join(Query, Query.id == AnswerRow.query_id)
+        .where(condition).order_by(AnswerRow.id)).all())
+
+
+def _demonstrations(s, condition) -> dict[int, list[Demonstration]]:
+    """Stored demonstrations by answer id, in the order they were given."""
+    demos: dict[int, list[Demonstration]] = {}
+    for d in s.scalars(select(DemonstrationRow).where(condition).order_by(DemonstrationRow.id)):
+        demos.setdefault(d.answer_id, []).append(
+            Demonstration.of((d.start_row, d.start_col), d.actions))
+    return demos
+
+
+def _inputs(s, job_id: str) -> tuple[list[SessionInput], set[int]]:
+    rows = _answers(s, AnswerRow.job_id == job_id)
+    demos = _demonstrations(s, DemonstrationRow.job_id == job_id)
+    given = [_as_input(ans, q, demos.get(ans.id, [])) for ans, q in rows]
+    return given, {ans.id for ans, _ in rows}
+
+
+def _as_input(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> SessionInput:
+    """A stored answer as the session's input: a free demonstration, another way, or
+    one more vote on a word (a membership answer, or the answer to a word asked again)."""
+    if q.kind == "demonstrate":
+        return FreeDemonstrations(tuple(demos))
+    if q.kind == "alternative":
+        return AlternativeAnswer(int(q.key.split(":")[1]), tuple(demos))
+    return Vote(Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), tuple(demos))
