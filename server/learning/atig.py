@@ -1,22 +1,19 @@
 """ATIG-DIRL (the paper's Alg. 1) as a resumable, non-blocking session, and a driver.
 
-:class:`AtigSession` never waits: :meth:`AtigSession.next` says what it needs next — a free
-demonstration, membership answers, a confirmation of contradicting answers, a training run
-for a hypothesis — or that it has finished. Whoever drives it (the in-process
-:func:`run_atig`, or the service's job runner, which may take hours per answer) feeds the
-results back. Everything it has been fed can be exported and restored, and a restored
-session is in the same state and asks nothing again.
+:class:`AtigSession` never waits: :meth:`AtigSession.next` says what it needs next (a step of
+:mod:`.protocol`) — a free demonstration, membership answers, a confirmation of contradicting
+answers, a training run for a hypothesis — or that it has finished. Whoever drives it (the
+in-process :func:`run_atig`, or the service's job steps, which may wait hours per answer)
+feeds the results back. What it decided is exported as a ledger (:mod:`.ledger`): restored
+with what it was fed, a session is in the same state and asks nothing again.
 
 The loop: a free demonstration first (task languages are needles; L*'s first hypothesis
 rejects everything and rollouts never hit the task by chance), L* with the cached,
 planner-pruned membership oracle, then for each hypothesis: any known word it misjudges is
 a counterexample at no cost; otherwise the reward network is trained on the product MDP and
-the conjecture is checked by rollouts — the policy's own, hotter ones and ones with a
-forced deviation, since a decisive policy rarely leaves the demonstrated path to show that
-a hypothesis is wrong — whose distinct unknown words are asked (a bounded number per
-iteration). A disagreement is a counterexample; if there is none and the success ratio is
-at most kappa, another free demonstration is asked for, then a bounded search of
-one-symbol edits of the positive words. Every counterexample's source is recorded.
+the conjecture is checked (:mod:`.conjecture`). Above kappa come the checks before a DFA is
+final (:mod:`.final_checks`); at most kappa, another free demonstration, then a bounded
+search. Every counterexample's source is recorded.
 """
 
 from __future__ import annotations
@@ -26,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .beliefs import Beliefs
-from .conjecture import ConjectureCheck
+from .conjecture import ConjectureCheck, TrainedPolicies
 from .dfa import DFA
 from .effort import Effort
 from .final_checks import FinalChecks
@@ -35,7 +32,6 @@ from .ledger import Counterexample, Iteration, Ledger, from_json, to_json
 from .lstar import Conjecture, LStar, Questions
 from .params import METHODS, AtigParams
 from .planner import executable
-from .policies import TrainedPolicies
 from .product import Memory, dfa_memory, memoryless, visited_bits
 from .protocol import (
     AskAgain,
@@ -143,7 +139,8 @@ class AtigSession:
         for d in demos:
             word = replay(self.world, d.start, list(d.actions)).word
             self.demonstrations.append((d, word))
-            self.beliefs.add_free(word)
+            if word not in self.beliefs.free_words:
+                self.beliefs.free_words.append(word)
             words.append(word)
         self.beliefs.settle(rebuild=True)
         return words

@@ -27,10 +27,6 @@ class Beliefs:
         #: a restore is feeding the stored inputs back: it settles once, after them
         self.replaying = False
 
-    def add_free(self, word: Word) -> None:
-        if word not in self.free_words:
-            self.free_words.append(word)
-
     def settle(self, rebuild: bool = False) -> list[Conflict]:
         """Bring the knowledge in line with the ballot's beliefs; contradictions send their
         words back to the demonstrator (one more vote each)."""

@@ -9,8 +9,7 @@ ledger's missing fields taking their defaults. Adding a field to a record is one
 from __future__ import annotations
 
 import types
-from dataclasses import dataclass, field, fields, is_dataclass
-from functools import cache
+from dataclasses import Field, dataclass, field, fields, is_dataclass
 from typing import Any, TypeVar, Union, get_args, get_origin, get_type_hints
 
 from .dfa import DFA
@@ -24,9 +23,12 @@ R = TypeVar("R")
 DERIVED = {"derived": True}
 
 
+def _stored(record: Any) -> list[Field]:
+    return [f for f in fields(record) if not f.metadata.get("derived")]
+
+
 def to_json(record: Any) -> dict[str, Any]:
-    return {f.name: _plain(getattr(record, f.name)) for f in fields(record)
-            if not f.metadata.get("derived")}
+    return {f.name: _plain(getattr(record, f.name)) for f in _stored(record)}
 
 
 def _plain(v: Any) -> Any:
@@ -40,15 +42,8 @@ def _plain(v: Any) -> Any:
 
 
 def from_json(cls: type[R], d: dict[str, Any]) -> R:
-    hints = _hints(cls)
-    return cls(**{name: _typed(tp, d[name]) for name, tp in hints.items() if name in d})
-
-
-@cache
-def _hints(cls: type) -> dict[str, Any]:
-    """The stored fields' types."""
     hints = get_type_hints(cls)
-    return {f.name: hints[f.name] for f in fields(cls) if not f.metadata.get("derived")}
+    return cls(**{f.name: _typed(hints[f.name], d[f.name]) for f in _stored(cls) if f.name in d})
 
 
 def _typed(tp: Any, v: Any) -> Any:
