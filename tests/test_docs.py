@@ -27,7 +27,6 @@ import os
 import re
 import shlex
 import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,11 +90,12 @@ def rewrite(line: str, *, smoke: bool, port: int, pg_url: str | None) -> str:
             seg = ".venv/bin/check-jsonschema --builtin-schema vendor.compose-spec docker-compose.yml"
         else:
             for prefix, extra in SMOKE.items():
-                if stripped.startswith(prefix + " ") or stripped == prefix:
-                    if prefix in NEEDS_COMPARATORS:
-                        seg = f".venv/bin/python -c 'import aalpy' 2>/dev/null && {stripped} {extra} || :"
-                    elif smoke or prefix != ".venv/bin/atig run":
-                        seg = f"{stripped} {extra}".rstrip()
+                if not re.search(rf"(^|\s){re.escape(prefix)}(\s|$)", stripped):
+                    continue
+                if smoke or prefix != ".venv/bin/atig run":
+                    seg = f"{stripped} {extra}".rstrip()
+                if prefix in NEEDS_COMPARATORS:  # where they are installed
+                    seg = f"{{ ! .venv/bin/python -c 'import aalpy' 2>/dev/null || {seg}; }}"
         segments.append(seg)
     return " && ".join(segments) + (hash_ + comment if hash_ else "")
 
@@ -136,6 +136,7 @@ def run_session(path: Path, tmp_path: Path, *, smoke: bool, pg_url: str | None =
     for name in LINKED:
         if (ROOT / name).exists():
             (tmp_path / name).symlink_to(ROOT / name)
+    (tmp_path / "docs").mkdir()  # what a command writes to docs/ lands here
     script = session_script(path, smoke=smoke, port=free_port(), pg_url=pg_url) + extra
     (tmp_path / "session.sh").write_text(script)
     env = {k: v for k, v in os.environ.items() if not k.startswith("ATIG_")}
@@ -282,4 +283,10 @@ def test_rewrite_rules() -> None:
         "export X=http://127.0.0.1:5"
     assert rewrite(f"export U={EXAMPLE_PG_URL}", smoke=True, port=5, pg_url="pg://x") == \
         "export U=pg://x"
-    assert sys.executable  # (the sessions use the checkout's .venv, as the docs do)
+    assert rewrite("pg_virtualenv -t -- .venv/bin/python -m benchmarks.api_load --json",
+                   smoke=True, port=5, pg_url=None) == \
+        "pg_virtualenv -t -- .venv/bin/python -m benchmarks.api_load --json --seconds 2 --demonstrators 2"
+    assert rewrite(".venv/bin/python -m benchmarks.queries --json", smoke=True, port=5,
+                   pg_url=None) == \
+        ("{ ! .venv/bin/python -c 'import aalpy' 2>/dev/null"
+         " || .venv/bin/python -m benchmarks.queries --json; }")
