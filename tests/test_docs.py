@@ -10,14 +10,16 @@ changes before it runs (:func:`rewrite`, one rule per kind of command):
 * commands that are CI's own (``bash scripts/setup.sh``, ``bash scripts/test.sh``) are checked
   against ``.ci/run`` instead of run here (this suite is what the second one runs);
 * long commands run in a smoke mode: the documented command with tiny budgets appended (the
-  last value of an option wins), e.g. ``atig run`` on an 8x8 map with 20 gradient steps; the
-  slow lane (``-m slow``) runs ``atig run`` as documented;
+  last value of an option wins), e.g. ``atig reproduce --quick`` on one task; the README's
+  main job (``atig run``, about a minute) runs as documented;
 * ``docker compose`` needs a Docker daemon: the compose file is validated instead (the same
   check ``scripts/test.sh`` makes);
 * a server's port 8000 becomes a free one, ``0.0.0.0`` becomes loopback, and the example
   PostgreSQL URL becomes a throwaway database.
 
-A documented command that fails fails its file's test.
+A documented command that fails fails its file's test. The sessions are end-to-end learning
+runs, marked ``slow``; the checks of what they don't run (CI's commands, the compose file,
+links, JSON, the command table) are fast.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import json
 import os
 import re
 import shlex
+import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,7 +52,8 @@ SMOKE = {
     ".venv/bin/python -m benchmarks.irl_step": "--sizes 20 --impl ours --warmup 1 --steps 2",
     ".venv/bin/python -m benchmarks.end_to_end": "--tasks task3 --sizes 16 --reference-words 1",
     ".venv/bin/python -m benchmarks.api_load": "--seconds 2 --demonstrators 2",
-    ".venv/bin/python -m benchmarks.jobs_throughput": "--workers 1 --jobs 1 --idle-seconds 1",
+    ".venv/bin/python -m benchmarks.jobs_throughput": "--workers 1 --jobs 1 --idle-seconds 1 "
+                                                      "--rounds 1",
     ".venv/bin/python -m benchmarks.queries": "",
     ".venv/bin/python -m benchmarks.task_family": "--tasks 2 --workers 1",
 }
@@ -151,33 +155,31 @@ def run_session(path: Path, tmp_path: Path, *, smoke: bool, pg_url: str | None =
 
 
 # -- which file runs how ----------------------------------------------------------------------
-#: files whose sessions are long or need PostgreSQL; any other file with commands runs in the
-#: fast lane as a smoke session (test_doc_commands_smoke)
-SLOW = {"api.md", "benchmarks.md"}
+#: files whose commands need PostgreSQL (a throwaway database from the PG* variables)
 POSTGRES = {"team-install.md"}
+#: files whose commands run as documented, no budgets cut (the README's main job: a minute)
+AS_DOCUMENTED = {"README.md"}
 
 
 def _doc_files(select) -> list:
     return [pytest.param(p, id=p.name) for p in DOCS if runnable(p) and select(p.name)]
 
 
-@pytest.mark.parametrize("path", _doc_files(lambda n: n not in SLOW | POSTGRES))
-def test_doc_commands_smoke(path: Path, tmp_path: Path) -> None:
-    run_session(path, tmp_path, smoke=True)
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("path", _doc_files(lambda n: n in SLOW))
-def test_doc_commands_slow(path: Path, tmp_path: Path) -> None:
-    run_session(path, tmp_path, smoke=True)
-
-
-@pytest.mark.slow
-def test_readme_main_job_as_documented(tmp_path: Path) -> None:
-    """The README's first command, ``atig run --task task3``, at full size and budget."""
-    proc = run_session(ROOT / "README.md", tmp_path, smoke=False)
-    assert "DFA equivalent to the task: True" in " ".join(proc.stdout.split())
-    assert list(tmp_path.glob("runs/*/report.md"))
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("path", _doc_files(lambda n: n not in POSTGRES))
+def test_doc_commands(path: Path, tmp_path: Path) -> None:
+    """Every file's commands, in order: the README's main job as documented, a live server
+    and a whole job (api.md), every benchmark with tiny budgets (benchmarks.md; the
+    PostgreSQL one makes its own throwaway cluster)."""
+    if "pg_virtualenv" in path.read_text() and not shutil.which("pg_virtualenv"):
+        if os.environ.get("ATIG_REQUIRE_POSTGRES") == "1":
+            pytest.fail(f"{path.name} runs pg_virtualenv, which is not installed")
+        pytest.skip(f"{path.name} runs pg_virtualenv (scripts/setup.sh --dev installs it)")
+    proc = run_session(path, tmp_path, smoke=path.name not in AS_DOCUMENTED, timeout=1700)
+    if path.name == "README.md":
+        assert "DFA equivalent to the task: True" in " ".join(proc.stdout.split())
+        assert list(tmp_path.glob("runs/*/report.md"))
 
 
 @pytest.mark.slow
