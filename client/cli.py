@@ -50,7 +50,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_worker(args: argparse.Namespace) -> int:
     import logging
 
-    from server.jobs.workers import run_worker
+    from server.jobs.worker import run_worker
     from server.settings import Settings
 
     logging.basicConfig(level=args.log_level.upper(),

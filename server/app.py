@@ -22,8 +22,9 @@ from .api.security import SecurityHeaders
 from .api.streams import EventHub
 from .db.session import Database
 from .jobs.budget import StepBudget
+from .jobs.dispatcher import QueueDispatcher
+from .jobs.executor import IdleExecutor
 from .jobs.runner import JobRunner
-from .jobs.workers import QueueDispatcher
 from .settings import Settings, get_settings
 
 log = logging.getLogger("atig")
@@ -50,20 +51,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         live: Settings = app.state.settings
         budget = StepBudget(seconds=live.step_time_budget_s,
                             memory_bytes=int(live.step_memory_budget_mb * 2**20))
-        runner: JobRunner | QueueDispatcher | None
-        if live.executor == "procrastinate":
-            runner = QueueDispatcher(db)  # steps run in `atig worker` processes
-        else:
-            runner = JobRunner(db, budget) if live.run_jobs else None
-        app.state.runner = runner
-        if runner is not None:
-            await runner.start()
+        app.state.executor = executor = (
+            QueueDispatcher(db) if live.executor == "procrastinate"  # on `atig worker`s
+            else JobRunner(db, budget) if live.run_jobs else IdleExecutor(db))
+        await executor.start()
         try:
             yield
         finally:
             await app.state.events.close()
-            if runner is not None:
-                await runner.stop()
+            await executor.stop()
             db.engine.dispose()
 
     app = FastAPI(
@@ -73,7 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.db = db
-    app.state.runner = None
+    app.state.executor = IdleExecutor(db)  # until the lifespan starts the configured one
     app.state.events = EventHub(db, settings.event_poll_seconds)
     # framing, size (the bytes that arrive, counted) and the token, before a body is read
     app.add_middleware(RequestGate, max_bytes=settings.max_body_bytes,

@@ -44,7 +44,7 @@ class Settings(BaseSettings):
     worker_nice: int = Field(19, ge=0, le=19)
     #: how long a step waits in the queue for the worker that holds its job's session before
     #: any free worker takes it (and restores the job from the database first); 0: the
-    #: oldest step always goes first (``server/jobs/workers.py``, ``FETCH_SQL``)
+    #: oldest step always goes first (``server/jobs/queue.py``, ``FETCH_SQL``)
     worker_affinity_seconds: float = Field(0.25, ge=0, le=60)
     torch_threads: int = Field(1, ge=1)
 

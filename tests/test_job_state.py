@@ -11,7 +11,6 @@ import pytest
 from service_helpers import BOTH_BACKENDS
 from sqlalchemy import event
 
-from server.api.auth import Principal
 from server.db.models import Job, JobEvent, MapRow, Query
 from server.db.session import Database
 from server.jobs import queries, service, state
@@ -108,7 +107,7 @@ def test_a_cancel_racing_an_answer_neither_deadlocks_nor_loses_either(db):
     t.start()
     try:
         queries.answer(db, query_id, queries.GivenAnswer(accepted=False),
-                       Principal(admin=True), None, Settings())
+                       service.Caller(admin=True), None, Settings())
         outcome["answer"] = "ok"
     except Exception as exc:
         outcome["answer"] = repr(exc)

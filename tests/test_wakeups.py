@@ -13,8 +13,8 @@ from sqlalchemy import event
 
 from client.api import AtigClient
 from client.oracle import ScriptedOracle
+from server.jobs.queue import notice, parse_notice
 from server.jobs.wakeups import QueryWakeups
-from server.jobs.workers import notice, parse_notice
 from server.learning.dfa import load_task
 
 
@@ -93,7 +93,7 @@ def test_a_lease_that_cannot_wait_asks_the_database_even_after_an_answer(live_se
     first = client.lease(job["id"], wait=30)
     assert first is not None
     assert client.request("POST", f"/api/queries/{first.id}/release").status_code == 204
-    runner = live_server.app.state.runner
+    runner = live_server.app.state.executor
     # as if this process had stored an answer whose announcement never came
     runner.loop.call_soon_threadsafe(runner.wakeups.answered, job["id"], 10**9)
     again = client.lease(job["id"], wait=0)

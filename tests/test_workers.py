@@ -245,7 +245,7 @@ def test_a_released_lock_wakes_idle_workers(postgres_url):
     import psycopg
 
     from server.db.session import Database
-    from server.jobs.workers import QUEUE, TASK, ensure_queue_schema, libpq_url
+    from server.jobs.queue import QUEUE, TASK, ensure_queue_schema, libpq_url
 
     db = Database(postgres_url)
     db.migrate()
@@ -284,7 +284,7 @@ def test_a_free_worker_takes_a_step_of_a_job_whose_session_it_holds_first(postgr
     from server.db.models import MapRow
     from server.db.session import Database
     from server.jobs import service
-    from server.jobs.workers import QUEUE, TASK, ensure_queue_schema, libpq_url, make_queue
+    from server.jobs.queue import QUEUE, TASK, ensure_queue_schema, libpq_url, make_queue
     from server.learning.mapgen import generate_map
 
     db = Database(postgres_url)

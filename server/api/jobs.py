@@ -16,7 +16,6 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from starlette.concurrency import run_in_threadpool
 
 from ..db.models import EvaluationRow, HypothesisRow
-from ..db.session import Database
 from ..jobs import evaluations, service
 from ..jobs.evaluations import Generated
 from ..jobs.service import JobView
@@ -24,8 +23,8 @@ from ..learning.describe import describe
 from ..learning.dfa import DFA
 from ..learning.svg import dfa_svg
 from ..settings import Settings
-from .auth import digest, new_token
-from .deps import MAX_DB_INT, CallerDep, DbDep, IdPath, RunnerDep, SettingsDep
+from .auth import AdminDep, CallerDep, JobCallerDep, digest, new_token
+from .deps import MAX_DB_INT, DbDep, ExecutorDep, IdPath, SettingsDep
 from .schemas import (
     ERRORS,
     ERRORS_AS_JSON,
@@ -77,14 +76,12 @@ def _issue_token(job_id: str) -> tuple[str, str]:
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=JobCreated,
              summary="Start a job; the response carries its demonstrator token")
-def create_job(body: JobCreate, request: Request, who: CallerDep, db: DbDep,
-               runner: RunnerDep, settings: SettingsDep) -> JobCreated:
-    who.require_admin()
+def create_job(body: JobCreate, request: Request, who: AdminDep, db: DbDep,
+               executor: ExecutorDep, settings: SettingsDep) -> JobCreated:
     view, token = service.create_job(db, body.map_id, body.method, body.params.model_dump(),
                                      body.demonstrations_from, _issue_token)
     out = job_out(view)
-    if runner is not None:
-        runner.submit(out.id)
+    executor.submit(out.id)
     return JobCreated(**out.model_dump(), demonstrator_token=token,
                       answer_url=f"{public_base(request, settings)}/answer/{out.id}#token={token}")
 
@@ -105,30 +102,25 @@ def public_base(request: Request, settings: Settings) -> str:
 
 
 @router.get("", response_model=list[JobOut], summary="All jobs, newest first")
-def list_jobs(who: CallerDep, db: DbDep) -> list[JobOut]:
-    who.require_admin()
+def list_jobs(who: AdminDep, db: DbDep) -> list[JobOut]:
     return [job_out(v) for v in service.list_jobs(db)]
 
 
 @router.get("/{job_id}", response_model=JobOut, summary="A job's status and history")
-def read_job(job_id: IdPath, who: CallerDep, db: DbDep) -> JobOut:
-    who.require_job(job_id)
+def read_job(job_id: IdPath, who: JobCallerDep, db: DbDep) -> JobOut:
     return job_out(service.read_job(db, job_id))
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut, summary="Cancel a job at any phase")
-def cancel(job_id: IdPath, who: CallerDep, db: DbDep, runner: RunnerDep) -> JobOut:
-    who.require_admin()
+def cancel(job_id: IdPath, who: AdminDep, db: DbDep, executor: ExecutorDep) -> JobOut:
     service.cancel(db, job_id)
-    if runner is not None:
-        runner.notify_cancel(job_id)
+    executor.notify_cancel(job_id)
     return job_out(service.read_job(db, job_id))
 
 
 @router.get("/{job_id}/queries", response_model=list[QueryOut], summary="A job's queries")
-def list_queries(job_id: IdPath, who: CallerDep, db: DbDep,
+def list_queries(job_id: IdPath, who: JobCallerDep, db: DbDep,
                  status_: str | None = Query(None, alias="status")) -> list[QueryOut]:
-    who.require_job(job_id)
     return [QueryOut(id=q.id, kind=q.kind, word=q.word, status=q.status, purpose=q.purpose,
                      demonstrations_wanted=q.demonstrations_wanted,
                      lease_holder=q.lease_holder, lease_expires_at=q.lease_expires_at,
@@ -138,16 +130,15 @@ def list_queries(job_id: IdPath, who: CallerDep, db: DbDep,
 
 @router.get("/{job_id}/demonstrations", response_model=list[DemonstrationOut],
             summary="Every demonstration the job received")
-def list_demonstrations(job_id: IdPath, who: CallerDep, db: DbDep) -> list[DemonstrationOut]:
-    who.require_job(job_id)
+def list_demonstrations(job_id: IdPath, who: JobCallerDep,
+                        db: DbDep) -> list[DemonstrationOut]:
     return [DemonstrationOut(id=d.id, start=[d.start_row, d.start_col], actions=d.actions,
                              word=d.word) for d in service.demonstrations_of(db, job_id)]
 
 
 @router.get("/{job_id}/hypotheses", response_model=list[HypothesisOut],
             summary="Every hypothesis DFA, by iteration (task-file JSON)")
-def list_hypotheses(job_id: IdPath, who: CallerDep, db: DbDep) -> list[HypothesisOut]:
-    who.require_job(job_id)
+def list_hypotheses(job_id: IdPath, who: JobCallerDep, db: DbDep) -> list[HypothesisOut]:
     return [_hypothesis_out(h) for h in service.hypotheses_of(db, job_id)]
 
 
@@ -169,11 +160,10 @@ def _description(dfa_json: dict) -> DescriptionOut | None:
             response_class=Response,
             responses={200: {"content": {"image/svg+xml": {}}}, **ERRORS_AS_JSON})
 def hypothesis_svg(job_id: IdPath, iteration: Annotated[int, Path(ge=0, le=MAX_DB_INT)],
-                   who: CallerDep, db: DbDep,
+                   who: JobCallerDep, db: DbDep,
                    direction: Literal["LR", "TB"] = Query(
                        "LR", description="left to right, or top to bottom (narrow screens)"),
                    ) -> Response:
-    who.require_job(job_id)
     dfa = service.hypothesis(db, job_id, iteration)
     # laid out by Graphviz where it is installed (outside the database session: it may take
     # a moment), else by the built-in layout
@@ -181,17 +171,12 @@ def hypothesis_svg(job_id: IdPath, iteration: Annotated[int, Path(ge=0, le=MAX_D
 
 
 @router.get("/{job_id}/model", summary="The trained reward network and its DFA")
-def read_model(job_id: IdPath, who: CallerDep, db: DbDep) -> dict:
-    who.require_job(job_id)
+def read_model(job_id: IdPath, who: JobCallerDep, db: DbDep) -> dict:
     return service.model_export(db, job_id)
 
 
 #: how often a POST of an evaluation looks at it while it waits
 EVALUATION_POLL_SECONDS = 0.2
-#: evaluations run here when this process has no runner (held, so they are not collected)
-_unrun: set[asyncio.Task] = set()
-
-
 def evaluation_out(row: EvaluationRow) -> EvaluationOut:
     return EvaluationOut(id=row.id, job_id=row.job_id, status=row.status, request=row.request,
                          judged_by=row.judged_by, results=row.results, mean=row.mean,
@@ -214,24 +199,18 @@ def evaluation_path(job_id: str, evaluation_id: str) -> str:
                          "`pending` and a `Location` to poll "
                          "(`GET /api/jobs/{job_id}/evaluations/{evaluation_id}`).")
 async def evaluate(job_id: IdPath, body: EvaluationIn, request: Request, response: Response,
-                   who: CallerDep, db: DbDep, runner: RunnerDep,
+                   who: AdminDep, db: DbDep, executor: ExecutorDep,
                    wait: float = Query(60.0, ge=0.0, le=300.0,
                                        description="seconds to wait for the result"),
                    ) -> EvaluationOut:
-    who.require_admin()
     g = body.generate
     generated = None if g is None else Generated(g.height, g.width, g.seed, body.count)
     evaluation_id = await run_in_threadpool(evaluations.request_evaluation, db, job_id,
                                             body.maps, generated, body.rollouts)
-    if runner is not None:
-        try:
-            await run_in_threadpool(runner.submit_evaluation, evaluation_id)
-        except Exception:  # stored pending: a worker's sweep enqueues it after all
-            log.exception("could not enqueue evaluation %s", evaluation_id)
-    else:  # nothing runs job work in this process: run it here, so it never stays pending
-        task = asyncio.create_task(_run_here(db, evaluation_id))
-        _unrun.add(task)
-        task.add_done_callback(_unrun.discard)
+    try:
+        await run_in_threadpool(executor.submit_evaluation, evaluation_id)
+    except Exception:  # stored pending: a worker's sweep enqueues it after all
+        log.exception("could not enqueue evaluation %s", evaluation_id)
     loop = asyncio.get_running_loop()
     deadline = loop.time() + wait
     while True:
@@ -247,29 +226,20 @@ async def evaluate(job_id: IdPath, body: EvaluationIn, request: Request, respons
     return evaluation_out(row)
 
 
-async def _run_here(db: Database, evaluation_id: str) -> None:
-    try:
-        await run_in_threadpool(evaluations.run_evaluation, db, evaluation_id)
-    except Exception:  # the database, most likely; the row says pending
-        log.exception("evaluation %s could not be run", evaluation_id)
-
-
 @router.get("/{job_id}/evaluations", response_model=list[EvaluationOut],
             summary="The job's evaluations, newest first")
-def list_evaluations(job_id: IdPath, who: CallerDep, db: DbDep) -> list[EvaluationOut]:
-    who.require_admin()
+def list_evaluations(job_id: IdPath, who: AdminDep, db: DbDep) -> list[EvaluationOut]:
     return [evaluation_out(r) for r in evaluations.list_evaluations(db, job_id)]
 
 
 @router.get("/{job_id}/evaluations/{evaluation_id}", response_model=EvaluationOut,
             summary="One evaluation (poll it while it is pending)")
-def read_evaluation(job_id: IdPath, evaluation_id: IdPath, who: CallerDep,
+def read_evaluation(job_id: IdPath, evaluation_id: IdPath, who: AdminDep,
                     db: DbDep) -> EvaluationOut:
-    who.require_admin()
     return evaluation_out(evaluations.read_evaluation(db, job_id, evaluation_id))
 
 
-async def _events_from(job_id: IdPath, request: Request, who: CallerDep, db: DbDep,
+async def _events_from(job_id: IdPath, request: Request, who: JobCallerDep, db: DbDep,
                        settings: SettingsDep,
                        last_event_id: str = Header(
                            "", alias="Last-Event-ID", json_schema_extra={"pattern": EVENT_ID},
@@ -281,7 +251,6 @@ async def _events_from(job_id: IdPath, request: Request, who: CallerDep, db: DbD
     """Checks made before the stream starts (so they can still answer 4xx), and one of the
     token's stream slots, held until the stream ends (taken first: a token over its quota
     costs no database work)."""
-    who.require_job(job_id)
     start = after
     if last_event_id.strip():  # empty: no id yet
         if not re.fullmatch(EVENT_ID, last_event_id.strip()):

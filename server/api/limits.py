@@ -29,7 +29,7 @@ from fastapi import HTTPException
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from .auth import PRINCIPAL_SCOPE_KEY, Principal, digest
+from .auth import PRINCIPAL_SCOPE_KEY, Caller, digest
 
 #: paths under /api that need no token
 OPEN_API_PATHS = frozenset({"/api/health"})
@@ -56,15 +56,15 @@ class RequestGate:
     """Pure ASGI middleware: framing, declared size and the bearer token, in that order.
 
     ``authenticate(token)`` (blocking; run in a worker thread) returns the token's
-    :class:`Principal` or None.
+    :class:`Caller` or None.
     """
 
     def __init__(self, app: ASGIApp, max_bytes: int,
-                 authenticate: Callable[[str], Principal | None]) -> None:
+                 authenticate: Callable[[str], Caller | None]) -> None:
         self.app = app
         self.max_bytes = max_bytes
         self.authenticate = authenticate
-        self._known: dict[str, Principal] = {}
+        self._known: dict[str, Caller] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -116,7 +116,7 @@ class RequestGate:
 
         await self.app(scope, counted, send)
 
-    async def _principal(self, authorization: bytes | None) -> Principal | None:
+    async def _principal(self, authorization: bytes | None) -> Caller | None:
         if authorization is None:
             return None
         scheme, _, token = authorization.decode("latin-1").partition(" ")

@@ -6,12 +6,13 @@ import numpy as np
 from fastapi import APIRouter, status
 from sqlalchemy import select
 
-from ..db.models import Job, MapRow
-from ..errors import Forbidden, Invalid
+from ..db.models import MapRow
+from ..errors import Invalid
 from ..jobs.service import get_map, world_of
 from ..learning.mapgen import GenerationError, generate_map
 from ..learning.world import OBJECTS, REGION_NAMES, GridMap
-from .deps import CallerDep, DbDep, IdPath
+from .auth import AdminDep, MapReaderDep
+from .deps import DbDep, IdPath
 from .schemas import ERRORS, MapCreate, MapOut
 
 router = APIRouter(prefix="/api/maps", tags=["maps"], responses=ERRORS)
@@ -27,8 +28,7 @@ def map_out(m: MapRow) -> MapOut:
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=MapOut,
              summary="Generate a map from a seed, or upload a grid")
-def create_map(body: MapCreate, who: CallerDep, db: DbDep) -> MapOut:
-    who.require_admin()
+def create_map(body: MapCreate, who: AdminDep, db: DbDep) -> MapOut:
     if body.generate is not None:
         g = body.generate
         try:
@@ -48,17 +48,12 @@ def create_map(body: MapCreate, who: CallerDep, db: DbDep) -> MapOut:
 
 
 @router.get("", response_model=list[MapOut], summary="All maps")
-def list_maps(who: CallerDep, db: DbDep) -> list[MapOut]:
-    who.require_admin()
+def list_maps(who: AdminDep, db: DbDep) -> list[MapOut]:
     with db.session() as s:
         return [map_out(m) for m in s.scalars(select(MapRow).order_by(MapRow.created_at))]
 
 
 @router.get("/{map_id}", response_model=MapOut, summary="One map with its region labels")
-def read_map(map_id: IdPath, who: CallerDep, db: DbDep) -> MapOut:
+def read_map(map_id: IdPath, who: MapReaderDep, db: DbDep) -> MapOut:
     with db.session() as s:
-        if not who.admin:
-            job = s.get(Job, who.job_id)
-            if job is None or job.map_id != map_id:
-                raise Forbidden("this token is for another job")
         return map_out(get_map(s, map_id))

@@ -12,8 +12,8 @@ from starlette.concurrency import run_in_threadpool
 from ..errors import Invalid
 from ..jobs import queries
 from ..jobs.queries import GivenAnswer, GivenDemonstration
-from .auth import PRINCIPAL_SCOPE_KEY, Principal, authenticate
-from .deps import CallerDep, DbDep, IdPath, RunnerDep, SettingsDep
+from .auth import CallerDep, JobCallerDep, header_or_body_caller
+from .deps import DbDep, ExecutorDep, IdPath, SettingsDep
 from .schemas import ERRORS, AnswerIn, AnswerOut, ErrorOut, LeaseOut
 
 router = APIRouter(prefix="/api", tags=["queries"], responses=ERRORS)
@@ -29,16 +29,14 @@ def lease_out(q: queries.LeasedQuery) -> LeaseOut:
 @router.post("/jobs/{job_id}/queries/lease", response_model=LeaseOut,
              responses={204: {"description": "no open query (after waiting up to `wait` s)"}},
              summary="Lease the next open query of a job (long-poll up to `wait` seconds)")
-async def lease(job_id: IdPath, request: Request, who: CallerDep, db: DbDep,
-                settings: SettingsDep, runner: RunnerDep,
+async def lease(job_id: IdPath, request: Request, who: JobCallerDep, db: DbDep,
+                settings: SettingsDep, executor: ExecutorDep,
                 wait: float = Query(0.0, ge=0.0, le=3600.0),
                 demonstrator: str | None = Query(None, min_length=1, max_length=100,
                                                  description="who leases; one open lease each"),
                 ) -> LeaseOut | Response:
-    who.require_job(job_id)
     got = await queries.lease(db, job_id, queries.holder_of(who, demonstrator), settings, wait,
-                              runner.wakeups if runner is not None else None,
-                              request.is_disconnected)
+                              executor.wakeups, request.is_disconnected)
     if got is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     return lease_out(got)
@@ -47,15 +45,15 @@ async def lease(job_id: IdPath, request: Request, who: CallerDep, db: DbDep,
 @router.post("/queries/{query_id}/answer", response_model=AnswerOut,
              summary="Answer a query (idempotent for the same answer)")
 def answer(query_id: IdPath, body: AnswerIn, who: CallerDep, db: DbDep, settings: SettingsDep,
-           runner: RunnerDep,
+           executor: ExecutorDep,
            demonstrator: str | None = Query(None, min_length=1, max_length=100)) -> AnswerOut:
     given = GivenAnswer(accepted=body.accepted, completed_at=body.completed_at,
                         demonstrations=[GivenDemonstration(d.start, d.actions)
                                         for d in body.demonstrations],
                         confirmed=body.confirmed)
     taken = queries.answer(db, query_id, given, who, demonstrator, settings)
-    if taken.new and runner is not None:
-        runner.notify_answer(taken.job_id, taken.answer_id)
+    if taken.new:
+        executor.notify_answer(taken.job_id, taken.answer_id)
     return AnswerOut(query_id=taken.query_id, accepted=taken.accepted,
                      completed_at=taken.completed_at, demonstrations=taken.demonstrations,
                      status="answered")
@@ -135,27 +133,6 @@ def _release_fields(raw: bytes, content_type: str) -> dict[str, str]:
 async def release(query_id: IdPath, request: Request, db: DbDep) -> Response:
     raw = await request.body()
     fields = _release_fields(raw, request.headers.get("content-type", ""))
-    body_token = fields.get("token")
-    header = request.headers.get("authorization")
-    if header is not None:
-        scheme, _, given = header.partition(" ")
-        given = given.strip()
-        if body_token is not None and body_token != given:
-            raise HTTPException(status.HTTP_401_UNAUTHORIZED,
-                                "the body's token is not the bearer token",
-                                headers={"WWW-Authenticate": "Bearer"})
-        found = request.scope.get(PRINCIPAL_SCOPE_KEY)
-        who = found if isinstance(found, Principal) else None
-        if who is None and scheme.lower() == "bearer" and given:
-            who = await run_in_threadpool(authenticate, db, given)
-    elif body_token is not None:
-        who = await run_in_threadpool(authenticate, db, body_token)
-    else:
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED,
-                            "missing token (an Authorization header, or `token` in the body)",
-                            headers={"WWW-Authenticate": "Bearer"})
-    if who is None:
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown token",
-                            headers={"WWW-Authenticate": "Bearer"})
+    who = await header_or_body_caller(request, db, fields.get("token"))
     await run_in_threadpool(queries.release, db, query_id, who, fields.get("demonstrator"))
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -3,7 +3,7 @@
 The web tier stores what was asked (:func:`request_evaluation`, which checks in the request
 everything that can fail cheaply) and hands the id to the executor; whatever runs job work —
 the in-process runner (:mod:`server.jobs.runner`) or a Procrastinate worker
-(:mod:`server.jobs.workers`) — computes it (:func:`run_evaluation`: soft value iteration
+(:mod:`server.jobs.worker`) — computes it (:func:`run_evaluation`: soft value iteration
 and rollouts on every map, seconds of CPU each on a large one) and stores the outcome. The
 web tier only reads the stored row (:func:`read_evaluation`), so it never plans or rolls out.
 """

@@ -16,7 +16,7 @@ import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field, fields
 from functools import partial
-from typing import Any, Protocol
+from typing import Any
 
 import anyio.to_thread
 from sqlalchemy import (
@@ -39,12 +39,12 @@ from sqlalchemy.orm import Session
 from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEvent, utcnow
 from ..db.models import Query as QueryRow
 from ..db.session import Database
-from ..errors import Conflict, Forbidden, Invalid, NotFound
+from ..errors import Conflict, Invalid, NotFound
 from ..learning.atig import accepts_permanently
 from ..learning.dfa import DFA
 from ..learning.world import GridMap, Replay, ReplayError, check_demonstration
 from ..settings import Settings
-from .service import world_for
+from .service import Caller, authorize, world_for
 from .state import UNFINISHED
 from .wakeups import QueryWakeups
 
@@ -52,29 +52,11 @@ from .wakeups import QueryWakeups
 MORE_DEMONSTRATIONS = 10
 
 
-class Caller(Protocol):
-    """Who acts: the admin, or a job's demonstrator token (``server.api.auth.Principal``)."""
-
-    @property
-    def admin(self) -> bool: ...
-
-    @property
-    def job_id(self) -> str | None: ...
-
-    @property
-    def name(self) -> str: ...
-
-
-def _require_job(who: Caller, job_id: str) -> None:
-    if not who.admin and who.job_id != job_id:
-        raise Forbidden("this token is for another job")
-
-
 def _get_query(s: Session, query_id: str, who: Caller) -> QueryRow:
     q = s.get(QueryRow, query_id)
     if q is None:
         raise NotFound(f"no query {query_id!r}")
-    _require_job(who, q.job_id)
+    authorize(who, q.job_id)
     return q
 
 
@@ -335,7 +317,7 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
         if found is None:
             raise NotFound(f"no query {query_id!r}")
         q = _Answering(*found)
-        _require_job(who, q.job_id)
+        authorize(who, q.job_id)
         if q.status == "answered":
             return _answered_before(c, q, d, n)
         if q.status == "obsolete" or q.job_status not in UNFINISHED:

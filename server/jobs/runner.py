@@ -5,7 +5,7 @@ until an answer (or a cancel) for that job arrives — no thread is held while a
 thinks. Training runs one job at a time, so requests stay fast. Everything is re-read from the
 database when the process (re)starts, so a server killed at any moment picks every unfinished
 job up where it was (:mod:`server.jobs.steps`). With PostgreSQL and several processes, use
-the Procrastinate workers instead (:mod:`server.jobs.workers`).
+the Procrastinate workers instead (:mod:`server.jobs.worker`).
 
 Evaluations (:mod:`server.jobs.evaluations`) are heavy CPU too: one task runs them one at a
 time, in a thread, under the same training lock, so a request never waits behind one; those
@@ -25,6 +25,7 @@ from ..db.models import Job
 from ..db.session import Database
 from .budget import StepBudget, StepGuard
 from .evaluations import pending_evaluations, run_evaluation
+from .executor import on_loop
 from .state import UNFINISHED
 from .steps import JobSteps, Outcome
 from .wakeups import QueryWakeups
@@ -37,9 +38,7 @@ RECHECK_SECONDS = 30.0
 
 
 class JobRunner:
-    """Runs job steps in this process; the web tier tells it what happened through
-    :meth:`submit`, :meth:`notify_answer`, :meth:`notify_cancel` and
-    :meth:`submit_evaluation`, and long polls wait on :attr:`wakeups`."""
+    """The :class:`~server.jobs.executor.Executor` that runs job steps in this process."""
 
     def __init__(self, db: Database, budget: StepBudget = UNBOUNDED) -> None:
         self.db = db
@@ -47,7 +46,8 @@ class JobRunner:
         #: one heavy CPU task at a time: a training run or an evaluation
         self.training = threading.Lock()
         self.steps = JobSteps(db, self.guard, training_slot=lambda: self.training,
-                              on_queries_changed=self._queries_changed_threadsafe)
+                              on_queries_changed=lambda job_id, acted_on: on_loop(
+                                  self.loop, self.wakeups.changed, job_id, acted_on))
         self.loop: asyncio.AbstractEventLoop | None = None
         self.tasks: dict[str, asyncio.Task] = {}
         self._wake: dict[str, asyncio.Event] = {}
@@ -91,14 +91,12 @@ class JobRunner:
 
     # -- thread-safe notifications from request handlers -------------------------------------
     def submit(self, job_id: str) -> None:
-        if self.loop is not None:
-            self.loop.call_soon_threadsafe(self._spawn, job_id)
+        on_loop(self.loop, self._spawn, job_id)
 
     def notify_answer(self, job_id: str, answer_id: int | None = None) -> None:
-        if self.loop is not None:
-            if answer_id is not None:
-                self.loop.call_soon_threadsafe(self.wakeups.answered, job_id, answer_id)
-            self.loop.call_soon_threadsafe(self._wake_event(job_id).set)
+        if answer_id is not None:
+            on_loop(self.loop, self.wakeups.answered, job_id, answer_id)
+        on_loop(self.loop, self._wake_event(job_id).set)
 
     def notify_cancel(self, job_id: str) -> None:
         self.steps.cancel(job_id)
@@ -106,15 +104,10 @@ class JobRunner:
 
     def submit_evaluation(self, evaluation_id: str) -> None:
         """Run a stored pending evaluation (after those submitted before it)."""
-        if self.loop is not None:
-            self.loop.call_soon_threadsafe(self._queue_evaluation, evaluation_id)
+        on_loop(self.loop, self._queue_evaluation, evaluation_id)
 
     def _wake_event(self, job_id: str) -> asyncio.Event:
         return self._wake.setdefault(job_id, asyncio.Event())
-
-    def _queries_changed_threadsafe(self, job_id: str, acted_on: int | None) -> None:
-        if self.loop is not None:
-            self.loop.call_soon_threadsafe(self.wakeups.changed, job_id, acted_on)
 
     # -- the job loop -----------------------------------------------------------------------
     async def _run(self, job_id: str) -> None:

@@ -24,7 +24,7 @@ from sqlalchemy.orm import Session
 from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEvent, MapRow, ModelRow
 from ..db.models import Query as QueryRow
 from ..db.session import Database
-from ..errors import Conflict, Invalid, NotFound
+from ..errors import Conflict, Forbidden, Invalid, NotFound
 from ..learning.dfa import DFA
 from ..learning.effort import Effort
 from ..learning.training import TrainingState
@@ -92,6 +92,36 @@ def require_job(db: Database, job_id: str) -> None:
     """NotFound unless the job exists."""
     with db.session() as s:
         get_job(s, job_id)
+
+
+# -- who may act on what ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class Caller:
+    """Who acts: the admin, or a job's demonstrator token (what ``server.api.auth`` finds)."""
+
+    admin: bool
+    job_id: str | None = None
+
+    @property
+    def name(self) -> str:
+        return "admin" if self.admin else f"job:{self.job_id}"
+
+
+ANOTHER_JOB = "this token is for another job"
+
+
+def authorize(who: Caller, job_id: str) -> None:
+    """Forbidden unless ``who`` may act on the job: the admin, or the job's own token."""
+    if not who.admin and who.job_id != job_id:
+        raise Forbidden(ANOTHER_JOB)
+
+
+def authorize_map(db: Database, who: Caller, map_id: str) -> None:
+    """Forbidden unless ``who`` is the admin or the token of a job on the map."""
+    if not who.admin:
+        with db.session() as s:
+            if s.scalar(select(Job.map_id).where(Job.id == who.job_id)) != map_id:
+                raise Forbidden(ANOTHER_JOB)
 
 
 # -- jobs ------------------------------------------------------------------------------------
