@@ -1,7 +1,7 @@
 """The worker process (``atig worker``): takes job steps and evaluations from the queue
 (:mod:`server.jobs.queue`), on any number of machines.
 
-Its maintenance loop (every ``worker_sweep_seconds``) keeps that honest without a person:
+Its maintenance loop (every ``worker_sweep_seconds``) keeps the queue honest without a person:
 steps of workers whose heartbeat stopped (a SIGKILL, a lost machine) go back to the queue and
 another worker takes them — the step restores the job from what is stored, and training
 resumes from its last checkpoint; a job with work to do and no step queued or running (its
@@ -162,7 +162,7 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
     announce = Announcer(db.url)
     steps = JobSteps(db, StepGuard(budget), on_queries_changed=announce)
     app = queue.make_queue(db.url, sync=False, held=steps.held,
-                     patience=settings.worker_affinity_seconds)
+                           patience=settings.worker_affinity_seconds)
     name = name or f"{socket.gethostname()}-{os.getpid()}"
 
     async def main() -> None:
