@@ -1,0 +1,109 @@
+"""One job step after an answer, through the service functions on a real database and without
+a server: the step takes the stored answer, stores the next question, and only then does the
+lease hand that question out; a step with nothing new changes nothing; a process that never
+saw the job takes the same step from what is stored."""
+
+from __future__ import annotations
+
+import pytest
+from service_helpers import BOTH_BACKENDS
+
+from server.api.auth import Principal
+from server.db.models import MapRow
+from server.db.session import Database
+from server.jobs import queries, service
+from server.jobs.budget import StepGuard
+from server.jobs.runner import UNBOUNDED
+from server.jobs.steps import JobSteps, Outcome
+from server.learning.demonstrator import ScriptedDemonstrator
+from server.learning.dfa import load_task
+from server.learning.mapgen import generate_map
+from server.learning.world import ACTIONS, GridMap
+from server.settings import Settings
+
+
+@pytest.fixture
+def db(new_database):
+    database = Database(new_database())
+    database.migrate()
+    yield database
+    database.engine.dispose()
+
+
+@pytest.fixture
+def steps(db):
+    made: list[JobSteps] = []
+
+    def make() -> JobSteps:
+        made.append(JobSteps(db, StepGuard(UNBOUNDED)))
+        return made[-1]
+
+    yield make
+    for s in made:
+        s.guard.stop()
+
+
+def stored_job(db: Database) -> tuple[str, GridMap]:
+    world = generate_map(10, 10, 1)
+    with db.session() as s:
+        m = MapRow(height=10, width=10, grid=world.grid.tolist(), slip=0.0, seed=1)
+        s.add(m)
+        s.flush()
+        map_id = m.id
+    view, _ = service.create_job(db, map_id, "atig-dirl", {"seed": 0}, None, lambda j: ("t", "h"))
+    return view.job.id, world
+
+
+def open_queries(db: Database, job_id: str) -> list[tuple[str, list[int] | None]]:
+    return [(q.kind, q.word) for q, _ in service.queries_of(db, job_id, status="open")]
+
+
+def gated_lease(db: Database, job_id: str) -> queries.LeasedQuery | None:
+    """The lease as the in-process executor's demonstrators get it: none while an answer
+    waits for the step that acts on it."""
+    return queries.lease_once(db, job_id, "job/tab", 60.0, gated=True).query
+
+
+def demonstrate(db: Database, job_id: str, world: GridMap) -> queries.AnswerTaken:
+    """Answer the job's free demonstration query with a demonstration of task1."""
+    q = gated_lease(db, job_id)
+    assert q is not None and q.kind == "demonstrate"
+    demos = ScriptedDemonstrator(world, load_task("task1")).demonstrate(1, key=q.seq,
+                                                                         start=q.start)
+    body = queries.GivenAnswer(accepted=True, demonstrations=[
+        queries.GivenDemonstration(list(d.start), [ACTIONS[a] for a in d.actions]) for d in demos])
+    return queries.answer(db, q.id, body, Principal(admin=False, job_id=job_id), "tab",
+                          Settings())
+
+
+@BOTH_BACKENDS
+def test_a_step_after_an_answer_takes_it_and_asks_the_next_question(db, steps):
+    job_id, world = stored_job(db)
+    runner = steps()
+    assert runner.advance(job_id) is Outcome.WAITING
+    assert open_queries(db, job_id) == [("demonstrate", None)]
+    taken = demonstrate(db, job_id, world)
+    assert gated_lease(db, job_id) is None  # the answer is not acted on yet
+
+    assert runner.advance(job_id) is Outcome.WAITING
+    view = service.read_job(db, job_id)
+    assert (view.job.status, view.job.answers_seen) == ("waiting", taken.answer_id)
+    assert open_queries(db, job_id) == [("membership", [])]  # L*'s first question
+    assert (view.questions_asked, view.questions_answered) == (2, 1)
+    assert len(service.demonstrations_of(db, job_id)) == 1
+    leased = gated_lease(db, job_id)
+    assert leased is not None and (leased.kind, leased.word) == ("membership", [])
+
+    assert runner.advance(job_id) is Outcome.WAITING  # nothing new: nothing changes
+    assert open_queries(db, job_id) == [("membership", [])]
+    assert service.read_job(db, job_id).questions_asked == 2
+
+
+@BOTH_BACKENDS
+def test_a_process_that_never_saw_the_job_takes_the_same_step(db, steps):
+    job_id, world = stored_job(db)
+    assert steps().advance(job_id) is Outcome.WAITING
+    taken = demonstrate(db, job_id, world)
+    assert steps().advance(job_id) is Outcome.WAITING  # restored from the database
+    assert service.read_job(db, job_id).job.answers_seen == taken.answer_id
+    assert open_queries(db, job_id) == [("membership", [])]
