@@ -23,7 +23,10 @@ if [ -f docker-compose.yml ]; then
 fi
 pytest=(.venv/bin/python -m pytest -q)
 if [ "$fast" = 1 ]; then
-  exec "${pytest[@]}" -m "not slow and not browser and not postgres" "$@"
+  # the two files it leaves out whole are not even collected: building the schema's cases
+  # and importing the browser take ~10 s of the lane's CPU
+  exec "${pytest[@]}" -m "not slow and not browser and not postgres" \
+    --ignore=tests/test_schema.py --ignore=tests/test_web.py "$@"
 fi
 pytest+=("$@")
 if command -v pg_virtualenv >/dev/null 2>&1 && [ -x /usr/lib/postgresql/15/bin/postgres ]; then

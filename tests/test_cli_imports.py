@@ -57,13 +57,13 @@ def test_help_imports_no_heavy_module(args, tmp_path) -> None:
     assert mods == []
 
 
-def test_the_harness_sees_torch_when_it_is_imported(tmp_path) -> None:
+def test_the_harness_sees_a_heavy_module_when_one_is_imported(tmp_path) -> None:
     """The check above would pass vacuously if the report missed imports: it doesn't."""
     report = tmp_path / "modules.json"
-    code = _RUN.replace("from client.cli import main", "import torch\nfrom client.cli import main")
+    code = _RUN.replace("from client.cli import main", "import sqlalchemy\nfrom client.cli import main")
     proc = subprocess.Popen([sys.executable, "-c", code, str(report), "--help"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    assert "torch" in heavy_modules(proc, report)
+    assert "sqlalchemy" in heavy_modules(proc, report)
 
 
 def test_jobs_and_oracle_against_a_live_server_import_no_heavy_module(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -56,6 +57,7 @@ def test_a_cached_judge_asks_each_word_once():
     assert asked == [(0,), (1,), (1, 1), (2,)]
 
 
+@pytest.mark.slow
 def test_policy_on_a_trained_state_is_the_trained_policy():
     """What the conjecture check needs: the policy from the stored state alone, exactly."""
     torch.set_num_threads(1)

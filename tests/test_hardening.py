@@ -34,6 +34,9 @@ from sqlalchemy import create_engine, text
 from server.learning.planner import plan
 from server.learning.world import ACTIONS, GridMap
 
+#: each test runs `atig serve` processes (one shared by the quick ones) or trains
+pytestmark = pytest.mark.slow
+
 WEB = Path(__file__).resolve().parents[1] / "web"
 TABLES = ("maps", "jobs", "queries", "answers", "demonstrations", "hypotheses", "models")
 FINISHED = ("succeeded", "failed", "cancelled")
@@ -204,7 +207,6 @@ def test_free_demonstrations_are_bounded_in_subgoals_and_actions(shared):
     assert admin.job(job["id"])["status"] == "waiting"
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("budget", ["time", "memory"])
 def test_a_step_past_its_budget_fails_the_job_cleanly_and_the_server_keeps_serving(serve, budget):
     env = {**LONG_WORDS, **({"ATIG_STEP_TIME_BUDGET_S": "2"} if budget == "time" else
@@ -232,7 +234,6 @@ def test_a_step_past_its_budget_fails_the_job_cleanly_and_the_server_keeps_servi
 
 
 # -- 3. the empty word ----------------------------------------------------------------------
-@pytest.mark.slow
 def test_empty_words_are_refused_or_confirmed_and_an_empty_task_does_not_crash(serve):
     srv = serve()
     admin, demo, job, lease, world = free_query(srv, seed=2)
@@ -277,7 +278,6 @@ def test_empty_words_are_refused_or_confirmed_and_an_empty_task_does_not_crash(s
     assert j["error"] is None
 
 
-@pytest.mark.slow
 def test_training_on_an_already_complete_task_does_not_crash():
     """The learning core alone: a hypothesis that accepts the empty word makes every product
     state terminal, so demonstrations have no state-action pairs; training ends at once with
@@ -301,7 +301,6 @@ def test_training_on_an_already_complete_task_does_not_crash():
 
 
 # -- 4. cancel ------------------------------------------------------------------------------
-@pytest.mark.slow
 @BOTH_BACKENDS
 def test_a_cancel_sticks_through_the_runner_and_a_restart(serve):
     srv = serve()
@@ -325,7 +324,6 @@ def test_a_cancel_sticks_through_the_runner_and_a_restart(serve):
     check()
 
 
-@pytest.mark.slow
 def test_a_cancel_interrupts_a_long_learning_step_within_a_second(serve):
     srv = serve(LONG_WORDS)
     admin, demo, job, lease, world = free_query(srv)
@@ -417,7 +415,6 @@ def test_every_405_names_the_allowed_methods(shared):
         assert must <= allowed and method not in allowed, (method, path, r.headers.get("allow"))
 
 
-@pytest.mark.slow
 def test_answer_url_comes_from_settings_never_from_the_host_header(shared, serve):
     admin = shared.client()
     m = admin.generate_map(8, 8, 5)
@@ -435,7 +432,6 @@ def test_answer_url_comes_from_settings_never_from_the_host_header(shared, serve
     assert r.json()["answer_url"].startswith("https://atig.example.org/answer/"), r.json()
 
 
-@pytest.mark.slow
 def test_job_error_shows_a_summary_not_the_exception(serve):
     srv = serve()
     _admin, demo, job, _lease, _world = free_query(srv, seed=6)
@@ -506,7 +502,6 @@ def test_pages_run_under_the_policy_in_a_real_browser(shared):
     admin.cancel(job["id"])
 
 
-@pytest.mark.slow
 def test_event_streams_are_limited_per_token(serve):
     srv = serve({"ATIG_MAX_STREAMS_PER_TOKEN": "3"})
     admin = srv.client()
@@ -547,7 +542,6 @@ def test_event_streams_are_limited_per_token(serve):
 
 
 # -- the bounded abuse run ----------------------------------------------------------------------
-@pytest.mark.slow
 def test_abuse_leaves_memory_latency_and_stored_data_alone(serve, admin_token):
     srv = serve()
     admin = srv.client()

@@ -74,6 +74,7 @@ def test_unexecutable_words_are_never_asked() -> None:
 @settings(max_examples=60, deadline=None)
 @given(n=st.integers(2, 30), seed=st.integers(0, 2**32 - 1),
        algorithm=st.sampled_from(ALGORITHMS))
+@pytest.mark.slow
 def test_random_task_like_dfas_every_shortcut(n: int, seed: int, algorithm: str) -> None:
     target = random_dfa(n, 4, np.random.default_rng(seed), absorbing_accepting=True)
     dfa, _, _ = drive(target, Knowledge(task_like=True), algorithm=algorithm)

@@ -109,9 +109,12 @@ def check_valid(gen: GeneratedMap, h: int, w: int, min_per_type: int) -> None:
     assert ours == theirs
 
 
+#: the smallest maps take the generator many tries (an 8x8 one settles for one region of
+#: each type): seconds each, so the fast lane leaves them out
+SLOW = pytest.mark.slow
 CASES = (
-    [(8, 8, s) for s in range(4)]
-    + [(9, 9, s) for s in range(6)]
+    [pytest.param(8, 8, s, marks=SLOW) for s in range(4)]
+    + [pytest.param(9, 9, s, marks=SLOW) for s in range(6)]
     + [(h, w, s) for h, w in [(12, 12), (16, 16), (31, 31), (10, 17), (20, 8), (8, 20)]
        for s in range(12)]
     + [(64, 64, s) for s in range(4)]
@@ -130,6 +133,7 @@ def test_generated_maps_are_valid(h, w, seed):
         assert map_problems(gen.world, list(gen.regions)) == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(4))
 def test_8x8_settles_for_one_region_of_each_type(seed):
     """generate_layout's documented fallback: an 8x8 map only guarantees one of each type,
@@ -142,8 +146,8 @@ def test_8x8_settles_for_one_region_of_each_type(seed):
         assert problem.startswith("only 1 region(s) of type")
 
 
-@pytest.mark.parametrize(("h", "w"), [(8, 8), (9, 9), (12, 12), (16, 16), (31, 31), (64, 64),
-                                      (10, 17), (128, 128)])
+@pytest.mark.parametrize(("h", "w"), [pytest.param(8, 8, marks=SLOW), pytest.param(9, 9, marks=SLOW),
+                                      (12, 12), (16, 16), (31, 31), (64, 64), (10, 17), (128, 128)])
 def test_deterministic_for_a_seed(h, w):
     seed = 5
     a = generate_layout(h, w, seed=seed)
@@ -153,8 +157,10 @@ def test_deterministic_for_a_seed(h, w):
     assert np.array_equal(generate_map(h, w, seed=seed).grid, a.world.grid)
 
 
-@pytest.mark.parametrize(("h", "w", "n"), [(8, 8, 4), (9, 9, 6), (12, 12, 12), (16, 16, 12),
-                                           (31, 31, 12), (10, 17, 12), (64, 64, 4)])
+@pytest.mark.parametrize(("h", "w", "n"), [pytest.param(8, 8, 4, marks=SLOW),
+                                           pytest.param(9, 9, 6, marks=SLOW),
+                                           (12, 12, 12), (16, 16, 12), (31, 31, 12),
+                                           (10, 17, 12), (64, 64, 4)])
 def test_different_across_seeds(h, w, n):
     grids = {layout(h, w, s).world.grid.tobytes() for s in range(n)}
     assert len(grids) == n
@@ -188,6 +194,7 @@ def test_out_of_range_slip_raises():
         generate_map(12, seed=0, slip=1.0)
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None)
 @given(st.integers(9, 40), st.integers(9, 40), st.integers(0, 2**63 - 1))
 def test_random_sizes_and_seeds(h, w, seed):

@@ -288,6 +288,7 @@ def test_over_http_a_noisy_oracle_a_job_with_default_params_and_its_effort(live_
 WEAK = AtigParams(training=TrainingParams(max_steps=6, min_steps=6, learning_rate=2e-3), seed=0)
 
 
+@pytest.mark.slow
 def test_a_failing_policy_asks_for_demonstrations_from_where_it_fails_and_retrains(world):
     task = load_task("task3")
     d = ScriptedDemonstrator(world, task, seed=1)
@@ -311,6 +312,7 @@ def test_a_failing_policy_asks_for_demonstrations_from_where_it_fails_and_retrai
     assert len(session.agreements) == WEAK.max_free_demonstrations - 1
 
 
+@pytest.mark.slow
 def test_no_more_demonstrations_once_the_policy_already_does_what_they_show(world):
     task = load_task("task3")
     params = replace(WEAK, demonstration_agreement=0.0)  # any agreement counts as "nothing new"

@@ -415,6 +415,7 @@ def test_fast_planner_agrees_with_the_reference_bfs(problem):
         assert_realises(world, seeded, word, start)
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_fast_planner_agrees_on_every_start_of_a_generated_map(seed):
@@ -455,6 +456,7 @@ def test_component_graph_cases():
         assert (r is None) == (o is None) and (r is None or len(r[1]) == len(o[1])), word
 
 
+@pytest.mark.slow
 def test_the_structure_is_per_map_contents_and_evictions_change_no_answer():
     from server.learning import planner as planner_module
 

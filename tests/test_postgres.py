@@ -89,12 +89,14 @@ def probes() -> dict[str | None, subprocess.CompletedProcess]:
     return done
 
 
+@pytest.mark.slow
 def test_without_postgresql_the_tests_skip_and_say_why(probes):
     r = probes[None]
     assert r.returncode == 0, r.stdout[-2000:]
     assert "1 skipped" in r.stdout and "PGHOST is not set" in r.stdout, r.stdout[-2000:]
 
 
+@pytest.mark.slow
 def test_with_atig_require_postgres_a_missing_server_fails_them(probes):
     r = probes["1"]
     assert r.returncode == 1, r.stdout[-2000:]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import negative_data_rejection, positive_data_acceptance
@@ -21,6 +22,9 @@ from server.app import create_app
 from server.db.models import Job, JobEvent, MapRow, Query
 from server.learning.mapgen import generate_map
 from server.settings import Settings
+
+#: every operation fuzzed, twice per generated case (about 30 s here)
+pytestmark = pytest.mark.slow
 
 TOKEN = "schema-test-admin-token"
 _DATA = Path(tempfile.mkdtemp(prefix="atig-schema-"))
