@@ -6,9 +6,10 @@
 # against whatever the PG* variables name, or skips the PostgreSQL tests when none is set
 # (with ATIG_REQUIRE_POSTGRES=1, as CI sets it, they fail instead).
 #
-# --fast: the fast lane, the unit and service-level tests on SQLite only: the tests marked
-# slow (whole learning jobs, long server runs), browser or postgres are left out, and no
-# cluster is started. Further arguments go to pytest.
+# --fast: the fast lane, the unit and service-level tests on SQLite only (about a minute):
+# the tests marked slow (whole learning jobs, `atig serve` processes, long exhaustive
+# checks), browser or postgres are left out, and no cluster is started. Further arguments
+# go to pytest.
 set -euo pipefail
 fast=0
 if [ "${1:-}" = "--fast" ]; then
