@@ -6,9 +6,10 @@
 # against whatever the PG* variables name, or skips the PostgreSQL tests when none is set
 # (with ATIG_REQUIRE_POSTGRES=1, as CI sets it, they fail instead).
 #
-# --fast: the fast lane, the unit and service-level tests on SQLite only: the tests marked
-# slow (whole learning jobs, long server runs), browser or postgres are left out, and no
-# cluster is started. Further arguments go to pytest.
+# --fast: the fast lane, the unit and service-level tests on SQLite only (about a minute):
+# the tests marked slow (whole learning jobs, `atig serve` processes, long exhaustive
+# checks), browser or postgres are left out, and no cluster is started. Further arguments
+# go to pytest.
 set -euo pipefail
 fast=0
 if [ "${1:-}" = "--fast" ]; then
@@ -23,7 +24,10 @@ if [ -f docker-compose.yml ]; then
 fi
 pytest=(.venv/bin/python -m pytest -q)
 if [ "$fast" = 1 ]; then
-  exec "${pytest[@]}" -m "not slow and not browser and not postgres" "$@"
+  # the two files it leaves out whole are not even collected: building the schema's cases
+  # and importing the browser take ~10 s of the lane's CPU
+  exec "${pytest[@]}" -m "not slow and not browser and not postgres" \
+    --ignore=tests/test_schema.py --ignore=tests/test_web.py "$@"
 fi
 pytest+=("$@")
 if command -v pg_virtualenv >/dev/null 2>&1 && [ -x /usr/lib/postgresql/15/bin/postgres ]; then
