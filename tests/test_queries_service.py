@@ -10,12 +10,12 @@ import time
 import pytest
 from service_helpers import BOTH_BACKENDS
 
-from server.api.auth import Principal
 from server.api.errors import status_of
 from server.db.models import MapRow, Query
 from server.db.session import Database
 from server.errors import Conflict
 from server.jobs import queries, service
+from server.jobs.service import Caller
 from server.learning.mapgen import generate_map
 from server.settings import Settings
 
@@ -48,8 +48,8 @@ def stored_job(db: Database, words: list[list[int]]) -> tuple[str, list[str]]:
         return job_id, [q.id for q in rows]
 
 
-def demonstrator(job_id: str) -> Principal:
-    return Principal(admin=False, job_id=job_id)
+def demonstrator(job_id: str) -> Caller:
+    return Caller(admin=False, job_id=job_id)
 
 
 def lease(db: Database, job_id: str, holder: str, ttl: float = TTL) -> queries.LeaseAttempt:

@@ -8,12 +8,12 @@ from __future__ import annotations
 import pytest
 from service_helpers import BOTH_BACKENDS
 
-from server.api.auth import Principal
 from server.db.models import MapRow
 from server.db.session import Database
 from server.jobs import queries, service
 from server.jobs.budget import StepGuard
 from server.jobs.runner import UNBOUNDED
+from server.jobs.service import Caller
 from server.jobs.steps import JobSteps, Outcome
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import load_task
@@ -72,7 +72,7 @@ def demonstrate(db: Database, job_id: str, world: GridMap) -> queries.AnswerTake
                                                                          start=q.start)
     body = queries.GivenAnswer(accepted=True, demonstrations=[
         queries.GivenDemonstration(list(d.start), [ACTIONS[a] for a in d.actions]) for d in demos])
-    return queries.answer(db, q.id, body, Principal(admin=False, job_id=job_id), "tab",
+    return queries.answer(db, q.id, body, Caller(admin=False, job_id=job_id), "tab",
                           Settings())
 
 
