@@ -10,7 +10,7 @@ import torch
 from fastapi import FastAPI, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match, Mount
@@ -25,6 +25,7 @@ from .jobs.budget import StepBudget
 from .jobs.runner import JobRunner
 from .jobs.workers import QueueDispatcher
 from .settings import Settings, get_settings
+from .vocabulary import es_module
 
 log = logging.getLogger("atig")
 WEB = Path(__file__).resolve().parents[1] / "web"
@@ -118,6 +119,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.get("/api/health", tags=["meta"], summary="Liveness (no token needed)")
     async def health() -> dict[str, str]:  # on the event loop: no thread hop, nothing blocks
         return {"status": "ok"}
+
+    vocabulary_js = es_module()  # the browser's names for what the server says
+
+    @app.get("/static/vocabulary.js", include_in_schema=False)
+    def vocabulary() -> Response:  # before the static mount, which would shadow it
+        return Response(vocabulary_js, media_type="text/javascript")
 
     if (WEB / "static").is_dir():
         app.mount("/static", StaticFiles(directory=WEB / "static"), name="static")

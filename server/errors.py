@@ -1,6 +1,7 @@
 """Domain errors: what the service's rules refuse, without saying how a transport shows it.
 
-Each carries a message and, optionally, fields that say more (which demonstration, at which
+Each carries a message, optionally a ``code`` for programs to act on
+(:class:`server.vocabulary.Reason`), and fields that say more (which demonstration, at which
 step, why). ``server.api.errors`` maps each kind to its HTTP status in one place.
 """
 
@@ -8,13 +9,16 @@ from __future__ import annotations
 
 from typing import Any
 
+from .vocabulary import Reason
+
 
 class DomainError(Exception):
     """A request the rules refuse: ``message`` for people, ``fields`` for programs."""
 
-    def __init__(self, message: str, **fields: Any) -> None:
+    def __init__(self, message: str, code: Reason | None = None, **fields: Any) -> None:
         super().__init__(message)
         self.message = message
+        self.code = code
         self.fields = fields
 
     @property

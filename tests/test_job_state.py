@@ -14,12 +14,14 @@ from sqlalchemy import event
 from server.api.auth import Principal
 from server.db.models import Job, JobEvent, MapRow, Query
 from server.db.session import Database
-from server.jobs import queries, service, state
+from server.jobs import events, queries, service, state
 from server.jobs.budget import StepGuard
 from server.jobs.runner import UNBOUNDED
 from server.jobs.steps import JobSteps, Outcome
+from server.learning.effort import Effort
 from server.learning.mapgen import generate_map
 from server.settings import Settings
+from server.vocabulary import JobStatus
 
 
 def _job(db: Database) -> str:
@@ -47,14 +49,15 @@ def test_a_long_finish_reason_is_stored_whole_and_the_phase_shortened(db):
     reason = ("success ratio 0.412 is not above kappa 0.9 (no counterexample found in the "
               "conjecture check; the policy misses the task from most starts)")
     with db.session() as s:
-        assert state.end_job(s, job_id, "failed", {"reason": reason}, error=reason,
-                             phase="finished: " + reason)
+        verdict = events.Verdict(None, reason, None, Effort(), None)
+        assert state.end_job(s, job_id, events.Finished(JobStatus.FAILED, verdict=verdict))
     with db.session() as s:
         job = s.get(Job, job_id)
         finished = [e.data for e in s.query(JobEvent).filter_by(job_id=job_id, kind="finished")]
         assert job.status == "failed" and job.error == reason
         assert len(job.phase) <= state.PHASE_LENGTH and job.phase.startswith("finished: success")
-        assert finished == [{"status": "failed", "reason": reason}]
+        assert finished == [{"status": "failed", "success_ratio": None, "reason": reason,
+                             "confirmed_by": None, "effort": Effort().to_dict(), "dfa": None}]
 
 
 @BOTH_BACKENDS

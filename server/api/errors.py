@@ -25,9 +25,11 @@ def status_of(exc: DomainError) -> int:
 
 
 async def domain_error(request: Request, exc: Exception) -> JSONResponse:
-    """``{"detail": ...}`` with the error's status, like every other error of the API."""
+    """``{"detail": ...}`` with the error's status, like every other error of the API, and
+    the error's ``code`` where it has one."""
     assert isinstance(exc, DomainError)
-    return JSONResponse({"detail": exc.detail}, status_code=status_of(exc))
+    body = {"detail": exc.detail} if exc.code is None else {"detail": exc.detail, "code": exc.code}
+    return JSONResponse(body, status_code=status_of(exc))
 
 
 def install(app: FastAPI) -> None:

@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 from ..errors import Invalid
 from ..jobs import queries
 from ..jobs.queries import GivenAnswer, GivenDemonstration
+from ..vocabulary import QueryStatus
 from .auth import PRINCIPAL_SCOPE_KEY, Principal, authenticate
 from .deps import CallerDep, DbDep, IdPath, RunnerDep, SettingsDep
 from .schemas import ERRORS, AnswerIn, AnswerOut, ErrorOut, LeaseOut
@@ -58,7 +59,7 @@ def answer(query_id: IdPath, body: AnswerIn, who: CallerDep, db: DbDep, settings
         runner.notify_answer(taken.job_id, taken.answer_id)
     return AnswerOut(query_id=taken.query_id, accepted=taken.accepted,
                      completed_at=taken.completed_at, demonstrations=taken.demonstrations,
-                     status="answered")
+                     status=QueryStatus.ANSWERED)
 
 
 # -- release: a page that closes hands its question back ---------------------------------------

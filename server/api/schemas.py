@@ -6,12 +6,12 @@ import datetime as dt
 from types import UnionType
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, computed_field, model_validator
 
-from ..jobs.state import JobStatus
 from ..learning.atig import AtigParams
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
 from ..learning.training import TrainingParams
+from ..vocabulary import JobStatus, Phase, QueryKind, QueryStatus, Reason
 from .deps import ID_PATTERN
 
 ActionName = Literal["up", "down", "left", "right"]
@@ -80,9 +80,11 @@ class StrictModel(BaseModel):
 
 class ErrorOut(BaseModel):
     """Every error: ``detail`` says what was wrong (a message, a list of field errors, or for a
-    demonstration that does not replay, ``{"demonstration", "step", "reason", "message"}``)."""
+    demonstration that does not replay, ``{"demonstration", "step", "reason", "message"}``);
+    ``code``, where there is one, says why for programs to act on."""
 
     detail: Any
+    code: Reason | None = None
 
 
 ERRORS: dict[int | str, dict[str, Any]] = {
@@ -244,6 +246,12 @@ class JobOut(BaseModel):
     created_at: UTCDatetime
     updated_at: UTCDatetime
 
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def stage(self) -> Phase:
+        """The phase for programs: what the job is doing now, and the fields that go with it."""
+        return Phase.of(self.status, self.phase)
+
 
 class JobCreated(JobOut):
     demonstrator_token: str
@@ -255,7 +263,7 @@ class LeaseOut(BaseModel):
     id: str
     #: the query's number within its job (1, 2, ...), in the order the job asked
     seq: int
-    kind: Literal["membership", "demonstrate", "confirm", "alternative"]
+    kind: QueryKind
     word: list[int] | None
     #: an alternative query names the hypothesis (an id of GET /api/jobs/{id}/hypotheses)
     hypothesis_id: int | None = None
@@ -288,14 +296,14 @@ class AnswerOut(BaseModel):
     accepted: bool
     completed_at: int | None
     demonstrations: int
-    status: Literal["answered"]
+    status: Literal[QueryStatus.ANSWERED]
 
 
 class QueryOut(BaseModel):
     id: str
-    kind: str
+    kind: QueryKind
     word: list[int] | None
-    status: str
+    status: QueryStatus
     purpose: str
     demonstrations_wanted: int
     lease_holder: str | None

@@ -21,9 +21,9 @@ from starlette.concurrency import run_in_threadpool
 
 from ..db.models import Job, JobEvent
 from ..db.session import Database
-from ..jobs.state import UNFINISHED
+from ..vocabulary import UNFINISHED
 
-Event = tuple[int, str, dict[str, Any]]  # (id, kind, data)
+Event = tuple[int, str, dict[str, Any]]  # (id, kind, data): a stored ``server.jobs.events`` one
 
 PAGE = 500
 

@@ -44,8 +44,9 @@ from ..learning.atig import accepts_permanently
 from ..learning.dfa import DFA
 from ..learning.world import GridMap, Replay, ReplayError, check_demonstration
 from ..settings import Settings
+from ..vocabulary import UNFINISHED, KindSpec, QueryKind, QueryStatus, Reason
+from .events import Answered, row
 from .service import world_for
-from .state import UNFINISHED
 from .wakeups import QueryWakeups
 
 #: demonstrations an answer may carry beyond those its query wants
@@ -126,7 +127,7 @@ def _lease_statements(gated: bool) -> tuple[Update, Select]:
     job, holder, now = bindparam("b_job"), bindparam("b_holder"), bindparam("b_now")
     mine = and_(q.lease_holder == holder, q.lease_expires_at > now)
     free = or_(q.lease_expires_at.is_(None), q.lease_expires_at <= now)
-    takeable = and_(q.job_id == job, q.status == "open", or_(mine, free))
+    takeable = and_(q.job_id == job, q.status == QueryStatus.OPEN, or_(mine, free))
     runs = and_(j.id == job, j.status.in_(UNFINISHED))
     if gated:
         newest = select(func.max(a.id)).where(a.job_id == job)
@@ -140,7 +141,7 @@ def _lease_statements(gated: bool) -> tuple[Update, Select]:
              .values(lease_holder=holder, lease_expires_at=bindparam("b_expires"))
              .returning(*(q[f.name] for f in fields(LeasedQuery))))
     soonest = select(func.min(q.lease_expires_at)).where(
-        q.job_id == job, q.status == "open", q.lease_expires_at > now)
+        q.job_id == job, q.status == QueryStatus.OPEN, q.lease_expires_at > now)
     state = select(j.status, soonest.scalar_subquery()).where(j.id == job)
     return claim, state
 
@@ -216,7 +217,7 @@ def release(db: Database, query_id: str, who: Caller, demonstrator: str | None) 
     Conflict when the query is closed, someone else holds it, or it changed meanwhile."""
     with db.session() as s:
         q = _get_query(s, query_id, who)
-        if q.status != "open":
+        if q.status != QueryStatus.OPEN:
             raise Conflict(f"this query is {q.status}: there is no lease to release")
         holder, expires = q.lease_holder, q.lease_expires_at
         if holder is None or expires is None or expires <= utcnow():
@@ -229,7 +230,7 @@ def release(db: Database, query_id: str, who: Caller, demonstrator: str | None) 
             raise Conflict("another demonstrator holds this query's lease")
         # only the lease read here: one answered or re-leased meanwhile is left alone
         res = s.execute(update(QueryRow).where(
-            QueryRow.id == q.id, QueryRow.status == "open", QueryRow.lease_holder == holder,
+            QueryRow.id == q.id, QueryRow.status == QueryStatus.OPEN, QueryRow.lease_holder == holder,
             QueryRow.lease_expires_at == expires).values(lease_holder=None, lease_expires_at=None))
         if res.rowcount != 1:
             s.rollback()
@@ -307,8 +308,8 @@ def _answer_statements() -> dict[str, Executable]:
         "previous": select(a.accepted, a.completed_at, a.digest).where(a.query_id == query),
         # of two answers racing for a query one takes it; the other waits for the row, then
         # finds it taken
-        "take": update(QueryRow.__table__).where(q.id == query, q.status == "open")
-        .values(status="answered"),
+        "take": update(QueryRow.__table__).where(q.id == query, q.status == QueryStatus.OPEN)
+        .values(status=QueryStatus.ANSWERED),
         "store": insert(AnswerRow.__table__).returning(a.id),
         "demonstrations": insert(DemonstrationRow.__table__),
         # counted only while the job still runs: a job that the runner finished meanwhile
@@ -336,20 +337,20 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
             raise NotFound(f"no query {query_id!r}")
         q = _Answering(*found)
         _require_job(who, q.job_id)
-        if q.status == "answered":
+        if q.status == QueryStatus.ANSWERED:
             return _answered_before(c, q, d, n)
-        if q.status == "obsolete" or q.job_status not in UNFINISHED:
+        if q.status == QueryStatus.OBSOLETE or q.job_status not in UNFINISHED:
             raise Conflict("this query is closed: the job no longer needs it")
-        free = q.kind in ("demonstrate", "alternative")  # the demonstrator picks the word
-        word = None if free else tuple(q.word or ())
-        _check_answer(q, body, word)
+        spec = QueryKind(q.kind).spec
+        word = tuple(q.word or ()) if spec.word else None  # else the demonstrator picks it
+        _check_answer(q, spec, body, word)
         world = world_for(c, q.map_id)
         replays = [_replay(world, i, demo, word, limits)
                    for i, demo in enumerate(body.demonstrations)]
-        if q.kind == "alternative":
+        if spec.hypothesis:
             _missed_by_hypothesis(c, q, replays)
         if c.execute(_ANSWER["take"], ids).rowcount != 1:
-            if c.execute(_ANSWER["read"], ids).one().status == "answered":
+            if c.execute(_ANSWER["read"], ids).one().status == QueryStatus.ANSWERED:
                 return _answered_before(c, q, d, n)
             raise Conflict("this query is closed: the job no longer needs it")
         answer_id = c.execute(_ANSWER["store"], {
@@ -364,10 +365,8 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
                 for demo, rep in zip(body.demonstrations, replays, strict=True)])
         if c.execute(_ANSWER["count"], {"b_job": q.job_id}).rowcount != 1:
             raise Conflict("this query is closed: the job has ended")  # rolls all this back
-        c.execute(_ANSWER["event"], {
-            "job_id": q.job_id, "kind": "answer",
-            "data": {"query_id": q.id, "kind": q.kind, "word": q.word,
-                     "accepted": body.accepted, "demonstrations": n}})
+        c.execute(_ANSWER["event"], row(q.job_id, Answered(q.id, QueryKind(q.kind), q.word,
+                                                           body.accepted, n)))
     return AnswerTaken(query_id=q.id, job_id=q.job_id, accepted=body.accepted,
                        completed_at=body.completed_at, demonstrations=n, new=True,
                        answer_id=answer_id)
@@ -383,43 +382,38 @@ def _answered_before(c: Connection, q: _Answering, digest: str, n: int) -> Answe
     raise Conflict("this query was already answered differently")
 
 
-def _check_answer(q: _Answering, body: GivenAnswer, word: tuple[int, ...] | None) -> None:
+def _check_answer(q: _Answering, spec: KindSpec, body: GivenAnswer,
+                  word: tuple[int, ...] | None) -> None:
     """The answer's fields against what the query's kind takes (Invalid when they don't)."""
-    if q.kind == "alternative":
-        if body.completed_at is not None:
-            raise Invalid("completed_at does not apply to an alternative")
-        if not body.accepted and body.demonstrations:
-            raise Invalid("accepted=false says there is no other way: it takes no "
-                          "demonstrations")
-    if q.kind == "demonstrate":
-        if not body.accepted:
-            raise Invalid("a free demonstration answers accepted=true with at least "
-                          "one demonstration of the task done")
-        if body.completed_at is not None:
-            raise Invalid("completed_at does not apply to a free demonstration")
+    n = len(body.demonstrations)
     if body.completed_at is not None:
+        if word is None:
+            raise Invalid(f"completed_at counts a word's subgoals: a {q.kind} query has no word")
         if not body.accepted:
             raise Invalid("completed_at goes with accepted=true only")
-        if word is not None and not 0 <= body.completed_at <= len(word):
+        if not 0 <= body.completed_at <= len(word):
             raise Invalid(f"completed_at must be between 0 and {len(word)}, the "
                           "word's length")
-    n = len(body.demonstrations)
-    if body.accepted:
-        # the query says how many the learner needs (often none: a click is the whole
-        # answer); a demonstrator may always give more, up to a few
-        cap = max(q.demonstrations_wanted, MORE_DEMONSTRATIONS)
-        if q.demonstrations_wanted and n < 1:
-            raise Invalid(f"this query asks for {q.demonstrations_wanted} "
-                          "demonstration(s) with a yes: give at least one")
-        if n > cap:
-            raise Invalid(f"at most {cap} demonstrations per answer, got {n}")
-    elif n:
-        raise Invalid("a rejected word takes no demonstrations")
-    if word == () and body.accepted and not body.confirmed:
+    if not body.accepted:
+        if spec.no is None:
+            raise Invalid(f"a {q.kind} query answers accepted=true with at least one "
+                          "demonstration of the task done")
+        if n:
+            raise Invalid(f"accepted=false ({spec.no.lower()}) takes no demonstrations")
+        return
+    # the query says how many the learner needs (often none: a click is the whole answer);
+    # a demonstrator may always give more, up to a few
+    cap = max(q.demonstrations_wanted, MORE_DEMONSTRATIONS)
+    if (q.demonstrations_wanted or spec.demonstration_required) and n < 1:
+        raise Invalid(f"this query asks for {max(q.demonstrations_wanted, 1)} "
+                      "demonstration(s) with a yes: give at least one")
+    if n > cap:
+        raise Invalid(f"at most {cap} demonstrations per answer, got {n}")
+    if word == () and not body.confirmed:
         raise Invalid("a yes to the empty word says the task is complete before any "
                       "subgoal is visited, so every sequence completes it; if that is "
                       "what you mean, send the same answer with \"confirmed\": true",
-                      reason="confirmation needed")
+                      code=Reason.CONFIRMATION_NEEDED, reason="confirmation needed")
 
 
 def _missed_by_hypothesis(c: Connection, q: _Answering, replays: list[Replay]) -> None:
@@ -435,7 +429,8 @@ def _missed_by_hypothesis(c: Connection, q: _Answering, replays: list[Replay]) -
             raise Invalid(f"demonstration {i}: visiting {list(rep.word)} completes the task "
                           f"in hypothesis {row.iteration} too; show a way it misses, or "
                           "answer accepted=false if there is none",
-                          demonstration=i, step=-1, reason="already accepted")
+                          code=Reason.ALREADY_ACCEPTED, demonstration=i, step=-1,
+                          reason="already accepted")
 
 
 def _replay(world: GridMap, i: int, demo: GivenDemonstration, word: tuple[int, ...] | None,
@@ -443,8 +438,8 @@ def _replay(world: GridMap, i: int, demo: GivenDemonstration, word: tuple[int, .
     """Replay one demonstration within the limits; Invalid naming the step where it went
     wrong."""
     def refuse(step: int, reason: str, message: str) -> Invalid:
-        return Invalid(f"demonstration {i}: {message}", demonstration=i, step=step,
-                       reason=reason)
+        return Invalid(f"demonstration {i}: {message}", code=Reason.DEMONSTRATION_REFUSED,
+                       demonstration=i, step=step, reason=reason)
 
     most = limits.max_actions(world.height, world.width)
     if len(demo.actions) > most:

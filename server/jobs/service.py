@@ -21,7 +21,7 @@ import torch
 from sqlalchemy import Connection, Row, func, select
 from sqlalchemy.orm import Session
 
-from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, JobEvent, MapRow, ModelRow
+from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, MapRow, ModelRow
 from ..db.models import Query as QueryRow
 from ..db.session import Database
 from ..errors import Conflict, Invalid, NotFound
@@ -29,6 +29,8 @@ from ..learning.dfa import DFA
 from ..learning.effort import Effort
 from ..learning.training import TrainingState
 from ..learning.world import GridMap
+from ..vocabulary import Doing, JobStatus, Phase, QueryStatus
+from .events import Finished, Status, emit
 from .state import FINISHED, end_job, job_efforts, params_from_job
 
 #: given a new job's id: the demonstrator token to hand out, and the digest stored for it
@@ -134,8 +136,8 @@ def _views_of(s: Session, jobs: Sequence[Job]) -> list[JobView]:
     views = []
     for job in jobs:
         c = counts.get(job.id, {})
-        answered = c.get("answered", 0)
-        views.append(JobView(job=job, questions_asked=answered + c.get("open", 0),
+        answered = c.get(QueryStatus.ANSWERED, 0)
+        views.append(JobView(job=job, questions_asked=answered + c.get(QueryStatus.OPEN, 0),
                              questions_answered=answered, effort=efforts[job.id],
                              confirmed_by=confirmed_by.get(job.id) or None))
     return views
@@ -160,7 +162,7 @@ def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
         s.add(job)
         s.flush()
         token, job.token_hash = issue_token(job.id)
-        s.add(JobEvent(job_id=job.id, kind="status", data={"status": "queued", "phase": "queued"}))
+        emit(s, job.id, Status(JobStatus.QUEUED, Phase(Doing.QUEUED)))
         s.flush()
         return view_of(s, job), token
 
@@ -179,7 +181,7 @@ def read_job(db: Database, job_id: str) -> JobView:
 def cancel_job(db: Database, job_id: str) -> bool:
     """Mark a job cancelled and close its open queries; False if it had already ended."""
     with db.session() as s:
-        return end_job(s, job_id, "cancelled", {}, phase="cancelled", cancel_requested=True)
+        return end_job(s, job_id, Finished(JobStatus.CANCELLED), cancel_requested=True)
 
 
 def cancel(db: Database, job_id: str) -> None:

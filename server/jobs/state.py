@@ -7,20 +7,15 @@ Every status change is one conditional UPDATE (:func:`transition`), so a job tha
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Literal, get_args
+from typing import Any
 
 from sqlalchemy import func, select, update
 
-from ..db.models import AnswerRow, DemonstrationRow, Job, JobEvent, Query, utcnow
+from ..db.models import AnswerRow, DemonstrationRow, Job, Query, utcnow
 from ..learning.atig import AtigParams
 from ..learning.effort import Effort
-
-JobStatus = Literal["queued", "running", "waiting", "succeeded", "failed", "cancelled"]
-#: a job in one of these still has work to do (a step to run or an answer to wait for)
-UNFINISHED: tuple[JobStatus, ...] = ("queued", "running", "waiting")
-#: a job in one of these is over: it asks nothing more and nothing changes it
-FINISHED: tuple[JobStatus, ...] = tuple(s for s in get_args(JobStatus) if s not in UNFINISHED)
-
+from ..vocabulary import FINISHED, UNFINISHED, Phase, QueryStatus
+from .events import Finished, emit
 
 #: the phase column's width
 PHASE_LENGTH: int = Job.__table__.c.phase.type.length
@@ -34,8 +29,8 @@ def transition(s, job_id: str, *, returning: Any = None, **values: Any) -> Any:
     """Update the job only while it is unfinished (one conditional UPDATE, so a cancel is
     never overwritten); False if it had already ended. With ``returning`` (a column), the
     column's value after the update instead, None if it had ended."""
-    if isinstance(values.get("phase"), str):  # a phase is a short line; reasons go elsewhere
-        values["phase"] = _fit(values["phase"], PHASE_LENGTH)
+    if (phase := values.get("phase")) is not None:  # a short line; reasons go elsewhere
+        values["phase"] = _fit(phase.text if isinstance(phase, Phase) else phase, PHASE_LENGTH)
     # jobs loaded in the session keep the values they were read with (no in-place refresh)
     stmt = (update(Job).where(Job.id == job_id, Job.status.in_(UNFINISHED))
             .values(updated_at=utcnow(), **values)
@@ -47,22 +42,25 @@ def transition(s, job_id: str, *, returning: Any = None, **values: Any) -> Any:
 
 def close_open_queries(s, job_id: str) -> None:
     """A job that ended asks nothing more: its open queries become obsolete."""
-    s.execute(update(Query).where(Query.job_id == job_id, Query.status == "open")
-              .values(status="obsolete"))
+    s.execute(update(Query).where(Query.job_id == job_id, Query.status == QueryStatus.OPEN)
+              .values(status=QueryStatus.OBSOLETE))
 
 
-def end_job(s, job_id: str, status: JobStatus, event: dict[str, Any], **values: Any) -> bool:
-    """Finish an unfinished job with ``status`` in one transaction: the conditional update,
-    its open queries closed, and its ``finished`` event. False if it had already ended."""
-    assert status in FINISHED
+def end_job(s, job_id: str, finished: Finished, **values: Any) -> bool:
+    """End an unfinished job as ``finished`` says in one transaction: the conditional update
+    (its status, phase and error), its open queries closed, and the event. False if it had
+    already ended."""
+    assert finished.status in FINISHED
     # rows in the order every other writer takes them (a step or an answer: queries, then
     # the job), or a cancel racing one of them deadlocks on PostgreSQL
-    s.execute(select(Query.id).where(Query.job_id == job_id, Query.status == "open")
+    s.execute(select(Query.id).where(Query.job_id == job_id, Query.status == QueryStatus.OPEN)
               .order_by(Query.id).with_for_update())
-    if not transition(s, job_id, status=status, **values):
+    if (error := finished.job_error) is not None:
+        values["error"] = error
+    if not transition(s, job_id, status=finished.status, phase=finished.phase, **values):
         return False
     close_open_queries(s, job_id)
-    add_event(s, job_id, "finished", {"status": status, **event})
+    emit(s, job_id, finished)
     return True
 
 
@@ -90,7 +88,3 @@ def word_key(word) -> str:
 
 def params_from_job(job: Job) -> AtigParams:
     return AtigParams.from_flat(job.method, dict(job.params))
-
-
-def add_event(s, job_id: str, kind: str, data: dict[str, Any]) -> None:
-    s.add(JobEvent(job_id=job_id, kind=kind, data=data))

@@ -58,17 +58,11 @@ from ..learning.dfa import DFA
 from ..learning.knowledge import Answer
 from ..learning.training import Demonstration, Trainer, TrainingState
 from ..learning.world import GridMap
+from ..vocabulary import UNFINISHED, Doing, JobStatus, Phase, QueryKind, QueryStatus
+from . import events
 from .budget import BudgetExceeded, StepCancelled, StepGuard
 from .service import world_of
-from .state import (
-    UNFINISHED,
-    add_event,
-    end_job,
-    job_effort,
-    params_from_job,
-    transition,
-    word_key,
-)
+from .state import end_job, job_effort, params_from_job, transition, word_key
 
 log = logging.getLogger("atig.steps")
 
@@ -236,7 +230,7 @@ class JobSteps:
                 log.info("job %s: restored from the database (revision %s)", job_id,
                          ctx.revision)
                 self._contexts[job_id] = ctx
-            return ctx, self._feed(s, ctx, self._unseen(s, ctx)), now.status == "waiting"
+            return ctx, self._feed(s, ctx, self._unseen(s, ctx)), now.status == JobStatus.WAITING
 
     def _restore(self, s, job: Job) -> JobContext | None:
         job_id = job.id
@@ -250,11 +244,11 @@ class JobSteps:
         session = AtigSession.restore(world, params, job.ledger, given, training)
         if job.demonstrations_from:
             self._borrow(s, session, job.demonstrations_from)
-        if job.status != "waiting":  # new, or a step that was cut short: say so
-            phase = "resuming" if job.ledger else "starting"
-            if not transition(s, job_id, status="running", phase=phase):
+        if job.status != JobStatus.WAITING:  # new, or a step that was cut short: say so
+            phase = Phase(Doing.RESUMING if job.ledger else Doing.STARTING)
+            if not transition(s, job_id, status=JobStatus.RUNNING, phase=phase):
                 return None  # cancelled meanwhile
-            add_event(s, job_id, "status", {"status": "running", "phase": phase})
+            events.emit(s, job_id, events.Status(JobStatus.RUNNING, phase))
         hypotheses = dict(s.execute(select(HypothesisRow.iteration, HypothesisRow.id)
                                     .where(HypothesisRow.job_id == job_id)).all())
         return JobContext(job_id, world, params, session, fed, job.revision, hypotheses)
@@ -285,9 +279,9 @@ class JobSteps:
     def _as_input(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> SessionInput:
         """A stored answer as the session's input: a free demonstration, another way, or
         one more vote on a word (a membership answer, or the answer to a word asked again)."""
-        if q.kind == "demonstrate":
+        if q.kind == QueryKind.DEMONSTRATE:
             return FreeDemonstrations(tuple(demos))
-        if q.kind == "alternative":
+        if q.kind == QueryKind.ALTERNATIVE:
             return AlternativeAnswer(int(q.key.split(":")[1]), tuple(demos))
         return Vote(Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), tuple(demos))
 
@@ -323,9 +317,9 @@ class JobSteps:
         for a, q in new:
             ctx.fed.add(a.id)
             for conflict in ctx.session.receive(self._as_input(a, q, demos.get(a.id, []))):
-                add_event(s, ctx.job_id, "conflict", {"reason": conflict.reason,
-                          "words": [list(w) for w in conflict.words]})
-        add_event(s, ctx.job_id, "effort", job_effort(s, ctx.job_id).to_dict())
+                events.emit(s, ctx.job_id, events.Conflicted(conflict.reason,
+                            [list(w) for w in conflict.words]))
+        events.emit(s, ctx.job_id, events.EffortSpent(job_effort(s, ctx.job_id)))
         ctx.waiting = False
         return True
 
@@ -352,17 +346,16 @@ class JobSteps:
                     s.add(row)
                     s.flush()
                     ctx.hypotheses[it.index] = values["hypothesis_id"] = row.id
-                    add_event(s, job_id, "hypothesis", {"iteration": it.index,
-                              "id": row.id, "states": it.hypothesis.n_states})
+                    events.emit(s, job_id, events.Hypothesized(it.index, row.id,
+                                                               it.hypothesis.n_states))
             if isinstance(step, Finished):
-                ok = step.succeeded
-                if not end_job(s, job_id, "succeeded" if ok else "failed", {
-                        "success_ratio": step.success_ratio, "reason": step.reason,
-                        "confirmed_by": step.confirmed_by,
-                        "effort": job_effort(s, job_id).to_dict(),
-                        "dfa": step.dfa.to_json() if step.dfa is not None else None},
-                        error=None if ok else step.reason, phase="finished: " + step.reason,
-                        success_ratio=step.success_ratio, revision=Job.revision + 1, **values):
+                verdict = events.Verdict(step.success_ratio, step.reason, step.confirmed_by,
+                                         job_effort(s, job_id),
+                                         step.dfa.to_json() if step.dfa is not None else None)
+                status = JobStatus.SUCCEEDED if step.succeeded else JobStatus.FAILED
+                if not end_job(s, job_id, events.Finished(status, verdict=verdict),
+                               success_ratio=step.success_ratio, revision=Job.revision + 1,
+                               **values):
                     raise JobEnded(job_id)
                 return True, []
             last = sess.iterations[-1] if sess.iterations else None
@@ -371,9 +364,9 @@ class JobSteps:
             changed, phase = self._sync_queries(s, ctx, step)
             seen = ctx.acted_on
             values["answers_seen"] = seen
-            announce = phase is not None and shown != ("waiting", phase)
+            announce = phase is not None and shown != (JobStatus.WAITING, phase.text)
             if phase is not None:
-                values.update(status="waiting", phase=phase)
+                values.update(status=JobStatus.WAITING, phase=phase)
             revision = transition(s, job_id, returning=Job.revision,
                                   revision=Job.revision + 1, **values)
             if revision is None:
@@ -381,12 +374,12 @@ class JobSteps:
                 raise JobEnded(job_id)
             ctx.revision = revision
             if announce:
-                add_event(s, job_id, "status", {"status": "waiting", "phase": phase})
+                events.emit(s, job_id, events.Status(JobStatus.WAITING, phase))
             # answers acted on: a lease held back until they were is free to go
             changed |= seen != acted_on
             return changed, self._unseen(s, ctx)
 
-    def _sync_queries(self, s, ctx: JobContext, step: Step) -> tuple[bool, str | None]:
+    def _sync_queries(self, s, ctx: JobContext, step: Step) -> tuple[bool, Phase | None]:
         """Make the job's open queries exactly what ``step`` asks; whether they changed, and
         the job's phase while they are open (None: nothing is asked)."""
         job_id = ctx.job_id
@@ -395,7 +388,7 @@ class JobSteps:
         keys = {spec.key for spec in wanted}
         # only the queries this can change: the open ones, and the wanted ones (any status)
         existing = {q.key: q for q in s.scalars(select(Query).where(
-            Query.job_id == job_id, or_(Query.status == "open", Query.key.in_(keys))))}
+            Query.job_id == job_id, or_(Query.status == QueryStatus.OPEN, Query.key.in_(keys))))}
         changed = False
         seq: int | None = None
         for spec in wanted:
@@ -407,25 +400,24 @@ class JobSteps:
                 s.add(Query(job_id=job_id, seq=seq, kind=spec.kind, key=spec.key,
                             word=spec.word, purpose=spec.purpose, reason=spec.reason,
                             demonstrations_wanted=spec.demonstrations_wanted,
-                            start=start if spec.kind == "demonstrate" else None,
+                            start=start if spec.kind == QueryKind.DEMONSTRATE else None,
                             hypothesis_id=ctx.hypotheses.get(step.iteration)
                             if isinstance(step, AskAlternative) else None))
-                add_event(s, job_id, "query", {"key": spec.key, "kind": spec.kind,
-                                               "word": spec.word, "purpose": spec.purpose})
+                events.emit(s, job_id, events.Asked(spec.key, spec.kind, spec.word, spec.purpose))
                 changed = True
-            elif q.status == "obsolete":
-                changed |= _move_query(s, q.id, "obsolete", "open")
+            elif q.status == QueryStatus.OBSOLETE:
+                changed |= _move_query(s, q.id, QueryStatus.OBSOLETE, QueryStatus.OPEN)
         # open questions the session no longer needs (implied since) go away; an answer
         # may arrive meanwhile, so each move is conditional on the status read here
         for key, q in existing.items():
-            if q.status == "open" and key not in keys:
-                changed |= _move_query(s, q.id, "open", "obsolete")
+            if q.status == QueryStatus.OPEN and key not in keys:
+                changed |= _move_query(s, q.id, QueryStatus.OPEN, QueryStatus.OBSOLETE)
         return changed, phase
 
     # -- training ---------------------------------------------------------------------------
     def _train(self, ctx: JobContext, step: Train) -> None:
         job_id = ctx.job_id
-        self._set_phase(job_id, "running", f"training the reward network (iteration {step.iteration})")
+        self._set_phase(job_id, JobStatus.RUNNING, Phase(Doing.TRAINING, iteration=step.iteration))
         cancel = self.cancel_flag(job_id)
         guard = self.guard
         state = self._checkpoint(job_id, step.iteration)
@@ -447,8 +439,7 @@ class JobSteps:
         def progress(t: int, beta: float) -> None:
             with guard.shield(), self.db.session() as s:
                 if transition(s, job_id, success_ratio=beta):
-                    add_event(s, job_id, "progress", {"iteration": step.iteration,
-                                                      "step": t, "success_ratio": beta})
+                    events.emit(s, job_id, events.Progress(step.iteration, t, beta))
 
         def work() -> TrainingState:
             trainer = Trainer(ctx.world, step.memory, ctx.session.training_demonstrations(),
@@ -467,16 +458,16 @@ class JobSteps:
                                                   ModelRow.iteration == iteration))
             return TrainingState.from_bytes(row.state) if row is not None else None
 
-    def _set_phase(self, job_id: str, status: str, phase: str) -> None:
+    def _set_phase(self, job_id: str, status: JobStatus, phase: Phase) -> None:
         with self.db.session() as s:
             if not transition(s, job_id, status=status, phase=phase):
                 raise JobEnded(job_id)
-            add_event(s, job_id, "status", {"status": status, "phase": phase})
+            events.emit(s, job_id, events.Status(status, phase))
 
     def _fail(self, job_id: str, error: str) -> None:
         """Fail an unfinished job with ``error`` (shown to its demonstrators too)."""
         with self.db.session() as s:
-            end_job(s, job_id, "failed", {"error": error}, phase="failed", error=error)
+            end_job(s, job_id, events.Finished(JobStatus.FAILED, error=error))
 
 
 @dataclass(frozen=True)
@@ -484,35 +475,38 @@ class QuerySpec:
     """One query a step asks for, as it is stored (``key`` names it across restarts)."""
 
     key: str
-    kind: str
+    kind: QueryKind
     word: list[int] | None
     purpose: str
     reason: str | None
     demonstrations_wanted: int
 
 
-def _wanted_queries(step: Step) -> tuple[list[QuerySpec], str | None]:
+def _wanted_queries(step: Step) -> tuple[list[QuerySpec], Phase | None]:
     """The queries ``step`` asks for, and the job's phase while they are open (None: nothing
     is asked)."""
     if isinstance(step, AskDemonstration):
         reason = None if step.start is None else (
             f"the policy fails from row {step.start[0]}, column {step.start[1]}: "
             "start there if you can")
-        return ([QuerySpec(f"d:{step.index}", "demonstrate", None, "free demonstration", reason,
-                           step.demonstrations_wanted)], "waiting for a demonstration")
+        kind = QueryKind.DEMONSTRATE
+        return ([QuerySpec(f"d:{step.index}", kind, None, kind.spec.purpose, reason,
+                           step.demonstrations_wanted)], Phase.asking(kind))
     if isinstance(step, AskMembership):
-        return ([QuerySpec(f"m:{word_key(w)}", "membership", list(w), step.purpose, None,
+        kind = QueryKind.MEMBERSHIP
+        return ([QuerySpec(f"m:{word_key(w)}", kind, list(w), step.purpose, None,
                            step.demonstrations_wanted) for w in step.words],
-                f"waiting for answers ({step.purpose})")
+                Phase.asking(kind, step.purpose))
     if isinstance(step, AskAlternative):
-        return ([QuerySpec(f"a:{step.index}", "alternative", None, "another way?",
+        kind = QueryKind.ALTERNATIVE
+        return ([QuerySpec(f"a:{step.index}", kind, None, kind.spec.purpose,
                            "is there a way to complete the task that this hypothesis misses? "
-                           "Show it, or say there is none", 1)],
-                "waiting for an answer (another way?)")
+                           "Show it, or say there is none", 1)], Phase.asking(kind))
     if isinstance(step, AskAgain):
-        return ([QuerySpec(f"c:{n}:{word_key(w)}", "confirm", list(w), "asked again", reason, 0)
+        kind = QueryKind.CONFIRM
+        return ([QuerySpec(f"c:{n}:{word_key(w)}", kind, list(w), kind.spec.purpose, reason, 0)
                  for w, n, reason in zip(step.words, step.votes, step.reasons, strict=True)],
-                "waiting for answers (asked again)")
+                Phase.asking(kind))
     return [], None  # training or finished: nothing to ask
 
 

@@ -44,6 +44,7 @@ from ..db.models import AnswerRow, EvaluationRow, Job
 from ..db.session import Database
 from ..learning.training import warm_up
 from ..settings import Settings
+from ..vocabulary import JobStatus
 from .budget import StepBudget, StepGuard
 from .evaluations import run_evaluation
 from .state import UNFINISHED
@@ -390,7 +391,8 @@ def _orphans(db: Database) -> list[str]:
                        "AND p.status IN ('todo', 'doing'))")
         return list(s.scalars(select(Job.id).where(
             Job.status.in_(UNFINISHED),
-            or_(Job.status.in_(("queued", "running")), newest > func.coalesce(Job.answers_seen, 0)),
+            or_(Job.status.in_((JobStatus.QUEUED, JobStatus.RUNNING)),
+                newest > func.coalesce(Job.answers_seen, 0)),
             no_step)))
 
 

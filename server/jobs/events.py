@@ -1,0 +1,133 @@
+"""A job's events: one payload per kind (the ``data`` of what ``GET /api/jobs/{id}/events``
+streams), and the one way they are stored (:func:`emit`, or :func:`row` for a Core insert)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
+
+from ..db.models import JobEvent
+from ..learning.effort import Effort
+from ..vocabulary import Doing, EventKind, JobStatus, Phase, QueryKind
+
+
+class Event:
+    name: ClassVar[EventKind]  # its kind: the SSE event's name
+
+    def data(self) -> dict[str, Any]:
+        return asdict(self)  # type: ignore[call-overload]
+
+
+@dataclass(frozen=True)
+class Status(Event):
+    """The job's status or phase changed; ``stage`` is the phase for programs."""
+
+    name = EventKind.STATUS
+    status: JobStatus
+    phase: Phase
+
+    def data(self) -> dict[str, Any]:
+        return {"status": self.status, "phase": self.phase.text, "stage": asdict(self.phase)}
+
+
+@dataclass(frozen=True)
+class Asked(Event):
+    name = EventKind.QUERY
+    key: str
+    kind: QueryKind
+    word: list[int] | None
+    purpose: str
+
+
+@dataclass(frozen=True)
+class Answered(Event):
+    name = EventKind.ANSWER
+    query_id: str
+    kind: QueryKind
+    word: list[int] | None
+    accepted: bool
+    demonstrations: int
+
+
+@dataclass(frozen=True)
+class Conflicted(Event):
+    """Answers disagree on ``words``."""
+
+    name = EventKind.CONFLICT
+    reason: str
+    words: list[list[int]]
+
+
+@dataclass(frozen=True)
+class EffortSpent(Event):
+    name = EventKind.EFFORT
+    effort: Effort
+
+    def data(self) -> dict[str, Any]:
+        return self.effort.to_dict()
+
+
+@dataclass(frozen=True)
+class Hypothesized(Event):
+    name = EventKind.HYPOTHESIS
+    iteration: int
+    id: int
+    states: int
+
+
+@dataclass(frozen=True)
+class Progress(Event):
+    """A training run's success ratio at gradient step ``step``."""
+
+    name = EventKind.PROGRESS
+    iteration: int
+    step: int
+    success_ratio: float
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """How the learner's own rule ended a job."""
+
+    success_ratio: float | None
+    reason: str
+    confirmed_by: str | None
+    effort: Effort
+    dfa: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class Finished(Event):
+    """The job ended: by the learner's ``verdict``, or cancelled, or failed with ``error``."""
+
+    name = EventKind.FINISHED
+    status: JobStatus
+    error: str | None = None
+    verdict: Verdict | None = None
+
+    def data(self) -> dict[str, Any]:
+        v = self.verdict
+        return ({"status": self.status} | ({} if self.error is None else {"error": self.error})
+                | ({} if v is None else {**asdict(v), "effort": v.effort.to_dict()}))
+
+    @property
+    def phase(self) -> Phase:
+        if self.verdict is not None:
+            return Phase(Doing.FINISHED, reason=self.verdict.reason)
+        return Phase(Doing.CANCELLED if self.status is JobStatus.CANCELLED else Doing.FAILED)
+
+    @property
+    def job_error(self) -> str | None:
+        """The job's ``error``: why it failed (None unless it did)."""
+        failed = self.verdict is not None and self.status is JobStatus.FAILED
+        return self.verdict.reason if failed else self.error  # type: ignore[union-attr]
+
+
+def row(job_id: str, event: Event) -> dict[str, Any]:
+    """The stored row of ``event`` (for an insert of the events table)."""
+    return {"job_id": job_id, "kind": event.name.value, "data": event.data()}
+
+
+def emit(s, job_id: str, event: Event) -> None:
+    """Store ``event`` in the session's transaction (it streams once that commits)."""
+    s.add(JobEvent(**row(job_id, event)))
