@@ -11,26 +11,29 @@ from typing import Any
 
 import httpx
 
+from server.vocabulary import FINISHED, QueryKind
+
+__all__ = ["FINISHED", "ApiError", "AtigClient", "Lease"]
 RETRYABLE = (httpx.ConnectError, httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError,
              httpx.ConnectTimeout, httpx.ReadTimeout, httpx.PoolTimeout)
 
 
-#: a job in one of these statuses is over: it asks nothing more and nothing changes it
-FINISHED = ("succeeded", "failed", "cancelled")
-
-
 class ApiError(RuntimeError):
-    def __init__(self, status: int, detail: Any) -> None:
+    """An error answer: its status, its ``detail`` and, for a refusal programs act on, its
+    ``code`` (a ``server.vocabulary.Reason`` value)."""
+
+    def __init__(self, status: int, detail: Any, code: str | None = None) -> None:
         super().__init__(f"HTTP {status}: {detail}")
         self.status = status
         self.detail = detail
+        self.code = code
 
 
 @dataclass
 class Lease:
     id: str
     seq: int
-    kind: str
+    kind: QueryKind
     word: tuple[int, ...] | None
     demonstrations_wanted: int
     lease_expires_at: str
@@ -78,7 +81,7 @@ class AtigClient:
                 r = self.http.request(method, path, **kw)
                 if r.status_code < 500 and r.status_code != 429:
                     return r
-                err: Exception = ApiError(r.status_code, _detail(r))
+                err: Exception = _error(r)
             except RETRYABLE as exc:
                 err = exc
             if time.monotonic() + delay > deadline:
@@ -89,7 +92,7 @@ class AtigClient:
     def _json(self, method: str, path: str, ok: tuple[int, ...] = (200, 201), **kw) -> Any:
         r = self.request(method, path, **kw)
         if r.status_code not in ok:
-            raise ApiError(r.status_code, _detail(r))
+            raise _error(r)
         return r.json() if r.content else None
 
     # -- maps -----------------------------------------------------------------------------
@@ -145,7 +148,7 @@ class AtigClient:
                          params={"wait": wait}, timeout=self.http.timeout.read + wait
                          if self.http.timeout.read is not None else None)
         if r.status_code not in (200, 202):
-            raise ApiError(r.status_code, _detail(r))
+            raise _error(r)
         ev = r.json()
         where = r.headers.get("Location") or f"/api/jobs/{job_id}/evaluations/{ev['id']}"
         deadline = time.monotonic() + timeout
@@ -192,9 +195,9 @@ class AtigClient:
         if r.status_code == 204:
             return None
         if r.status_code != 200:
-            raise ApiError(r.status_code, _detail(r))
+            raise _error(r)
         d = r.json()
-        return Lease(d["id"], d["seq"], d["kind"], None if d["word"] is None else tuple(d["word"]),
+        return Lease(d["id"], d["seq"], QueryKind(d["kind"]), None if d["word"] is None else tuple(d["word"]),
                      d["demonstrations_wanted"], d["lease_expires_at"], d["purpose"],
                      d.get("reason"), tuple(d["start"]) if d.get("start") else None,
                      d.get("hypothesis_id"))
@@ -208,8 +211,11 @@ class AtigClient:
         return self._json("POST", f"/api/queries/{query_id}/answer", json=body, params=params)
 
 
-def _detail(r: httpx.Response) -> Any:
+def _error(r: httpx.Response) -> ApiError:
     try:
-        return r.json().get("detail", r.text)
+        body = r.json()
     except ValueError:
-        return r.text
+        return ApiError(r.status_code, r.text)
+    if not isinstance(body, dict):
+        return ApiError(r.status_code, body)
+    return ApiError(r.status_code, body.get("detail", r.text), body.get("code"))

@@ -15,6 +15,8 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from server.vocabulary import JobStatus
+
 console = Console()
 
 
@@ -139,9 +141,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     dfa = DFA.from_json(hyps[-1]["dfa"])
     exact = dfa.equivalent(task)
     console.print(_dfa_table(dfa))
-    colour = "green" if state["status"] == "succeeded" else "red"
+    colour = "green" if state["status"] == JobStatus.SUCCEEDED else "red"
     console.print(f"job [bold {colour}]{state['status']}[/]"
-                  + ("" if state["status"] == "succeeded" else f": {state.get('error')}"))
+                  + ("" if state["status"] == JobStatus.SUCCEEDED else f": {state.get('error')}"))
     console.print(f"success ratio on the training map: [bold]{state['success_ratio']:.3f}[/]")
     console.print(f"demonstrator's effort: {_effort_text(effort)}")
     console.print(f"DFA equivalent to the task: [bold]{exact}[/] · iterations: {state['iteration']}"
@@ -159,7 +161,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     (run_dir / "dfa.dot").write_text(dfa.to_dot())
     lines = [f"# ATIG-DIRL run: {args.task} on a {h}x{w} map (seed {args.map_seed})", "",
              f"- job **{state['status']}**"
-             + ("" if state["status"] == "succeeded" else f": {state.get('error')}"),
+             + ("" if state["status"] == JobStatus.SUCCEEDED else f": {state.get('error')}"),
              f"- DFA equivalent to the task: **{exact}** ({dfa.n_states} states)",
              f"- demonstrator's effort: {_effort_text(effort)}",
              f"- success ratio on the training map: **{state['success_ratio']:.3f}**",
@@ -174,7 +176,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                      f"{cx if cx else '-'} ({it.get('counterexample_source') or '-'}) |")
     (run_dir / "report.md").write_text("\n".join(lines) + "\n")
     console.print(f"report: {run_dir / 'report.md'}")
-    return 0 if exact and state["status"] == "succeeded" else 1
+    return 0 if exact and state["status"] == JobStatus.SUCCEEDED else 1
 
 
 def _effort_text(e: dict) -> str:
@@ -205,7 +207,7 @@ def cmd_oracle(args: argparse.Namespace) -> int:
     status = ScriptedOracle(client, args.job, task, seed=args.seed, noise=args.noise,
                             on_answer=None if args.quiet else show).run()
     console.print(f"job {args.job}: {status}")
-    return 0 if status == "succeeded" else 1
+    return 0 if status == JobStatus.SUCCEEDED else 1
 
 
 # -- jobs ------------------------------------------------------------------------------------------
@@ -225,7 +227,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         t = Table(title="jobs")
         for col in ("id", "method", "status", "phase", "iter", "success", "questions", "effort"):
             t.add_column(col)
-        colours = {"succeeded": "green", "failed": "red", "cancelled": "yellow"}
+        colours = {JobStatus.SUCCEEDED: "green", JobStatus.FAILED: "red", JobStatus.CANCELLED: "yellow"}
         for j in client.jobs():
             sr = j["success_ratio"]
             st = j["status"]

@@ -13,8 +13,9 @@ import numpy as np
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import DFA
 from server.learning.world import ACTIONS, GridMap
+from server.vocabulary import FINISHED, QueryKind
 
-from .api import FINISHED, ApiError, AtigClient, Lease
+from .api import ApiError, AtigClient, Lease
 
 
 def demo_json(d) -> dict:
@@ -64,10 +65,10 @@ class ScriptedOracle:
         """Answer a query this oracle holds (a 409 — closed meanwhile — is counted, not raised)."""
         demo = self._world()
         n = lease.demonstrations_wanted
-        if lease.kind == "demonstrate":
+        if lease.kind == QueryKind.DEMONSTRATE:
             demos = demo.demonstrate(max(n, 1), key=lease.seq, start=lease.start)
             body = {"accepted": True, "demonstrations": [demo_json(d) for d in demos]}
-        elif lease.kind == "alternative":
+        elif lease.kind == QueryKind.ALTERNATIVE:
             demos = demo.alternative(self._hypothesis(lease.hypothesis_id), max(n, 1))
             body = {"accepted": bool(demos), "demonstrations": [demo_json(d) for d in demos]}
         else:

@@ -33,10 +33,10 @@ from sqlalchemy import create_engine, text
 
 from server.learning.planner import plan
 from server.learning.world import ACTIONS, GridMap
+from server.vocabulary import FINISHED
 
 WEB = Path(__file__).resolve().parents[1] / "web"
 TABLES = ("maps", "jobs", "queries", "answers", "demonstrations", "hypotheses", "models")
-FINISHED = ("succeeded", "failed", "cancelled")
 #: lets a test feed one very long free demonstration (the defaults refuse it)
 LONG_WORDS = {"ATIG_MAX_WORD_LENGTH": "5000", "ATIG_MAX_ACTIONS_PER_CELL": "100"}
 
@@ -239,6 +239,7 @@ def test_empty_words_are_refused_or_confirmed_and_an_empty_task_does_not_crash(s
         r = answer(demo, lease.id, accepted=True, demonstrations=one_demo(cell, actions))
         assert r.status_code == 422, r.text
         assert r.json()["detail"]["reason"] == "no subgoal", r.text
+        assert r.json()["code"] == "demonstration_refused", r.text
     good = plan(world, (0, 2, 1))
     assert good is not None
     r = answer(demo, lease.id, accepted=True, demonstrations=one_demo(*good))
@@ -267,6 +268,7 @@ def test_empty_words_are_refused_or_confirmed_and_an_empty_task_does_not_crash(s
                 r = answer(demo, q.id, **body)
                 assert r.status_code == 422, r.text
                 assert r.json()["detail"]["reason"] == "confirmation needed", r.text
+                assert r.json()["code"] == "confirmation_needed", r.text
                 body["confirmed"] = True
         r = answer(demo, q.id, **body)
         assert r.status_code in (200, 409), r.text

@@ -430,7 +430,7 @@ def _missed_by_hypothesis(c: Connection, q: _Answering, replays: list[Replay]) -
                           f"in hypothesis {row.iteration} too; show a way it misses, or "
                           "answer accepted=false if there is none",
                           code=Reason.ALREADY_ACCEPTED, demonstration=i, step=-1,
-                          reason="already accepted")
+                          reason="already accepted", hypothesis=row.iteration)
 
 
 def _replay(world: GridMap, i: int, demo: GivenDemonstration, word: tuple[int, ...] | None,

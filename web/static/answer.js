@@ -8,12 +8,12 @@ import {
   MapView, centralFreeCell, legend, planRoute, progress, regionChip, regionName, replay, step,
 } from "./map.js";
 import { effortWords, purposeWords, verdict } from "./status.js";
+import { FINISHED, JobStatus, KINDS, QueryKind, Reason } from "./vocabulary.js";
 
 const $ = (id) => document.getElementById(id);
 const jobId = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop());
 const tokenKey = `atig.token.${jobId}`;
 const jobPath = `/api/jobs/${encodeURIComponent(jobId)}`;
-const FINISHED = ["succeeded", "failed", "cancelled"];
 const KEYMOVES = {
   ArrowUp: "up", ArrowDown: "down", ArrowLeft: "left", ArrowRight: "right",
   w: "up", s: "down", a: "left", d: "right", W: "up", S: "down", A: "left", D: "right",
@@ -22,26 +22,8 @@ const KEYMOVES = {
 const GUARD_MS = 400;
 const coarse = window.matchMedia("(pointer: coarse)");
 
-// How each kind of query is put to the person. An unknown kind is shown but not answered.
-const KINDS = {
-  membership: {
-    badge: "membership", word: true, yes: "Completes the task", no: "Does not complete the task",
-    text: "Does visiting these regions, in this order, complete the task?",
-  },
-  confirm: {
-    badge: "asked again", word: true, yes: "Completes the task", no: "Does not complete the task",
-    text: "Once more, please: does visiting these regions, in this order, complete the task?",
-  },
-  demonstrate: {
-    badge: "free demonstration", word: false, yes: "Send the demonstration", no: null,
-    text: "Show the task done, any way you like: pick a start cell and fly the agent through the regions.",
-  },
-  // "another way?": a word-less recording like `demonstrate`; its "no" means "there is none"
-  alternative: {
-    badge: "another way?", word: false, yes: "Send this other way", no: "There is no other way",
-    text: "This is the task as the learner understands it. Is there a way to complete it that this misses? Show it on the map, or say there is none.",
-  },
-};
+// How each kind of query is put to the person comes from the server (`KINDS`: its label, question
+// and what yes and no mean); an unknown kind is shown but not answered.
 
 let api = null;
 let token = null;
@@ -172,9 +154,9 @@ function showWaiting(title, text, next = "") {
 function showFinished(j) {
   finished = true;
   const v = verdict(j);
-  const title = j.status === "succeeded" ? "The job has succeeded" : `The job has ${j.status}`;
-  showWaiting(title, `${v.text}${j.status === "succeeded" ? " Thank you: there is nothing more to answer." : ""}`,
-    j.status === "succeeded" ? "" : v.next);
+  const ok = j.status === JobStatus.SUCCEEDED;
+  showWaiting(`The job has ${j.status}`, `${v.text}${ok ? " Thank you: there is nothing more to answer." : ""}`,
+    ok ? "" : v.next);
   $("waiting-card").dataset.status = j.status;
   log(`The job ${j.status}.`);
 }
@@ -306,7 +288,10 @@ async function onVisible() {
 }
 
 // -- presenting a question -----------------------------------------------------------------------
-function wantsRecording(q) { return q.kind !== "membership" && q.kind !== "confirm" ? true : q.demonstrations_wanted > 0; }
+function wantsRecording(q) {
+  const kind = KINDS[q.kind];
+  return !kind || !kind.word || kind.demonstration_required || q.demonstrations_wanted > 0;
+}
 
 function present(q) {
   query = q;
@@ -328,8 +313,8 @@ function present(q) {
   box.dataset.word = q.word ? q.word.join(",") : "";
   box.dataset.leaseExpires = q.lease_expires_at || "";
   $("q-num").textContent = q.seq != null ? `${q.seq}` : "";
-  $("q-kind").textContent = kind ? kind.badge : q.kind;
-  $("q-text").textContent = kind ? kind.text
+  $("q-kind").textContent = kind ? kind.label : q.kind;
+  $("q-text").textContent = kind ? kind.ask
     : `This page can't answer a question of kind “${q.kind}” yet: answer it with the command line or the API.`;
   showNeed(q);
   showMeta();
@@ -342,7 +327,7 @@ function present(q) {
   // a kind without a "no" keeps the button's place, so "yes" stays where it always is
   $("btn-no").classList.toggle("placeholder", !kind || !kind.no);
   $("btn-no").setAttribute("aria-hidden", String(!kind || !kind.no));
-  log(q.kind === "demonstrate" ? "New question: show the task done."
+  log(q.kind === QueryKind.DEMONSTRATE ? "New question: show the task done."
     : q.word ? `New question: ${q.word.length ? q.word.map(regionName).join(" → ") : "no subgoals"}.`
       : `New question (${q.kind}).`, "q");
   // visibly new, and deaf to input for a moment: a second tap meant for the last one is lost
@@ -362,7 +347,7 @@ function present(q) {
 /** For an `alternative` query: the hypothesis it names, in words and drawn. */
 async function showHypothesis(q) {
   const box = $("q-hyp");
-  box.hidden = q.kind !== "alternative";
+  box.hidden = q.kind !== QueryKind.ALTERNATIVE;
   if (box.hidden) return;
   $("q-hyp-words").textContent = "Loading the learner's understanding of the task…";
   $("q-hyp-graph").textContent = "";
@@ -414,9 +399,9 @@ function fewerWords(n) {
 function showNeed(q) {
   const n = q.demonstrations_wanted;
   let need;
-  if (q.kind === "alternative") {
+  if (q.kind === QueryKind.ALTERNATIVE) {
     need = "To show another way, record it on the map (one demonstration is enough); if there is none, say so.";
-  } else if (q.kind === "demonstrate") {
+  } else if (q.kind === QueryKind.DEMONSTRATE) {
     need = `The learner needs ${n > 1 ? `${n} demonstrations` : "a demonstration"} of the task done${q.start ? `, best from row ${q.start[0]}, column ${q.start[1]} (marked on the map)` : ""}.`;
   } else if (n === 0) {
     need = "No demonstration needed: a yes or a no is the whole answer.";
@@ -424,15 +409,15 @@ function showNeed(q) {
     need = `With a yes the learner needs ${n} demonstration${n > 1 ? "s" : ""} (from different start cells if you can); a no needs none.`;
   }
   $("q-need").textContent = need;
-  const fewer = q.kind !== "alternative" && n > 1 ? fewerWords(n) : "";
+  const fewer = q.kind !== QueryKind.ALTERNATIVE && n > 1 ? fewerWords(n) : "";
   $("q-fewer").textContent = fewer;
   $("q-fewer").hidden = !fewer;
   const reason = $("q-reason");
   reason.hidden = !q.reason;
   reason.textContent = !q.reason ? ""
-    : q.kind === "demonstrate" ? `Why there: ${q.reason}.`
-      : q.kind === "alternative" ? "" : `Why it is asked again: ${q.reason}.`;
-  if (q.kind === "alternative") reason.hidden = true;
+    : q.kind === QueryKind.DEMONSTRATE ? `Why there: ${q.reason}.`
+      : q.kind === QueryKind.ALTERNATIVE ? "" : `Why it is asked again: ${q.reason}.`;
+  if (q.kind === QueryKind.ALTERNATIVE) reason.hidden = true;
   $("q-purpose").textContent = purposeWords(q);
 }
 
@@ -707,7 +692,7 @@ async function answer(accepted, confirmed = false) {
   if (accepted) {
     demos.push(...saved);
     if (rec.start) demos.push({ start: rec.start, actions: rec.actions.slice() });
-    if (!demos.length && (query.kind === "demonstrate" || query.demonstrations_wanted > 0)) {
+    if (!demos.length && (KINDS[query.kind].demonstration_required || query.demonstrations_wanted > 0)) {
       setError("record at least one demonstration first: pick a start cell and fly the agent through the subgoals.");
       recordOpen = true;
       render();
@@ -723,7 +708,7 @@ async function answer(accepted, confirmed = false) {
   try {
     await api.post(`/api/queries/${encodeURIComponent(query.id)}/answer`, body,
       { query: { demonstrator: demonstratorName(jobId) } });
-    const what = query.kind === "demonstrate" ? "Demonstration sent"
+    const what = query.kind === QueryKind.DEMONSTRATE ? "Demonstration sent"
       : accepted ? `Answered “completes the task”${demos.length ? ` with ${demos.length} demonstration${demos.length > 1 ? "s" : ""}` : ""}`
         : "Answered “does not complete the task”";
     log(`${what}.`, "sent");
@@ -733,15 +718,16 @@ async function answer(accepted, confirmed = false) {
     nextQuery();
   } catch (err) {
     busy = false;
-    if (err instanceof ApiError && err.status === 422 && err.detail && err.detail.reason === "confirmation needed") {
+    if (err instanceof ApiError && err.code === Reason.CONFIRMATION_NEEDED) {
       // a yes to the empty word says the task needs nothing at all: the server wants it confirmed
-      if (window.confirm(`${err.detail.message.split("; if that")[0]}. Is that really what you mean?`)) {
+      if (window.confirm("A yes to no subgoals at all says the task is complete before any region is " +
+        "visited, so every sequence completes it. Is that really what you mean?")) {
         render();
         return answer(accepted, true);
       }
       setStatus("Not sent: answer again when you are sure.");
     } else if (err instanceof ApiError && err.status === 422) {
-      showRejection(err.detail, demos);
+      showRejection(err, demos);
     } else if (err instanceof ApiError && err.status === 409) {
       setError(`${err.message}. Moving on to the next question.`);
       log(`The server closed this question: ${err.message}.`, "off");
@@ -758,13 +744,15 @@ async function answer(accepted, confirmed = false) {
   }
 }
 
-function showRejection(detail, demos) {
+function showRejection(err, demos) {
+  const detail = err.detail;
   setStatus("");
-  if (detail && typeof detail === "object" && detail.reason === "already accepted") {
+  if (err.code === Reason.ALREADY_ACCEPTED) {
     // an "another way?" answer showing a way the hypothesis already has: the whole walk is fine
-    setError(`${detail.message.replace(/^demonstration \d+: /, "")}.`);
-    log(`Not accepted: the learner already knows that way. Show another, or answer “There is no other way”.`, "off");
-  } else if (detail && typeof detail === "object" && !Array.isArray(detail) && "demonstration" in detail) {
+    setError(`That way completes the task in hypothesis ${detail.hypothesis} too: show a way it misses, ` +
+      `or answer “${KINDS[QueryKind.ALTERNATIVE].no}”.`);
+    log(`Not accepted: the learner already knows that way. Show another, or answer “${KINDS[QueryKind.ALTERNATIVE].no}”.`, "off");
+  } else if (err.code === Reason.DEMONSTRATION_REFUSED) {
     const i = detail.demonstration;
     const d = demos[i];
     const stepText = detail.step >= 0 ? `step ${detail.step + 1}` : "the start cell";

@@ -1,11 +1,13 @@
 // fetch with the bearer header, token storage, and a Server-Sent Events reader over fetch()
 // (EventSource can't send an Authorization header; this keeps the token out of URLs and logs).
 
+/** An error answer: its status, its `detail` and, for a refusal a page acts on, its `code` (a `Reason`). */
 export class ApiError extends Error {
-  constructor(status, detail) {
+  constructor(status, detail, code = null) {
     super(describeDetail(detail) || `HTTP ${status}`);
     this.status = status;
     this.detail = detail;
+    this.code = code;
   }
 }
 
@@ -106,7 +108,10 @@ export class Api {
     if (text) {
       try { data = JSON.parse(text); } catch { data = text; }
     }
-    if (!r.ok) throw new ApiError(r.status, data && typeof data === "object" ? data.detail : data);
+    if (!r.ok) {
+      throw data && typeof data === "object" ? new ApiError(r.status, data.detail, data.code || null)
+        : new ApiError(r.status, data);
+    }
     return data;
   }
 

@@ -6,11 +6,11 @@ import {
 } from "./api.js";
 import { MapView, REGIONS, legend, replay, wordChips } from "./map.js";
 import { aboveTarget, effortWords, phaseWords, verdict } from "./status.js";
+import { EventKind, FINISHED, QueryKind } from "./vocabulary.js";
 
 const $ = (id) => document.getElementById(id);
 const jobId = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop());
 const tokenKey = `atig.token.${jobId}`;
-const FINISHED = ["succeeded", "failed", "cancelled"];
 const SERIES = ["#3b5bdb", "#c2255c", "#2b8a3e", "#e8590c", "#5f3dc4", "#0b7285", "#862e9c", "#5c940d"];
 
 let api = null;
@@ -114,31 +114,32 @@ async function stream() {
 function onEvent({ id, event, data }) {
   const d = data && typeof data === "object" ? data : {};
   switch (event) {
-    case "status":
+    case EventKind.STATUS:
       // a finished job stays finished: these are its history, replayed as the page opens
       if (job && !FINISHED.includes(job.status)) {
         job.status = d.status || job.status;
         job.phase = d.phase || job.phase;
+        job.stage = d.stage || job.stage;
         renderJob();
       }
       logEvent(id, "status", `${d.status}: ${d.phase}`);
       break;
-    case "query":
-      logEvent(id, "query", d.kind === "demonstrate" ? "asks for a free demonstration" : "asks", d.word);
+    case EventKind.QUERY:
+      logEvent(id, "query", d.kind === QueryKind.DEMONSTRATE ? "asks for a free demonstration" : "asks", d.word);
       askedN++;
       timeline.push({ asked: askedN, answered: answeredN });
       drawQuestionsSoon();
       scheduleRefresh();
       break;
-    case "answer":
+    case EventKind.ANSWER:
       answeredN++;
       timeline.push({ asked: askedN, answered: answeredN });
       drawQuestionsSoon();
       logEvent(id, "answer", d.accepted ? `answered yes (${d.demonstrations} demonstration${d.demonstrations === 1 ? "" : "s"})` : "answered no",
-        d.kind === "demonstrate" ? null : d.word);
+        d.kind === QueryKind.DEMONSTRATE ? null : d.word);
       scheduleRefresh(true);
       break;
-    case "progress": {
+    case EventKind.PROGRESS: {
       const it = d.iteration;
       if (!curves.has(it)) curves.set(it, new Map());
       curves.get(it).set(d.step, d.success_ratio);
@@ -147,21 +148,21 @@ function onEvent({ id, event, data }) {
       logEvent(id, "progress", `iteration ${it}, step ${d.step}: success ratio ${fmtRatio(d.success_ratio)}`);
       break;
     }
-    case "hypothesis":
+    case EventKind.HYPOTHESIS:
       states.set(d.iteration, d.states);
       hypMarks.push({ at: timeline.length, iteration: d.iteration });
       drawQuestionsSoon();
       logEvent(id, "hypothesis", `hypothesis ${d.iteration}: ${d.states} states`);
       loadHypotheses();
       break;
-    case "finished":
+    case EventKind.FINISHED:
       logEvent(id, "finished", `finished: ${d.status}${d.reason ? ` (${d.reason})` : ""}${d.error ? ` (${d.error})` : ""}`);
       scheduleRefresh(true);
       break;
-    case "effort":
+    case EventKind.EFFORT:
       if (job && !FINISHED.includes(job.status)) { job.effort = d; renderJob(); }
       break;
-    case "conflict":
+    case EventKind.CONFLICT:
       logEvent(id, "conflict", `conflicting answers: ${d.reason}`);
       break;
     default:
@@ -243,7 +244,7 @@ function renderJob() {
   $("verdict-next").hidden = !v.next;
   $("st-effort").textContent = effortText(job.effort);
   $("st-demos").textContent = String(demos.length);
-  $("st-phase").textContent = phaseWords(job.phase);
+  $("st-phase").textContent = phaseWords(job.stage);
   $("st-phase").title = job.phase;
   $("cancel-btn").hidden = isDemonstratorToken(token) || FINISHED.includes(job.status);
   $("summary-card").dataset.status = job.status;

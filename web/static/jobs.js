@@ -4,6 +4,7 @@ import {
 } from "./api.js";
 import { MapView, legend } from "./map.js";
 import { aboveTarget, phaseWords, verdict } from "./status.js";
+import { FINISHED, JobStatus } from "./vocabulary.js";
 
 const $ = (id) => document.getElementById(id);
 let api = null;
@@ -82,7 +83,7 @@ async function refresh() {
       el("td", {}, el("a", { href: url, class: "job-link" }, el("code", { text: j.id }))),
       el("td", { text: j.method }),
       el("td", { class: "status" }, statusCell(j)),
-      el("td", { class: "phase", text: phaseWords(j.phase), title: j.phase }),
+      el("td", { class: "phase", text: phaseWords(j.stage), title: j.phase }),
       el("td", { class: "num", text: String(j.iteration) }),
       el("td", { class: "num" }, ratioBar(j)),
       el("td", { class: "num", text: `${j.questions_asked} / ${j.questions_answered}` }),
@@ -97,7 +98,7 @@ async function refresh() {
 function statusCell(j) {
   const v = verdict(j);
   const badge = el("span", { class: `badge status-${j.status}`, text: j.status, title: [v.text, v.next].filter(Boolean).join(" ") });
-  if (j.status !== "failed") return badge;
+  if (j.status !== JobStatus.FAILED) return badge;
   const why = j.error || "no reason given";
   return el("span", {}, badge, el("span", { class: "why-failed", text: why.length > 110 ? `${why.slice(0, 107)}…` : why }));
 }
@@ -106,7 +107,7 @@ function statusCell(j) {
 function ratioBar(j) {
   const x = j.success_ratio;
   const above = aboveTarget(j);
-  const low = above === false && ["succeeded", "failed", "cancelled"].includes(j.status);
+  const low = above === false && FINISHED.includes(j.status);
   const box = el("span", { class: `ratio${low ? " ratio-low" : above ? " ratio-ok" : ""}` });
   if (x != null) {
     const bar = el("span", { class: `ratio-bar${low ? " low" : ""}`, "aria-hidden": "true" });

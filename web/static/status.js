@@ -1,22 +1,27 @@
 // What a job's status, phase, purpose and effort mean, in words a person can act on. Shared by
 // the jobs list, the job page and the demonstrator's page, so all three say the same thing.
+import { Doing, JobStatus, QueryKind } from "./vocabulary.js";
 
 const pct = (x) => (x == null ? "—" : `${Math.round(100 * x)} %`);
 const plural = (n, one, many = `${one}s`) => `${n} ${n === 1 ? one : many}`;
 
-/** What the learner is doing, from a job's `phase`. */
-export function phaseWords(phase) {
-  if (!phase) return "";
-  let m = /^waiting for answers \((.+)\)$/.exec(phase);
-  if (m) return `Waiting for answers: ${purposeShort(m[1])}.`;
-  if (phase === "waiting for a demonstration") return "Waiting for a demonstration of the task.";
-  m = /^training the reward network \(iteration (\d+)\)$/.exec(phase);
-  if (m) return `Learning the reward from the demonstrations (iteration ${m[1]}); no questions meanwhile.`;
-  if (phase === "queued") return "Queued: it starts in a moment.";
-  if (phase === "starting" || phase === "resuming") return `${phase[0].toUpperCase()}${phase.slice(1)}.`;
-  m = /^finished: (.+)$/.exec(phase);
-  if (m) return `Finished: ${m[1]}.`;
-  return `${phase[0].toUpperCase()}${phase.slice(1)}.`;
+/** What the learner is doing, from a job's `stage` (its phase for programs). */
+export function phaseWords(stage) {
+  if (!stage || !stage.doing) return "";
+  switch (stage.doing) {
+    case Doing.ASKING:
+      if (stage.kind === QueryKind.DEMONSTRATE) return "Waiting for a demonstration of the task.";
+      if (stage.kind === QueryKind.ALTERNATIVE) return "Waiting for an answer: is there another way to do the task?";
+      return `Waiting for answers: ${purposeShort(stage.purpose)}.`;
+    case Doing.TRAINING:
+      return `Learning the reward from the demonstrations (iteration ${stage.iteration}); no questions meanwhile.`;
+    case Doing.QUEUED:
+      return "Queued: it starts in a moment.";
+    case Doing.FINISHED:
+      return `Finished: ${stage.reason}.`;
+    default:
+      return `${stage.doing[0].toUpperCase()}${stage.doing.slice(1)}.`;
+  }
 }
 
 function purposeShort(purpose) {
@@ -97,13 +102,13 @@ export function verdict(job) {
   const kappa = job.params && job.params.kappa != null ? job.params.kappa : null;
   const target = kappa == null ? "" : ` (the target is above ${pct(kappa)})`;
   switch (job.status) {
-    case "succeeded":
+    case JobStatus.SUCCEEDED:
       return {
         tone: "ok", title: "Succeeded",
         text: `The learned policy completes the task in ${pct(job.success_ratio)} of its rollouts${target}.`,
         next: "What next: use the model (GET /api/jobs/{id}/model), or measure it on other maps (evaluations).",
       };
-    case "failed": {
+    case JobStatus.FAILED: {
       const reason = job.error || "no reason was given";
       return {
         tone: "bad", title: "Failed",
@@ -112,14 +117,14 @@ export function verdict(job) {
         next: advice(reason, job),
       };
     }
-    case "cancelled":
+    case JobStatus.CANCELLED:
       return { tone: "idle", title: "Cancelled", text: "The job was cancelled.", next: "What next: start a new job to try again." };
-    case "waiting":
-      return { tone: "wait", title: "Waiting for the demonstrator", text: phaseWords(job.phase), next: "What next: open the demonstrator link and answer." };
-    case "running":
-      return { tone: "run", title: "Running", text: phaseWords(job.phase), next: "Nothing to do: this page updates by itself." };
+    case JobStatus.WAITING:
+      return { tone: "wait", title: "Waiting for the demonstrator", text: phaseWords(job.stage), next: "What next: open the demonstrator link and answer." };
+    case JobStatus.RUNNING:
+      return { tone: "run", title: "Running", text: phaseWords(job.stage), next: "Nothing to do: this page updates by itself." };
     default:
-      return { tone: "idle", title: job.status ? `${job.status[0].toUpperCase()}${job.status.slice(1)}` : "", text: phaseWords(job.phase), next: "" };
+      return { tone: "idle", title: job.status ? `${job.status[0].toUpperCase()}${job.status.slice(1)}` : "", text: phaseWords(job.stage), next: "" };
   }
 }
 
