@@ -22,6 +22,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
+from ..vocabulary import JobStatus, QueryStatus
+
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
     "uq": "uq_%(table_name)s_%(column_0_name)s",
@@ -67,7 +69,7 @@ class Job(Base):
     method: Mapped[str] = mapped_column(String(32))
     params: Mapped[dict[str, Any]] = mapped_column(JSON)
     demonstrations_from: Mapped[str | None] = mapped_column(ForeignKey("jobs.id"), nullable=True)
-    status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    status: Mapped[str] = mapped_column(String(16), default=JobStatus.QUEUED, index=True)
     phase: Mapped[str] = mapped_column(String(64), default="queued")
     iteration: Mapped[int] = mapped_column(Integer, default=0)
     success_ratio: Mapped[float | None] = mapped_column(Float, nullable=True)
@@ -100,7 +102,7 @@ class Query(Base):
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"))
     seq: Mapped[int] = mapped_column(Integer)
-    #: "membership" | "demonstrate" | "confirm" | "alternative"
+    #: a ``QueryKind``
     kind: Mapped[str] = mapped_column(String(16))
     #: what makes the query unique within its job, e.g. "m:0,1,2" or "d:0" or "c:1:0,1"
     key: Mapped[str] = mapped_column(String(512))
@@ -112,8 +114,8 @@ class Query(Base):
     start: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
     #: for an alternative query: the hypothesis it asks about
     hypothesis_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    #: "open" | "answered" | "obsolete"
-    status: Mapped[str] = mapped_column(String(16), default="open")
+    #: a ``QueryStatus``
+    status: Mapped[str] = mapped_column(String(16), default=QueryStatus.OPEN)
     lease_holder: Mapped[str | None] = mapped_column(String(128), nullable=True)
     lease_expires_at: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
