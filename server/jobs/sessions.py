@@ -22,8 +22,10 @@ from ..learning.params import AtigParams
 from ..learning.protocol import AlternativeAnswer, FreeDemonstrations, SessionInput, Vote
 from ..learning.training import Demonstration, TrainingState
 from ..learning.world import GridMap
+from ..vocabulary import UNFINISHED, Doing, JobStatus, Phase, QueryKind
+from . import events
 from .service import world_of
-from .state import UNFINISHED, add_event, job_effort, params_from_job, transition
+from .state import job_effort, params_from_job, transition
 
 log = logging.getLogger("atig.steps")
 
@@ -84,7 +86,7 @@ class JobSessions:
                 log.info("job %s: restored from the database (revision %s)", job_id,
                          ctx.revision)
                 self._contexts[job_id] = ctx
-            return ctx, self.feed(s, ctx, self.unseen(s, ctx)), now.status == "waiting"
+            return ctx, self.feed(s, ctx, self.unseen(s, ctx)), now.status == JobStatus.WAITING
 
     def _restore(self, s, job: Job) -> JobContext | None:
         job_id = job.id
@@ -98,11 +100,11 @@ class JobSessions:
         session = AtigSession.restore(world, params, job.ledger, given, training)
         if job.demonstrations_from:
             self._borrow(s, session, job.demonstrations_from)
-        if job.status != "waiting":  # new, or a step that was cut short: say so
-            phase = "resuming" if job.ledger else "starting"
-            if not transition(s, job_id, status="running", phase=phase):
+        if job.status != JobStatus.WAITING:  # new, or a step that was cut short: say so
+            phase = Phase(Doing.RESUMING if job.ledger else Doing.STARTING)
+            if not transition(s, job_id, status=JobStatus.RUNNING, phase=phase):
                 return None  # cancelled meanwhile
-            add_event(s, job_id, "status", {"status": "running", "phase": phase})
+            events.emit(s, job_id, events.Status(JobStatus.RUNNING, phase))
         hypotheses = dict(s.execute(select(HypothesisRow.iteration, HypothesisRow.id)
                                     .where(HypothesisRow.job_id == job_id)).all())
         return JobContext(job_id, world, params, session, fed, job.revision, hypotheses)
@@ -138,9 +140,9 @@ class JobSessions:
         for a, q in new:
             ctx.fed.add(a.id)
             for conflict in ctx.session.receive(_as_input(a, q, demos.get(a.id, []))):
-                add_event(s, ctx.job_id, "conflict", {"reason": conflict.reason,
-                          "words": [list(w) for w in conflict.words]})
-        add_event(s, ctx.job_id, "effort", job_effort(s, ctx.job_id).to_dict())
+                events.emit(s, ctx.job_id, events.Conflicted(conflict.reason,
+                            [list(w) for w in conflict.words]))
+        events.emit(s, ctx.job_id, events.EffortSpent(job_effort(s, ctx.job_id)))
         ctx.waiting = False
         return True
 
@@ -171,8 +173,8 @@ def _inputs(s, job_id: str) -> tuple[list[SessionInput], set[int]]:
 def _as_input(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> SessionInput:
     """A stored answer as the session's input: a free demonstration, another way, or
     one more vote on a word (a membership answer, or the answer to a word asked again)."""
-    if q.kind == "demonstrate":
+    if q.kind == QueryKind.DEMONSTRATE:
         return FreeDemonstrations(tuple(demos))
-    if q.kind == "alternative":
+    if q.kind == QueryKind.ALTERNATIVE:
         return AlternativeAnswer(int(q.key.split(":")[1]), tuple(demos))
     return Vote(Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), tuple(demos))
