@@ -17,7 +17,6 @@ from fastapi.testclient import TestClient
 from service_helpers import BOTH_BACKENDS
 from sqlalchemy import select
 
-from server.api.auth import Principal
 from server.api.errors import domain_error
 from server.api.jobs import job_out
 from server.app import create_app
@@ -26,6 +25,7 @@ from server.db.session import Database
 from server.errors import Invalid
 from server.jobs import queries, service
 from server.jobs.queries import GivenAnswer, GivenDemonstration
+from server.jobs.service import Caller
 from server.learning.dfa import DFA
 from server.learning.mapgen import generate_map
 from server.learning.planner import plan
@@ -44,7 +44,7 @@ from server.vocabulary import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-ADMIN = Principal(admin=True)
+ADMIN = Caller(admin=True)
 
 
 def test_the_vocabulary_imports_nothing_heavy():
