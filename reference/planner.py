@@ -1,8 +1,8 @@
 """The reference planner: shortest demonstrations of a word, and executability, by plain BFS.
 
-This was the service's planner until the per-map structure of :mod:`.regions` and
-:mod:`.planner` replaced it; it is kept, unchanged, as the reference the property tests and
-``benchmarks/end_to_end.py`` compare the fast planner with. Nothing in the service uses it.
+This was the service's planner until the per-map structure of ``server.learning.regions``
+and ``server.learning.planner`` replaced it; it is kept, unchanged, as the reference the
+property tests and ``benchmarks/end_to_end.py`` compare the fast planner with.
 
 A breadth-first search over (cell, subgoals done). Entering a cell that emits an event is
 allowed only when the event is the word's next symbol, so every path found produces
@@ -17,7 +17,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from .world import ACTIONS, NO_LABEL, Cell, GridMap
+from server.learning.world import ACTIONS, NO_LABEL, Cell, GridMap
 
 
 def _initial_progress(labels: np.ndarray, cell_index: int, word: Sequence[int]) -> int | None:
