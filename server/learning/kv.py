@@ -51,14 +51,6 @@ class _Node:
     depth: int = 0
 
 
-@dataclass
-class KVStats:
-    states: int = 0
-    discriminators: int = 0
-    conjectures: int = 0
-    counterexamples_used: int = 0
-
-
 class KV:
     """The algorithm; drive it with :meth:`run` (see :class:`~server.learning.lstar.LStar`)."""
 
@@ -70,7 +62,6 @@ class KV:
         self.leaves: list[_Node] = []
         self.succ: list[list[_Node | None]] = []
         self.root = _Node(disc=())
-        self.stats = KVStats()
 
     # -- answers ----------------------------------------------------------------------------
     def _m(self, w: Word) -> bool:
@@ -145,17 +136,14 @@ class KV:
         t = np.zeros((1, self.n_symbols), dtype=np.int64)
         hyp = DFA(t, frozenset({0}) if self._m(()) else frozenset(), 0, ("q0",))
         first = True
-        self.stats.conjectures = 1
         while True:
             cex = yield Offer(hyp)
             assert cex is not None
-            changed = False
             while True:
                 if self.knowledge.lookup(cex) is None:
                     yield Need((cex,), sequential=True)
                 if self._m(cex) == hyp.accepts(cex):
                     break  # not (or no longer) a counterexample
-                self.stats.counterexamples_used += 1
                 if first:
                     first = False
                     if self.prefix_informative:
@@ -174,14 +162,9 @@ class KV:
                         self.leaves[0] = leaf
                     yield from self._sift([(0, a, self.root) for a in range(self.n_symbols)])
                     hyp = self._hypothesis()
-                    changed = True
                     continue
                 yield from self._split(hyp, cex)
                 hyp = self._hypothesis()
-                changed = True
-            if changed:
-                self.stats.conjectures += 1
-            self.stats.states = len(self.access)
 
     def _split(self, hyp: DFA, w: Word) -> Generator[Need, None, None]:
         """Rivest–Schapire: find the wrong transition, split its target leaf, re-sift."""
@@ -208,7 +191,6 @@ class KV:
         leaf = _Node(state=q_old, parent=node, depth=node.depth + 1)
         node.children = {o_old: leaf}
         self.leaves[leaf.state] = leaf
-        self.stats.discriminators += 1
         jobs = [(q, b, node) for q in range(len(self.access)) for b in range(self.n_symbols)
                 if self.succ[q][b] is node]
         yield from self._sift(jobs)

@@ -52,14 +52,6 @@ class Conjecture:
     index: int  # how many conjectures came before this one
 
 
-@dataclass
-class TableStats:
-    rows: int = 0
-    suffixes: int = 0
-    conjectures: int = 0
-    counterexamples_used: int = 0
-
-
 ALGORITHMS = ("kv", "lstar")
 
 
@@ -112,15 +104,6 @@ class LStar:
         """Replay from the knowledge and the counterexamples (after answers were corrected)."""
         self._restart()
 
-    @property
-    def conjectures(self) -> int:
-        """How many hypotheses have been offered (equivalence queries)."""
-        return self._impl.stats.conjectures
-
-    @property
-    def stats(self) -> object:
-        return self._impl.stats
-
     # -- internals ------------------------------------------------------------------------
     def _restart(self) -> None:
         assert self.prefix_informative is not None
@@ -154,7 +137,6 @@ class _TableLStar:
         self.prefix_informative = prefix_informative
         self._S: list[Word] = [()]
         self._E: list[Word] = [()]
-        self.stats = TableStats()
 
     def _m(self, w: Word) -> bool:
         v = self.knowledge.lookup(w)
@@ -196,17 +178,14 @@ class _TableLStar:
     def run(self) -> Generator[Need | Offer, Word | None, None]:
         yield from self._close()
         hyp = self._hypothesis()
-        self.stats.conjectures = 1
         while True:
             cex = yield Offer(hyp)
             assert cex is not None
-            changed = False
             while True:
                 if self.knowledge.lookup(cex) is None:
                     yield Need((cex,), sequential=True)
                 if self._m(cex) == hyp.accepts(cex):
                     break  # not (or no longer) a counterexample
-                self.stats.counterexamples_used += 1
                 suffix = yield from self._rivest_schapire(hyp, cex)
                 # With prefix-informative answers keep E prefix-closed: one question about
                 # u·e then settles row u on every prefix of e, so a row costs one question per
@@ -218,11 +197,6 @@ class _TableLStar:
                         self._E.append(v)
                 yield from self._close()
                 hyp = self._hypothesis()
-                changed = True
-            if changed:
-                self.stats.conjectures += 1
-            self.stats.rows = len(self._S)
-            self.stats.suffixes = len(self._E)
 
     def _rivest_schapire(self, hyp: DFA, w: Word) -> Generator[Need, None, Word]:
         """The suffix w[i+1:] at a breakpoint where alpha(i) != alpha(i+1)."""
@@ -271,21 +245,6 @@ def run_learner(
             return LearnRun(st.dfa, asked, shown)
         learner.add_counterexample(cex)
     raise RuntimeError("learner did not finish")
-
-
-def learn(
-    n_symbols: int,
-    knowledge: Knowledge,
-    answer: Callable[[Word], Answer],
-    find_counterexample: Callable[[DFA], Word | None],
-    max_rounds: int = 100_000,
-    prefix_informative: bool | None = None,
-    algorithm: str = "kv",
-) -> tuple[DFA, int]:
-    """:func:`run_learner`, returning the final DFA and the number of questions."""
-    run = run_learner(n_symbols, knowledge, answer, find_counterexample, max_rounds,
-                      prefix_informative, algorithm)
-    return run.dfa, run.questions
 
 
 def perfect_oracle(
