@@ -7,7 +7,7 @@ conjecture check. It stores each outcome as it goes — the ledger, the hypothes
 queries, the events — and returns once the session asks a person something (``WAITING``) or
 the job is over. Nothing it needs lives only in memory: a process killed at any moment loses
 nothing, and any process may take the next step. Two executors run it, the in-process one
-(:mod:`server.jobs.runner`) and Procrastinate workers (:mod:`server.jobs.workers`); steps of
+(:mod:`server.jobs.runner`) and Procrastinate workers (:mod:`server.jobs.worker`); steps of
 one job never overlap (each executor keeps one lock per job).
 
 The session a step restores is kept for the job's next step (:mod:`server.jobs.sessions`).
@@ -87,11 +87,6 @@ class JobSteps:
     def cancel(self, job_id: str) -> None:
         """Stop the job's running step (if any) within a tick; its stored status says why."""
         self.cancel_flag(job_id).set()
-
-    def held(self) -> dict[str, int]:
-        """The jobs whose sessions this process holds, with the revision it stored of each
-        (a session is current while the stored job is still at that revision)."""
-        return self.sessions.held()
 
     def active(self) -> list[str]:
         """Jobs with a step running in this process now."""

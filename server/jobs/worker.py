@@ -163,7 +163,7 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
                         memory_bytes=int(settings.step_memory_budget_mb * 2**20))
     announce = Announcer(db.url)
     steps = JobSteps(db, StepGuard(budget), on_queries_changed=announce)
-    app = queue.make_queue(db.url, sync=False, held=steps.held,
+    app = queue.make_queue(db.url, sync=False, held=steps.sessions.held,
                            patience=settings.worker_affinity_seconds)
     name = name or f"{socket.gethostname()}-{os.getpid()}"
 

@@ -75,7 +75,7 @@ class LStar:
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {self.algorithm!r}; one of {ALGORITHMS}")
         self.counterexamples = [tuple(int(a) for a in w) for w in self.counterexamples]
-        self._restart()
+        self.rebuild()
 
     # -- public ---------------------------------------------------------------------------
     def status(self) -> Questions | Conjecture:
@@ -102,19 +102,13 @@ class LStar:
 
     def rebuild(self) -> None:
         """Replay from the knowledge and the counterexamples (after answers were corrected)."""
-        self._restart()
+        assert self.prefix_informative is not None
+        impl = KV if self.algorithm == "kv" else _TableLStar
+        self._offers = 0
+        self._gen = impl(self.n_symbols, self.knowledge, self.prefix_informative).run()
+        self._current = next(self._gen)
 
     # -- internals ------------------------------------------------------------------------
-    def _restart(self) -> None:
-        assert self.prefix_informative is not None
-        self._impl: _TableLStar | KV
-        if self.algorithm == "kv":
-            self._impl = KV(self.n_symbols, self.knowledge, self.prefix_informative)
-        else:
-            self._impl = _TableLStar(self.n_symbols, self.knowledge, self.prefix_informative)
-        self._offers = 0
-        self._gen = self._impl.run()
-        self._current = next(self._gen)
 
     def _reduce(self, words: list[Word], sequential: bool) -> tuple[Word, ...]:
         """With prefix-informative answers ask only the maximal words: they settle the rest."""
