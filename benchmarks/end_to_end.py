@@ -14,7 +14,7 @@ A row: ``seconds`` (the job's wall time), ``irl_seconds`` (all IRL gradient step
 demonstrator answering and demonstrating, planner calls included).
 
 Reference, measured in the same worker right after the job: the plain BFS planner this
-project used before (``reference.planner``) deciding executability of the
+project used before (``testkit.planner_reference``) deciding executability of the
 words the job checked — a sample of ``--reference-words`` of them, timed, and the total for all
 of them extrapolated from it (``reference_executable_seconds_est``) — next to the current
 planner on the same sample from a cold start (``executable_seconds_cold``, building the map's
@@ -84,13 +84,13 @@ def worker(task_name: str, size: int, map_seed: int, reference_words: int) -> di
     torch.set_num_threads(1)
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # torch's lazy imports, off the clock
 
-    from reference import planner as planner_reference
     from server.learning import planner, regions
     from server.learning.atig import AtigParams, run_atig
     from server.learning.demonstrator import ScriptedDemonstrator
     from server.learning.dfa import load_task
     from server.learning.irl import IRLObjective
     from server.learning.mapgen import generate_map
+    from testkit import planner_reference
 
     world = generate_map(size, size, seed=map_seed)
     task = load_task(task_name)

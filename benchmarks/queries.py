@@ -37,10 +37,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.learning.dfa import DFA, random_dfa, task1, task2, task3
+from server.learning.dfa import DFA, task1, task2, task3
 from server.learning.knowledge import Knowledge
-from server.learning.lstar import perfect_oracle, run_learner
 from server.learning.world import Word
+from testkit.oracles import perfect_oracle, run_learner
+from testkit.taskgen import random_dfa
 
 N_SYMBOLS = 4
 LEARNERS = ("ours", "aalpy-lstar-rs", "aalpy-kv", "aalpy-lsharp")

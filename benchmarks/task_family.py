@@ -1,7 +1,7 @@
 """Complete task inference on tasks the project never saw: exact DFAs with and without the
 "another way?" question, next to AALpy's L# with a perfect equivalence oracle.
 
-Seeded random tasks from :mod:`server.learning.taskgen` (disjunctions of sequences of
+Seeded random tasks from :mod:`testkit.taskgen` (disjunctions of sequences of
 different lengths, any-order sets with and without forbidden types, counting, avoid-until,
 combinations; up to 16 states), each on one of several 16x16 maps, each learned in-process by
 the session the service runs (service defaults) with the scripted demonstrator, once with the
@@ -30,7 +30,7 @@ def make_tasks(n: int, seed: int) -> list[tuple[int, object]]:
     """(map seed, task) pairs: tasks that their map lets a demonstrator complete."""
     from server.learning.demonstrator import shortest_completion
     from server.learning.mapgen import generate_map
-    from server.learning.taskgen import generate_task
+    from testkit.taskgen import generate_task
 
     rng = np.random.default_rng(seed)
     out = []

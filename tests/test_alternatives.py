@@ -11,23 +11,24 @@ from client.oracle import ScriptedOracle, demo_json
 from server.learning.atig import AtigSession, run_atig
 from server.learning.conformance import accepted_ways, w_method
 from server.learning.demonstrator import ScriptedDemonstrator, shortest_missed_way
-from server.learning.dfa import DFA, load_task, random_dfa
+from server.learning.dfa import DFA, load_task
 from server.learning.mapgen import generate_map
 from server.learning.params import AtigParams
 from server.learning.planner import executable, plan
 from server.learning.protocol import AlternativeAnswer, AskAlternative, FreeDemonstrations, Vote
-from server.learning.taskgen import (
+from server.learning.training import TrainingParams
+from testkit.taskgen import (
     FAMILIES,
     MAX_STATES,
     any_order_task,
     avoid_until_task,
     counting_task,
     generate_task,
+    random_dfa,
     sequences_task,
     union,
     words_up_to,
 )
-from server.learning.training import TrainingParams
 
 QUICK = AtigParams(training=TrainingParams(max_steps=60, min_steps=40), seed=0)
 

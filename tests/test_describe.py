@@ -11,7 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from server.learning.describe import MAX_WAYS_LISTED, Description, describe, permanent
-from server.learning.dfa import DFA, random_dfa, task1, task2, task3
+from server.learning.dfa import DFA, task1, task2, task3
+from testkit.taskgen import random_dfa
 
 
 def table(moves: dict[int, dict[int, int]], accepting: set[int], n_symbols: int = 4) -> DFA:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.learning.dfa import DFA, DFAFormatError, load_task, random_dfa, task1, task2, task3
+from server.learning.dfa import DFA, DFAFormatError, load_task, task1, task2, task3
+from testkit.taskgen import random_dfa
 
 
 def test_paper_tasks_shapes() -> None:

@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```", re.M | re.S)
 #: where the repository's own files come from in a session's directory (linked, read only)
-LINKED = (".venv", "scripts", "server", "client", "experiments", "benchmarks", "reference",
+LINKED = (".venv", "scripts", "server", "client", "experiments", "benchmarks", "testkit",
           "migrations", "web", "pyproject.toml", "alembic.ini", "docker-compose.yml", "Dockerfile", ".ci")
 #: the example PostgreSQL URL of docs/team-install.md
 EXAMPLE_PG_URL = "postgresql+psycopg://atig:PASSWORD@db.example.org:5432/atig"

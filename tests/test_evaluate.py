@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from server.learning.demonstrator import ScriptedDemonstrator
-from server.learning.dfa import load_task, random_dfa
+from server.learning.dfa import load_task
 from server.learning.evaluate import (
     CachedJudge,
     judge_words,
@@ -24,6 +24,7 @@ from server.learning.mapgen import generate_map
 from server.learning.product import dfa_memory
 from server.learning.reward_net import RewardNet
 from server.learning.training import Trainer, TrainingParams, plan_policy
+from testkit.taskgen import random_dfa
 
 words = st.lists(st.lists(st.integers(0, 3), max_size=8).map(tuple), max_size=40)
 

@@ -9,9 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from server.learning.dfa import DFA, random_dfa, task1, task2, task3
+from server.learning.dfa import DFA, task1, task2, task3
 from server.learning.knowledge import Answer, Knowledge
-from server.learning.lstar import Conjecture, LStar, Questions, perfect_oracle, run_learner
+from server.learning.lstar import Conjecture, LStar, Questions
+from testkit.oracles import perfect_oracle, run_learner
+from testkit.taskgen import random_dfa
 
 ALGORITHMS = ("kv", "lstar")
 

@@ -56,7 +56,7 @@ def test_a_word_a_hypothesis_predicts_is_yes_turns_the_vote_rule_around():
 
 def test_before_a_first_slip_the_audit_is_a_spot_check_when_another_way_is_asked(world):
     from server.learning.final_checks import SPOT_CHECKS
-    from server.learning.taskgen import sequences_task, words_up_to
+    from testkit.taskgen import sequences_task, words_up_to
 
     task = sequences_task([(0, 1)])  # exactly 0 then 1: every word with one more is a no
     nos = [w for w in words_up_to(3) if not task.completes(w)]

@@ -4,7 +4,7 @@ Optimality is checked against two brute forces written here from DESIGN.md's rul
 their own labels and moves: a plain enumeration of every action sequence up to a depth, and
 a breadth-first search over (cell, whole event word so far) that never prunes on the target;
 and the planner is held to the same answers as the plain BFS it replaced
-(reference/planner.py) on random maps and words.
+(testkit/planner_reference.py) on random maps and words.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from reference import planner as reference
 from server.learning.mapgen import generate_map, labelled_components
 from server.learning.planner import executable, plan
 from server.learning.world import ACTIONS, GridMap, check_demonstration, compute_labels
+from testkit import planner_reference as reference
 
 # ----------------------------------------------------------------------------- helpers
 

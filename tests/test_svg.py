@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from server.learning import svg
-from server.learning.dfa import random_dfa, task1, task2, task3
+from server.learning.dfa import task1, task2, task3
+from testkit.taskgen import random_dfa
 
 NS = {"s": "http://www.w3.org/2000/svg"}
 LAYOUTS = [

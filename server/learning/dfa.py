@@ -365,25 +365,3 @@ def load_task(name_or_path: str | Path) -> DFA:
         raise DFAFormatError(
             f"{name_or_path!r} is neither a built-in task ({', '.join(BUILTIN_TASKS)}) nor a file")
     return DFA.load(path)
-
-
-def random_dfa(n_states: int, n_symbols: int, rng: np.random.Generator,
-               absorbing_accepting: bool = False, max_tries: int = 1000) -> DFA:
-    """A random DFA that is minimal with exactly ``n_states`` states."""
-    for _ in range(max_tries):
-        t = rng.integers(0, n_states, size=(n_states, n_symbols))
-        # a spanning tree from state 0 so everything is reachable
-        for q in range(1, n_states):
-            p = int(rng.integers(0, q))
-            t[p, int(rng.integers(0, n_symbols))] = q
-        acc = frozenset(int(q) for q in np.nonzero(rng.random(n_states) < 0.4)[0])
-        if absorbing_accepting:
-            # absorbing accepting states are all equivalent: a minimal DFA has at most one;
-            # the last state is a leaf of the spanning tree, so it can absorb safely
-            acc = frozenset({n_states - 1}) if n_states > 1 else acc
-            for q in acc:
-                t[q, :] = q
-        d = DFA(t, acc, 0)
-        if d.minimise().n_states == n_states:
-            return d
-    raise RuntimeError(f"no minimal random DFA with {n_states} states found")

@@ -25,13 +25,13 @@ counterexample is reused while it still separates the new hypothesis from the ta
 
 from __future__ import annotations
 
-from collections.abc import Callable, Generator, Iterable, Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .dfa import DFA
-from .knowledge import Answer, Knowledge
+from .knowledge import Knowledge
 from .kv import KV
 from .steps import Need, Offer, rivest_schapire
 from .world import Word
@@ -196,76 +196,3 @@ class _TableLStar:
         """The suffix w[i+1:] at a breakpoint where alpha(i) != alpha(i+1)."""
         i = yield from rivest_schapire(self.knowledge, lambda u: self._access(hyp, u), w)
         return w[i + 1:]
-
-
-@dataclass(frozen=True)
-class LearnRun:
-    dfa: DFA
-    questions: int  # put to the answer callable
-    hypotheses: int  # conjectures shown to the equivalence callable, the final one included
-
-
-def run_learner(
-    n_symbols: int,
-    knowledge: Knowledge,
-    answer: Callable[[Word], Answer],
-    find_counterexample: Callable[[DFA], Word | None],
-    max_rounds: int = 100_000,
-    prefix_informative: bool | None = None,
-    algorithm: str = "kv",
-) -> LearnRun:
-    """Run the learner to the end against callables (tests and benchmarks).
-
-    ``answer(word)`` returns an :class:`~server.learning.knowledge.Answer`;
-    ``find_counterexample(dfa)`` returns a word or None. An inconsistent oracle raises.
-    """
-    learner = LStar(n_symbols, knowledge, prefix_informative=prefix_informative,
-                    algorithm=algorithm)
-    asked = 0
-    shown = 0
-    for _ in range(max_rounds):
-        st = learner.status()
-        if isinstance(st, Questions):
-            for w in st.words:
-                if knowledge.lookup(w) is None:
-                    conflict = knowledge.record(answer(w))
-                    asked += 1
-                    if conflict is not None:
-                        raise RuntimeError(f"inconsistent oracle: {conflict.reason}")
-            continue
-        shown += 1
-        cex = find_counterexample(st.dfa)
-        if cex is None:
-            return LearnRun(st.dfa, asked, shown)
-        learner.add_counterexample(cex)
-    raise RuntimeError("learner did not finish")
-
-
-def perfect_oracle(
-    target: DFA, task_like: bool, prefix_labels: bool = False,
-) -> tuple[Callable[[Word], Answer], Callable[[DFA], Word | None]]:
-    """Answer and equivalence callables for a known target (tests and benchmarks).
-
-    With ``task_like`` an accepted word's answer carries ``completed_at``; with
-    ``prefix_labels`` every answer carries the label of every prefix.
-    """
-
-    def answer(word: Iterable[int]) -> Answer:
-        w = tuple(word)
-        acc = target.accepts(w)
-        if prefix_labels:
-            labels = []
-            q = target.initial
-            labels.append(q in target.accepting)
-            for a in w:
-                q = target.step(q, a)
-                labels.append(q in target.accepting)
-            return Answer(w, acc, prefix_labels=tuple(labels))
-        if task_like and acc:
-            return Answer(w, True, completed_at=target.first_acceptance(w))
-        return Answer(w, acc)
-
-    def equivalence(h: DFA) -> Word | None:
-        return target.counterexample(h)
-
-    return answer, equivalence

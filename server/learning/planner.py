@@ -14,7 +14,7 @@ search ends the moment the last symbol is emitted (the task may be complete then
 demonstration ends there).
 
 The structure is per map and cached by the map's contents, so the several ``GridMap``
-objects a service builds for one stored map share it. ``reference/planner.py`` keeps the
+objects a service builds for one stored map share it. ``testkit/planner_reference.py`` keeps the
 plain BFS this replaced; the tests hold the two to the same answers.
 """
 

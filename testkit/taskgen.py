@@ -1,4 +1,5 @@
-"""Random tasks of the shapes people ask for, as complete task DFAs (for tests and benchmarks).
+"""Random tasks of the shapes people ask for, as complete task DFAs, and random minimal DFAs
+(for tests and benchmarks).
 
 Families (each task is minimised; completion is permanent, an ordinary failure state absorbs):
 
@@ -21,8 +22,8 @@ from itertools import product
 
 import numpy as np
 
-from .dfa import DFA
-from .world import N_SYMBOLS
+from server.learning.dfa import DFA
+from server.learning.world import N_SYMBOLS
 
 MAX_STATES = 16
 FAMILIES = ("disjunction", "any_order", "counting", "avoid_until", "combination")
@@ -184,3 +185,25 @@ def _attempt(rng: np.random.Generator, fam: str) -> GeneratedTask | None:
 def words_up_to(n: int) -> list[tuple[int, ...]]:
     """Every word over the alphabet of length at most ``n`` (for small exhaustive checks)."""
     return [w for k in range(n + 1) for w in product(range(N_SYMBOLS), repeat=k)]
+
+
+def random_dfa(n_states: int, n_symbols: int, rng: np.random.Generator,
+               absorbing_accepting: bool = False, max_tries: int = 1000) -> DFA:
+    """A random DFA that is minimal with exactly ``n_states`` states."""
+    for _ in range(max_tries):
+        t = rng.integers(0, n_states, size=(n_states, n_symbols))
+        # a spanning tree from state 0 so everything is reachable
+        for q in range(1, n_states):
+            p = int(rng.integers(0, q))
+            t[p, int(rng.integers(0, n_symbols))] = q
+        acc = frozenset(int(q) for q in np.nonzero(rng.random(n_states) < 0.4)[0])
+        if absorbing_accepting:
+            # absorbing accepting states are all equivalent: a minimal DFA has at most one;
+            # the last state is a leaf of the spanning tree, so it can absorb safely
+            acc = frozenset({n_states - 1}) if n_states > 1 else acc
+            for q in acc:
+                t[q, :] = q
+        d = DFA(t, acc, 0)
+        if d.minimise().n_states == n_states:
+            return d
+    raise RuntimeError(f"no minimal random DFA with {n_states} states found")
