@@ -50,11 +50,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if generated:
             log.warning("generated admin token (shown once): %s", generated)
         live: Settings = app.state.settings
-        budget = StepBudget(seconds=live.step_time_budget_s,
-                            memory_bytes=int(live.step_memory_budget_mb * 2**20))
         app.state.executor = executor = (
             QueueDispatcher(db) if live.executor == "procrastinate"  # on `atig worker`s
-            else JobRunner(db, budget) if live.run_jobs else IdleExecutor(db))
+            else JobRunner(db, StepBudget.of(live)) if live.run_jobs else IdleExecutor(db))
         await executor.start()
         try:
             yield

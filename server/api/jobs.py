@@ -178,10 +178,7 @@ def read_model(job_id: IdPath, who: JobCallerDep, db: DbDep) -> dict:
 #: how often a POST of an evaluation looks at it while it waits
 EVALUATION_POLL_SECONDS = 0.2
 def evaluation_out(row: EvaluationRow) -> EvaluationOut:
-    return EvaluationOut(id=row.id, job_id=row.job_id, status=row.status, request=row.request,
-                         judged_by=row.judged_by, results=row.results, mean=row.mean,
-                         error=row.error, created_at=row.created_at,
-                         finished_at=row.finished_at)
+    return EvaluationOut.model_validate(row, from_attributes=True)
 
 
 def evaluation_path(job_id: str, evaluation_id: str) -> str:

@@ -20,13 +20,6 @@ from .schemas import ERRORS, AnswerIn, AnswerOut, ErrorOut, LeaseOut
 router = APIRouter(prefix="/api", tags=["queries"], responses=ERRORS)
 
 
-def lease_out(q: queries.LeasedQuery) -> LeaseOut:
-    return LeaseOut(id=q.id, seq=q.seq, kind=q.kind, word=q.word,
-                    demonstrations_wanted=q.demonstrations_wanted, start=q.start,
-                    hypothesis_id=q.hypothesis_id,
-                    lease_expires_at=q.lease_expires_at, purpose=q.purpose, reason=q.reason)
-
-
 @router.post("/jobs/{job_id}/queries/lease", response_model=LeaseOut,
              responses={204: {"description": "no open query (after waiting up to `wait` s)"}},
              summary="Lease the next open query of a job (long-poll up to `wait` seconds)")
@@ -40,7 +33,7 @@ async def lease(job_id: IdPath, request: Request, who: JobCallerDep, db: DbDep,
                               executor.wakeups, request.is_disconnected)
     if got is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
-    return lease_out(got)
+    return LeaseOut.model_validate(got, from_attributes=True)
 
 
 @router.post("/queries/{query_id}/answer", response_model=AnswerOut,

@@ -9,12 +9,11 @@ from typing import Annotated, Any, Literal, Union, get_args, get_origin
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, computed_field, model_validator
 
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
-from ..learning.params import AtigParams, TrainingParams
+from ..learning.params import AtigParams, Method, TrainingParams
 from ..vocabulary import JobStatus, Phase, QueryKind, QueryStatus, Reason
 from .deps import ID_PATTERN
 
 ActionName = Literal["up", "down", "left", "right"]
-MethodName = Literal["atig-dirl", "memoryless", "irl-ib"]
 
 
 def _utc(v: dt.datetime) -> dt.datetime:
@@ -219,7 +218,7 @@ class EffortOut(BaseModel):
 
 class JobCreate(StrictModel):
     map_id: str = Field(min_length=1, max_length=64, pattern=ID_PATTERN)
-    method: MethodName = "atig-dirl"
+    method: Method = "atig-dirl"
     params: JobParams = Field(default_factory=JobParams)
     demonstrations_from: str | None = Field(None, min_length=1, max_length=64, pattern=ID_PATTERN)
 

@@ -22,7 +22,10 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
+
+if TYPE_CHECKING:
+    from ..settings import Settings
 
 T = TypeVar("T")
 
@@ -60,6 +63,11 @@ class StepBudget:
     seconds: float
     memory_bytes: int
     tick: float = 0.1
+
+    @classmethod
+    def of(cls, settings: Settings) -> StepBudget:
+        """The configured budget (``step_time_budget_s``, ``step_memory_budget_mb``)."""
+        return cls(settings.step_time_budget_s, int(settings.step_memory_budget_mb * 2**20))
 
 
 @dataclass

@@ -95,10 +95,12 @@ def list_evaluations(db: Database, job_id: str) -> list[EvaluationRow]:
                                         EvaluationRow.id.desc())))
 
 
-def pending_evaluations(db: Database) -> list[str]:
-    """Every evaluation not run yet, oldest first (an executor at start runs them)."""
+def pending_evaluations(db: Database, *where: Any) -> list[str]:
+    """Every evaluation not run yet (and meeting ``where``), oldest first (an executor at
+    start runs them)."""
     with db.session() as s:
-        return list(s.scalars(select(EvaluationRow.id).where(EvaluationRow.status == "pending")
+        return list(s.scalars(select(EvaluationRow.id)
+                              .where(EvaluationRow.status == "pending", *where)
                               .order_by(EvaluationRow.created_at)))
 
 

@@ -25,13 +25,14 @@ from procrastinate.jobs import Status
 from sqlalchemy import func, or_, select, text
 from sqlalchemy.engine import make_url
 
-from ..db.models import AnswerRow, EvaluationRow, Job
+from ..db.models import AnswerRow, Job
 from ..db.session import Database
 from ..learning.training import warm_up
 from ..settings import Settings
 from ..vocabulary import JobStatus
 from . import queue
 from .budget import StepBudget, StepGuard
+from .evaluations import pending_evaluations
 from .state import UNFINISHED
 from .steps import JobSteps
 
@@ -89,16 +90,11 @@ def _orphans(db: Database) -> list[str]:
             no_step)))
 
 
-def _orphan_evaluations(db: Database) -> list[str]:
-    """Pending evaluations with no task queued or running for them (the web process that
-    stored one died before enqueuing it, or its task failed)."""
-    with db.session() as s:
-        no_task = text("NOT EXISTS (SELECT 1 FROM procrastinate_jobs p "
-                       "WHERE p.lock = 'evaluation:' || evaluations.id "
-                       "AND p.status IN ('todo', 'doing'))")
-        return list(s.scalars(select(EvaluationRow.id).where(EvaluationRow.status == "pending",
-                                                             no_task)
-                              .order_by(EvaluationRow.created_at)))
+#: an evaluation with no task queued or running for it (the web process that stored it died
+#: before enqueuing it, or its task failed)
+_NO_EVALUATION_TASK = text("NOT EXISTS (SELECT 1 FROM procrastinate_jobs p "
+                           "WHERE p.lock = 'evaluation:' || evaluations.id "
+                           "AND p.status IN ('todo', 'doing'))")
 
 
 def _ended(db: Database, job_ids: list[str]) -> list[str]:
@@ -124,7 +120,8 @@ async def _maintain(app: procrastinate.App, db: Database, steps: JobSteps,
                 for job_id in await asyncio.to_thread(_orphans, db):
                     log.info("job %s has work and no step: enqueuing one", job_id)
                     await queue.defer_async(app, queue.TASK, job_id, job_id=job_id)
-                for evaluation_id in await asyncio.to_thread(_orphan_evaluations, db):
+                unqueued = await asyncio.to_thread(pending_evaluations, db, _NO_EVALUATION_TASK)
+                for evaluation_id in unqueued:
                     log.info("evaluation %s is pending and not queued: enqueuing it",
                              evaluation_id)
                     await queue.defer_async(app, queue.EVALUATE_TASK,
@@ -159,10 +156,8 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
     db.migrate()
     queue.ensure_queue_schema(db)
     warm_up()
-    budget = StepBudget(seconds=settings.step_time_budget_s,
-                        memory_bytes=int(settings.step_memory_budget_mb * 2**20))
     announce = Announcer(db.url)
-    steps = JobSteps(db, StepGuard(budget), on_queries_changed=announce)
+    steps = JobSteps(db, StepGuard(StepBudget.of(settings)), on_queries_changed=announce)
     app = queue.make_queue(db.url, sync=False, held=steps.sessions.held,
                            patience=settings.worker_affinity_seconds)
     name = name or f"{socket.gethostname()}-{os.getpid()}"
