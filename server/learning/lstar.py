@@ -25,13 +25,13 @@ counterexample is reused while it still separates the new hypothesis from the ta
 
 from __future__ import annotations
 
-from collections.abc import Callable, Generator, Iterable, Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .dfa import DFA
-from .knowledge import Answer, Knowledge
+from .knowledge import Knowledge
 from .kv import KV
 from .steps import Need, Offer, rivest_schapire
 from .world import Word
@@ -50,14 +50,6 @@ class Conjecture:
 
     dfa: DFA
     index: int  # how many conjectures came before this one
-
-
-@dataclass
-class TableStats:
-    rows: int = 0
-    suffixes: int = 0
-    conjectures: int = 0
-    counterexamples_used: int = 0
 
 
 ALGORITHMS = ("kv", "lstar")
@@ -83,7 +75,7 @@ class LStar:
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {self.algorithm!r}; one of {ALGORITHMS}")
         self.counterexamples = [tuple(int(a) for a in w) for w in self.counterexamples]
-        self._restart()
+        self.rebuild()
 
     # -- public ---------------------------------------------------------------------------
     def status(self) -> Questions | Conjecture:
@@ -110,28 +102,13 @@ class LStar:
 
     def rebuild(self) -> None:
         """Replay from the knowledge and the counterexamples (after answers were corrected)."""
-        self._restart()
-
-    @property
-    def conjectures(self) -> int:
-        """How many hypotheses have been offered (equivalence queries)."""
-        return self._impl.stats.conjectures
-
-    @property
-    def stats(self) -> object:
-        return self._impl.stats
+        assert self.prefix_informative is not None
+        impl = KV if self.algorithm == "kv" else _TableLStar
+        self._offers = 0
+        self._gen = impl(self.n_symbols, self.knowledge, self.prefix_informative).run()
+        self._current = next(self._gen)
 
     # -- internals ------------------------------------------------------------------------
-    def _restart(self) -> None:
-        assert self.prefix_informative is not None
-        self._impl: _TableLStar | KV
-        if self.algorithm == "kv":
-            self._impl = KV(self.n_symbols, self.knowledge, self.prefix_informative)
-        else:
-            self._impl = _TableLStar(self.n_symbols, self.knowledge, self.prefix_informative)
-        self._offers = 0
-        self._gen = self._impl.run()
-        self._current = next(self._gen)
 
     def _reduce(self, words: list[Word], sequential: bool) -> tuple[Word, ...]:
         """With prefix-informative answers ask only the maximal words: they settle the rest."""
@@ -154,7 +131,6 @@ class _TableLStar:
         self.prefix_informative = prefix_informative
         self._S: list[Word] = [()]
         self._E: list[Word] = [()]
-        self.stats = TableStats()
 
     def _m(self, w: Word) -> bool:
         v = self.knowledge.lookup(w)
@@ -196,17 +172,14 @@ class _TableLStar:
     def run(self) -> Generator[Need | Offer, Word | None, None]:
         yield from self._close()
         hyp = self._hypothesis()
-        self.stats.conjectures = 1
         while True:
             cex = yield Offer(hyp)
             assert cex is not None
-            changed = False
             while True:
                 if self.knowledge.lookup(cex) is None:
                     yield Need((cex,), sequential=True)
                 if self._m(cex) == hyp.accepts(cex):
                     break  # not (or no longer) a counterexample
-                self.stats.counterexamples_used += 1
                 suffix = yield from self._rivest_schapire(hyp, cex)
                 # With prefix-informative answers keep E prefix-closed: one question about
                 # u·e then settles row u on every prefix of e, so a row costs one question per
@@ -218,101 +191,8 @@ class _TableLStar:
                         self._E.append(v)
                 yield from self._close()
                 hyp = self._hypothesis()
-                changed = True
-            if changed:
-                self.stats.conjectures += 1
-            self.stats.rows = len(self._S)
-            self.stats.suffixes = len(self._E)
 
     def _rivest_schapire(self, hyp: DFA, w: Word) -> Generator[Need, None, Word]:
         """The suffix w[i+1:] at a breakpoint where alpha(i) != alpha(i+1)."""
         i = yield from rivest_schapire(self.knowledge, lambda u: self._access(hyp, u), w)
         return w[i + 1:]
-
-
-@dataclass(frozen=True)
-class LearnRun:
-    dfa: DFA
-    questions: int  # put to the answer callable
-    hypotheses: int  # conjectures shown to the equivalence callable, the final one included
-
-
-def run_learner(
-    n_symbols: int,
-    knowledge: Knowledge,
-    answer: Callable[[Word], Answer],
-    find_counterexample: Callable[[DFA], Word | None],
-    max_rounds: int = 100_000,
-    prefix_informative: bool | None = None,
-    algorithm: str = "kv",
-) -> LearnRun:
-    """Run the learner to the end against callables (tests and benchmarks).
-
-    ``answer(word)`` returns an :class:`~server.learning.knowledge.Answer`;
-    ``find_counterexample(dfa)`` returns a word or None. An inconsistent oracle raises.
-    """
-    learner = LStar(n_symbols, knowledge, prefix_informative=prefix_informative,
-                    algorithm=algorithm)
-    asked = 0
-    shown = 0
-    for _ in range(max_rounds):
-        st = learner.status()
-        if isinstance(st, Questions):
-            for w in st.words:
-                if knowledge.lookup(w) is None:
-                    conflict = knowledge.record(answer(w))
-                    asked += 1
-                    if conflict is not None:
-                        raise RuntimeError(f"inconsistent oracle: {conflict.reason}")
-            continue
-        shown += 1
-        cex = find_counterexample(st.dfa)
-        if cex is None:
-            return LearnRun(st.dfa, asked, shown)
-        learner.add_counterexample(cex)
-    raise RuntimeError("learner did not finish")
-
-
-def learn(
-    n_symbols: int,
-    knowledge: Knowledge,
-    answer: Callable[[Word], Answer],
-    find_counterexample: Callable[[DFA], Word | None],
-    max_rounds: int = 100_000,
-    prefix_informative: bool | None = None,
-    algorithm: str = "kv",
-) -> tuple[DFA, int]:
-    """:func:`run_learner`, returning the final DFA and the number of questions."""
-    run = run_learner(n_symbols, knowledge, answer, find_counterexample, max_rounds,
-                      prefix_informative, algorithm)
-    return run.dfa, run.questions
-
-
-def perfect_oracle(
-    target: DFA, task_like: bool, prefix_labels: bool = False,
-) -> tuple[Callable[[Word], Answer], Callable[[DFA], Word | None]]:
-    """Answer and equivalence callables for a known target (tests and benchmarks).
-
-    With ``task_like`` an accepted word's answer carries ``completed_at``; with
-    ``prefix_labels`` every answer carries the label of every prefix.
-    """
-
-    def answer(word: Iterable[int]) -> Answer:
-        w = tuple(word)
-        acc = target.accepts(w)
-        if prefix_labels:
-            labels = []
-            q = target.initial
-            labels.append(q in target.accepting)
-            for a in w:
-                q = target.step(q, a)
-                labels.append(q in target.accepting)
-            return Answer(w, acc, prefix_labels=tuple(labels))
-        if task_like and acc:
-            return Answer(w, True, completed_at=target.first_acceptance(w))
-        return Answer(w, acc)
-
-    def equivalence(h: DFA) -> Word | None:
-        return target.counterexample(h)
-
-    return answer, equivalence
