@@ -7,13 +7,13 @@ import torch
 
 from server.learning.dfa import task2
 from server.learning.irl import DemoPairs, IRLObjective
-from server.learning.irl_reference import DenseSoftVI
 from server.learning.mapgen import generate_map
 from server.learning.planner import plan
 from server.learning.product import ProductMDP, dfa_memory, visited_bits
 from server.learning.reward_net import RewardNet, map_from_patches, neighbourhoods
 from server.learning.soft_bellman import Dynamics
 from server.learning.world import GridMap, parse_action
+from testkit.irl_reference import DenseSoftVI
 
 
 def _objective(slip: float, memory):

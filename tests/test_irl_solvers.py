@@ -16,12 +16,12 @@ from server.learning.irl import (
     SoftBellmanSolver,
     make_solver,
 )
-from server.learning.irl_reference import DenseSoftVI
 from server.learning.mapgen import generate_map
 from server.learning.product import ProductMDP, dfa_memory
 from server.learning.reward_net import RewardNet
 from server.learning.soft_bellman import Dynamics, signed_occupancy_live, soft_vi_live
 from server.learning.world import GridMap
+from testkit.irl_reference import DenseSoftVI
 
 
 def _dynamics(slip: float, seed: int = 1, size: int = 9) -> Dynamics:

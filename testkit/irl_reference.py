@@ -1,6 +1,6 @@
 """The reference IRL solver, the oracle the tests hold the service's solvers to (as
 :mod:`.planner_reference` is for the planner; nothing in the service uses it): a
-:class:`~.irl.SoftBellmanSolver` on the dense float64 tensor P[z, a, z'] and the network's
+:class:`~server.learning.irl.SoftBellmanSolver` on the dense float64 tensor P[z, a, z'] and the network's
 per-sample forward, for small maps only.
 
 * Soft VI: V <- live * logsumexp_a(R + gamma P V) until successive V differ by less than
@@ -15,9 +15,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .irl import DemoPairs, GradientStep
-from .product import ProductMDP
-from .reward_net import RewardNet, neighbourhoods
+from server.learning.irl import DemoPairs, GradientStep
+from server.learning.product import ProductMDP
+from server.learning.reward_net import RewardNet, neighbourhoods
 
 
 def transition_tensor(mdp: ProductMDP) -> torch.Tensor:
@@ -33,7 +33,7 @@ def transition_tensor(mdp: ProductMDP) -> torch.Tensor:
 
 
 class DenseSoftVI:
-    """The reference :class:`~.irl.SoftBellmanSolver` (a float64 network's reward)."""
+    """The reference :class:`~server.learning.irl.SoftBellmanSolver` (a float64 network's reward)."""
 
     def __init__(self, mdp: ProductMDP, demos: DemoPairs, gamma: float, tol: float = 1e-13,
                  max_iter: int = 200_000) -> None:
