@@ -44,7 +44,7 @@ class TrainedPolicies:
             assert it.training is not None and it.hypothesis is not None
             tp = self.params.training
             mdp, pol = policy_on(self.world, dfa_memory(it.hypothesis), it.training.net_state,
-                                 tp.gamma, tol=tp.vi_tol, warm_q=it.training.q)
+                                 tp.gamma, tol=tp.vi_tol, warm_q=it.training.q, solver=tp.solver)
             hit = (mdp, pol, tp.horizon or default_horizon(mdp))
             self._policies[it.index] = hit
         return hit

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from .dfa import DFA
-from .irl import DemoPairs, make_solver
+from .irl import DEFAULT_SOLVER, DemoPairs, make_solver
 from .planner import INF
 from .product import Memory, ProductMDP
 from .reward_net import RewardNet
@@ -204,20 +204,20 @@ def success_ratio(words: Sequence[Word], judge: Judge) -> float:
 
 # -- planning with a learned reward and scoring the policy ------------------------------------
 def policy_on(world: GridMap, memory: Memory, reward: RewardNet | Mapping[str, torch.Tensor],
-              gamma: float, tol: float = 1e-5,
-              warm_q: torch.Tensor | None = None) -> tuple[ProductMDP, np.ndarray]:
+              gamma: float, tol: float = 1e-5, warm_q: torch.Tensor | None = None,
+              solver: str = DEFAULT_SOLVER) -> tuple[ProductMDP, np.ndarray]:
     """The soft-optimal policy of a learned reward on ``world``: its product MDP and the
     (Z x A) action probabilities.
 
     ``reward`` is the network or its state dict (what a :class:`~.training.TrainingState`
     keeps). ``warm_q`` (a training state's ``q``) warm-starts the solver where the reward was
-    trained; with it and the training tolerance this is the trained policy exactly.
+    trained; with it, the training tolerance and solver this is the trained policy exactly.
     """
     net = reward if isinstance(reward, RewardNet) else _net_from_state(memory, reward)
     mdp = ProductMDP(world, memory)
-    solver = make_solver(mdp, DemoPairs.from_arrays([]), gamma, tol)
-    solver.set_warm_start(warm_q)
-    return mdp, solver.policy(net).numpy()
+    planner = make_solver(mdp, DemoPairs.from_arrays([]), gamma, tol, kind=solver)
+    planner.set_warm_start(warm_q)
+    return mdp, planner.policy(net).numpy()
 
 
 def _net_from_state(memory: Memory, state: Mapping[str, torch.Tensor]) -> RewardNet:

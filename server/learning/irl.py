@@ -28,6 +28,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from .layered_vi import build_layers, layered_soft_vi
 from .product import ProductMDP
 from .reward_net import RewardNet, map_from_patches, neighbourhoods
 from .soft_bellman import (
@@ -158,16 +159,20 @@ class IRLObjective:
         dm = (rmean - w["rmean"]) - (w["rmean"] - w["rmean_prev"])
         return torch.add(v, v - w["v_prev"]).add_(dm * k), rmean
 
+    def _vi(self, r: torch.Tensor, v0: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """Soft VI of the live reward ``r`` from ``v0``: Q, V and the sweeps."""
+        return soft_vi_live(self.dyn, r, self.gamma, v0, self.vi_tol, 5000)
+
     def _solve(self, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int]:
         w = self._warm
         if "r" in w and w["r"].shape == r.shape and torch.equal(w["r"], r):
             # the same reward again (a policy asked for between steps): restart from its
             # solution, keep the step history for the next extrapolation
-            q, v, it = soft_vi_live(self.dyn, r, self.gamma, w["v"], self.vi_tol, 5000)
+            q, v, it = self._vi(r, w["v"])
             w.update(q=q, v=v)
             return q, v, it
         v0, rmean = self._start(r)
-        q, v, it = soft_vi_live(self.dyn, r, self.gamma, v0, self.vi_tol, 5000)
+        q, v, it = self._vi(r, v0)
         new = {"q": q, "v": v, "rmean": rmean, "r": r.detach().clone()}
         if "rmean" in w:
             new["v_prev"], new["rmean_prev"] = w["v"], w["rmean"]
@@ -205,9 +210,24 @@ class IRLObjective:
             return self._policy_table(q, v)
 
 
+class LayeredSoftVI(IRLObjective):
+    """``"layered-vi"``: :class:`IRLObjective` with its soft VI solved one layer of the
+    product's memory classes at a time, downstream first (:mod:`.layered_vi`): the same fixed
+    point and tolerance, the same warm start and gradient, several times fewer sweeps where
+    a part of the product (a task's failure state) converges slowly."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._layers = build_layers(self.dyn)
+
+    def _vi(self, r: torch.Tensor, v0: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, int]:
+        return layered_soft_vi(self.dyn, self._layers, r, self.gamma, v0, self.vi_tol, 5000)
+
+
 #: the solvers by name; a new one is a class with :data:`SolverFactory`'s signature
-SOLVERS: dict[str, SolverFactory] = {"soft-vi": IRLObjective.for_product}
-DEFAULT_SOLVER = "soft-vi"
+SOLVERS: dict[str, SolverFactory] = {"soft-vi": IRLObjective.for_product,
+                                     "layered-vi": LayeredSoftVI.for_product}
+DEFAULT_SOLVER = "layered-vi"
 
 
 def make_solver(mdp: ProductMDP, demos: DemoPairs, gamma: float, tol: float,

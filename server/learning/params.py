@@ -28,6 +28,9 @@ class TrainingParams:
     rollouts: int = 500
     horizon: int | None = None
     vi_tol: float = 1e-4
+    #: the soft Bellman solver (a name in :data:`~.irl.SOLVERS`): every one reaches the same
+    #: fixed point and gradient; "layered-vi" takes several times fewer sweeps than "soft-vi"
+    solver: str = "layered-vi"
     #: a checkpoint is ~0.7 MB (weights, Adam's moments, soft VI's warm start): every 50
     #: steps is about a second of training at risk, for a few writes per run
     checkpoint_every: int = 50

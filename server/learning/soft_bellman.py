@@ -35,7 +35,7 @@ dtype can resolve at the values' scale, so a float32 solve with large rewards st
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
 import numpy as np
@@ -232,16 +232,16 @@ class _Half:
         out.log_().add_(m)
 
 
-def _sweep(halves: tuple[_Half, _Half], x: torch.Tensor, gamma: float, g: torch.Tensor,
+def _sweep(halves: Sequence[_Half], x: torch.Tensor, gamma: float, g: torch.Tensor,
            f: torch.Tensor, shifted: bool) -> float:
-    """One Gauss-Seidel sweep from the point ``x``: its image into ``g``, the residual
-    g - x into ``f``; the first half of ``x`` is left holding its image (the second half
-    reads it). Returns the residual's sup norm."""
+    """One Gauss-Seidel sweep from the point ``x``, group after group: its image into ``g``,
+    the residual g - x into ``f``; every group but the last is left holding its image in
+    ``x`` (the later ones read it). Returns the residual's sup norm."""
     for i, half in enumerate(halves):
         p = half.part
         half.backup(x, gamma, g[p], shifted)
         torch.sub(g[p], half.x, out=f[p])
-        if i == 0:
+        if i < len(halves) - 1:
             half.x.copy_(g[p])
     return _sup_norm(f)
 
@@ -272,20 +272,38 @@ def soft_vi_live(
     x = torch.zeros(n + 1, dtype=r.dtype)  # the point G is applied to, with the zero slot
     halves = (_Half(dyn, rs[:, :n1].contiguous(), dyn.sweep_next[0], slice(0, n1), x),
               _Half(dyn, rs[:, n1:].contiguous(), dyn.sweep_next[1], slice(n1, n), x))
-    first = halves[0].part
     if v0 is None:
         logsumexp0(rs.clone(), out=x[:n])
     else:
         torch.index_select(v0.to(r.dtype), 0, order, out=x[:n])
+    tol = vi_tolerance(tol, r, x[:n], gamma)
+    g, it = gauss_seidel_anderson(halves, x, n, gamma, tol, max_iter, depth)
+    v_ext = torch.zeros(n + 1, dtype=r.dtype)
+    v_ext[order] = g
+    q = torch.add(r, dyn.expected_next_live(v_ext), alpha=gamma)
+    v = logsumexp0(q.clone())
+    return q, v, it
+
+
+def vi_tolerance(tol: float, r: torch.Tensor, x: torch.Tensor, gamma: float) -> float:
+    """``tol``, but never below what the dtype resolves at the values' scale."""
     eps = torch.finfo(r.dtype).eps
     scale = max(float(r.abs().max()) / (1.0 - gamma), float(x.abs().max()))
-    tol = max(tol, 4.0 * eps * scale)
+    return max(tol, 4.0 * eps * scale)
+
+
+def gauss_seidel_anderson(halves: Sequence[_Half], x: torch.Tensor, n: int, gamma: float,
+                          tol: float, max_iter: int, depth: int) -> tuple[torch.Tensor, int]:
+    """Soft VI by :func:`_sweep` from the point ``x[:n]`` (``x`` also holds what the sweeps
+    read and do not change), Anderson-accelerated: the last image and the sweeps."""
+    first = slice(0, halves[-1].part.start)  # the groups a sweep leaves holding their image
+    n1, dt = first.stop, x.dtype
     # images and residuals of this sweep and the last, swapped every sweep
-    g, f = torch.empty(n, dtype=r.dtype), torch.empty(n, dtype=r.dtype)
+    g, f = torch.empty(n, dtype=dt), torch.empty(n, dtype=dt)
     g_prev, f_prev = torch.empty_like(g), torch.empty_like(f)
-    saved = torch.empty(n1, dtype=r.dtype)  # the first half's point, while a sweep is shifted
-    dg = torch.empty((depth, n), dtype=r.dtype)  # differences of images
-    df = torch.empty((depth, n), dtype=r.dtype)  # differences of residuals
+    saved = torch.empty(n1, dtype=dt)  # their point, while a sweep is shifted
+    dg = torch.empty((depth, n), dtype=dt)  # differences of images
+    df = torch.empty((depth, n), dtype=dt)  # differences of residuals
     have_prev = False
     k = 0  # history length
     head = 0
@@ -322,18 +340,14 @@ def soft_vi_live(
                 k = head = 0
                 x[:n] = g
             else:
-                torch.addmv(g, dg[:k].T, torch.from_numpy(coef).to(r.dtype), alpha=-1.0,
+                torch.addmv(g, dg[:k].T, torch.from_numpy(coef).to(dt), alpha=-1.0,
                             out=x[:n])
         have_prev = depth > 0
         g, g_prev = g_prev, g
         f, f_prev = f_prev, f
     else:
         g, g_prev = g_prev, g  # the last sweep's image
-    v_ext = torch.zeros(n + 1, dtype=r.dtype)
-    v_ext[order] = g
-    q = torch.add(r, dyn.expected_next_live(v_ext), alpha=gamma)
-    v = logsumexp0(q.clone())
-    return q, v, it
+    return g, it
 
 
 def signed_occupancy_live(

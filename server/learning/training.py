@@ -90,7 +90,8 @@ class Trainer:
         self.mdp = ProductMDP(world, memory)
         pairs = [self.mdp.project(d.start, list(d.actions)) for d in demos]
         self.demos = DemoPairs.from_arrays([p for p in pairs if len(p[0])])
-        self.solver = make_solver(self.mdp, self.demos, params.gamma, params.vi_tol)
+        self.solver = make_solver(self.mdp, self.demos, params.gamma, params.vi_tol,
+                                  kind=params.solver)
         self.net = build_net(memory, params.seed)
         self.optimiser = torch.optim.Adam(self.net.parameters(), lr=params.learning_rate)
         if state is not None:
