@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from server.learning.dfa import task2
-from server.learning.irl import DemoPairs, IRLObjective
+from server.learning.irl import DemoPairs, IRLObjective, LayeredSoftVI
 from server.learning.irl_reference import DenseSoftVI
 from server.learning.mapgen import generate_map
 from server.learning.planner import plan
@@ -15,8 +15,12 @@ from server.learning.reward_net import RewardNet, map_from_patches, neighbourhoo
 from server.learning.soft_bellman import Dynamics
 from server.learning.world import GridMap, parse_action
 
+#: the service's solvers, each held to autograd and to the dense reference
+SOLVER_CLASSES = pytest.mark.parametrize("solver", [IRLObjective, LayeredSoftVI],
+                                         ids=["soft-vi", "layered-vi"])
 
-def _objective(slip: float, memory):
+
+def _objective(slip: float, memory, solver=IRLObjective):
     world = GridMap(generate_map(9, 9, seed=1).grid, slip=slip)
     mdp = ProductMDP(world, memory)
     rng = np.random.default_rng(0)
@@ -25,9 +29,9 @@ def _objective(slip: float, memory):
         start, actions = plan(world, (0, 1, 2, 3), rng=rng)
         pairs.append(mdp.project(start, [parse_action(a) for a in actions]))
     dyn = Dynamics(mdp, torch.float64)
-    obj = IRLObjective(dyn, neighbourhoods(world, torch.float64),
-                       torch.from_numpy(memory.features).double(), DemoPairs.from_arrays(pairs),
-                       gamma=0.9, vi_tol=1e-13, occ_tol=1e-15)
+    obj = solver(dyn, neighbourhoods(world, torch.float64),
+                 torch.from_numpy(memory.features).double(), DemoPairs.from_arrays(pairs),
+                 gamma=0.9, vi_tol=1e-13, occ_tol=1e-15)
     return obj
 
 
@@ -45,11 +49,12 @@ def _unrolled_soft_vi(mdp: ProductMDP, r: torch.Tensor, gamma: float) -> torch.T
     return q
 
 
+@SOLVER_CLASSES
 @pytest.mark.parametrize("slip", [0.0, 0.2])
 @pytest.mark.parametrize("memory", [dfa_memory(task2()), visited_bits()], ids=["dfa", "irl-ib"])
-def test_gradient_matches_autograd_through_unrolled_soft_vi(slip, memory):
+def test_gradient_matches_autograd_through_unrolled_soft_vi(slip, memory, solver):
     torch.manual_seed(0)
-    obj = _objective(slip, memory)
+    obj = _objective(slip, memory, solver)
     net = RewardNet(memory.feature_dim).double()
     # give the reward some scale so the policy is far from uniform
     with torch.no_grad():
@@ -94,9 +99,10 @@ def _scaled_net(memory) -> RewardNet:
     (dfa_memory(task2()), 0.0, 0.995), (dfa_memory(task2()), 0.2, 0.995),
     (visited_bits(), 0.0, 0.9), (visited_bits(), 0.2, 0.9),
 ], ids=["dfa-0.9", "dfa-slip-0.9", "dfa-0.995", "dfa-slip-0.995", "irl-ib-0.9", "irl-ib-slip-0.9"])
-def test_policy_and_gradient_match_the_dense_reference(memory, slip, gamma):
+@SOLVER_CLASSES
+def test_policy_and_gradient_match_the_dense_reference(memory, slip, gamma, solver):
     mdp, demos = _small_problem(slip, memory)
-    ours = IRLObjective.for_product(mdp, demos, gamma, 1e-13, dtype=torch.float64)
+    ours = solver.for_product(mdp, demos, gamma, 1e-13, dtype=torch.float64)
     ours.occ_tol = 1e-15
     ref = DenseSoftVI(mdp, demos, gamma)
     net = _scaled_net(memory)

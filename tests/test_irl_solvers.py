@@ -13,6 +13,7 @@ from server.learning.irl import (
     SOLVERS,
     DemoPairs,
     IRLObjective,
+    LayeredSoftVI,
     SoftBellmanSolver,
     make_solver,
 )
@@ -132,8 +133,12 @@ def test_push_matrix_is_the_push_of_a_policy_flow(slip):
     assert torch.allclose(by_matrix, by_scatter, atol=1e-12)
 
 
-def _solvers(slip: float, gamma: float = 0.9):
-    """The service's solver and the reference on one small product, with demonstrations."""
+SOLVER_CLASSES = pytest.mark.parametrize("solver", [IRLObjective, LayeredSoftVI],
+                                         ids=["soft-vi", "layered-vi"])
+
+
+def _solvers(slip: float, gamma: float = 0.9, solver=IRLObjective):
+    """A service solver and the reference on one small product, with demonstrations."""
     mdp = ProductMDP(GridMap(generate_map(8, 8, seed=1).grid[:6, :7], slip=slip),
                      dfa_memory(task2()))
     rng = np.random.default_rng(5)
@@ -142,7 +147,7 @@ def _solvers(slip: float, gamma: float = 0.9):
                       torch.from_numpy(rng.integers(0, 4, 30)))
     torch.manual_seed(0)
     net = RewardNet(mdp.memory.feature_dim).double()
-    return (mdp, demos, net, IRLObjective.for_product(mdp, demos, gamma, 1e-12, torch.float64),
+    return (mdp, demos, net, solver.for_product(mdp, demos, gamma, 1e-12, torch.float64),
             DenseSoftVI(mdp, demos, gamma))
 
 
@@ -150,15 +155,17 @@ def test_solvers_are_soft_bellman_solvers_picked_by_name():
     mdp, demos, _, ours, ref = _solvers(0.0)
     assert isinstance(ours, SoftBellmanSolver) and isinstance(ref, SoftBellmanSolver)
     made = make_solver(mdp, demos, 0.9, 1e-4)
-    assert DEFAULT_SOLVER in SOLVERS and isinstance(made, IRLObjective)
+    assert DEFAULT_SOLVER in SOLVERS and isinstance(made, LayeredSoftVI)
+    assert type(make_solver(mdp, demos, 0.9, 1e-4, kind="soft-vi")) is IRLObjective
     assert made.dyn.dtype == torch.float32 and made.gamma == 0.9 and made.vi_tol == 1e-4
     with pytest.raises(ValueError, match="unknown IRL solver 'nope'"):
         make_solver(mdp, demos, 0.9, 1e-4, kind="nope")
 
 
+@SOLVER_CLASSES
 @pytest.mark.parametrize("slip", [0.0, 0.2])
-def test_warm_start_is_the_last_q_and_carries_from_one_solver_to_another(slip):
-    mdp, demos, net, ours, ref = _solvers(slip)
+def test_warm_start_is_the_last_q_and_carries_from_one_solver_to_another(slip, solver):
+    mdp, demos, net, ours, ref = _solvers(slip, solver=solver)
     assert ours.warm_start() is None and ref.warm_start() is None
     policy = ours.policy(net)
     q = ours.warm_start()
@@ -171,7 +178,7 @@ def test_warm_start_is_the_last_q_and_carries_from_one_solver_to_another(slip):
     # each solver continues from the other's table, to the same policy
     ref.set_warm_start(q)
     assert float((ref.policy(net) - policy).abs().max()) < 1e-10
-    other = IRLObjective.for_product(mdp, demos, 0.9, 1e-12, torch.float64)
+    other = solver.for_product(mdp, demos, 0.9, 1e-12, torch.float64)
     other.set_warm_start(ref.warm_start())
     assert float((other.policy(net) - policy).abs().max()) < 1e-10
     # a table of another shape (another map's) is a cold start
@@ -179,16 +186,17 @@ def test_warm_start_is_the_last_q_and_carries_from_one_solver_to_another(slip):
     assert other.warm_start() is None
 
 
-def test_a_solver_resumed_from_its_warm_start_repeats_the_run_exactly():
+@SOLVER_CLASSES
+def test_a_solver_resumed_from_its_warm_start_repeats_the_run_exactly(solver):
     """What a checkpoint relies on: after warm_start(), the solver and a fresh one given that
     table compute the same next steps bit for bit (the extrapolation history is dropped)."""
-    mdp, demos, net, ours, _ = _solvers(0.2, gamma=0.995)
+    mdp, demos, net, ours, _ = _solvers(0.2, gamma=0.995, solver=solver)
     opt = torch.optim.Adam(net.parameters(), lr=5e-3)
     for _ in range(3):
         opt.zero_grad()
         ours.accumulate_gradient(net)
         opt.step()
-    resumed = IRLObjective.for_product(mdp, demos, 0.995, 1e-12, torch.float64)
+    resumed = solver.for_product(mdp, demos, 0.995, 1e-12, torch.float64)
     resumed.set_warm_start(ours.warm_start())
     for _ in range(3):
         steps = []
