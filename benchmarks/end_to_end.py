@@ -2,13 +2,15 @@
 
     python -m benchmarks.end_to_end [--json] [--tasks task1 task3] [--sizes 16 48 96 128]
                                     [--map-seed 0] [--reference-words 8]
+                                    [--solvers layered-vi soft-vi]
 
 Each (task, size) runs ``run_atig`` to the end on ``generate_map(size, size, map_seed)`` with
 the scripted demonstrator (``server.learning.demonstrator``, seed 1) and the core's default
-parameters, in a fresh subprocess (so no map structure or cache carries over from one row to
-the next; torch's lazy imports at the first optimiser are paid before the clock starts).
+parameters (the IRL solver: each of ``--solvers`` in turn, by default the service's), in a
+fresh subprocess (so no map structure or cache carries over from one row to the next; torch's
+lazy imports at the first optimiser are paid before the clock starts).
 A row: ``seconds`` (the job's wall time), ``irl_seconds`` (all IRL gradient steps,
-``IRLObjective.accumulate_gradient``, together), ``outside_irl_seconds`` (the rest),
+``accumulate_gradient`` of the solver, together), ``outside_irl_seconds`` (the rest),
 ``questions`` (put to the demonstrator), ``gradient_steps``, and where the rest went:
 ``planner_seconds`` (executability checks and plans), ``demonstrator_seconds`` (the scripted
 demonstrator answering and demonstrating, planner calls included).
@@ -77,7 +79,8 @@ def _method_timer(cls, name: str) -> _Timer:
     return timer
 
 
-def worker(task_name: str, size: int, map_seed: int, reference_words: int) -> dict:
+def worker(task_name: str, size: int, map_seed: int, reference_words: int,
+           solver: str) -> dict:
     import numpy as np
     import torch
 
@@ -90,6 +93,7 @@ def worker(task_name: str, size: int, map_seed: int, reference_words: int) -> di
     from server.learning.dfa import load_task
     from server.learning.irl import IRLObjective
     from server.learning.mapgen import generate_map
+    from server.learning.params import TrainingParams
 
     world = generate_map(size, size, seed=map_seed)
     task = load_task(task_name)
@@ -118,10 +122,11 @@ def worker(task_name: str, size: int, map_seed: int, reference_words: int) -> di
 
     demonstrator = ScriptedDemonstrator(world, task, seed=1)
     t0 = time.perf_counter()
-    result = run_atig(world, demonstrator, AtigParams(seed=0), on_progress=on_progress)
+    params = AtigParams(seed=0, training=TrainingParams(solver=solver))
+    result = run_atig(world, demonstrator, params, on_progress=on_progress)
     seconds = time.perf_counter() - t0
     row = {
-        "task": task_name, "size": size, "seconds": round(seconds, 2),
+        "task": task_name, "size": size, "solver": solver, "seconds": round(seconds, 2),
         "irl_seconds": round(irl.seconds, 2),
         "questions": result.questions,
         "outside_irl_seconds": round(seconds - irl.seconds, 2),
@@ -157,6 +162,8 @@ def worker(task_name: str, size: int, map_seed: int, reference_words: int) -> di
 
 # -- the driver ---------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
+    from server.learning.params import TrainingParams
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="one JSON object a line")
     ap.add_argument("--tasks", nargs="+", default=["task1", "task3"])
@@ -164,10 +171,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--map-seed", type=int, default=0)
     ap.add_argument("--reference-words", type=int, default=8,
                     help="words the old BFS planner is timed on per row (default: %(default)s)")
-    ap.add_argument("--worker", nargs=2, metavar=("TASK", "SIZE"), help=argparse.SUPPRESS)
+    ap.add_argument("--solvers", nargs="+", default=[TrainingParams().solver],
+                    help="IRL solvers, one job each per (task, size), in turn")
+    ap.add_argument("--worker", nargs=3, metavar=("TASK", "SIZE", "SOLVER"),
+                    help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        row = worker(args.worker[0], int(args.worker[1]), args.map_seed, args.reference_words)
+        row = worker(args.worker[0], int(args.worker[1]), args.map_seed, args.reference_words,
+                     args.worker[2])
         print(json.dumps(row), flush=True)
         return 0
 
@@ -178,16 +189,17 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
-    runs = [(t, s) for s in args.sizes for t in args.tasks]
+    runs = [(t, s, v) for s in args.sizes for t in args.tasks for v in args.solvers]
     rows = []
-    for k, (task, size) in enumerate(runs, 1):
+    for k, (task, size, solver) in enumerate(runs, 1):
         ref_ms = machine_reference_ms()
-        _progress(f"[{k}/{len(runs)}] {task} {size}x{size} (machine reference {ref_ms:.0f} ms)")
+        _progress(f"[{k}/{len(runs)}] {task} {size}x{size} {solver} "
+                  f"(machine reference {ref_ms:.0f} ms)")
         cmd = [sys.executable, "-m", "benchmarks.end_to_end", "--worker", task, str(size),
-               "--map-seed", str(args.map_seed), "--reference-words", str(args.reference_words)]
+               solver, "--map-seed", str(args.map_seed), "--reference-words", str(args.reference_words)]
         proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
         if proc.returncode != 0:
-            row = {"task": task, "size": size, "seconds": None, "irl_seconds": None,
+            row = {"task": task, "size": size, "solver": solver, "seconds": None, "irl_seconds": None,
                    "questions": None, "error": f"worker exited {proc.returncode}"}
         else:
             row = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -202,14 +214,15 @@ def main(argv: list[str] | None = None) -> int:
     ok = all(r.get("seconds") is not None and
              (r["size"] < 48 or r["outside_irl_seconds"] <= r["irl_seconds"]) for r in rows)
     if not args.json:
-        print(f"{'task':>6} {'size':>5} {'seconds':>8} {'IRL s':>7} {'rest s':>7} "
+        print(f"{'task':>6} {'size':>5} {'solver':>10} {'seconds':>8} {'IRL s':>7} {'rest s':>7} "
               f"{'planner s':>9} {'demo s':>7} {'questions':>9} {'steps':>5} "
               f"{'old BFS exec s (est)':>20} {'machine ms':>10}")
         for r in rows:
             if r.get("seconds") is None:
-                print(f"{r['task']:>6} {r['size']:>5}  {r.get('error')}")
+                print(f"{r['task']:>6} {r['size']:>5} {r['solver']:>10}  {r.get('error')}")
                 continue
-            print(f"{r['task']:>6} {r['size']:>5} {r['seconds']:>8.1f} {r['irl_seconds']:>7.1f} "
+            print(f"{r['task']:>6} {r['size']:>5} {r['solver']:>10} {r['seconds']:>8.1f} "
+                  f"{r['irl_seconds']:>7.1f} "
                   f"{r['outside_irl_seconds']:>7.1f} {r['planner_seconds']:>9.2f} "
                   f"{r['demonstrator_seconds']:>7.2f} {r['questions']:>9} "
                   f"{r['gradient_steps']:>5} {r['reference_executable_seconds_est']:>20.1f} "
