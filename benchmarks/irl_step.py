@@ -339,7 +339,7 @@ def summary(rows: list[dict]) -> list[dict]:
             got = [r for r in rows if r["size"] == size and r["impl"] == impl
                    and r["seconds_per_step"] is not None]
             if got:
-                med[impl] = {k: statistics.median(r[k] for r in got)
+                med[impl] = {k: round(statistics.median(r[k] for r in got), 4)
                              for k in (*PARTS, "vi_iterations", "machine_ref_ms")}
                 med[impl]["solve_s"] = round(med[impl]["solver_s"] + med[impl]["occupancy_s"], 4)
         if len(med) == 2:
