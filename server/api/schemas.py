@@ -9,7 +9,7 @@ from typing import Annotated, Any, Literal, Union, get_args, get_origin
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, computed_field, model_validator
 
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
-from ..learning.params import AtigParams, Method, TrainingParams
+from ..learning.params import AtigParams, Method, Solver, TrainingParams
 from ..vocabulary import JobStatus, Phase, QueryKind, QueryStatus, Reason
 from .deps import ID_PATTERN
 
@@ -202,6 +202,8 @@ class JobParams(StrictModel):
     rollouts: int = Field(_T.rollouts, ge=10, le=5000)
     horizon: int | None = Field(_T.horizon, ge=1, le=100_000)
     vi_tol: float = Field(_T.vi_tol, gt=0.0, le=1.0)
+    solver: Solver = Field(_T.solver, description=(
+        "the soft Bellman solver: the same fixed point either way; layered-vi is faster"))
     checkpoint_every: int = Field(_T.checkpoint_every, ge=1, le=1000)
     seed: int = Field(_S.seed, ge=0, le=2**31 - 1,
                       description="seeds the trainer, the conjecture check and the evaluations")

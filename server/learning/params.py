@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 Method = Literal["atig-dirl", "memoryless", "irl-ib"]
+#: the soft Bellman solvers (:data:`~.irl.SOLVERS` builds each)
+Solver = Literal["soft-vi", "layered-vi"]
 METHODS: tuple[str, ...] = ("atig-dirl", "memoryless", "irl-ib")
 
 
@@ -28,6 +30,10 @@ class TrainingParams:
     rollouts: int = 500
     horizon: int | None = None
     vi_tol: float = 1e-4
+    #: the soft Bellman solver: both reach the same fixed point and gradient; "layered-vi"
+    #: takes about 4x fewer sweeps at gamma 0.995. The default stays "soft-vi" until the
+    #: published results (docs/results.md, docs/effort.md) are made again with "layered-vi"
+    solver: Solver = "soft-vi"
     #: a checkpoint is ~0.7 MB (weights, Adam's moments, soft VI's warm start): every 50
     #: steps is about a second of training at risk, for a few writes per run
     checkpoint_every: int = 50
