@@ -52,9 +52,12 @@ def main() -> None:
         walks: dict[str, tuple[list[int], list[str]]] = {}
         with srv.app.state.db.session() as s:
             for i in range(args.queries):
-                start = [int(rng.integers(0, 16)), int(rng.integers(0, 16))]
-                actions = [ACTIONS[int(a)] for a in rng.integers(0, 4, size=int(rng.integers(5, 40)))]
-                word = list(replay(world, start, actions).word)
+                word: list[int] = []
+                while not word:  # a yes to the empty word needs a confirmation: walk again
+                    start = [int(rng.integers(0, 16)), int(rng.integers(0, 16))]
+                    actions = [ACTIONS[int(a)]
+                               for a in rng.integers(0, 4, size=int(rng.integers(5, 40)))]
+                    word = list(replay(world, start, actions).word)
                 key = f"m:{','.join(map(str, word))}:{i}"
                 q = Query(job_id=job["id"], seq=i + 1, kind="membership", key=key, word=word,
                           purpose="load test", demonstrations_wanted=1)
@@ -101,7 +104,16 @@ def main() -> None:
                 health_lat.append(time.perf_counter() - t0)
                 time.sleep(0.01)
 
-        threads = [threading.Thread(target=demonstrator, args=(i,)) for i in range(args.demonstrators)]
+        failures: list[BaseException] = []
+
+        def guarded(i: int) -> None:
+            try:
+                demonstrator(i)
+            except BaseException as e:  # a refused answer is the benchmark's failure, not noise
+                failures.append(e)
+                raise
+
+        threads = [threading.Thread(target=guarded, args=(i,)) for i in range(args.demonstrators)]
         threads.append(threading.Thread(target=health))
         t_start = time.monotonic()
         for t in threads:
@@ -109,6 +121,8 @@ def main() -> None:
         for t in threads:
             t.join()
         elapsed = time.monotonic() - t_start
+        if failures:
+            raise SystemExit(f"{len(failures)} demonstrator(s) failed: {failures[0]}")
         with srv.app.state.db.session() as s:
             from sqlalchemy import func, select
 

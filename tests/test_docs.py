@@ -143,7 +143,9 @@ def run_session(path: Path, tmp_path: Path, *, smoke: bool, pg_url: str | None =
     (tmp_path / "docs").mkdir()  # what a command writes to docs/ lands here
     script = session_script(path, smoke=smoke, port=free_port(), pg_url=pg_url) + extra
     (tmp_path / "session.sh").write_text(script)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("ATIG_")}
+    # nothing of the suite's own settings or PostgreSQL cluster (PG*, PG_CLUSTER_CONF_ROOT):
+    # a documented pg_virtualenv makes a cluster of its own, and other sessions get pg_url
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("ATIG_", "PG"))}
     env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", COLUMNS="100")
     proc = subprocess.run(["bash", "session.sh"], cwd=tmp_path, env=env, capture_output=True,
                           text=True, timeout=timeout)
