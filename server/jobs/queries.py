@@ -369,7 +369,8 @@ def _check_answer(q: _Answering, spec: KindSpec, body: GivenAnswer,
     n = len(body.demonstrations)
     if body.completed_at is not None:
         if word is None:
-            raise Invalid(f"completed_at counts a word's subgoals: a {q.kind} query has no word")
+            raise Invalid(f"completed_at counts a word's subgoals, and this {spec.label!r} "
+                          "query has no word")
         if not body.accepted:
             raise Invalid("completed_at goes with accepted=true only")
         if not 0 <= body.completed_at <= len(word):
@@ -377,8 +378,8 @@ def _check_answer(q: _Answering, spec: KindSpec, body: GivenAnswer,
                           "word's length")
     if not body.accepted:
         if spec.no is None:
-            raise Invalid(f"a {q.kind} query answers accepted=true with at least one "
-                          "demonstration of the task done")
+            raise Invalid(f"this {spec.label!r} query answers accepted=true with at least "
+                          "one demonstration of the task done")
         if n:
             raise Invalid(f"accepted=false ({spec.no.lower()}) takes no demonstrations")
         return

@@ -12,7 +12,8 @@ export function phaseWords(stage) {
     case Doing.ASKING:
       if (stage.kind === QueryKind.DEMONSTRATE) return "Waiting for a demonstration of the task.";
       if (stage.kind === QueryKind.ALTERNATIVE) return "Waiting for an answer: is there another way to do the task?";
-      return `Waiting for answers: ${purposeShort(stage.purpose)}.`;
+      // a stored phase cut short at its column's width says no purpose
+      return stage.purpose ? `Waiting for answers: ${purposeShort(stage.purpose)}.` : "Waiting for answers.";
     case Doing.TRAINING:
       return `Learning the reward from the demonstrations (iteration ${stage.iteration}); no questions meanwhile.`;
     case Doing.QUEUED:
