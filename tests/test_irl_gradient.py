@@ -94,10 +94,14 @@ def _scaled_net(memory) -> RewardNet:
     return net
 
 
+SLOW = pytest.mark.slow  # the fast lane keeps the service's discount and one irl-ib case
+
+
 @pytest.mark.parametrize(("memory", "slip", "gamma"), [
-    (dfa_memory(task2()), 0.0, 0.9), (dfa_memory(task2()), 0.2, 0.9),
+    pytest.param(dfa_memory(task2()), 0.0, 0.9, marks=SLOW),
+    pytest.param(dfa_memory(task2()), 0.2, 0.9, marks=SLOW),
     (dfa_memory(task2()), 0.0, 0.995), (dfa_memory(task2()), 0.2, 0.995),
-    (visited_bits(), 0.0, 0.9), (visited_bits(), 0.2, 0.9),
+    pytest.param(visited_bits(), 0.0, 0.9, marks=SLOW), (visited_bits(), 0.2, 0.9),
 ], ids=["dfa-0.9", "dfa-slip-0.9", "dfa-0.995", "dfa-slip-0.995", "irl-ib-0.9", "irl-ib-slip-0.9"])
 @SOLVER_CLASSES
 def test_policy_and_gradient_match_the_dense_reference(memory, slip, gamma, solver):

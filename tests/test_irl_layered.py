@@ -71,7 +71,8 @@ def test_colouring_is_proper_for_four_and_for_eight_moves():
 
 
 @pytest.mark.parametrize("slip", [0.0, 0.2])
-@pytest.mark.parametrize("seed", range(6))
+# the first seed in the fast lane, the others with the slow tests
+@pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in range(1, 6))])
 def test_random_products_match_the_dense_reference(seed, slip):
     """Values, policy, likelihood and gradient of layered VI against the dense oracle and
     against soft-vi, at the service's discount, from random demonstrated pairs (some at

@@ -345,7 +345,10 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     assert page.locator("#curve svg polyline.series").count() == len(
         [h for h in final["history"] if h["success_curve"]]
     )
-    assert page.locator("#demo-select option").count() == len(client.demonstrations(job["id"]))
+    # the page reloads the demonstrations 0.4 s after the job's last events: wait for the last one
+    n_demos = len(client.demonstrations(job["id"]))
+    page.wait_for_selector(f"#demo-select option:nth-child({n_demos})", state="attached")
+    assert page.locator("#demo-select option").count() == n_demos
     assert page.locator("#events li").count() > 5
     # the questions over the job: every question put and answered, each hypothesis marked
     queries = client.queries(job["id"])
