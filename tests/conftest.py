@@ -116,6 +116,17 @@ def new_database(request, backend, tmp_path):
 
 
 @pytest.fixture
+def db(new_database):
+    """A fresh, migrated database on ``backend`` (the service layer's ``Database``)."""
+    from server.db.session import Database
+
+    database = Database(new_database())
+    database.migrate()
+    yield database
+    database.engine.dispose()
+
+
+@pytest.fixture
 def database_url(new_database) -> str:
     """A fresh database on ``backend``, as a SQLAlchemy URL."""
     return new_database()

@@ -18,6 +18,7 @@ import pytest
 from client.api import AtigClient
 from client.oracle import FINISHED, ScriptedOracle
 from server.learning.dfa import load_task
+from server.learning.world import GridMap
 
 FAST = {"max_steps": 40, "min_steps": 20, "demonstrations_per_word": 5, "seed": 0}
 
@@ -284,3 +285,19 @@ def _watch(url: str, pid: int, interval: float, max_s: float) -> None:
 
 if __name__ == "__main__" and len(sys.argv) == 6 and sys.argv[1] == "--watch":
     _watch(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5]))
+
+
+def stored_job(db) -> tuple[str, str, GridMap]:
+    """A new atig-dirl job (seed 0) on a stored 10x10 map: its id, the map's id and the map."""
+    from server.db.models import MapRow
+    from server.jobs import service
+    from server.learning.mapgen import generate_map
+
+    world = generate_map(10, 10, 1)
+    with db.session() as s:
+        m = MapRow(height=10, width=10, grid=world.grid.tolist(), slip=0.0, seed=1)
+        s.add(m)
+        s.flush()
+        map_id = m.id
+    view, _ = service.create_job(db, map_id, "atig-dirl", {"seed": 0}, None, lambda j: ("t", "h"))
+    return view.job.id, map_id, world

@@ -8,43 +8,22 @@ import threading
 import time
 
 import pytest
-from service_helpers import BOTH_BACKENDS
+from service_helpers import BOTH_BACKENDS, stored_job
 from sqlalchemy import event
 
-from server.db.models import Job, JobEvent, MapRow, Query
-from server.db.session import Database
+from server.db.models import Job, JobEvent, Query
 from server.jobs import events, queries, service, state
 from server.jobs.budget import StepGuard
 from server.jobs.runner import UNBOUNDED
 from server.jobs.steps import JobSteps, Outcome
 from server.learning.effort import Effort
-from server.learning.mapgen import generate_map
 from server.settings import Settings
 from server.vocabulary import JobStatus
 
 
-def _job(db: Database) -> str:
-    g = generate_map(10, 10, 1)
-    with db.session() as s:
-        m = MapRow(height=10, width=10, grid=g.grid.tolist(), slip=0.0, seed=1)
-        s.add(m)
-        s.flush()
-        map_id = m.id
-    view, _ = service.create_job(db, map_id, "atig-dirl", {"seed": 0}, None, lambda j: ("t", "h"))
-    return view.job.id
-
-
-@pytest.fixture
-def db(new_database):
-    database = Database(new_database())
-    database.migrate()
-    yield database
-    database.engine.dispose()
-
-
 @BOTH_BACKENDS
 def test_a_long_finish_reason_is_stored_whole_and_the_phase_shortened(db):
-    job_id = _job(db)
+    job_id, _, _ = stored_job(db)
     reason = ("success ratio 0.412 is not above kappa 0.9 (no counterexample found in the "
               "conjecture check; the policy misses the task from most starts)")
     with db.session() as s:
@@ -64,7 +43,7 @@ def test_a_restore_cut_short_elsewhere_does_not_leave_the_job_running(db):
     """Another process restored the job (and said "running: resuming") and was killed before
     it stored anything; a process whose kept session is still current must store the job's
     state again rather than return at once, or the job would say "running" for good."""
-    job_id = _job(db)
+    job_id, _, _ = stored_job(db)
     steps = JobSteps(db, StepGuard(UNBOUNDED))
     assert steps.advance(job_id) is Outcome.WAITING  # asks for a free demonstration
     with db.session() as s:
@@ -82,7 +61,7 @@ def test_a_restore_cut_short_elsewhere_does_not_leave_the_job_running(db):
 def test_a_cancel_racing_an_answer_neither_deadlocks_nor_loses_either(db):
     """The answer takes its query, then (paused a second) counts it on the job; the cancel
     comes in between. Both must end cleanly: the cancel waits for the answer's rows."""
-    job_id = _job(db)
+    job_id, _, _ = stored_job(db)
     with db.session() as s:
         q = Query(job_id=job_id, seq=1, kind="membership", key="m:0", word=[0], status="open")
         s.add(q)
@@ -129,7 +108,7 @@ def test_a_step_of_an_ended_job_tells_the_long_polls_it_asks_nothing_more(db):
     heard: list[tuple[str, int | None]] = []
     steps = JobSteps(db, StepGuard(UNBOUNDED),
                      on_queries_changed=lambda job_id, acted_on: heard.append((job_id, acted_on)))
-    job_id = _job(db)
+    job_id, _, _ = stored_job(db)
     assert service.cancel_job(db, job_id)
     assert steps.advance(job_id) is Outcome.ENDED
     assert heard == [(job_id, None)]

@@ -8,38 +8,22 @@ from __future__ import annotations
 import time
 
 import pytest
-from service_helpers import BOTH_BACKENDS
+from service_helpers import BOTH_BACKENDS, stored_job
 
 from server.api.errors import status_of
-from server.db.models import MapRow, Query
+from server.db.models import Query
 from server.db.session import Database
 from server.errors import Conflict
 from server.jobs import queries, service
 from server.jobs.service import Caller
-from server.learning.mapgen import generate_map
 from server.settings import Settings
 
 TTL = 60.0
 
 
-@pytest.fixture
-def db(new_database):
-    database = Database(new_database())
-    database.migrate()
-    yield database
-    database.engine.dispose()
-
-
-def stored_job(db: Database, words: list[list[int]]) -> tuple[str, list[str]]:
+def job_with_queries(db: Database, words: list[list[int]]) -> tuple[str, list[str]]:
     """A job on a small map with an open membership query for each of ``words``."""
-    g = generate_map(10, 10, 1)
-    with db.session() as s:
-        m = MapRow(height=10, width=10, grid=g.grid.tolist(), slip=0.0, seed=1)
-        s.add(m)
-        s.flush()
-        map_id = m.id
-    view, _ = service.create_job(db, map_id, "atig-dirl", {"seed": 0}, None, lambda j: ("t", "h"))
-    job_id = view.job.id
+    job_id, _, _ = stored_job(db)
     with db.session() as s:
         rows = [Query(job_id=job_id, seq=i + 1, kind="membership", word=w, status="open",
                       key="m:" + ",".join(map(str, w))) for i, w in enumerate(words)]
@@ -63,7 +47,7 @@ def no(job_id: str, query_id: str, db: Database) -> queries.AnswerTaken:
 
 @BOTH_BACKENDS
 def test_a_lease_is_one_holders_renewed_by_asking_again_and_free_once_it_runs_out(db):
-    job_id, (first, second) = stored_job(db, [[0], [1]])
+    job_id, (first, second) = job_with_queries(db, [[0], [1]])
     a = lease(db, job_id, "a")
     assert a.query is not None and a.query.id == first and a.query.word == [0]
     b = lease(db, job_id, "b")
@@ -87,7 +71,7 @@ def test_a_lease_is_one_holders_renewed_by_asking_again_and_free_once_it_runs_ou
 
 @BOTH_BACKENDS
 def test_an_answer_is_taken_once_and_the_same_answer_again_as_it_was(db):
-    job_id, (query_id,) = stored_job(db, [[0]])
+    job_id, (query_id,) = job_with_queries(db, [[0]])
     taken = no(job_id, query_id, db)
     assert (taken.new, taken.accepted, taken.query_id) == (True, False, query_id)
     assert taken.answer_id is not None
@@ -102,7 +86,7 @@ def test_an_answer_is_taken_once_and_the_same_answer_again_as_it_was(db):
 
 @BOTH_BACKENDS
 def test_a_different_answer_to_an_answered_query_is_a_409_and_changes_nothing(db):
-    job_id, (query_id,) = stored_job(db, [[0]])
+    job_id, (query_id,) = job_with_queries(db, [[0]])
     no(job_id, query_id, db)
     with pytest.raises(Conflict) as refused:
         queries.answer(db, query_id, queries.GivenAnswer(accepted=True), demonstrator(job_id),
@@ -114,7 +98,7 @@ def test_a_different_answer_to_an_answered_query_is_a_409_and_changes_nothing(db
 
 @BOTH_BACKENDS
 def test_an_ended_jobs_queries_take_no_answer_and_lease_nothing(db):
-    job_id, (query_id,) = stored_job(db, [[0]])
+    job_id, (query_id,) = job_with_queries(db, [[0]])
     assert lease(db, job_id, "a").query is not None
     assert service.cancel_job(db, job_id)
     with pytest.raises(Conflict) as refused:

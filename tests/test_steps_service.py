@@ -6,9 +6,8 @@ saw the job takes the same step from what is stored."""
 from __future__ import annotations
 
 import pytest
-from service_helpers import BOTH_BACKENDS
+from service_helpers import BOTH_BACKENDS, stored_job
 
-from server.db.models import MapRow
 from server.db.session import Database
 from server.jobs import queries, service
 from server.jobs.budget import StepGuard
@@ -17,17 +16,8 @@ from server.jobs.service import Caller
 from server.jobs.steps import JobSteps, Outcome
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import load_task
-from server.learning.mapgen import generate_map
 from server.learning.world import ACTIONS, GridMap
 from server.settings import Settings
-
-
-@pytest.fixture
-def db(new_database):
-    database = Database(new_database())
-    database.migrate()
-    yield database
-    database.engine.dispose()
 
 
 @pytest.fixture
@@ -41,17 +31,6 @@ def steps(db):
     yield make
     for s in made:
         s.guard.stop()
-
-
-def stored_job(db: Database) -> tuple[str, GridMap]:
-    world = generate_map(10, 10, 1)
-    with db.session() as s:
-        m = MapRow(height=10, width=10, grid=world.grid.tolist(), slip=0.0, seed=1)
-        s.add(m)
-        s.flush()
-        map_id = m.id
-    view, _ = service.create_job(db, map_id, "atig-dirl", {"seed": 0}, None, lambda j: ("t", "h"))
-    return view.job.id, world
 
 
 def open_queries(db: Database, job_id: str) -> list[tuple[str, list[int] | None]]:
@@ -78,7 +57,7 @@ def demonstrate(db: Database, job_id: str, world: GridMap) -> queries.AnswerTake
 
 @BOTH_BACKENDS
 def test_a_step_after_an_answer_takes_it_and_asks_the_next_question(db, steps):
-    job_id, world = stored_job(db)
+    job_id, _, world = stored_job(db)
     runner = steps()
     assert runner.advance(job_id) is Outcome.WAITING
     assert open_queries(db, job_id) == [("demonstrate", None)]
@@ -101,7 +80,7 @@ def test_a_step_after_an_answer_takes_it_and_asks_the_next_question(db, steps):
 
 @BOTH_BACKENDS
 def test_a_process_that_never_saw_the_job_takes_the_same_step(db, steps):
-    job_id, world = stored_job(db)
+    job_id, _, world = stored_job(db)
     assert steps().advance(job_id) is Outcome.WAITING
     taken = demonstrate(db, job_id, world)
     assert steps().advance(job_id) is Outcome.WAITING  # restored from the database

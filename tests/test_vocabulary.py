@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from service_helpers import BOTH_BACKENDS
+from service_helpers import BOTH_BACKENDS, stored_job
 from sqlalchemy import select
 
 from server.api.errors import domain_error
@@ -27,7 +27,6 @@ from server.jobs import queries, service
 from server.jobs.queries import GivenAnswer, GivenDemonstration
 from server.jobs.service import Caller
 from server.learning.dfa import DFA
-from server.learning.mapgen import generate_map
 from server.learning.planner import plan
 from server.learning.world import N_SYMBOLS
 from server.settings import Settings
@@ -131,25 +130,6 @@ def test_no_copy_of_the_statuses_or_kinds_in_the_client_or_the_pages():
 
 
 # -- the service: the structured phase, and the refusals' codes ------------------------------
-@pytest.fixture
-def db(new_database):
-    database = Database(new_database())
-    database.migrate()
-    yield database
-    database.engine.dispose()
-
-
-def _job(db: Database) -> tuple[str, str]:
-    g = generate_map(10, 10, 1)
-    with db.session() as s:
-        m = MapRow(height=10, width=10, grid=g.grid.tolist(), slip=0.0, seed=1)
-        s.add(m)
-        s.flush()
-        map_id = m.id
-    view, _ = service.create_job(db, map_id, "atig-dirl", {"seed": 0}, None, lambda j: ("t", "h"))
-    return view.job.id, map_id
-
-
 def _query(db: Database, job_id: str, kind: QueryKind, word, **more) -> str:
     with db.session() as s:
         seq = len(list(s.scalars(select(Query.id).where(Query.job_id == job_id)))) + 1
@@ -171,7 +151,7 @@ def _refusal(db: Database, query_id: str, body: GivenAnswer) -> dict:
 
 @BOTH_BACKENDS
 def test_a_job_says_its_phase_for_programs(db):
-    job_id, _ = _job(db)
+    job_id, _, _ = stored_job(db)
     out = job_out(service.read_job(db, job_id)).model_dump(mode="json")
     assert (out["phase"], out["stage"]["doing"]) == ("queued", "queued")
     assert service.cancel_job(db, job_id)
@@ -182,7 +162,7 @@ def test_a_job_says_its_phase_for_programs(db):
 
 @BOTH_BACKENDS
 def test_the_refusals_the_pages_act_on_carry_their_codes(db):
-    job_id, map_id = _job(db)
+    job_id, map_id, _ = stored_job(db)
     # a yes to the empty word wants confirming
     empty = _query(db, job_id, QueryKind.MEMBERSHIP, [])
     body = _refusal(db, empty, GivenAnswer(accepted=True))
