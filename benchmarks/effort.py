@@ -32,7 +32,6 @@ KAPPA = AtigParams().kappa
 
 
 def run_one(task_name: str, noise: float, seed: int, test_maps: int, rollouts: int) -> dict:
-    import torch
 
     from server.learning.atig import AtigParams, run_atig
     from server.learning.demonstrator import ScriptedDemonstrator
@@ -40,8 +39,8 @@ def run_one(task_name: str, noise: float, seed: int, test_maps: int, rollouts: i
     from server.learning.evaluate import rollout, success_ratio, task_judge
     from server.learning.mapgen import generate_map
     from server.learning.training import build_net, plan_policy
-
-    torch.set_num_threads(1)
+    from server.threads import apply_torch_threads
+    apply_torch_threads()
     task = load_task(task_name)
     world = generate_map(16, 16, seed)
     defaults = AtigParams()

@@ -84,7 +84,8 @@ def worker(task_name: str, size: int, map_seed: int, reference_words: int,
     import numpy as np
     import torch
 
-    torch.set_num_threads(1)
+    from server.threads import apply_torch_threads
+    apply_torch_threads()
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # torch's lazy imports, off the clock
 
     from server.learning import planner, regions
@@ -183,11 +184,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(row), flush=True)
         return 0
 
-    import torch
 
     from benchmarks.irl_step import machine_reference_ms
-
-    torch.set_num_threads(1)
+    from server.threads import apply_torch_threads
+    apply_torch_threads()
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     runs = [(t, s, v) for s in args.sizes for t in args.tasks for v in args.solvers]

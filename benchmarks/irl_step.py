@@ -267,9 +267,9 @@ def run_imitation(size: int, task: str, seed: int, warmup: int, steps: int) -> d
 
 
 def worker(args: argparse.Namespace) -> None:
-    import torch
 
-    torch.set_num_threads(args.threads)  # one thread: see "Threads" in the module docstring
+    from server.threads import apply_torch_threads
+    apply_torch_threads(args.threads)  # one thread: see "Threads" in the module docstring
     if args.worker == "imitation":
         out = run_imitation(args.size, args.task, args.seed, args.warmup, args.steps)
     else:
@@ -352,11 +352,10 @@ def summary(rows: list[dict]) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import torch
 
     from server.learning.params import TrainingParams
-
-    torch.set_num_threads(1)  # the machine reference runs in this process too
+    from server.threads import apply_torch_threads
+    apply_torch_threads()  # the machine reference runs in this process too
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="one JSON object a line")
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 40, 80, 160])

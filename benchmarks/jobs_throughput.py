@@ -7,6 +7,15 @@ demonstrators over HTTP. Reported per row: the seconds from the first job create
 moment the last one ended (as stored), and the p99 of `/api/health` while the jobs ran next
 to its p99 before they started (the reference, same processes, same run).
 
+``--same-job``: one task-1 job (the same map, seeds and demonstrator) trained once by a web
+process's in-process executor and once by one worker, each on a fresh database of the same
+server, back to back; the row is the seconds its training runs took in each (from the stored
+rows: a run starts with its "training" status event and ends with its last checkpoint) and
+their ratio (the worker's over the in-process one's).
+
+The processes get no ``OMP_NUM_THREADS``: each applies ``ATIG_TORCH_THREADS`` itself
+(``server/threads.py``), as a deployment's do.
+
 Needs a PostgreSQL server the PG* variables name (a throwaway one:
 ``pg_virtualenv -v 15 -- .venv/bin/python -m benchmarks.jobs_throughput --json``).
 """
@@ -128,28 +137,38 @@ def _output(logs: Path | None, name: str):
     return open(logs / f"{name}.log", "ab") if logs else subprocess.DEVNULL
 
 
+def _environment(db_url: str, token: str, executor: str) -> dict[str, str]:
+    """The processes' environment: no ``OMP_NUM_THREADS`` (they decide their threads)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    return {**env, "ATIG_DATABASE_URL": db_url, "ATIG_EXECUTOR": executor,
+            "ATIG_ADMIN_TOKEN": token}
+
+
+def _wait_serving(url: str, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if httpx.get(f"{url}/api/health", timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError("atig serve did not start")
+        time.sleep(0.2)
+
+
 def run_row(workers: int, jobs: int, idle_s: float, interval: float,
             logs: Path | None = None) -> dict:
     name, db_url = _database()
     token = secrets.token_urlsafe(16)
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "ATIG_DATABASE_URL": db_url, "ATIG_EXECUTOR": "procrastinate",
-           "ATIG_ADMIN_TOKEN": token, "OMP_NUM_THREADS": "1"}
+    env = _environment(db_url, token, "procrastinate")
     procs = [subprocess.Popen([ATIG, "serve", "--port", str(port), "--log-level", "warning"],
                               env=env, stdout=_output(logs, f"serve-{workers}"),
                               stderr=subprocess.STDOUT)]
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/api/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("atig serve did not start")
-            time.sleep(0.2)
+        _wait_serving(url)
         procs += [subprocess.Popen([ATIG, "worker", "--name", f"w{i}", "--log-level",
                                     "info" if logs else "warning"], env=env,
                                    stdout=_output(logs, f"worker-{workers}-{i}"),
@@ -218,6 +237,88 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float,
         _drop(name)
 
 
+def training_seconds(db_url: str, job_id: str) -> dict[int, float]:
+    """Per iteration, the seconds its training run took, as stored: from the job's "training
+    (iteration k)" status event to the last checkpoint of iteration k's model."""
+    from sqlalchemy import create_engine, select
+
+    from server.db.models import JobEvent, ModelRow
+
+    eng = create_engine(db_url)
+    try:
+        with eng.connect() as c:
+            started: dict[int, dt.datetime] = {}
+            for at, data in c.execute(select(JobEvent.created_at, JobEvent.data).where(
+                    JobEvent.job_id == job_id, JobEvent.kind == "status")
+                    .order_by(JobEvent.id)):
+                stage = data.get("stage") or {}
+                if stage.get("doing") == "training" and stage.get("iteration") is not None:
+                    started.setdefault(int(stage["iteration"]), at)
+            ended = dict(c.execute(select(ModelRow.iteration, ModelRow.updated_at).where(
+                ModelRow.job_id == job_id, ModelRow.done.is_(True))).all())
+    finally:
+        eng.dispose()
+    return {k: round((ended[k] - t).total_seconds(), 2) for k, t in sorted(started.items())
+            if k in ended}
+
+
+def same_job_row(mode: str, logs: Path | None = None) -> dict:
+    """One task-1 job on a fresh database, trained in-process (``mode`` ``inprocess``) or by
+    one worker (``worker``): its training runs' seconds, per iteration and in all."""
+    name, db_url = _database()
+    token = secrets.token_urlsafe(16)
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = _environment(db_url, token, "inprocess" if mode == "inprocess" else "procrastinate")
+    procs = [subprocess.Popen([ATIG, "serve", "--port", str(port), "--log-level", "warning"],
+                              env=env, stdout=_output(logs, f"same-job-serve-{mode}"),
+                              stderr=subprocess.STDOUT)]
+    try:
+        _wait_serving(url)
+        if mode == "worker":
+            procs.append(subprocess.Popen([ATIG, "worker", "--name", "w0"], env=env,
+                                          stdout=_output(logs, "same-job-worker"),
+                                          stderr=subprocess.STDOUT))
+            _wait_registered(db_url, 1)
+        admin = AtigClient(url, token, retry_for=120)
+        job = admin.create_job(admin.generate_map(16, 16, 0)["id"], "atig-dirl", {"seed": 0})
+        t0 = time.monotonic()
+        oracle = ScriptedOracle(AtigClient(url, job["demonstrator_token"], retry_for=120),
+                                job["id"], load_task("task1"), seed=0)
+        status = oracle.run()
+        seconds = time.monotonic() - t0
+        per_iteration = training_seconds(db_url, job["id"])
+        return {"mode": mode, "status": status, "job_seconds": round(seconds, 1),
+                "training_s": per_iteration, "training_total_s": round(sum(per_iteration.values()), 2)}
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        _drop(name)
+
+
+def same_job(rounds: int, logs: Path | None, as_json: bool) -> int:
+    """The ``--same-job`` rows, alternating which mode goes first, and their ratios."""
+    ratios = []
+    for r in range(rounds):
+        modes = ("inprocess", "worker") if r % 2 == 0 else ("worker", "inprocess")
+        rows = {m: {"round": r + 1, **same_job_row(m, logs)} for m in modes}
+        ratio = round(rows["worker"]["training_total_s"] / rows["inprocess"]["training_total_s"], 2)
+        ratios.append(ratio)
+        for m in modes:
+            print(json.dumps(rows[m]) if as_json else
+                  f"round {r + 1} {m:>9}: training {rows[m]['training_total_s']:.2f} s "
+                  f"({rows[m]['training_s']}), whole job {rows[m]['job_seconds']} s", flush=True)
+        print(json.dumps({"round": r + 1, "worker_over_inprocess": ratio}) if as_json else
+              f"round {r + 1}: a worker's training over the in-process one's: {ratio}x",
+              flush=True)
+    return 0 if all(x <= 1.3 for x in ratios) else 1
+
+
 def _cpu_total(row: dict) -> float:
     c = row["cpu_s"]
     return c["web"] + sum(c["workers"]) + c["demonstrators"] + c["postgres"]
@@ -254,11 +355,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--interval", type=float, default=0.1, help="seconds between health probes")
     ap.add_argument("--json", action="store_true", help="rows as JSON lines")
     ap.add_argument("--logs", type=Path, help="write each process's output to a file here")
+    ap.add_argument("--same-job", action="store_true",
+                    help="one job trained in-process and by a worker (exit 1 past 1.3x)")
     args = ap.parse_args(argv)
     if not os.environ.get("PGHOST"):
         ap.error("no PostgreSQL: set the PG* variables, or run it under pg_virtualenv")
     if args.logs:
         args.logs.mkdir(parents=True, exist_ok=True)
+    if args.same_job:
+        return same_job(args.rounds, args.logs, args.json)
     rows = []
     for r in range(args.rounds):
         for w in args.workers if r % 2 == 0 else list(reversed(args.workers)):

@@ -45,13 +45,12 @@ def make_tasks(n: int, seed: int) -> list[tuple[int, object]]:
 
 
 def run_one(k: int, map_seed: int, task, with_alternative: bool) -> dict:
-    import torch
 
     from server.learning.atig import AtigParams, run_atig
     from server.learning.demonstrator import ScriptedDemonstrator
     from server.learning.mapgen import generate_map
-
-    torch.set_num_threads(1)
+    from server.threads import apply_torch_threads
+    apply_torch_threads()
     world = generate_map(16, 16, map_seed)
     base = AtigParams()
     params = replace(base, seed=k, training=replace(base.training, seed=k),

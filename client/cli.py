@@ -62,7 +62,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
         overrides["database_url"] = args.database_url
     settings = Settings(**overrides)
     try:
-        run_worker(settings, name=args.name, concurrency=args.concurrency)
+        run_worker(settings, name=args.name, concurrency=args.concurrency,
+                   threads=args.threads)
     except ValueError as exc:  # not a PostgreSQL database
         console.print(f"[red]{exc}[/]")
         return 2
@@ -84,16 +85,15 @@ def _dfa_table(dfa) -> Table:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    import torch
-
     from server.learning.dfa import DFA, DFAFormatError, load_task
     from server.learning.svg import dfa_svg
+    from server.threads import apply_torch_threads
 
     from .api import FINISHED, AtigClient
     from .embedded import EmbeddedServer
     from .oracle import ScriptedOracle
 
-    torch.set_num_threads(1)
+    apply_torch_threads()
     try:
         task = load_task(args.task)
     except DFAFormatError as exc:
@@ -277,7 +277,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="SQLAlchemy URL of the PostgreSQL database (default: ATIG_DATABASE_URL)")
     p.add_argument("--name", default=None, help="the worker's name in logs (default host-pid)")
     p.add_argument("--concurrency", type=int, default=1,
-                   help="job steps this process runs at once (one core each)")
+                   help="job steps this process runs at once (each with --threads torch "
+                        "threads: concurrency x threads should not exceed the cores it has)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per step (default: ATIG_TORCH_THREADS, else 1)")
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=cmd_worker)
 

@@ -907,7 +907,8 @@ def discussion(results: dict[str, Any], tasks: Sequence[str]) -> str:
 
 # -- command line -------------------------------------------------------------------------------
 def main(args: argparse.Namespace) -> int:
-    torch.set_num_threads(1)
+    from server.threads import apply_torch_threads
+    apply_torch_threads()
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     if not tasks:
         print("no tasks given", file=sys.stderr)

@@ -6,7 +6,6 @@ import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-import torch
 from fastapi import FastAPI, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
@@ -26,6 +25,7 @@ from .jobs.dispatcher import QueueDispatcher
 from .jobs.executor import IdleExecutor
 from .jobs.runner import JobRunner
 from .settings import Settings, get_settings
+from .threads import apply_torch_threads
 from .vocabulary import es_module
 
 log = logging.getLogger("atig")
@@ -42,8 +42,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        # one torch thread: on 2 cores, 2 threads ran this workload ~22x slower
-        torch.set_num_threads(settings.torch_threads)
+        # the in-process executor trains here, and evaluations may run here
+        apply_torch_threads(settings.torch_threads)
         db.migrate()
         generated = ensure_admin_token(db, settings.admin_token)
         app.state.generated_admin_token = generated

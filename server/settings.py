@@ -46,6 +46,9 @@ class Settings(BaseSettings):
     #: any free worker takes it (and restores the job from the database first); 0: the
     #: oldest step always goes first (``server/jobs/queue.py``, ``FETCH_SQL``)
     worker_affinity_seconds: float = Field(0.25, ge=0, le=60)
+    #: torch threads in every process that trains (serve's in-process executor, each
+    #: worker's step, ``atig run``, reproduce, benchmarks; ``server/threads.py``); a worker's
+    #: ``--threads`` overrides it. On two cores two threads ran this workload ~22x slower
     torch_threads: int = Field(1, ge=1)
 
     # -- limits: what one request, one demonstration and one learning step may cost ---------

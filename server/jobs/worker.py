@@ -29,6 +29,7 @@ from ..db.models import AnswerRow, Job
 from ..db.session import Database
 from ..learning.training import warm_up
 from ..settings import Settings
+from ..threads import apply_torch_threads, available_cores
 from ..vocabulary import JobStatus
 from . import queue
 from .budget import StepBudget, StepGuard
@@ -149,9 +150,15 @@ async def _requeue_stalled(app: procrastinate.App, settings: Settings) -> None:
                                                          delete_job=False)
 
 
-def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1) -> None:
+def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1,
+               threads: int | None = None) -> None:
     """Run job steps until interrupted (SIGINT/SIGTERM finish the running step first),
-    ``concurrency`` at a time (each in its own thread; torch uses one thread each)."""
+    ``concurrency`` at a time, each in its own thread with ``threads`` torch threads
+    (default ``ATIG_TORCH_THREADS``)."""
+    if concurrency < 1:
+        raise ValueError(f"--concurrency must be at least 1 (got {concurrency})")
+    threads = settings.torch_threads if threads is None else threads
+    torch_threads = apply_torch_threads(threads)
     db = Database(settings.resolved_database_url())
     db.migrate()
     queue.ensure_queue_schema(db)
@@ -182,5 +189,12 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
     if settings.worker_nice:  # background learning yields the CPU to request handling
         with contextlib.suppress(OSError):
             os.nice(settings.worker_nice)
-    log.info("worker %s: taking job steps from %s", name, make_url(db.url).render_as_string())
+    cores = available_cores()
+    log.info("worker %s: taking job steps from %s, %d at once, torch threads %d each "
+             "(%d cores available)", name, make_url(db.url).render_as_string(), concurrency,
+             torch_threads, cores)
+    if concurrency * torch_threads > cores:
+        log.warning("worker %s: %d steps x %d torch threads is more than the %d cores this "
+                    "process may use; the steps will slow each other down", name, concurrency,
+                    torch_threads, cores)
     asyncio.run(main())
