@@ -5,7 +5,10 @@
 name: atig
 
 x-atig-image: &atig-image
-  build: .
+  build:
+    context: .
+    args:  # torch's CPU build by default; TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128 for CUDA
+      TORCH_INDEX_URL: ${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
   image: atig-dirl:local
 
 x-atig-database: &atig-database
