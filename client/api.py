@@ -115,8 +115,34 @@ class AtigClient:
             body["demonstrations_from"] = demonstrations_from
         return self._json("POST", "/api/jobs", json=body)
 
-    def jobs(self) -> list[dict[str, Any]]:
-        return self._json("GET", "/api/jobs")
+    def jobs_page(self, status: str | list[str] | None = None, limit: int | None = None,
+                  cursor: str | None = None) -> dict[str, Any]:
+        """One page of the job list, newest first: ``{"jobs": [...], "next_cursor"}``."""
+        params: dict[str, Any] = {}
+        if status:
+            params["status"] = [status] if isinstance(status, str) else list(status)
+        if limit is not None:
+            params["limit"] = limit
+        if cursor:
+            params["cursor"] = cursor
+        return self._json("GET", "/api/jobs", params=params)
+
+    def jobs(self, status: str | list[str] | None = None) -> list[dict[str, Any]]:
+        """Every job (of ``status``, if given), newest first, page by page."""
+        out: list[dict[str, Any]] = []
+        cursor = None
+        while True:
+            page = self.jobs_page(status, limit=500, cursor=cursor)
+            out += page["jobs"]
+            cursor = page["next_cursor"]
+            if cursor is None:
+                return out
+
+    def delete_job(self, job_id: str) -> None:
+        self._json("DELETE", f"/api/jobs/{job_id}", ok=(204,))
+
+    def delete_map(self, map_id: str) -> None:
+        self._json("DELETE", f"/api/maps/{map_id}", ok=(204,))
 
     def job(self, job_id: str) -> dict[str, Any]:
         return self._json("GET", f"/api/jobs/{job_id}")

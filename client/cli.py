@@ -228,7 +228,8 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         for col in ("id", "method", "status", "phase", "iter", "success", "questions", "effort"):
             t.add_column(col)
         colours = {JobStatus.SUCCEEDED: "green", JobStatus.FAILED: "red", JobStatus.CANCELLED: "yellow"}
-        for j in client.jobs():
+        page = client.jobs_page(args.status, limit=args.limit, cursor=args.cursor)
+        for j in page["jobs"]:
             sr = j["success_ratio"]
             st = j["status"]
             t.add_row(j["id"], j["method"], f"[{colours.get(st, 'default')}]{st}[/]",
@@ -237,10 +238,24 @@ def cmd_jobs(args: argparse.Namespace) -> int:
                       f"{j['questions_answered']}/{j['questions_asked']}",
                       _effort_text(j["effort"]))
         console.print(t)
+        if page["next_cursor"]:
+            console.print(f"older jobs: atig jobs --cursor {page['next_cursor']}"
+                          + "".join(f" --status {st}" for st in args.status or ())
+                          + f" --limit {args.limit}")
         return 0
     if not args.job_id:
         console.print("[red]give a job id[/]")
         return 2
+    if args.action == "delete":
+        from .api import ApiError
+
+        try:
+            client.delete_job(args.job_id)
+        except ApiError as exc:
+            console.print(f"[red]{exc}[/]")
+            return 1
+        console.print(f"job {args.job_id} deleted")
+        return 0
     if args.action == "show":
         console.print_json(json.dumps(client.job(args.job_id)))
         return 0
@@ -312,8 +327,13 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_oracle)
 
     p = sub.add_parser("jobs", help="monitor jobs over REST")
-    p.add_argument("action", nargs="?", choices=["show", "watch"])
+    p.add_argument("action", nargs="?", choices=["show", "watch", "delete"],
+                   help="none: one page of the job list; delete: a finished or cancelled job")
     p.add_argument("job_id", nargs="?")
+    p.add_argument("--status", action="append", choices=[str(x) for x in JobStatus],
+                   help="list only jobs in this status (repeat for several)")
+    p.add_argument("--limit", type=int, default=20, help="jobs per page")
+    p.add_argument("--cursor", default=None, help="the page after this one (as printed)")
     p.add_argument("--url", default=os.environ.get("ATIG_URL", "http://127.0.0.1:8000"))
     p.add_argument("--token", default=None, help="admin or demonstrator token (or ATIG_TOKEN)")
     p.set_defaults(func=cmd_jobs)

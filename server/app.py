@@ -76,7 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(SecurityHeaders)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
-                           allow_methods=["GET", "POST"], allow_headers=["Authorization",
+                           allow_methods=["GET", "POST", "DELETE"], allow_headers=["Authorization",
                                                                           "Content-Type",
                                                                           "Last-Event-ID"])
 

@@ -406,7 +406,7 @@ def test_ids_in_bodies_are_ids_a_nul_byte_included(shared):
 
 def test_every_405_names_the_allowed_methods(shared):
     h = shared.client().http
-    for method, path, must in (("DELETE", "/api/jobs/abc", {"GET"}),
+    for method, path, must in (("PUT", "/api/jobs/abc", {"GET", "DELETE"}),
                                ("PUT", "/api/jobs", {"GET", "POST"}),
                                ("POST", "/static/style.css", {"GET", "HEAD"}),
                                ("DELETE", "/answer/abc", {"GET"}),

@@ -44,3 +44,16 @@ def test_checkpoints_are_stored_without_a_compression_attempt_on_postgresql(post
             assert c.scalar(text(storage)) == "x"  # EXTENDED, bytea's own
     finally:
         engine.dispose()
+
+
+def test_the_migrations_have_one_head_and_one_base():
+    # several branches add migrations at once; merged, they must still form one chain
+    from alembic.script import ScriptDirectory
+
+    from server.db.session import MIGRATIONS, alembic_config
+
+    script = ScriptDirectory.from_config(alembic_config("sqlite://"))
+    assert len(script.get_heads()) == 1, script.get_heads()
+    assert len(script.get_bases()) == 1, script.get_bases()
+    # every file is on the chain (none left dangling beside it)
+    assert len(list(script.walk_revisions())) == len(list((MIGRATIONS / "versions").glob("*.py")))

@@ -16,13 +16,14 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from starlette.concurrency import run_in_threadpool
 
 from ..db.models import EvaluationRow, HypothesisRow
-from ..jobs import evaluations, service
+from ..jobs import evaluations, retention, service
 from ..jobs.evaluations import Generated
 from ..jobs.service import JobView
 from ..learning.describe import describe
 from ..learning.dfa import DFA
 from ..learning.svg import dfa_svg
 from ..settings import Settings
+from ..vocabulary import JobStatus
 from .auth import AdminDep, CallerDep, JobCallerDep, digest, new_token
 from .deps import MAX_DB_INT, DbDep, ExecutorDep, IdPath, SettingsDep
 from .schemas import (
@@ -36,7 +37,9 @@ from .schemas import (
     JobCreate,
     JobCreated,
     JobOut,
+    JobPage,
     JobParams,
+    JobSummary,
     QueryOut,
 )
 from .streams import EventHub, StreamLimitReached
@@ -56,10 +59,14 @@ def default_params(who: CallerDep) -> JobParams:
 
 
 def job_out(v: JobView) -> JobOut:
+    return JobOut(**job_summary(v).model_dump(exclude={"stage"}), history=v.job.history or [])
+
+
+def job_summary(v: JobView) -> JobSummary:
     job = v.job
-    return JobOut(
+    return JobSummary(
         id=job.id, map_id=job.map_id, method=job.method, status=job.status, phase=job.phase,
-        iteration=job.iteration, success_ratio=job.success_ratio, history=job.history or [],
+        iteration=job.iteration, success_ratio=job.success_ratio,
         hypothesis_id=job.hypothesis_id, questions_asked=v.questions_asked,
         questions_answered=v.questions_answered, effort=v.effort.to_dict(),
         confirmed_by=v.confirmed_by,
@@ -101,9 +108,24 @@ def public_base(request: Request, settings: Settings) -> str:
     return f"{scheme}://{host}:{port}"
 
 
-@router.get("", response_model=list[JobOut], summary="All jobs, newest first")
-def list_jobs(who: AdminDep, db: DbDep) -> list[JobOut]:
-    return [job_out(v) for v in service.list_jobs(db)]
+@router.get("", response_model=JobPage, summary="The jobs by pages, newest first")
+def list_jobs(who: AdminDep, db: DbDep,
+              statuses: Annotated[list[JobStatus] | None, Query(
+                  alias="status", description="only jobs in this status (repeat for several)")
+              ] = None,
+              limit: Annotated[int, Query(ge=1, le=retention.MAX_PAGE)] = retention.DEFAULT_PAGE,
+              cursor: Annotated[str | None, Query(
+                  max_length=200, description="a page's next_cursor: the page after it")
+              ] = None) -> JobPage:
+    views, after = retention.list_page(db, statuses or (), limit, cursor)
+    return JobPage(jobs=[job_summary(v) for v in views], next_cursor=after)
+
+
+@router.delete("/{job_id}", status_code=status.HTTP_204_NO_CONTENT,
+               summary="Delete a finished or cancelled job and everything it stored")
+def delete_job(job_id: IdPath, who: AdminDep, db: DbDep) -> Response:
+    retention.delete_job(db, job_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.get("/{job_id}", response_model=JobOut, summary="A job's status and history")

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Response, status
 from sqlalchemy import select
 
 from ..db.models import MapRow
 from ..errors import Invalid
+from ..jobs.retention import delete_map
 from ..jobs.service import get_map, world_of
 from ..learning.mapgen import GenerationError, generate_map
 from ..learning.world import OBJECTS, REGION_NAMES, GridMap
@@ -57,3 +58,10 @@ def list_maps(who: AdminDep, db: DbDep) -> list[MapOut]:
 def read_map(map_id: IdPath, who: MapReaderDep, db: DbDep) -> MapOut:
     with db.session() as s:
         return map_out(get_map(s, map_id))
+
+
+@router.delete("/{map_id}", status_code=status.HTTP_204_NO_CONTENT,
+               summary="Delete a map no job uses")
+def remove_map(map_id: IdPath, who: AdminDep, db: DbDep) -> Response:
+    delete_map(db, map_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -225,7 +225,9 @@ class JobCreate(StrictModel):
     demonstrations_from: str | None = Field(None, min_length=1, max_length=64, pattern=ID_PATTERN)
 
 
-class JobOut(BaseModel):
+class JobSummary(BaseModel):
+    """A job as the job list shows it: everything but its history."""
+
     id: str
     map_id: str
     method: str
@@ -233,7 +235,6 @@ class JobOut(BaseModel):
     phase: str
     iteration: int
     success_ratio: float | None
-    history: list[dict[str, Any]]
     hypothesis_id: int | None
     questions_asked: int
     questions_answered: int
@@ -251,6 +252,18 @@ class JobOut(BaseModel):
     def stage(self) -> Phase:
         """The phase for programs: what the job is doing now, and the fields that go with it."""
         return Phase.of(self.status, self.phase)
+
+
+class JobOut(JobSummary):
+    history: list[dict[str, Any]]
+
+
+class JobPage(BaseModel):
+    """One page of the job list, newest first; ``next_cursor`` asks for the next (None: the
+    last page)."""
+
+    jobs: list[JobSummary]
+    next_cursor: str | None
 
 
 class JobCreated(JobOut):

@@ -1,4 +1,5 @@
-"""Jobs as the API offers them: create, read, list, cancel, and what a job has produced
+"""Jobs as the API offers them: create, read, cancel (the list by pages and deletion are in
+:mod:`server.jobs.retention`), and what a job has produced
 (queries, demonstrations, hypotheses, its model; evaluations on other maps are in
 :mod:`server.jobs.evaluations`).
 
@@ -195,12 +196,6 @@ def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
         emit(s, job.id, Status(JobStatus.QUEUED, Phase(Doing.QUEUED)))
         s.flush()
         return view_of(s, job), token
-
-
-def list_jobs(db: Database) -> list[JobView]:
-    """Every job, newest first."""
-    with db.session() as s:
-        return views_of(s, list(s.scalars(select(Job).order_by(Job.created_at.desc()))))
 
 
 def read_job(db: Database, job_id: str) -> JobView:

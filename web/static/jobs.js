@@ -65,14 +65,26 @@ async function begin(token) {
   $("sign-out").hidden = false;
   $("sign-out").onclick = () => { adminToken.clear(); clearInterval(timer); askToken(); };
   setupForm();
+  $("jobs-status").onchange = () => { shown = PAGE; refresh().catch(() => {}); };
+  $("jobs-more").onclick = () => { shown += PAGE; refresh().catch(() => {}); };
   clearInterval(timer);
   timer = setInterval(() => refresh().catch(() => {}), 3000);
 }
 
+// The list comes by pages (GET /api/jobs?status=&limit=&cursor=): the first `shown` jobs of the
+// chosen status, newest first, read again every few seconds; "Older jobs" shows a page more.
+const PAGE = 50;
+let shown = PAGE;
+
 async function refresh() {
-  const jobs = await api.get("/api/jobs");
-  $("jobs-updated").textContent = `${jobs.length} job${jobs.length === 1 ? "" : "s"} · updated ${new Date().toLocaleTimeString()}`;
-  const key = JSON.stringify(jobs.map((j) => [j.id, j.status, j.phase, j.iteration, j.success_ratio, j.questions_asked, j.questions_answered, j.error]));
+  const query = new URLSearchParams({ limit: String(Math.min(shown, 500)) });
+  const only = $("jobs-status").value;
+  if (only) query.set("status", only);
+  const page = await api.get(`/api/jobs?${query}`);
+  const jobs = page.jobs;
+  $("jobs-more").hidden = !page.next_cursor || shown >= 500;
+  $("jobs-updated").textContent = `${jobs.length}${page.next_cursor ? "+" : ""} job${jobs.length === 1 ? "" : "s"} · updated ${new Date().toLocaleTimeString()}`;
+  const key = JSON.stringify([only, ...jobs.map((j) => [j.id, j.status, j.phase, j.iteration, j.success_ratio, j.questions_asked, j.questions_answered, j.error])]);
   if (key === refresh.last) return;  // unchanged: keep the rows (and the keyboard focus in them)
   refresh.last = key;
   const body = $("jobs-body");
@@ -91,6 +103,7 @@ async function refresh() {
     ));
   }
   $("jobs-empty").hidden = jobs.length > 0;
+  $("jobs-empty").textContent = only ? `No ${only} jobs.` : "No jobs yet: start one.";
   $("jobs-table").hidden = jobs.length === 0;
 }
 
