@@ -14,7 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match, Mount
 
-from .api import jobs, maps, queries
+from .api import jobs, maps, metrics, queries
 from .api.auth import authenticate, ensure_admin_token
 from .api.limits import RequestGate
 from .api.security import SecurityHeaders
@@ -109,6 +109,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(jobs.router)
     app.include_router(jobs.defaults_router)
     app.include_router(queries.router)
+    app.include_router(metrics.router)
 
     @app.get("/api/health", tags=["meta"], summary="Liveness (no token needed)")
     async def health() -> dict[str, str]:  # on the event loop: no thread hop, nothing blocks

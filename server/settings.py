@@ -50,6 +50,8 @@ class Settings(BaseSettings):
     #: worker's step, ``atig run``, reproduce, benchmarks; ``server/threads.py``); a worker's
     #: ``--threads`` overrides it. On two cores two threads ran this workload ~22x slower
     torch_threads: int = Field(1, ge=1)
+    #: a bearer token that reads ``GET /metrics`` and nothing else (unset: the admin token)
+    metrics_token: str | None = Field(None, min_length=16)
 
     # -- limits: what one request, one demonstration and one learning step may cost ---------
     #: request bodies over this many bytes get 413 (counted as they arrive)
