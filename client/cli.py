@@ -62,7 +62,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
         overrides["database_url"] = args.database_url
     settings = Settings(**overrides)
     try:
-        run_worker(settings, name=args.name, concurrency=args.concurrency)
+        run_worker(settings, name=args.name, concurrency=args.concurrency,
+                   threads=args.threads)
     except ValueError as exc:  # not a PostgreSQL database
         console.print(f"[red]{exc}[/]")
         return 2
@@ -84,16 +85,15 @@ def _dfa_table(dfa) -> Table:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    import torch
-
     from server.learning.dfa import DFA, DFAFormatError, load_task
     from server.learning.svg import dfa_svg
+    from server.threads import apply_torch_threads
 
     from .api import FINISHED, AtigClient
     from .embedded import EmbeddedServer
     from .oracle import ScriptedOracle
 
-    torch.set_num_threads(1)
+    apply_torch_threads()
     try:
         task = load_task(args.task)
     except DFAFormatError as exc:
@@ -228,7 +228,8 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         for col in ("id", "method", "status", "phase", "iter", "success", "questions", "effort"):
             t.add_column(col)
         colours = {JobStatus.SUCCEEDED: "green", JobStatus.FAILED: "red", JobStatus.CANCELLED: "yellow"}
-        for j in client.jobs():
+        page = client.jobs_page(args.status, limit=args.limit, cursor=args.cursor)
+        for j in page["jobs"]:
             sr = j["success_ratio"]
             st = j["status"]
             t.add_row(j["id"], j["method"], f"[{colours.get(st, 'default')}]{st}[/]",
@@ -237,10 +238,24 @@ def cmd_jobs(args: argparse.Namespace) -> int:
                       f"{j['questions_answered']}/{j['questions_asked']}",
                       _effort_text(j["effort"]))
         console.print(t)
+        if page["next_cursor"]:
+            console.print(f"older jobs: atig jobs --cursor {page['next_cursor']}"
+                          + "".join(f" --status {st}" for st in args.status or ())
+                          + f" --limit {args.limit}")
         return 0
     if not args.job_id:
         console.print("[red]give a job id[/]")
         return 2
+    if args.action == "delete":
+        from .api import ApiError
+
+        try:
+            client.delete_job(args.job_id)
+        except ApiError as exc:
+            console.print(f"[red]{exc}[/]")
+            return 1
+        console.print(f"job {args.job_id} deleted")
+        return 0
     if args.action == "show":
         console.print_json(json.dumps(client.job(args.job_id)))
         return 0
@@ -277,7 +292,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="SQLAlchemy URL of the PostgreSQL database (default: ATIG_DATABASE_URL)")
     p.add_argument("--name", default=None, help="the worker's name in logs (default host-pid)")
     p.add_argument("--concurrency", type=int, default=1,
-                   help="job steps this process runs at once (one core each)")
+                   help="job steps this process runs at once (each with --threads torch "
+                        "threads: concurrency x threads should not exceed the cores it has)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per step (default: ATIG_TORCH_THREADS, else 1)")
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=cmd_worker)
 
@@ -309,8 +327,13 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_oracle)
 
     p = sub.add_parser("jobs", help="monitor jobs over REST")
-    p.add_argument("action", nargs="?", choices=["show", "watch"])
+    p.add_argument("action", nargs="?", choices=["show", "watch", "delete"],
+                   help="none: one page of the job list; delete: a finished or cancelled job")
     p.add_argument("job_id", nargs="?")
+    p.add_argument("--status", action="append", choices=[str(x) for x in JobStatus],
+                   help="list only jobs in this status (repeat for several)")
+    p.add_argument("--limit", type=int, default=20, help="jobs per page")
+    p.add_argument("--cursor", default=None, help="the page after this one (as printed)")
     p.add_argument("--url", default=os.environ.get("ATIG_URL", "http://127.0.0.1:8000"))
     p.add_argument("--token", default=None, help="admin or demonstrator token (or ATIG_TOKEN)")
     p.set_defaults(func=cmd_jobs)

@@ -6,7 +6,6 @@ import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-import torch
 from fastapi import FastAPI, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
@@ -15,7 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match, Mount
 
-from .api import jobs, maps, queries
+from .api import jobs, maps, metrics, queries
 from .api.auth import authenticate, ensure_admin_token
 from .api.limits import RequestGate
 from .api.security import SecurityHeaders
@@ -26,6 +25,7 @@ from .jobs.dispatcher import QueueDispatcher
 from .jobs.executor import IdleExecutor
 from .jobs.runner import JobRunner
 from .settings import Settings, get_settings
+from .threads import apply_torch_threads
 from .vocabulary import es_module
 
 log = logging.getLogger("atig")
@@ -42,8 +42,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        # one torch thread: on 2 cores, 2 threads ran this workload ~22x slower
-        torch.set_num_threads(settings.torch_threads)
+        # the in-process executor trains here, and evaluations may run here
+        apply_torch_threads(settings.torch_threads)
         db.migrate()
         generated = ensure_admin_token(db, settings.admin_token)
         app.state.generated_admin_token = generated
@@ -76,7 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(SecurityHeaders)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
-                           allow_methods=["GET", "POST"], allow_headers=["Authorization",
+                           allow_methods=["GET", "POST", "DELETE"], allow_headers=["Authorization",
                                                                           "Content-Type",
                                                                           "Last-Event-ID"])
 
@@ -109,6 +109,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(jobs.router)
     app.include_router(jobs.defaults_router)
     app.include_router(queries.router)
+    app.include_router(metrics.router)
 
     @app.get("/api/health", tags=["meta"], summary="Liveness (no token needed)")
     async def health() -> dict[str, str]:  # on the event loop: no thread hop, nothing blocks
