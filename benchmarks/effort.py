@@ -52,7 +52,7 @@ def run_one(task_name: str, noise: float, seed: int, test_maps: int, rollouts: i
     seconds = time.perf_counter() - t0
     test = []
     if res.training is not None and res.memory is not None:
-        net = build_net(res.memory, params.training.seed)
+        net = build_net(res.memory, params.training.seed, world)
         net.load_state_dict(res.training.net_state)
         for j in range(test_maps):
             map_seed = seed * 1000 + TEST_SEED_OFFSET + j

@@ -8,18 +8,18 @@ import threading
 import time
 from collections.abc import Callable
 
-import numpy as np
-
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import DFA
-from server.learning.world import ACTIONS, GridMap
+from server.learning.world import PAPER, GridMap, World
 from server.vocabulary import FINISHED, QueryKind
 
 from .api import ApiError, AtigClient, Lease
 
 
-def demo_json(d) -> dict:
-    return {"start": [int(d.start[0]), int(d.start[1])], "actions": [ACTIONS[a] for a in d.actions]}
+def demo_json(d, world: World = PAPER) -> dict:
+    """A demonstration as the API takes it, its moves named as in ``world``."""
+    return {"start": [int(d.start[0]), int(d.start[1])],
+            "actions": [world.actions[a] for a in d.actions]}
 
 
 class ScriptedOracle:
@@ -42,10 +42,14 @@ class ScriptedOracle:
         if self._demonstrator is None:
             job = self.client.job(self.job_id)
             m = self.client.get_map(job["map_id"])
-            world = GridMap(np.asarray(m["grid"]), slip=m["slip"])
+            world = GridMap.from_json(m)
             self._demonstrator = ScriptedDemonstrator(world, self.task, seed=self.seed,
                                                       noise=self.noise)
         return self._demonstrator
+
+    def _demos(self, demos) -> list[dict]:
+        world = self._world().world.world
+        return [demo_json(d, world) for d in demos]
 
     def _hypothesis(self, hypothesis_id: int | None) -> DFA:
         for h in self.client.hypotheses(self.job_id):
@@ -67,14 +71,14 @@ class ScriptedOracle:
         n = lease.demonstrations_wanted
         if lease.kind == QueryKind.DEMONSTRATE:
             demos = demo.demonstrate(max(n, 1), key=lease.seq, start=lease.start)
-            body = {"accepted": True, "demonstrations": [demo_json(d) for d in demos]}
+            body = {"accepted": True, "demonstrations": self._demos(demos)}
         elif lease.kind == QueryKind.ALTERNATIVE:
             demos = demo.alternative(self._hypothesis(lease.hypothesis_id), max(n, 1))
-            body = {"accepted": bool(demos), "demonstrations": [demo_json(d) for d in demos]}
+            body = {"accepted": bool(demos), "demonstrations": self._demos(demos)}
         else:
             ans, demos = demo.answer(lease.word or (), n)
             body = {"accepted": ans.accepted, "completed_at": ans.completed_at,
-                    "demonstrations": [demo_json(d) for d in demos]}
+                    "demonstrations": self._demos(demos)}
         try:
             self.client.answer(lease.id, body["accepted"], body.get("completed_at"),
                                body["demonstrations"])

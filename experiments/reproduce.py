@@ -304,7 +304,7 @@ def run_atig_dirl(world: GridMap, task: DFA, map_seed: int, budget: Budget, bars
 
     result = run_atig(world, demonstrator, params, on_progress=on_progress)
     assert result.training is not None and result.memory is not None
-    net = build_net(result.memory, params.training.seed)
+    net = build_net(result.memory, params.training.seed, world)
     net.load_state_dict(result.training.net_state)
     last = result.iterations[-1]
     run = Run(
@@ -326,7 +326,7 @@ def run_atig_dirl(world: GridMap, task: DFA, map_seed: int, budget: Budget, bars
 def run_baseline(method: str, world: GridMap, task: DFA, demos: list, map_seed: int,
                  budget: Budget, bars: Bars, label: str) -> Run:
     t0 = time.perf_counter()
-    memory = memory_for(method, None)
+    memory = memory_for(method, None, world.n_symbols)
     params = replace(budget.training, seed=map_seed)
     bars.run_started(f"{label} {METHOD_LABELS[method]}", params.max_steps)
     trainer = Trainer(world, memory, demos, params, task_judge(task))

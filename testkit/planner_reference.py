@@ -17,7 +17,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from server.learning.world import ACTIONS, NO_LABEL, Cell, GridMap
+from server.learning.world import NO_LABEL, Cell, GridMap
 
 
 def _initial_progress(labels: np.ndarray, cell_index: int, word: Sequence[int]) -> int | None:
@@ -50,7 +50,7 @@ def plan(
     if found is None:
         return None
     cells, actions = found
-    return world.cell(cells[0]), [ACTIONS[a] for a in actions]
+    return world.cell(cells[0]), [world.actions[a] for a in actions]
 
 
 def executable(world: GridMap, word: Sequence[int]) -> bool:
@@ -62,7 +62,7 @@ def _bfs(
     world: GridMap, word: tuple[int, ...], starts: Iterable[int], rng: np.random.Generator | None
 ) -> tuple[list[int], list[int]] | None:
     labels = world.flat_labels
-    nxt = world.next_cell
+    nxt = _moves(world)
     n = len(word)
     n_cells = world.n_cells
     # state id = progress * n_cells + cell
@@ -71,7 +71,10 @@ def _bfs(
     start_list = list(starts)
     if rng is not None:
         rng.shuffle(start_list)
+    blocked = world.blocked.reshape(-1)
     for c in start_list:
+        if blocked[c]:
+            continue
         i = _initial_progress(labels, c, word)
         if i is None:
             continue
@@ -82,14 +85,14 @@ def _bfs(
         if i == n:
             return [c], []
         queue.append(sid)
-    order = list(range(len(ACTIONS)))
+    order = list(range(world.n_actions))
     while queue:
         sid = queue.popleft()
         i, c = divmod(sid, n_cells)
         if rng is not None:
             rng.shuffle(order)
         for a in order:
-            c2 = int(nxt[c, a])
+            c2 = nxt[c][a]
             k2 = int(labels[c2])
             if k2 != NO_LABEL and k2 != int(labels[c]):
                 if i >= n or word[i] != k2:
@@ -105,6 +108,23 @@ def _bfs(
                 return _unwind(parent, sid2, n_cells)
             queue.append(sid2)
     return None
+
+
+def _moves(world: GridMap) -> list[list[int]]:
+    """Successor of every (cell, move), worked out cell by cell from the world's move deltas
+    and its blocking objects (not from ``GridMap.next_cell``, which this checks)."""
+    h, w = world.shape
+    out = []
+    for r in range(h):
+        for c in range(w):
+            row = []
+            for dr, dc in world.world.deltas:
+                r2, c2 = r + dr, c + dc
+                ok = (0 <= r2 < h and 0 <= c2 < w and not world.world.blocking[world.grid[r2, c2]]
+                      and not world.world.blocking[world.grid[r, c]])
+                row.append(r2 * w + c2 if ok else r * w + c)
+            out.append(row)
+    return out
 
 
 def _unwind(

@@ -23,10 +23,14 @@ from itertools import product
 import numpy as np
 
 from server.learning.dfa import DFA
-from server.learning.world import N_SYMBOLS
+from server.learning.world import PAPER
+
+PAPER_SYMBOLS = PAPER.n_symbols
 
 MAX_STATES = 16
 FAMILIES = ("disjunction", "any_order", "counting", "avoid_until", "combination")
+#: region types a family needs at least
+NEEDS = {"disjunction": 2, "any_order": 2, "counting": 2, "avoid_until": 3, "combination": 2}
 
 
 @dataclass(frozen=True)
@@ -37,7 +41,7 @@ class GeneratedTask:
 
 
 def _from_rule(step: Callable[[tuple, int], tuple | None], start: tuple,
-               accepting: Callable[[tuple], bool]) -> DFA:
+               accepting: Callable[[tuple], bool], n_symbols: int) -> DFA:
     """A DFA by exploring abstract states: ``step`` gives the next state, None for failure."""
     states: dict[tuple | None, int] = {start: 0}
     order: list[tuple | None] = [start]
@@ -46,7 +50,7 @@ def _from_rule(step: Callable[[tuple, int], tuple | None], start: tuple,
     while i < len(order):
         st = order[i]
         row = []
-        for a in range(N_SYMBOLS):
+        for a in range(n_symbols):
             nxt = None if st is None else (st if accepting(st) else step(st, a))
             if nxt not in states:
                 states[nxt] = len(order)
@@ -58,7 +62,7 @@ def _from_rule(step: Callable[[tuple, int], tuple | None], start: tuple,
     return DFA(np.asarray(rows, dtype=np.int64), acc).minimise()
 
 
-def sequences_task(seqs: Sequence[Sequence[int]]) -> DFA:
+def sequences_task(seqs: Sequence[Sequence[int]], n_symbols: int = PAPER_SYMBOLS) -> DFA:
     """Any one of the sequences, in order, exactly (any other symbol fails)."""
     seqs = [tuple(s) for s in seqs]
 
@@ -66,10 +70,11 @@ def sequences_task(seqs: Sequence[Sequence[int]]) -> DFA:
         w = (*st, a)
         return w if any(s[:len(w)] == w for s in seqs) else None
 
-    return _from_rule(step, (), lambda st: st in seqs)
+    return _from_rule(step, (), lambda st: st in seqs, n_symbols)
 
 
-def any_order_task(types: Sequence[int], forbidden: Sequence[int] = ()) -> DFA:
+def any_order_task(types: Sequence[int], forbidden: Sequence[int] = (),
+                   n_symbols: int = PAPER_SYMBOLS) -> DFA:
     need = frozenset(types)
 
     def step(st: tuple, a: int) -> tuple | None:
@@ -77,10 +82,10 @@ def any_order_task(types: Sequence[int], forbidden: Sequence[int] = ()) -> DFA:
             return None
         return tuple(sorted(set(st) | {a})) if a in need else st
 
-    return _from_rule(step, (), lambda st: set(st) >= need)
+    return _from_rule(step, (), lambda st: set(st) >= need, n_symbols)
 
 
-def counting_task(a: int, n: int, b: int) -> DFA:
+def counting_task(a: int, n: int, b: int, n_symbols: int = PAPER_SYMBOLS) -> DFA:
     def step(st: tuple, s: int) -> tuple | None:
         (k, done) = st
         if s == a:
@@ -89,10 +94,10 @@ def counting_task(a: int, n: int, b: int) -> DFA:
             return (k, True) if k >= n else None
         return st
 
-    return _from_rule(step, (0, False), lambda st: st[1])
+    return _from_rule(step, (0, False), lambda st: st[1], n_symbols)
 
 
-def avoid_until_task(a: int, b: int, c: int) -> DFA:
+def avoid_until_task(a: int, b: int, c: int, n_symbols: int = PAPER_SYMBOLS) -> DFA:
     def step(st: tuple, s: int) -> tuple | None:
         seen_b = st[0]
         if not seen_b:
@@ -101,7 +106,7 @@ def avoid_until_task(a: int, b: int, c: int) -> DFA:
             return (s == b, False)
         return (True, s == c)
 
-    return _from_rule(step, (False, False), lambda st: st[1])
+    return _from_rule(step, (False, False), lambda st: st[1], n_symbols)
 
 
 def union(x: DFA, y: DFA) -> DFA:
@@ -113,7 +118,7 @@ def union(x: DFA, y: DFA) -> DFA:
     while i < len(order):
         p, q = order[i]
         row = []
-        for a in range(N_SYMBOLS):
+        for a in range(x.n_symbols):
             nxt = (int(x.transitions[p, a]), int(y.transitions[q, a]))
             if p in x.accepting or q in y.accepting:
                 nxt = (p, q)
@@ -128,63 +133,71 @@ def union(x: DFA, y: DFA) -> DFA:
     return DFA(np.asarray(rows, dtype=np.int64), frozenset(acc)).minimise()
 
 
-def _sequence(rng: np.random.Generator, length: int, reentry: bool) -> tuple[int, ...]:
+def _sequence(rng: np.random.Generator, length: int, reentry: bool,
+              n_symbols: int) -> tuple[int, ...]:
     out: list[int] = []
     for _ in range(length):
-        choices = [a for a in range(N_SYMBOLS) if not out or a != out[-1]]
+        choices = [a for a in range(n_symbols) if not out or a != out[-1]]
         out.append(int(rng.choice(choices)))
     if reentry and length >= 3 and out[0] not in out[1:-1]:
         out[-1] = out[0] if out[-2] != out[0] else out[-1]
     return tuple(out)
 
 
-def generate_task(rng: np.random.Generator, family: str | None = None) -> GeneratedTask:
-    """One random task of ``family`` (a random family when None)."""
-    fam = family or str(rng.choice(FAMILIES))
+def generate_task(rng: np.random.Generator, family: str | None = None,
+                  n_symbols: int = PAPER_SYMBOLS) -> GeneratedTask:
+    """One random task of ``family`` (a random family when None) over ``n_symbols`` region
+    types (a world's alphabet; the paper's by default)."""
+    feasible = [f for f in FAMILIES if NEEDS[f] <= n_symbols]
+    if not feasible or (family is not None and NEEDS.get(family, 0) > n_symbols):
+        raise ValueError(f"no {family or 'task'} family fits {n_symbols} region type(s)")
+    fam = family or str(rng.choice(feasible))
     for _ in range(200):
-        task = _attempt(rng, fam)
+        task = _attempt(rng, fam, n_symbols)
         if task is not None and task.dfa.n_states <= MAX_STATES and task.dfa.accepting:
             return task
     raise RuntimeError(f"could not generate a {fam} task")
 
 
-def _attempt(rng: np.random.Generator, fam: str) -> GeneratedTask | None:
-    types = [int(t) for t in rng.permutation(N_SYMBOLS)]
+def _attempt(rng: np.random.Generator, fam: str, n_sym: int) -> GeneratedTask | None:
+    types = [int(t) for t in rng.permutation(n_sym)]
     if fam == "disjunction":
         k = int(rng.integers(2, 4))
         lengths = rng.choice([1, 2, 3, 4], size=k, replace=False)
-        seqs = [_sequence(rng, int(n), reentry=bool(rng.random() < 0.5)) for n in lengths]
+        seqs = [_sequence(rng, int(n), bool(rng.random() < 0.5), n_sym) for n in lengths]
         if len(set(seqs)) < k or any(a != b and a == b[:len(a)] for a in seqs for b in seqs):
             return None
         return GeneratedTask(fam, "either " + " or ".join(",".join(map(str, s)) for s in seqs),
-                             sequences_task(seqs))
+                             sequences_task(seqs, n_sym))
     if fam == "any_order":
         n = int(rng.integers(2, 5))
         need, rest = types[:n], types[n:]
         forbidden = rest[: int(rng.integers(0, len(rest) + 1))] if rest else []
         return GeneratedTask(fam, f"all of {sorted(need)} in any order"
                              + (f", never {sorted(forbidden)}" if forbidden else ""),
-                             any_order_task(need, forbidden))
+                             any_order_task(need, forbidden, n_sym))
     if fam == "counting":
         a, b = types[:2]
         n = int(rng.integers(2, 4))
-        return GeneratedTask(fam, f"enter {a} {n} times, then {b}", counting_task(a, n, b))
+        return GeneratedTask(fam, f"enter {a} {n} times, then {b}",
+                             counting_task(a, n, b, n_sym))
     if fam == "avoid_until":
         a, b, c = types[:3]
-        return GeneratedTask(fam, f"avoid {a} until {b}, then {c}", avoid_until_task(a, b, c))
+        return GeneratedTask(fam, f"avoid {a} until {b}, then {c}",
+                             avoid_until_task(a, b, c, n_sym))
     if fam == "combination":
-        seq = _sequence(rng, int(rng.integers(2, 4)), reentry=bool(rng.random() < 0.5))
+        seq = _sequence(rng, int(rng.integers(2, 4)), bool(rng.random() < 0.5), n_sym)
         n = int(rng.integers(2, 4))
         need = [t for t in types if t not in seq[:1]][:n]
-        other = any_order_task(need)
+        other = any_order_task(need, n_symbols=n_sym)
         return GeneratedTask(fam, f"either {','.join(map(str, seq))} or all of {sorted(need)} "
-                             "in any order", union(sequences_task([seq]), other))
+                             "in any order", union(sequences_task([seq], n_sym), other))
     raise ValueError(f"unknown task family {fam!r}; one of {', '.join(FAMILIES)}")
 
 
-def words_up_to(n: int) -> list[tuple[int, ...]]:
+def words_up_to(n: int, n_symbols: int = PAPER_SYMBOLS) -> list[tuple[int, ...]]:
     """Every word over the alphabet of length at most ``n`` (for small exhaustive checks)."""
-    return [w for k in range(n + 1) for w in product(range(N_SYMBOLS), repeat=k)]
+    return [w for k in range(n + 1) for w in product(range(n_symbols), repeat=k)]
 
 
 def random_dfa(n_states: int, n_symbols: int, rng: np.random.Generator,

@@ -210,7 +210,7 @@ def status_of(response: bytes) -> int | None:
 def in_and_out(world, symbols: int) -> tuple[list[int], list[str]]:
     """A demonstration whose word is ``symbols`` events: start on a region's edge cell, then
     step out of the region and back in, again and again."""
-    from server.learning.world import ACTIONS
+    from testkit.paper import ACTIONS
 
     back = {"up": "down", "down": "up", "left": "right", "right": "left"}
     for r in range(world.height):

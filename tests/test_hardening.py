@@ -32,8 +32,9 @@ from service_helpers import (
 from sqlalchemy import create_engine, text
 
 from server.learning.planner import plan
-from server.learning.world import ACTIONS, GridMap
+from server.learning.world import GridMap
 from server.vocabulary import FINISHED
+from testkit.paper import ACTIONS
 
 #: each test runs `atig serve` processes (one shared by the quick ones) or trains
 pytestmark = pytest.mark.slow

@@ -14,6 +14,7 @@ from server.learning.reward_net import RewardNet, map_from_patches, neighbourhoo
 from server.learning.soft_bellman import Dynamics
 from server.learning.world import GridMap, parse_action
 from testkit.irl_reference import DenseSoftVI
+from testkit.paper import N_SYMBOLS
 
 #: the service's solvers, each held to autograd and to the dense reference
 SOLVER_CLASSES = pytest.mark.parametrize("solver", [IRLObjective, LayeredSoftVI],
@@ -51,7 +52,7 @@ def _unrolled_soft_vi(mdp: ProductMDP, r: torch.Tensor, gamma: float) -> torch.T
 
 @SOLVER_CLASSES
 @pytest.mark.parametrize("slip", [0.0, 0.2])
-@pytest.mark.parametrize("memory", [dfa_memory(task2()), visited_bits()], ids=["dfa", "irl-ib"])
+@pytest.mark.parametrize("memory", [dfa_memory(task2()), visited_bits(N_SYMBOLS)], ids=["dfa", "irl-ib"])
 def test_gradient_matches_autograd_through_unrolled_soft_vi(slip, memory, solver):
     torch.manual_seed(0)
     obj = _objective(slip, memory, solver)
@@ -101,7 +102,7 @@ SLOW = pytest.mark.slow  # the fast lane keeps the service's discount and one ir
     pytest.param(dfa_memory(task2()), 0.0, 0.9, marks=SLOW),
     pytest.param(dfa_memory(task2()), 0.2, 0.9, marks=SLOW),
     (dfa_memory(task2()), 0.0, 0.995), (dfa_memory(task2()), 0.2, 0.995),
-    pytest.param(visited_bits(), 0.0, 0.9, marks=SLOW), (visited_bits(), 0.2, 0.9),
+    pytest.param(visited_bits(N_SYMBOLS), 0.0, 0.9, marks=SLOW), (visited_bits(N_SYMBOLS), 0.2, 0.9),
 ], ids=["dfa-0.9", "dfa-slip-0.9", "dfa-0.995", "dfa-slip-0.995", "irl-ib-0.9", "irl-ib-slip-0.9"])
 @SOLVER_CLASSES
 def test_policy_and_gradient_match_the_dense_reference(memory, slip, gamma, solver):

@@ -15,8 +15,9 @@ from server.learning.mapgen import generate_map
 from server.learning.product import ProductMDP, dfa_memory, memoryless, visited_bits
 from server.learning.reward_net import RewardNet
 from server.learning.soft_bellman import Dynamics
-from server.learning.world import N_SYMBOLS, GridMap
+from server.learning.world import GridMap
 from testkit.irl_reference import DenseSoftVI
+from testkit.paper import N_SYMBOLS
 from testkit.taskgen import random_dfa
 
 
@@ -27,7 +28,7 @@ def _random_product(seed: int, slip: float, shape=(6, 7)) -> ProductMDP:
     return ProductMDP(world, dfa_memory(dfa))
 
 
-@pytest.mark.parametrize("memory", [dfa_memory(task1()), visited_bits(), memoryless()],
+@pytest.mark.parametrize("memory", [dfa_memory(task1()), visited_bits(N_SYMBOLS), memoryless(N_SYMBOLS)],
                          ids=["task1", "irl-ib", "memoryless"])
 def test_layers_cover_the_live_states_and_read_only_downstream(memory):
     dyn = Dynamics(ProductMDP(generate_map(12, 12, seed=2), memory), torch.float64)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import functools
 from collections import Counter
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -25,7 +24,8 @@ from server.learning.mapgen import (
     labelled_components,
     map_problems,
 )
-from server.learning.world import NO_LABEL, REGION_OBJECT, GridMap
+from server.learning.world import NO_LABEL, GridMap
+from testkit.paper import REGION_OBJECT
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -285,13 +285,13 @@ def test_map_problems_finds_disconnected_unlabelled_cells():
 
 
 def test_map_problems_finds_a_region_that_cannot_be_left():
-    # Not realisable on a real grid (differently labelled cells are never 4-adjacent), so
-    # check the rule on a labels array: an R0 cell walled in by R1 cells.
+    # Not realisable by the majority rule (differently labelled cells are never 4-adjacent),
+    # so the labels are given outright: an R0 cell walled in by R1 cells.
     labels = np.full((5, 5), NO_LABEL, dtype=np.int8)
     labels[1:4, 1:4] = 1
     labels[2, 2] = 0
-    stub = SimpleNamespace(labels=labels, shape=labels.shape)
-    probs = map_problems(stub, min_per_type=0)
+    given = GridMap(np.ones((5, 5), dtype=np.int64), given_labels=labels)
+    probs = map_problems(given, min_per_type=0)
     assert probs == ["a type-0 region at (2, 2) can't be left"]
 
 

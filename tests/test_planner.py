@@ -19,8 +19,9 @@ from hypothesis import strategies as st
 
 from server.learning.mapgen import generate_map, labelled_components
 from server.learning.planner import executable, plan
-from server.learning.world import ACTIONS, GridMap, check_demonstration, compute_labels
+from server.learning.world import GridMap, check_demonstration
 from testkit import planner_reference as reference
+from testkit.paper import ACTIONS, compute_labels
 
 # ----------------------------------------------------------------------------- helpers
 

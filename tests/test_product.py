@@ -4,7 +4,8 @@ import numpy as np
 
 from server.learning.dfa import task3
 from server.learning.product import ProductMDP, dfa_memory, memoryless, visited_bits
-from server.learning.world import BUILDING, DOWN, GRASS, RIGHT, TREE, GridMap, replay
+from server.learning.world import GridMap, replay
+from testkit.paper import BUILDING, DOWN, GRASS, N_SYMBOLS, RIGHT, TREE
 
 
 def _world():
@@ -40,8 +41,8 @@ def test_start_on_region_steps_memory_and_accepting_is_terminal():
 
 
 def test_baseline_memories():
-    assert memoryless().n_states == 1 and memoryless().feature_dim == 0
-    ib = visited_bits()
+    assert memoryless(N_SYMBOLS).n_states == 1 and memoryless(N_SYMBOLS).feature_dim == 0
+    ib = visited_bits(N_SYMBOLS)
     assert ib.n_states == 16 and ib.feature_dim == 4
     assert ib.run([0, 2, 0]) == 0b0101
     assert list(ib.features[0b0101]) == [1, 0, 1, 0]
@@ -49,7 +50,7 @@ def test_baseline_memories():
 
 def test_slip_probabilities_sum_to_one():
     world = GridMap(_world().grid, slip=0.3)
-    mdp = ProductMDP(world, memoryless())
+    mdp = ProductMDP(world, memoryless(N_SYMBOLS))
     p = mdp.direction_probs
     assert np.allclose(p.sum(1), 1.0)
     assert np.isclose(p[0, 0], 0.7) and np.isclose(p[0, 1], 0.1)

@@ -16,8 +16,9 @@ from server.jobs.service import Caller
 from server.jobs.steps import JobSteps, Outcome
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import load_task
-from server.learning.world import ACTIONS, GridMap
+from server.learning.world import GridMap
 from server.settings import Settings
+from testkit.paper import ACTIONS
 
 
 @pytest.fixture

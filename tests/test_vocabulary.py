@@ -28,7 +28,6 @@ from server.jobs.queries import GivenAnswer, GivenDemonstration
 from server.jobs.service import Caller
 from server.learning.dfa import DFA
 from server.learning.planner import plan
-from server.learning.world import N_SYMBOLS
 from server.settings import Settings
 from server.vocabulary import (
     FINISHED,
@@ -41,6 +40,7 @@ from server.vocabulary import (
     Reason,
     es_module,
 )
+from testkit.paper import N_SYMBOLS
 
 ROOT = Path(__file__).resolve().parents[1]
 ADMIN = Caller(admin=True)

@@ -32,7 +32,8 @@ from server.db.models import Query
 from server.learning.demonstrator import shortest_completion
 from server.learning.dfa import DFA, load_task
 from server.learning.planner import plan
-from server.learning.world import ACTIONS, GridMap, check_demonstration
+from server.learning.world import GridMap, check_demonstration
+from testkit.paper import ACTIONS
 
 pytestmark = pytest.mark.browser
 

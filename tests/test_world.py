@@ -15,6 +15,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from server.learning.world import (
+    NO_LABEL,
+    GridMap,
+    ReplayError,
+    check_demonstration,
+    emits,
+    event_word,
+    parse_action,
+    replay,
+)
+from testkit.paper import (
     ACTIONS,
     BARREL,
     BUILDING,
@@ -25,7 +35,6 @@ from server.learning.world import (
     N_ACTIONS,
     N_OBJECTS,
     N_SYMBOLS,
-    NO_LABEL,
     OBJECTS,
     REGION_NAMES,
     REGION_OBJECT,
@@ -34,14 +43,7 @@ from server.learning.world import (
     TILE,
     TREE,
     UP,
-    GridMap,
-    ReplayError,
-    check_demonstration,
     compute_labels,
-    emits,
-    event_word,
-    parse_action,
-    replay,
 )
 
 # ----------------------------------------------------------------------------- helpers

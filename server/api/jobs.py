@@ -22,6 +22,7 @@ from ..jobs.service import JobView
 from ..learning.describe import describe
 from ..learning.dfa import DFA
 from ..learning.svg import dfa_svg
+from ..learning.world import World
 from ..settings import Settings
 from .auth import AdminDep, CallerDep, JobCallerDep, digest, new_token
 from .deps import MAX_DB_INT, DbDep, ExecutorDep, IdPath, SettingsDep
@@ -139,18 +140,19 @@ def list_demonstrations(job_id: IdPath, who: JobCallerDep,
 @router.get("/{job_id}/hypotheses", response_model=list[HypothesisOut],
             summary="Every hypothesis DFA, by iteration (task-file JSON)")
 def list_hypotheses(job_id: IdPath, who: JobCallerDep, db: DbDep) -> list[HypothesisOut]:
-    return [_hypothesis_out(h) for h in service.hypotheses_of(db, job_id)]
+    world = service.job_world(db, job_id)
+    return [_hypothesis_out(h, world) for h in service.hypotheses_of(db, job_id)]
 
 
-def _hypothesis_out(h: HypothesisRow) -> HypothesisOut:
+def _hypothesis_out(h: HypothesisRow, world: World) -> HypothesisOut:
     return HypothesisOut(id=h.id, iteration=h.iteration, dfa=h.dfa,
-                         description=_description(h.dfa))
+                         description=_description(h.dfa, world))
 
 
-def _description(dfa_json: dict) -> DescriptionOut | None:
+def _description(dfa_json: dict, world: World) -> DescriptionOut | None:
     """The hypothesis in words; None (logged) if it can't be read, so the list still comes."""
     try:
-        return DescriptionOut(**describe(DFA.from_json(dfa_json)).to_dict())
+        return DescriptionOut(**describe(DFA.from_json(dfa_json), world=world).to_dict())
     except Exception:  # a description is a courtesy: never a 500 for the whole list
         log.exception("could not describe a hypothesis")
         return None
@@ -165,9 +167,10 @@ def hypothesis_svg(job_id: IdPath, iteration: Annotated[int, Path(ge=0, le=MAX_D
                        "LR", description="left to right, or top to bottom (narrow screens)"),
                    ) -> Response:
     dfa = service.hypothesis(db, job_id, iteration)
+    names = list(service.job_world(db, job_id).short_names)
     # laid out by Graphviz where it is installed (outside the database session: it may take
     # a moment), else by the built-in layout
-    return Response(dfa_svg(dfa, direction=direction), media_type="image/svg+xml")
+    return Response(dfa_svg(dfa, names, direction=direction), media_type="image/svg+xml")
 
 
 @router.get("/{job_id}/model", summary="The trained reward network and its DFA")

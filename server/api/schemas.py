@@ -10,10 +10,12 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, computed_fiel
 
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
 from ..learning.params import AtigParams, Method, Solver, TrainingParams
+from ..learning.worlds import MAX_OBJECTS, MAX_REGIONS, MOVE_NAMES
 from ..vocabulary import JobStatus, Phase, QueryKind, QueryStatus, Reason
 from .deps import ID_PATTERN
 
-ActionName = Literal["up", "down", "left", "right"]
+#: every move a world may have (a demonstration's moves are checked against its map's world)
+ActionName = Literal[MOVE_NAMES]  # type: ignore[valid-type]
 
 
 def _utc(v: dt.datetime) -> dt.datetime:
@@ -108,8 +110,10 @@ class GenerateSpec(StrictModel):
     seed: int = Field(0, ge=0, le=2**31 - 1)
 
 
-Row = Annotated[list[Annotated[int, Field(ge=0, le=5)]],
+Row = Annotated[list[Annotated[int, Field(ge=0, le=MAX_OBJECTS - 1)]],
                Field(min_length=1, max_length=MAX_SIZE, fail_fast=True)]
+LabelRow = Annotated[list[Annotated[int, Field(ge=0, le=MAX_REGIONS - 1)] | None],
+                     Field(min_length=1, max_length=MAX_SIZE, fail_fast=True)]
 
 
 def _one_of(*branches: dict[str, Any]) -> dict[str, Any]:
@@ -117,7 +121,9 @@ def _one_of(*branches: dict[str, Any]) -> dict[str, Any]:
 
 
 class MapCreate(StrictModel):
-    """Exactly one of ``generate`` and ``grid`` (rows of equal length, object ids 0..5)."""
+    """Exactly one of ``generate`` and ``grid`` (rows of equal length, each cell an object of
+    the map's world by index); ``world`` (default the paper's) and ``labels`` as DESIGN.md
+    says (checked against each other when the map is made)."""
 
     model_config = ConfigDict(json_schema_extra=_one_of(
         {"required": ["generate"], "properties": {"generate": {"type": "object"}}},
@@ -126,6 +132,11 @@ class MapCreate(StrictModel):
     generate: GenerateSpec | None = None
     grid: list[Row] | None = Field(None, min_length=1, max_length=MAX_SIZE, fail_fast=True)
     slip: float = Field(0.0, ge=0.0, lt=1.0)
+    world: Literal["paper"] | dict[str, Any] | None = Field(None, description=(
+        "the map's world: \"paper\" (the default) or {objects, regions, labelling, moves}"))
+    labels: list[LabelRow] | None = Field(None, max_length=MAX_SIZE, fail_fast=True,
+                                          description="labels given outright: rows of a "
+                                          "region symbol or null, like the grid")
 
     @model_validator(mode="after")
     def _one_source(self) -> MapCreate:
@@ -137,8 +148,6 @@ class MapCreate(StrictModel):
             w = len(self.grid[0])
             if w > MAX_SIZE or any(len(r) != w for r in self.grid):
                 raise ValueError(f"'grid' rows must all have the same length (at most {MAX_SIZE})")
-            if any(not 0 <= c <= 5 for r in self.grid for c in r):
-                raise ValueError("grid cells must be object ids 0..5")
         return self
 
 
@@ -152,6 +161,9 @@ class MapOut(BaseModel):
     regions: list[str]
     slip: float
     seed: int | None = None
+    #: the world: objects (name, blocks, colour?), regions (name, object, colour?), labelling,
+    #: moves, and its fingerprint
+    world: dict[str, Any]
 
 
 # -- jobs ----------------------------------------------------------------------------------------

@@ -60,6 +60,10 @@ class MapRow(Base):
     slip: Mapped[float] = mapped_column(Float, default=0.0)
     seed: Mapped[int | None] = mapped_column(Integer, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+    #: the map's world (its JSON); null: the paper's
+    world: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    #: labels given outright (rows of symbol or null); null: by the world's rule
+    labels: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
 
 
 class Job(Base):

@@ -29,7 +29,7 @@ from ..learning.dfa import DFA
 from ..learning.evaluate import success_on, task_judge
 from ..learning.mapgen import GenerationError, generate_map
 from ..learning.training import TrainingState
-from ..learning.world import GridMap
+from ..learning.world import GridMap, World
 from .budget import BudgetExceeded, StepCancelled, StepGuard
 from .service import final_model, get_job, get_map, world_of
 from .state import params_from_job
@@ -62,10 +62,17 @@ def request_evaluation(db: Database, job_id: str, maps: Sequence[str], generated
         job = get_job(s, job_id)
         _, dfa = final_model(s, job)
         _judge_dfa(s, job, dfa)
-        known = set(s.scalars(select(MapRow.id).where(MapRow.id.in_(list(maps)))))
+        known = {r.id: r for r in s.scalars(select(MapRow).where(MapRow.id.in_(list(maps))))}
         missing = next((m for m in maps if m not in known), None)
         if missing is not None:
             raise NotFound(f"no map {missing!r}")
+        own = World.from_json(get_map(s, job.map_id).world)
+        for m in maps:
+            other = World.from_json(known[m].world)
+            if other.fingerprint != own.fingerprint:
+                raise Invalid(f"map {m!r} is of another world (fingerprint {other.fingerprint}) "
+                              f"than the job's map ({own.fingerprint}); a policy is evaluated "
+                              "on maps of its own world")
         g = generated
         row = EvaluationRow(job_id=job.id, status="pending", request={
             "maps": list(maps), "generate": None if g is None else
@@ -111,6 +118,8 @@ class _Plan:
 
     names: list[str]
     worlds: list[GridMap]
+    #: the job's world: generated maps are of it
+    world: World
     generate: dict[str, int] | None
     count: int
     rollouts: int
@@ -130,7 +139,8 @@ class _Plan:
 
     def all_worlds(self) -> Iterator[GridMap]:
         """The stored maps, then the generated ones, each generated when it is reached."""
-        return itertools.chain(self.worlds, (generate_map(*hws) for hws in self._generated()))
+        return itertools.chain(self.worlds, (generate_map(*hws, world=self.world)
+                                             for hws in self._generated()))
 
     def all_names(self) -> list[str]:
         """What each of :meth:`all_worlds` is called in the results."""
@@ -152,7 +162,7 @@ def run_evaluation(db: Database, evaluation_id: str, guard: StepGuard | None = N
                 return None if row is None else row.status  # type: ignore[return-value]
 
         def measure() -> list[dict[str, Any]]:
-            memory = memory_for(plan.method, plan.dfa)
+            memory = memory_for(plan.method, plan.dfa, plan.world.n_symbols)
             figures = success_on(plan.all_worlds(), memory, plan.state.net_state, plan.gamma,
                                  task_judge(plan.judge_dfa), plan.rollouts, plan.seed)
             results = []
@@ -193,6 +203,7 @@ def _plan(db: Database, evaluation_id: str) -> _Plan | None:
         params = params_from_job(job)
         maps = [str(m) for m in req.get("maps") or []]
         return _Plan(names=maps, worlds=[world_of(get_map(s, m)) for m in maps],
+                     world=World.from_json(get_map(s, job.map_id).world),
                      generate=req.get("generate"), count=int(req.get("count") or 0),
                      rollouts=int(req["rollouts"]), method=job.method, dfa=dfa,
                      judge_dfa=judge_dfa, judged_by=judged_by,

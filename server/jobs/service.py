@@ -28,7 +28,7 @@ from ..errors import Conflict, Forbidden, Invalid, NotFound
 from ..learning.dfa import DFA
 from ..learning.effort import Effort
 from ..learning.training import TrainingState
-from ..learning.world import GridMap
+from ..learning.world import NO_LABEL, GridMap, World
 from ..vocabulary import Doing, JobStatus, Phase, QueryStatus
 from .events import Finished, Status, emit
 from .state import FINISHED, end_job, job_efforts, params_from_job
@@ -53,8 +53,19 @@ def get_map(s: Session, map_id: str) -> MapRow:
 
 
 def world_of(m: MapRow | Row) -> GridMap:
-    """A stored map (its row, or a row of its ``grid`` and ``slip``) as a grid world."""
-    return GridMap(np.asarray(m.grid), slip=m.slip)
+    """A stored map (its row, or a row of its ``grid``, ``slip``, ``world`` and ``labels``) as
+    a grid world of its world (the paper's where none is stored)."""
+    labels = None
+    if m.labels is not None:
+        labels = np.asarray([[NO_LABEL if k is None else k for k in row] for row in m.labels])
+    return GridMap(np.asarray(m.grid), slip=m.slip, world=World.from_json(m.world),
+                   given_labels=labels)
+
+
+def job_world(db: Database, job_id: str) -> World:
+    """The world of the job's map (NotFound for an unknown job)."""
+    with db.session() as s:
+        return World.from_json(get_map(s, get_job(s, job_id).map_id).world)
 
 
 class _Worlds:
@@ -74,7 +85,8 @@ class _Worlds:
                 self._worlds.move_to_end(map_id)
                 return world
         m = MapRow.__table__.c
-        row = s.execute(select(m.grid, m.slip).where(m.id == map_id)).one_or_none()
+        row = s.execute(select(m.grid, m.slip, m.world, m.labels)
+                        .where(m.id == map_id)).one_or_none()
         if row is None:
             raise NotFound(f"no map {map_id!r}")
         world = world_of(row)
@@ -283,6 +295,7 @@ def model_export(db: Database, job_id: str) -> dict[str, Any]:
         job = get_job(s, job_id)
         row, dfa = final_model(s, job)
         state = TrainingState.from_bytes(row.state)
+        world = World.from_json(get_map(s, job.map_id).world)
         buf = io.BytesIO()
         torch.save(state.net_state, buf)
         return {
@@ -290,7 +303,9 @@ def model_export(db: Database, job_id: str) -> dict[str, Any]:
             "memory": row.memory_kind, "dfa": dfa.to_json() if dfa is not None else None,
             "gamma": params_from_job(job).training.gamma, "training_steps": state.step,
             "success_curve": [list(p) for p in state.curve],
-            "architecture": "7x7x6 one-hot -> conv6 2x2 -> conv8 2x2 -> [200 | memory | action4]"
-                            " -> 214 -> 50 -> 1 (server.learning.reward_net.RewardNet)",
+            "architecture": f"7x7x{world.n_objects} one-hot -> conv6 2x2 -> conv8 2x2 -> "
+                            f"[200 | memory | action{world.n_actions}] -> 214 -> 50 -> 1 "
+                            "(server.learning.reward_net.RewardNet)",
+            "world": world.to_json(),
             "state_dict_pt_base64": base64.b64encode(buf.getvalue()).decode(),
         }

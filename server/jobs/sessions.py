@@ -21,7 +21,7 @@ from ..learning.knowledge import Answer
 from ..learning.params import AtigParams
 from ..learning.protocol import AlternativeAnswer, FreeDemonstrations, SessionInput, Vote
 from ..learning.training import Demonstration, TrainingState
-from ..learning.world import GridMap
+from ..learning.world import GridMap, World
 from ..vocabulary import UNFINISHED, Doing, JobStatus, Phase, QueryKind
 from . import events
 from .service import world_of
@@ -92,7 +92,7 @@ class JobSessions:
         job_id = job.id
         world = world_of(s.get(MapRow, job.map_id))
         params = params_from_job(job)
-        given, fed = _inputs(s, job_id)
+        given, fed = _inputs(s, job_id, world.world)
         training = {
             r.iteration: TrainingState.from_bytes(r.state)
             for r in s.scalars(select(ModelRow).where(ModelRow.job_id == job_id))
@@ -112,7 +112,7 @@ class JobSessions:
     def _borrow(self, s, session: AtigSession, source_id: str) -> None:
         """A baseline trained on another job's demonstrations, judged by its final DFA."""
         src = s.get(Job, source_id)
-        given, _ = _inputs(s, source_id)
+        given, _ = _inputs(s, source_id, session.world.world)
         for g in given:
             if isinstance(g, FreeDemonstrations):
                 session.borrowed.extend(g.demonstrations)
@@ -136,7 +136,8 @@ class JobSessions:
         if not fresh:
             return False
         new = _answers(s, AnswerRow.id.in_(fresh))
-        demos = _demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]))
+        demos = _demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]),
+                               ctx.world.world)
         for a, q in new:
             ctx.fed.add(a.id)
             for conflict in ctx.session.receive(_as_input(a, q, demos.get(a.id, []))):
@@ -154,18 +155,19 @@ def _answers(s, condition) -> list[tuple[AnswerRow, Query]]:
         .where(condition).order_by(AnswerRow.id)).all())
 
 
-def _demonstrations(s, condition) -> dict[int, list[Demonstration]]:
-    """Stored demonstrations by answer id, in the order they were given."""
+def _demonstrations(s, condition, world: World) -> dict[int, list[Demonstration]]:
+    """Stored demonstrations by answer id, in the order they were given (moves named as in
+    the job's world)."""
     demos: dict[int, list[Demonstration]] = {}
     for d in s.scalars(select(DemonstrationRow).where(condition).order_by(DemonstrationRow.id)):
         demos.setdefault(d.answer_id, []).append(
-            Demonstration.of((d.start_row, d.start_col), d.actions))
+            Demonstration.of((d.start_row, d.start_col), d.actions, world))
     return demos
 
 
-def _inputs(s, job_id: str) -> tuple[list[SessionInput], set[int]]:
+def _inputs(s, job_id: str, world: World) -> tuple[list[SessionInput], set[int]]:
     rows = _answers(s, AnswerRow.job_id == job_id)
-    demos = _demonstrations(s, DemonstrationRow.job_id == job_id)
+    demos = _demonstrations(s, DemonstrationRow.job_id == job_id, world)
     given = [_as_input(ans, q, demos.get(ans.id, [])) for ans, q in rows]
     return given, {ans.id for ans, _ in rows}
 

@@ -47,17 +47,18 @@ from .protocol import (
 )
 from .training import Demonstration, Trainer, TrainingState
 from .votes import MAX_VOTES
-from .world import N_SYMBOLS, GridMap, Word, replay
+from .world import GridMap, Word, replay
 
 
-def memory_for(method: str, hypothesis: DFA | None) -> Memory:
+def memory_for(method: str, hypothesis: DFA | None, n_symbols: int) -> Memory:
+    """The method's memory over a world of ``n_symbols`` region types."""
     if method == "atig-dirl":
         assert hypothesis is not None
         return dfa_memory(hypothesis)
     if method == "memoryless":
-        return memoryless()
+        return memoryless(n_symbols)
     if method == "irl-ib":
-        return visited_bits()
+        return visited_bits(n_symbols)
     raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
 
 
@@ -70,7 +71,7 @@ class AtigSession:
         self.world = world
         self.params = params or AtigParams()
         self.knowledge = Knowledge(task_like=True, executable=lambda w: executable(world, w))
-        self.learner = LStar(N_SYMBOLS, self.knowledge)
+        self.learner = LStar(world.n_symbols, self.knowledge)
         self.beliefs = Beliefs(self.knowledge, lambda: self.learner.rebuild())
         self.policies = TrainedPolicies(world, self.params)
         self.conjecture = ConjectureCheck(self)
@@ -218,7 +219,7 @@ class AtigSession:
             self.iterations.append(Iteration(0, None, questions_before=self.questions))
         it = self.iterations[0]
         if it.training is None or not it.training.done:
-            return Train(0, None, memory_for(self.params.method, None))
+            return Train(0, None, memory_for(self.params.method, None, self.world.n_symbols))
         it.success_ratio = it.training.success_ratio
         it.closed = True
         return self._outcome(None, it.success_ratio, "trained")
@@ -334,7 +335,7 @@ class AtigSession:
         s.conjecture.search_asked = stored.search_asked
         s.questions = s.questions if stored.questions is None else stored.questions
         s.counterexamples = stored.counterexamples
-        s.learner = LStar(N_SYMBOLS, s.knowledge,
+        s.learner = LStar(world.n_symbols, s.knowledge,
                           counterexamples=[c.word for c in s.counterexamples])
         s.asked_for = dict(stored.asked_for)
         for it in stored.iterations:
@@ -421,6 +422,7 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
                 step.dfa, step.success_ratio, step.reason, session.history(), session.questions,
                 session.free_requested, session.training_demonstrations(),
                 list(session.counterexamples), last.training if last else None,
-                memory_for(p.method, step.dfa) if (step.dfa is not None or p.method != "atig-dirl")
-                else None, step.succeeded, session.effort(), step.confirmed_by)
+                memory_for(p.method, step.dfa, world.n_symbols)
+                if (step.dfa is not None or p.method != "atig-dirl") else None,
+                step.succeeded, session.effort(), step.confirmed_by)
 

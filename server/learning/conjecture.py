@@ -19,7 +19,7 @@ from .params import AtigParams
 from .product import ProductMDP, dfa_memory
 from .protocol import Step
 from .training import Demonstration
-from .world import N_SYMBOLS, GridMap, Word
+from .world import GridMap, Word
 
 if TYPE_CHECKING:
     from .atig import AtigSession
@@ -163,7 +163,7 @@ class ConjectureCheck:
         cands: dict[Word, None] = {}
         for w in s.beliefs.free_words + [a.word for a in s.knowledge.answers.values() if a.accepted]:
             for i in range(len(w) + 1):
-                for a in range(N_SYMBOLS):
+                for a in range(s.world.n_symbols):
                     cands.setdefault((*w[:i], a, *w[i:]), None)
                     if i < len(w):
                         cands.setdefault((*w[:i], a, *w[i + 1:]), None)

@@ -12,7 +12,7 @@ import numpy as np
 from .dfa import DFA
 from .knowledge import Answer
 from .planner import plan, planner_for
-from .world import ACTIONS, Demonstration, GridMap, Word, emits
+from .world import Demonstration, GridMap, Word, emits
 
 
 class ScriptedDemonstrator:
@@ -64,7 +64,7 @@ class ScriptedDemonstrator:
                 break
             found = plan(self.world, word, start=self.world.cell(int(c)), rng=rng)
             if found is not None:
-                out.append(Demonstration.of(found[0], found[1]))
+                out.append(Demonstration.of(found[0], found[1], self.world.world))
         return out
 
     def alternative(self, hypothesis: DFA, n: int = 1) -> list[Demonstration]:
@@ -96,7 +96,7 @@ class ScriptedDemonstrator:
                 break
             path = shortest_completion(self.world, self.task, self.world.cell(int(c)), rng)
             if path is not None:
-                out.append(Demonstration.of(self.world.cell(int(c)), path))
+                out.append(Demonstration.of(self.world.cell(int(c)), path, self.world.world))
         return out
 
 
@@ -148,7 +148,7 @@ def shortest_completion(world: GridMap, task: DFA, start: tuple[int, int],
     parent: dict[tuple[tuple[int, int], int], tuple[tuple[tuple[int, int], int], int] | None] = {
         (start, q0): None}
     queue = deque([(start, q0)])
-    order = list(range(len(ACTIONS)))
+    order = list(range(world.n_actions))
     while queue:
         cell, q = queue.popleft()
         if rng is not None:
@@ -166,7 +166,7 @@ def shortest_completion(world: GridMap, task: DFA, start: tuple[int, int],
                 node = key
                 while parent[node] is not None:
                     node, act = parent[node]  # type: ignore[misc]
-                    actions.append(ACTIONS[act])
+                    actions.append(world.actions[act])
                 return actions[::-1]
             queue.append(key)
     return None

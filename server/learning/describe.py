@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from .dfa import DFA
-from .world import REGION_NAMES, Word
+from .world import PAPER, Word, World
 
 #: ways spelled out in the text; more are summarised
 MAX_WAYS_LISTED = 6
@@ -48,13 +48,16 @@ class Description:
         return {"text": self.text, "ways": [list(w) for w in self.ways], "exact": self.exact}
 
 
-def region_names(n_symbols: int) -> list[str]:
-    """``R0 (building)`` ... for the map's region types; ``symbol k`` beyond them."""
-    return [f"R{a} ({REGION_NAMES[a]})" if a < len(REGION_NAMES) else f"symbol {a}" for a in range(n_symbols)]
+def region_names(n_symbols: int, world: World = PAPER) -> list[str]:
+    """``R0 (building)`` ... for the world's region types; ``symbol k`` beyond them."""
+    return [f"R{a} ({world.region_names[a]})" if a < world.n_symbols else f"symbol {a}"
+            for a in range(n_symbols)]
 
 
-def short_names(n_symbols: int) -> list[str]:
-    return [f"R{a}" if a < len(REGION_NAMES) else f"symbol {a}" for a in range(n_symbols)]
+def short_names(n_symbols: int, world: World = PAPER) -> list[str]:
+    """What a DFA drawing labels its edges with (:meth:`World.short_names`)."""
+    short = world.short_names
+    return [short[a] if a < len(short) else f"symbol {a}" for a in range(n_symbols)]
 
 
 def permanent(dfa: DFA) -> DFA:
@@ -213,10 +216,11 @@ def _stage_line(st: _Stage, short: Sequence[str]) -> str:
     return f"{where}: {'; '.join(bits)}."
 
 
-def describe(dfa: DFA, names: Sequence[str] | None = None) -> Description:
-    """The task ``dfa`` stands for, in words (see the module's docstring)."""
-    names = list(names) if names is not None else region_names(dfa.n_symbols)
-    short = short_names(dfa.n_symbols) if len(names) == dfa.n_symbols else names
+def describe(dfa: DFA, names: Sequence[str] | None = None, world: World = PAPER) -> Description:
+    """The task ``dfa`` stands for, in words (see the module's docstring), with the region
+    names of ``world``."""
+    names = list(names) if names is not None else region_names(dfa.n_symbols, world)
+    short = short_names(dfa.n_symbols, world) if len(names) == dfa.n_symbols else names
     d = permanent(dfa).minimise()
     if d.initial in d.accepting:
         return Description(

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .world import N_SYMBOLS, Word
+from .world import PAPER, Word
 
 
 class DFAFormatError(ValueError):
@@ -49,7 +49,7 @@ class DFA:
             raise DFAFormatError("one name per state")
 
     @classmethod
-    def reject_all(cls, n_symbols: int = N_SYMBOLS) -> DFA:
+    def reject_all(cls, n_symbols: int) -> DFA:
         """The one-state DFA that accepts nothing."""
         return cls(np.zeros((1, n_symbols), dtype=np.int64), frozenset())
 
@@ -208,8 +208,14 @@ class DFA:
         }
 
     @classmethod
-    def from_json(cls, data: Mapping[str, Any], n_symbols: int = N_SYMBOLS) -> DFA:
-        """Parse a task file; DFAFormatError says exactly what is wrong."""
+    def from_json(cls, data: Mapping[str, Any], n_symbols: int | None = None,
+                  symbols: Sequence[str] | None = None) -> DFA:
+        """Parse a task file; DFAFormatError says exactly what is wrong.
+
+        ``symbols`` (a world's region names) fixes the alphabet and lets a move's symbol be
+        named by region as well as by index; ``n_symbols`` fixes it by size; with neither the
+        alphabet is the indices of the initial state's moves (0..N-1).
+        """
         if not isinstance(data, Mapping):
             raise DFAFormatError("a task file is a JSON object")
         for key in ("states", "initial", "accepting", "transitions"):
@@ -231,14 +237,23 @@ class DFA:
         trans = data["transitions"]
         if not isinstance(trans, Mapping):
             raise DFAFormatError("'transitions' must map each state to its moves")
+        names = list(symbols) if symbols is not None else []
+        if symbols is not None:
+            n_symbols = len(names)
+        elif n_symbols is None:
+            n_symbols = _alphabet_size(trans)
         table = np.zeros((len(states), n_symbols), dtype=np.int64)
         for s in states:
             moves = trans.get(s)
             if not isinstance(moves, Mapping):
                 raise DFAFormatError(f"no transitions for state {s!r}")
+            moves = _by_index(s, moves, names)
             extra = set(moves) - {str(a) for a in range(n_symbols)}
             if extra:
-                raise DFAFormatError(f"state {s!r} has moves on unknown symbols {sorted(extra)}")
+                raise DFAFormatError(
+                    f"state {s!r} has moves on unknown symbols {sorted(extra)}"
+                    + (f" (the world's regions: {', '.join(names)}; symbols 0..{n_symbols - 1})"
+                       if names else f" (the alphabet is 0..{n_symbols - 1})"))
             for a in range(n_symbols):
                 target = moves.get(str(a))
                 if target is None:
@@ -300,6 +315,35 @@ class DFA:
         return "\n".join(lines) + "\n"
 
 
+def _alphabet_size(trans: Mapping[str, Any]) -> int:
+    """1 + the largest symbol index any move names (keys that aren't indices name regions,
+    which only a world can resolve)."""
+    top = -1
+    for moves in trans.values():
+        if not isinstance(moves, Mapping):
+            continue
+        for key in moves:
+            try:
+                top = max(top, int(key))
+            except (TypeError, ValueError):
+                raise DFAFormatError(f"symbol {key!r} is not an index; region names need "
+                                     "the map's world") from None
+    if top < 0:
+        raise DFAFormatError("the task has no moves")
+    return top + 1
+
+
+def _by_index(state: str, moves: Mapping[str, Any], names: list[str]) -> dict[str, Any]:
+    """A state's moves keyed by symbol index, region names turned into their indices."""
+    out: dict[str, Any] = {}
+    for key, target in moves.items():
+        k = str(names.index(key)) if key in names else str(key)
+        if k in out:
+            raise DFAFormatError(f"state {state!r} has two moves on symbol {k}")
+        out[k] = target
+    return out
+
+
 def dot_quote(text: str) -> str:
     """A DOT string literal that Graphviz shows as ``text`` (entities and escapes kept)."""
     return '"' + text.replace("\\", "\\\\").replace('"', '\\"').replace("&", "&amp;") + '"'
@@ -322,10 +366,10 @@ def _sequence_task(order: Sequence[int], reentry_ok: bool) -> DFA:
         visited = set(order[:i])
         moves[f"q{i}"] = {
             a: f"q{i + 1}" if a == order[i] else (f"q{i}" if reentry_ok and a in visited else "qf")
-            for a in range(N_SYMBOLS)
+            for a in range(PAPER.n_symbols)
         }
-    moves[f"q{n}"] = {a: f"q{n}" for a in range(N_SYMBOLS)}
-    moves["qf"] = {a: "qf" for a in range(N_SYMBOLS)}
+    moves[f"q{n}"] = {a: f"q{n}" for a in range(PAPER.n_symbols)}
+    moves["qf"] = {a: "qf" for a in range(PAPER.n_symbols)}
     return _task(states, [f"q{n}"], moves)
 
 
@@ -337,8 +381,8 @@ def task1() -> DFA:
         "q2": {0: "qf", 1: "q2", 2: "qf", 3: "q4"},
         "q3": {0: "q3", 1: "q5", 2: "q3", 3: "qf"},
         "q4": {0: "q5", 1: "q4", 2: "qf", 3: "q4"},
-        "q5": dict.fromkeys(range(N_SYMBOLS), "q5"),
-        "qf": dict.fromkeys(range(N_SYMBOLS), "qf"),
+        "q5": dict.fromkeys(range(PAPER.n_symbols), "q5"),
+        "qf": dict.fromkeys(range(PAPER.n_symbols), "qf"),
     }
     return _task(["q0", "q1", "q2", "q3", "q4", "q5", "qf"], ["q5"], moves)
 

@@ -25,7 +25,7 @@ from .irl import DEFAULT_SOLVER, DemoPairs, make_solver
 from .planner import INF
 from .product import Memory, ProductMDP
 from .reward_net import RewardNet
-from .world import N_ACTIONS, NO_LABEL, GridMap, Word
+from .world import NO_LABEL, GridMap, Word
 
 Judge = Callable[[Word], bool]
 
@@ -85,7 +85,7 @@ def rollout(
         if dev_step is not None:
             forced = dev_step[idx] == t
             if forced.any():
-                a[forced] = rng.integers(0, N_ACTIONS, size=int(forced.sum()))
+                a[forced] = rng.integers(0, mdp.world.n_actions, size=int(forced.sum()))
         if deterministic:
             d = a
         else:
@@ -113,8 +113,9 @@ def unlabelled_cells(mdp: ProductMDP) -> np.ndarray:
     sequencing task before the agent moves; measuring the policy from there would measure the
     draw of start cells, not the policy.
     """
-    free = np.nonzero(mdp.world.flat_labels == NO_LABEL)[0]
-    return free if len(free) else np.arange(mdp.n_cells)
+    standable = ~mdp.world.blocked.reshape(-1)
+    free = np.nonzero((mdp.world.flat_labels == NO_LABEL) & standable)[0]
+    return free if len(free) else np.nonzero(standable)[0]
 
 
 def completion_costs(mdp: ProductMDP) -> np.ndarray:
@@ -222,9 +223,7 @@ def policy_on(world: GridMap, memory: Memory, reward: RewardNet | Mapping[str, t
 
 def _net_from_state(memory: Memory, state: Mapping[str, torch.Tensor]) -> RewardNet:
     with torch.random.fork_rng(devices=[]):  # the initial weights are overwritten anyway
-        net = RewardNet(memory.feature_dim)
-    net.load_state_dict(state)
-    return net
+        return RewardNet.from_state(memory.feature_dim, state)
 
 
 @dataclass(frozen=True)

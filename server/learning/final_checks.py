@@ -16,7 +16,7 @@ from .conformance import accepted_ways, w_method
 from .dfa import DFA
 from .ledger import Alternative, Iteration
 from .protocol import AskAlternative, AskDemonstration, AskMembership, Finished, Step
-from .world import N_SYMBOLS, Word
+from .world import Word
 
 if TYPE_CHECKING:
     from .atig import AtigSession
@@ -98,7 +98,7 @@ class FinalChecks:
         (a restore replays the answers before it reads the ledger)."""
         while len(self.alternatives) <= index:
             self.alternatives.append(
-                Alternative(len(self.alternatives), -1, DFA.reject_all(N_SYMBOLS)))
+                Alternative(len(self.alternatives), -1, DFA.reject_all(self.s.world.n_symbols)))
         return self.alternatives[index]
 
     def answered(self, index: int, words: list[Word]) -> None:

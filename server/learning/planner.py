@@ -27,7 +27,7 @@ from threading import Lock
 import numpy as np
 
 from .regions import RegionGraph
-from .world import ACTIONS, N_ACTIONS, NO_LABEL, Cell, GridMap, Word
+from .world import NO_LABEL, Cell, GridMap, Word
 
 INF = 2**30  # "can't": larger than any path, and INF + 1 still fits int32
 _CACHE_BYTES = 16 * 2**20  # cost-to-go tables kept per map (at most _MAPS_KEPT maps)
@@ -40,6 +40,8 @@ class MapPlanner:
     def __init__(self, world: GridMap) -> None:
         self.graph = RegionGraph(world)
         self.n_cells = world.n_cells
+        self.n_actions = world.n_actions
+        self.blocked = world.blocked.reshape(-1)
         labels = world.flat_labels.astype(np.int64)
         nxt = world.next_cell
         self.labels = labels
@@ -48,8 +50,8 @@ class MapPlanner:
         #: event of each (cell, action), NO_LABEL for none
         self.emit = np.where((lab2 != NO_LABEL) & (lab2 != labels[:, None]), lab2, NO_LABEL)
         # the cells p with an event-free move into c, as (c, a) -> p or -1: p = next[c, a] (the
-        # grid is symmetric, so the opposite action takes p back to c) when entering c from p
-        # emits nothing
+        # moves are symmetric, walls included: the opposite move takes p back to c, and a
+        # blocking cell moves nowhere) when entering c from p emits nothing
         here = labels[:, None]
         quiet = (nxt != np.arange(self.n_cells)[:, None]) & ((here == NO_LABEL) | (lab2 == here))
         self.quiet_pred = np.where(quiet, nxt, -1)
@@ -80,7 +82,7 @@ class MapPlanner:
 
     def _layer(self, symbol: int, after: np.ndarray | None) -> np.ndarray:
         seeds = np.full(self.n_cells, INF, dtype=np.int64)
-        for a in range(N_ACTIONS):
+        for a in range(self.n_actions):
             m = self.emit[:, a] == symbol
             if m.any():
                 v = 1 if after is None else after[self.next_cell[m, a]].astype(np.int64) + 1
@@ -125,14 +127,16 @@ class MapPlanner:
         """Fewest actions to realise ``word`` from each start cell (INF: impossible)."""
         labels = self.labels
         if not word:
-            return np.where(labels == NO_LABEL, 0, INF)
+            return np.where((labels == NO_LABEL) & ~self.blocked, 0, INF)
         after_first = layers[1] if len(word) > 1 else np.zeros(self.n_cells, dtype=np.int32)
-        return np.where(labels == NO_LABEL, layers[0],
-                        np.where(labels == word[0], after_first, INF))
+        return np.where(self.blocked, INF, np.where(labels == NO_LABEL, layers[0],
+                        np.where(labels == word[0], after_first, INF)))
 
     def start_cost(self, word: Word, layers: list[np.ndarray], c: int) -> int:
         """:meth:`start_costs` of one cell."""
         k = int(self.labels[c])
+        if self.blocked[c]:
+            return INF
         if k == NO_LABEL:
             return int(layers[0][c]) if word else 0
         if word and k == word[0]:
@@ -147,10 +151,10 @@ class MapPlanner:
         nxt = self.next_cell
         emit = self.emit
         actions: list[int] = []
-        order = range(N_ACTIONS)
+        order = range(self.n_actions)
         while i < n:
             here = int(layers[i][c])
-            for a in (order if rng is None else rng.permutation(N_ACTIONS).tolist()):
+            for a in (order if rng is None else rng.permutation(self.n_actions).tolist()):
                 c2 = int(nxt[c, a])
                 e = int(emit[c, a])
                 if e == NO_LABEL:
@@ -218,7 +222,7 @@ def plan(
         best = np.flatnonzero(costs == costs.min())
         c = int(best[0] if rng is None else rng.choice(best))
     actions = mp.descend(word, layers, c, rng)
-    return world.cell(c), [ACTIONS[a] for a in actions]
+    return world.cell(c), [world.actions[a] for a in actions]
 
 
 def executable(world: GridMap, word: Sequence[int]) -> bool:

@@ -4,9 +4,9 @@ Z = S x M, indexed ``z = m * n_cells + s``. The memory moves only on subgoal eve
 s -> s' that emits event e takes m to delta(m, e); any other move leaves it. Terminal
 product states (an accepting DFA state) end the episode.
 
-Transitions are stored as successor indices per *direction actually taken* (Z x 4) plus the
-4 x 4 matrix of direction probabilities per chosen action, so a slippery map costs four
-gathers instead of one and no dense |Z| x |A| x |Z| tensor exists anywhere.
+Transitions are stored as successor indices per *move actually taken* (Z x D, D the world's
+4 or 8 moves) plus the D x D matrix of move probabilities per chosen action, so a slippery map
+costs D gathers instead of one and no dense |Z| x |A| x |Z| tensor exists anywhere.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from functools import cached_property
 import numpy as np
 
 from .dfa import DFA
-from .world import N_ACTIONS, N_SYMBOLS, NO_LABEL, GridMap
+from .world import NO_LABEL, GridMap
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,17 +60,19 @@ def dfa_memory(dfa: DFA, width: int = DFA_ONE_HOT, terminal_accepting: bool = Tr
     return Memory(np.asarray(dfa.transitions), term, feats, dfa.initial, "dfa")
 
 
-def memoryless() -> Memory:
+def memoryless(n_symbols: int) -> Memory:
     """The memoryless baseline: a single memory state, no memory input."""
-    return Memory(np.zeros((1, N_SYMBOLS), dtype=np.int64), np.zeros(1, dtype=bool),
+    return Memory(np.zeros((1, n_symbols), dtype=np.int64), np.zeros(1, dtype=bool),
                   np.zeros((1, 0), dtype=np.float32), 0, "memoryless")
 
 
-def visited_bits() -> Memory:
-    """IRL-IB: four 'visited' bits, set on events; 16 memory states, the bits as input."""
-    n = 1 << N_SYMBOLS
-    t = np.array([[m | (1 << e) for e in range(N_SYMBOLS)] for m in range(n)], dtype=np.int64)
-    feats = np.array([[(m >> e) & 1 for e in range(N_SYMBOLS)] for m in range(n)], dtype=np.float32)
+def visited_bits(n_symbols: int) -> Memory:
+    """IRL-IB: a 'visited' bit per region type, set on events (4 bits, 16 memory states in
+    the paper's world), the bits as input."""
+    n = 1 << n_symbols
+    t = np.array([[m | (1 << e) for e in range(n_symbols)] for m in range(n)], dtype=np.int64)
+    feats = np.array([[(m >> e) & 1 for e in range(n_symbols)] for m in range(n)],
+                     dtype=np.float32)
     return Memory(t, np.zeros(n, dtype=bool), feats, 0, "irl-ib")
 
 
@@ -89,7 +91,7 @@ class ProductMDP:
 
     @cached_property
     def cell_events(self) -> np.ndarray:
-        """Event emitted by moving from cell s in direction d (S x 4), NO_LABEL if none."""
+        """Event emitted by moving from cell s by move d (S x D), NO_LABEL if none."""
         labels = self.world.flat_labels.astype(np.int64)
         nxt = self.world.next_cell
         lab2 = labels[nxt]
@@ -98,19 +100,19 @@ class ProductMDP:
 
     @cached_property
     def next_state(self) -> np.ndarray:
-        """Successor product state for each (z, direction taken): Z x 4, int64."""
+        """Successor product state for each (z, move taken): Z x D, int64."""
         S, M = self.n_cells, self.memory.n_states
-        nxt_cell = self.world.next_cell  # S x 4
-        ev = self.cell_events  # S x 4
+        nxt_cell = self.world.next_cell  # S x D
+        ev = self.cell_events  # S x D
         m = np.arange(M)[:, None, None]
         m2 = np.where(ev[None] >= 0, self.memory.transitions[m, np.maximum(ev, 0)[None]], m)
         out = m2 * S + nxt_cell[None]
-        return out.reshape(M * S, N_ACTIONS).astype(np.int64)
+        return out.reshape(M * S, self.world.n_actions).astype(np.int64)
 
     @cached_property
     def direction_probs(self) -> np.ndarray:
-        """P[a, d]: probability that choosing action a moves in direction d."""
-        return np.stack([self.world.action_probabilities(a) for a in range(N_ACTIONS)])
+        """P[a, d]: probability that choosing action a makes move d."""
+        return np.stack([self.world.action_probabilities(a) for a in range(self.world.n_actions)])
 
     @property
     def deterministic(self) -> bool:

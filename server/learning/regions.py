@@ -1,6 +1,7 @@
 """Which subgoal words a map can execute, from a small graph over its region components.
 
-The cells of a map fall into 4-connected components of equal label: *region components*
+The cells of a map fall into components of equal label, connected by the world's moves (4 or
+8; walls cut them, and a blocking cell is a component of its own that no move enters): *region components*
 (labelled cells of one type) and *free components* (unlabelled cells). Inside a component
 the agent moves without emitting anything, so by the event rule only the component walk
 matters: entering a region component emits its type, whether from a free component or
@@ -26,7 +27,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .world import N_ACTIONS, N_SYMBOLS, NO_LABEL, GridMap
+from .world import NO_LABEL, GridMap
 
 
 def components(world: GridMap) -> tuple[np.ndarray, np.ndarray, int]:
@@ -79,8 +80,13 @@ class RegionGraph:
         self.n_free = n_free
         r = len(kinds)
         self.n_regions = r
+        n_sym = world.n_symbols
+        self.n_symbols = n_sym
+        #: whether the empty word is executable: an unlabelled cell to stand on
+        self.free_start = bool(((world.flat_labels == NO_LABEL)
+                                & ~world.blocked.reshape(-1)).any())
         # adjacency between components: pairs (component of a cell, component of a neighbour)
-        a = np.repeat(comp, N_ACTIONS)
+        a = np.repeat(comp, world.n_actions)
         b = comp[world.next_cell.reshape(-1)]
         pairs = np.unique(np.stack([a, b], axis=1)[a != b], axis=0)
         region_region = np.zeros((r, r), dtype=bool)
@@ -93,10 +99,10 @@ class RegionGraph:
         reach = region_region | via_free
         #: first[a]: every region component of type a (bitset)
         self.first: tuple[int, ...] = tuple(_bits(np.nonzero(kinds == s)[0])
-                                            for s in range(N_SYMBOLS))
+                                            for s in range(n_sym))
         #: follow[x][a]: region components of type a one event away from component x
         self.follow: tuple[tuple[int, ...], ...] = tuple(
-            tuple(_bits(np.nonzero(reach[x] & (kinds == s))[0]) for s in range(N_SYMBOLS))
+            tuple(_bits(np.nonzero(reach[x] & (kinds == s))[0]) for s in range(n_sym))
             for x in range(r))
         self._steps: dict[tuple[int, int], int] = {}
 
@@ -115,7 +121,7 @@ class RegionGraph:
     def executable(self, word: Sequence[int]) -> bool:
         """Whether some state sequence from some start cell has event word exactly ``word``."""
         if len(word) == 0:
-            return self.n_free > 0
+            return self.free_start
         return self.after(word) != 0
 
     def step(self, s: int, symbol: int) -> int:
@@ -125,7 +131,7 @@ class RegionGraph:
         if hit is not None:
             return hit
         out = 0
-        if 0 <= symbol < N_SYMBOLS:
+        if 0 <= symbol < self.n_symbols:
             rest = s
             while rest:
                 low = rest & -rest
@@ -135,7 +141,7 @@ class RegionGraph:
         return out
 
     def _first(self, symbol: int) -> int:
-        return self.first[symbol] if 0 <= symbol < N_SYMBOLS else 0
+        return self.first[symbol] if 0 <= symbol < self.n_symbols else 0
 
 
 def _bits(ids: np.ndarray) -> int:

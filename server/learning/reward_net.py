@@ -1,10 +1,11 @@
 """The paper's CNN reward network R(s, m, a) and its once-per-cell evaluation.
 
-Input: the 7x7 neighbourhood of the agent, one-hot over the 6 objects (cells off the map are
-all zeros) -> conv 6 kernels 2x2 -> ReLU -> conv 8 kernels 2x2 -> ReLU -> flatten (200) ->
-concatenate the memory features (the DFA one-hot padded to 10; nothing for the memoryless
-baseline; 4 visited bits for IRL-IB) and the action one-hot (4) -> FC 214 -> ReLU -> FC 50
--> ReLU -> 1.
+Input: the 7x7 neighbourhood of the agent, one-hot over the world's objects (6 in the
+paper's world; cells off the map are all zeros) -> conv 6 kernels 2x2 -> ReLU -> conv 8
+kernels 2x2 -> ReLU -> flatten (200) -> concatenate the memory features (the DFA one-hot
+padded to 10; nothing for the memoryless baseline; a visited bit per region type for
+IRL-IB) and the action one-hot (the world's 4 or 8 moves) -> FC 214 -> ReLU -> FC 50 ->
+ReLU -> 1.
 
 :meth:`RewardNet.table` evaluates the whole product at once without repeating work: the
 convolutions run once per cell, and the first fully connected layer is split into its
@@ -29,7 +30,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .world import N_ACTIONS, N_OBJECTS, GridMap
+from .world import PAPER, GridMap
 
 PATCH = 7
 CONV_OUT = 8 * (PATCH - 2) * (PATCH - 2)  # 200
@@ -50,25 +51,28 @@ BF16_AVAILABLE = _bf16_matmul_available()
 
 
 def neighbourhoods(world: GridMap, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """One-hot 7x7 patches around every cell: (S, 6, 7, 7), zeros off the map."""
+    """One-hot 7x7 patches around every cell: (S, objects, 7, 7), zeros off the map."""
     r = PATCH // 2
     h, w = world.shape
+    n_objects = world.world.n_objects
     padded = np.full((h + 2 * r, w + 2 * r), -1, dtype=np.int64)
     padded[r : r + h, r : r + w] = world.grid
-    onehot = np.zeros((N_OBJECTS, h + 2 * r, w + 2 * r), dtype=np.float32)
-    for o in range(N_OBJECTS):
+    onehot = np.zeros((n_objects, h + 2 * r, w + 2 * r), dtype=np.float32)
+    for o in range(n_objects):
         onehot[o] = padded == o
     windows = np.lib.stride_tricks.sliding_window_view(onehot, (PATCH, PATCH), axis=(1, 2))
-    # windows: (6, h, w, 7, 7) -> (h*w, 6, 7, 7)
-    patches = np.ascontiguousarray(windows.transpose(1, 2, 0, 3, 4)).reshape(h * w, N_OBJECTS, PATCH, PATCH)
+    # windows: (objects, h, w, 7, 7) -> (h*w, objects, 7, 7)
+    patches = np.ascontiguousarray(windows.transpose(1, 2, 0, 3, 4)).reshape(
+        h * w, n_objects, PATCH, PATCH)
     return torch.from_numpy(patches).to(dtype)
 
 
 def map_from_patches(patches: torch.Tensor) -> torch.Tensor | None:
-    """The zero-padded one-hot map (6, H + 6, W + 6) whose :func:`neighbourhoods` are
+    """The zero-padded one-hot map (objects, H + 6, W + 6) whose :func:`neighbourhoods` are
     ``patches`` (row-major cells), or None when they are not the windows of one map."""
-    if patches.ndim != 4 or tuple(patches.shape[1:]) != (N_OBJECTS, PATCH, PATCH):
+    if patches.ndim != 4 or tuple(patches.shape[2:]) != (PATCH, PATCH):
         return None
+    n_objects = patches.shape[1]
     s, r = patches.shape[0], PATCH // 2
     if s == 0:
         return None
@@ -77,10 +81,10 @@ def map_from_patches(patches: torch.Tensor) -> torch.Tensor | None:
     if w == 0 or s % w:
         return None
     h = s // w
-    padded = torch.zeros((N_OBJECTS, h + 2 * r, w + 2 * r), dtype=patches.dtype)
-    padded[:, r : r + h, r : r + w] = patches[:, :, r, r].T.reshape(N_OBJECTS, h, w)
+    padded = torch.zeros((n_objects, h + 2 * r, w + 2 * r), dtype=patches.dtype)
+    padded[:, r : r + h, r : r + w] = patches[:, :, r, r].T.reshape(n_objects, h, w)
     rebuilt = padded.unfold(1, PATCH, 1).unfold(2, PATCH, 1).permute(1, 2, 0, 3, 4)
-    if not torch.equal(rebuilt.reshape(s, N_OBJECTS, PATCH, PATCH), patches):
+    if not torch.equal(rebuilt.reshape(s, n_objects, PATCH, PATCH), patches):
         return None
     return padded
 
@@ -221,18 +225,34 @@ class RewardNet(nn.Module):
     #: bfloat16 matrix units (see the module docstring)
     fast_matmul: bool = BF16_AVAILABLE
 
-    def __init__(self, memory_dim: int, n_actions: int = N_ACTIONS) -> None:
+    def __init__(self, memory_dim: int, n_actions: int = PAPER.n_actions,
+                 n_objects: int = PAPER.n_objects) -> None:
         super().__init__()
         self.memory_dim = memory_dim
         self.n_actions = n_actions
+        self.n_objects = n_objects
         self.conv = nn.Sequential(
-            nn.Conv2d(N_OBJECTS, 6, kernel_size=2), nn.ReLU(),
+            nn.Conv2d(n_objects, 6, kernel_size=2), nn.ReLU(),
             nn.Conv2d(6, 8, kernel_size=2), nn.ReLU(),
             nn.Flatten(),
         )
         self.fc1 = nn.Linear(CONV_OUT + memory_dim + n_actions, HIDDEN1)
         self.fc2 = nn.Linear(HIDDEN1, HIDDEN2)
         self.out = nn.Linear(HIDDEN2, 1)
+
+    @classmethod
+    def for_world(cls, memory_dim: int, world: GridMap) -> RewardNet:
+        """The network for a map's world: its objects in, its moves' one-hot."""
+        return cls(memory_dim, world.world.n_actions, world.world.n_objects)
+
+    @classmethod
+    def from_state(cls, memory_dim: int, state) -> RewardNet:
+        """A network shaped for trained weights ``state`` (widths read off them), loaded."""
+        n_objects = int(state["conv.0.weight"].shape[1])
+        n_actions = int(state["fc1.weight"].shape[1]) - CONV_OUT - memory_dim
+        net = cls(memory_dim, n_actions, n_objects)
+        net.load_state_dict(state)
+        return net
 
     def forward(self, patch: torch.Tensor, memory: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Plain per-sample evaluation: patch (N,6,7,7), memory (N,F), action one-hot (N,A)."""

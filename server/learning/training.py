@@ -61,10 +61,10 @@ class TrainingState:
         return self.curve[-1][1] if self.curve else 0.0
 
 
-def build_net(memory: Memory, seed: int) -> RewardNet:
+def build_net(memory: Memory, seed: int, world: GridMap) -> RewardNet:
     gen_state = torch.random.get_rng_state()
     torch.manual_seed(seed)
-    net = RewardNet(memory.feature_dim)
+    net = RewardNet.for_world(memory.feature_dim, world)
     torch.random.set_rng_state(gen_state)
     return net
 
@@ -92,7 +92,7 @@ class Trainer:
         self.demos = DemoPairs.from_arrays([p for p in pairs if len(p[0])])
         self.solver = make_solver(self.mdp, self.demos, params.gamma, params.vi_tol,
                                   kind=params.solver)
-        self.net = build_net(memory, params.seed)
+        self.net = build_net(memory, params.seed, world)
         self.optimiser = torch.optim.Adam(self.net.parameters(), lr=params.learning_rate)
         if state is not None:
             self.net.load_state_dict(state.net_state)

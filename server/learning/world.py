@@ -1,10 +1,10 @@
-"""The task-oriented navigation world: maps, region labels, subgoal events and replay.
+"""Maps of a world: region labels, subgoal events and replay.
 
-Everything here follows DESIGN.md's domain rules to the letter: six objects, four actions
-(a move off the grid stays put), a cell is the centre of a type-k region when its 3x3
-neighbourhood lies inside the grid and holds more than six cells of that region's object,
-and a state sequence emits a region's symbol when it enters a labelled cell from a cell
-with a different label (or starts on one).
+Everything here follows DESIGN.md's domain rules to the letter, for the map's world
+(:mod:`.worlds`; the paper's by default): a move off the grid or into a blocking cell stays
+put, cells are labelled by the world's rule (or given their labels outright), and a state
+sequence emits a region's symbol when it enters a labelled cell from a cell with a different
+label (or starts on one).
 """
 
 from __future__ import annotations
@@ -16,51 +16,27 @@ from functools import cached_property
 
 import numpy as np
 
-OBJECTS: tuple[str, ...] = ("building", "grass", "tree", "rock", "barrel", "tile")
-BUILDING, GRASS, TREE, ROCK, BARREL, TILE = range(6)
-N_OBJECTS = len(OBJECTS)
-
-#: Region type k is made of this object: R0 building, R1 tree, R2 barrel, R3 rock.
-REGION_OBJECT: tuple[int, ...] = (BUILDING, TREE, BARREL, ROCK)
-REGION_NAMES: tuple[str, ...] = tuple(OBJECTS[o] for o in REGION_OBJECT)
-N_SYMBOLS = len(REGION_OBJECT)
-
-ACTIONS: tuple[str, ...] = ("up", "down", "left", "right")
-UP, DOWN, LEFT, RIGHT = range(4)
-N_ACTIONS = len(ACTIONS)
-DELTAS: tuple[tuple[int, int], ...] = ((-1, 0), (1, 0), (0, -1), (0, 1))
-
-NO_LABEL = -1
-REGION_THRESHOLD = 7  # "more than 6" of the object in the 3x3 neighbourhood
+from .worlds import NO_LABEL, PAPER, World
 
 Cell = tuple[int, int]
 Word = tuple[int, ...]
 
-
-def compute_labels(grid: np.ndarray) -> np.ndarray:
-    """Region label of every cell (``NO_LABEL`` where none), by the 3x3 majority rule."""
-    h, w = grid.shape
-    labels = np.full((h, w), NO_LABEL, dtype=np.int8)
-    if h < 3 or w < 3:
-        return labels
-    for k, obj in enumerate(REGION_OBJECT):
-        is_obj = (grid == obj).astype(np.int16)
-        windows = np.lib.stride_tricks.sliding_window_view(is_obj, (3, 3))
-        counts = windows.sum(axis=(2, 3))  # (h-2, w-2): centre (r+1, c+1)
-        inner = labels[1:-1, 1:-1]
-        inner[counts >= REGION_THRESHOLD] = k
-    return labels
+__all__ = ["NO_LABEL", "PAPER", "Cell", "Demonstration", "GridMap", "Replay", "ReplayError",
+           "Word", "World", "check_demonstration", "emits", "event_word", "parse_action", "replay"]
 
 
 @dataclass(frozen=True, eq=False)
 class GridMap:
-    """An H x W grid of objects with an optional slip probability.
+    """An H x W grid of the world's objects with an optional slip probability, and labels
+    given outright (``NO_LABEL`` for none) where the map overrides the world's rule.
 
-    With probability ``slip`` a move goes in a uniformly random *other* direction.
+    With probability ``slip`` a move goes in a uniformly random *other* of the world's moves.
     """
 
     grid: np.ndarray
     slip: float = 0.0
+    world: World = PAPER
+    given_labels: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         grid = np.asarray(self.grid)
@@ -68,13 +44,56 @@ class GridMap:
             raise ValueError("a map is a non-empty 2-D grid")
         if not np.issubdtype(grid.dtype, np.integer):
             raise ValueError("map cells must be integer object ids")
-        if grid.min() < 0 or grid.max() >= N_OBJECTS:
-            raise ValueError(f"map cells must be object ids 0..{N_OBJECTS - 1}")
+        n = self.world.n_objects
+        if grid.min() < 0 or grid.max() >= n:
+            raise ValueError(f"map cells must be object ids 0..{n - 1}")
         if not 0.0 <= self.slip < 1.0:
             raise ValueError("slip probability must be in [0, 1)")
         grid = grid.astype(np.int8, copy=True)
         grid.setflags(write=False)
         object.__setattr__(self, "grid", grid)
+        if self.blocked.all():
+            raise ValueError("every cell of the map blocks")
+        if self.given_labels is not None:
+            object.__setattr__(self, "given_labels", self._check_labels(self.given_labels))
+
+    def _check_labels(self, given: np.ndarray) -> np.ndarray:
+        labels = np.asarray(given)
+        if labels.shape != self.grid.shape:
+            raise ValueError(f"labels must be {self.height}x{self.width} like the grid")
+        if not np.issubdtype(labels.dtype, np.integer):
+            raise ValueError("labels must be region symbols (integers) or null")
+        bad = (labels != NO_LABEL) & ((labels < 0) | (labels >= self.world.n_symbols))
+        if bad.any():
+            r, c = np.argwhere(bad)[0]
+            raise ValueError(f"label {int(labels[r, c])} at ({r}, {c}) is not a symbol of the "
+                             f"world (0..{self.world.n_symbols - 1})")
+        walls = (labels != NO_LABEL) & self.blocked
+        if walls.any():
+            r, c = np.argwhere(walls)[0]
+            raise ValueError(f"cell ({r}, {c}) blocks and can't carry a label")
+        out = labels.astype(np.int8, copy=True)
+        out.setflags(write=False)
+        return out
+
+    @cached_property
+    def blocked(self) -> np.ndarray:
+        """Whether each cell's object blocks movement (H x W, read-only)."""
+        b = self.world.blocking[self.grid]
+        b.setflags(write=False)
+        return b
+
+    @property
+    def n_actions(self) -> int:
+        return self.world.n_actions
+
+    @property
+    def n_symbols(self) -> int:
+        return self.world.n_symbols
+
+    @property
+    def actions(self) -> tuple[str, ...]:
+        return self.world.actions
 
     @property
     def height(self) -> int:
@@ -94,31 +113,49 @@ class GridMap:
 
     @cached_property
     def labels(self) -> np.ndarray:
-        labels = compute_labels(self.grid)
+        labels = (self.world.compute_labels(self.grid) if self.given_labels is None
+                  else self.given_labels.copy())
         labels.setflags(write=False)
         return labels
 
     @cached_property
     def next_cell(self) -> np.ndarray:
-        """Deterministic successor index of every (cell index, action): shape (H*W, 4)."""
+        """Deterministic successor index of every (cell index, move): shape (H*W, moves).
+
+        A move off the grid or into a blocking cell stays put; a blocking cell (where nothing
+        ever stands) has every move stay put, so no move leads out of it either.
+        """
         h, w = self.shape
         rows, cols = np.divmod(np.arange(h * w), w)
-        out = np.empty((h * w, N_ACTIONS), dtype=np.int64)
-        for a, (dr, dc) in enumerate(DELTAS):
+        blocked = self.blocked.reshape(-1)
+        here = rows * w + cols
+        out = np.empty((h * w, self.n_actions), dtype=np.int64)
+        for a, (dr, dc) in enumerate(self.world.deltas):
             r2, c2 = rows + dr, cols + dc
             inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
-            out[:, a] = np.where(inside, r2 * w + c2, rows * w + cols)
+            target = np.where(inside, r2 * w + c2, here)
+            out[:, a] = np.where(blocked[target] | blocked, here, target)
         out.setflags(write=False)
         return out
 
     @cached_property
     def fingerprint(self) -> bytes:
-        """A digest of the grid and its shape: maps with equal grids have equal fingerprints
-        (what a per-map cache is keyed by; the slip is not part of it)."""
+        """A digest of the grid, its shape, its world and any given labels: maps with equal
+        contents have equal fingerprints (what a per-map cache is keyed by; the slip is not
+        part of it)."""
         h = hashlib.blake2b(digest_size=16)
         h.update(np.asarray(self.grid.shape, dtype=np.int64).tobytes())
         h.update(np.ascontiguousarray(self.grid).tobytes())
+        if not self.world.is_paper:
+            h.update(self.world.fingerprint.encode())
+        if self.given_labels is not None:
+            h.update(b"labels")
+            h.update(np.ascontiguousarray(self.given_labels).tobytes())
         return h.digest()
+
+    def standable(self, cell: Sequence[int]) -> bool:
+        """On the map and not blocking: where a demonstration or rollout may start."""
+        return self.inside(cell) and not bool(self.blocked[int(cell[0]), int(cell[1])])
 
     @cached_property
     def flat_labels(self) -> np.ndarray:
@@ -140,23 +177,35 @@ class GridMap:
 
     def step(self, cell: Cell, action: int) -> Cell:
         """The intended (non-slipping) move."""
-        dr, dc = DELTAS[action]
-        r, c = cell[0] + dr, cell[1] + dc
-        if 0 <= r < self.height and 0 <= c < self.width:
-            return (r, c)
-        return cell
+        return self.cell(int(self.next_cell[self.index(cell), action]))
 
     def action_probabilities(self, action: int) -> np.ndarray:
-        """Distribution over the direction actually taken when ``action`` is chosen."""
-        p = np.full(N_ACTIONS, self.slip / (N_ACTIONS - 1))
+        """Distribution over the move actually taken when ``action`` is chosen."""
+        n = self.n_actions
+        p = np.full(n, self.slip / (n - 1))
         p[action] = 1.0 - self.slip
         return p
 
     def region_cells(self) -> dict[int, list[Cell]]:
         """Labelled cells by region type."""
-        out: dict[int, list[Cell]] = {k: [] for k in range(N_SYMBOLS)}
+        out: dict[int, list[Cell]] = {k: [] for k in range(self.n_symbols)}
         for r, c in zip(*np.nonzero(self.labels != NO_LABEL), strict=True):
             out[int(self.labels[r, c])].append((int(r), int(c)))
+        return out
+
+    @classmethod
+    def from_json(cls, m: dict) -> GridMap:
+        """A map as ``GET /api/maps/{id}`` shows it: grid, world, slip, and its labels (kept
+        as given only where they differ from the world's rule)."""
+        world = World.from_json(m.get("world"))
+        grid = np.asarray(m["grid"], dtype=np.int64)
+        out = cls(grid, slip=float(m.get("slip") or 0.0), world=world)
+        labels = m.get("labels")
+        if labels is not None:
+            given = np.asarray([[NO_LABEL if k is None else k for k in row] for row in labels],
+                               dtype=np.int64)
+            if given.shape != out.labels.shape or (given != out.labels).any():
+                out = cls(grid, slip=out.slip, world=world, given_labels=given)
         return out
 
     def to_lists(self) -> list[list[int]]:
@@ -188,19 +237,19 @@ def event_word(world: GridMap, states: Sequence[Cell]) -> Word:
     return tuple(word)
 
 
-def parse_action(action: str | int) -> int:
-    """An action by name or index; ValueError for anything else."""
+def parse_action(action: str | int, world: World = PAPER) -> int:
+    """One of the world's moves by name or index; ValueError for anything else."""
     if isinstance(action, bool):
         raise ValueError(f"not an action: {action!r}")
     if isinstance(action, int | np.integer):
-        if 0 <= action < N_ACTIONS:
+        if 0 <= action < world.n_actions:
             return int(action)
         raise ValueError(f"action index out of range: {action}")
     try:
-        return ACTIONS.index(action)
+        return world.actions.index(action)
     except ValueError:
         raise ValueError(
-            f"unknown action {action!r}; expected one of {', '.join(ACTIONS)}"
+            f"unknown action {action!r}; expected one of {', '.join(world.actions)}"
         ) from None
 
 
@@ -212,8 +261,9 @@ class Demonstration:
     actions: tuple[int, ...]
 
     @classmethod
-    def of(cls, start: Sequence[int], actions: Sequence[str | int]) -> Demonstration:
-        return cls((int(start[0]), int(start[1])), tuple(parse_action(a) for a in actions))
+    def of(cls, start: Sequence[int], actions: Sequence[str | int],
+           world: World = PAPER) -> Demonstration:
+        return cls((int(start[0]), int(start[1])), tuple(parse_action(a, world) for a in actions))
 
 
 @dataclass(frozen=True)
@@ -239,6 +289,9 @@ def replay(world: GridMap, start: Sequence[int], actions: Sequence[str | int]) -
         raise ReplayError(
             -1, f"start cell {list(start)} is not on the {world.height}x{world.width} map"
         )
+    if not world.standable(start):
+        obj = world.world.objects[int(world.grid[int(start[0]), int(start[1])])].name
+        raise ReplayError(-1, f"start cell {list(start)} holds {obj}, which blocks")
     cur: Cell = (int(start[0]), int(start[1]))
     states = [cur]
     word: list[int] = []
@@ -248,7 +301,7 @@ def replay(world: GridMap, start: Sequence[int], actions: Sequence[str | int]) -
         word.append(first)
     for i, a in enumerate(actions):
         try:
-            ai = parse_action(a)
+            ai = parse_action(a, world.world)
         except ValueError as exc:
             raise ReplayError(i, str(exc)) from None
         nxt = world.step(cur, ai)
@@ -281,16 +334,17 @@ def check_demonstration(
     if rep.states and emits(world.labels, None, rep.states[0]) is not None and (
         not target or target[0] != rep.word[0]
     ):
-        raise ReplayError(-1, f"the start cell emits {_sym(rep.word[0])}, but the word "
-                          f"{'is empty' if not target else 'starts with ' + _sym(target[0])}")
+        raise ReplayError(-1, f"the start cell emits {_sym(world, rep.word[0])}, but the word "
+                          f"{'is empty' if not target else 'starts with ' + _sym(world, target[0])}")
     for i, ev in enumerate(rep.step_events):
         if ev is None:
             continue
         if ev >= len(target):
-            raise ReplayError(i, f"entered region {_sym(rep.word[ev])} after the word was complete")
+            raise ReplayError(i, f"entered region {_sym(world, rep.word[ev])} after the word was complete")
         if rep.word[ev] != target[ev]:
             raise ReplayError(
-                i, f"entered region {_sym(rep.word[ev])} where the word expects {_sym(target[ev])} "
+                i, f"entered region {_sym(world, rep.word[ev])} where the word expects "
+                f"{_sym(world, target[ev])} "
                 f"(subgoal {ev + 1} of {len(target)})"
             )
     raise ReplayError(
@@ -299,7 +353,5 @@ def check_demonstration(
     )
 
 
-def _sym(k: int) -> str:
-    if 0 <= k < N_SYMBOLS:
-        return f"R{k} ({REGION_NAMES[k]})"
-    return f"symbol {k} (no such region type)"
+def _sym(world: GridMap, k: int) -> str:
+    return world.world.symbol_name(k)
