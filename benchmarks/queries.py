@@ -39,11 +39,11 @@ import numpy as np
 
 from server.learning.dfa import DFA, task1, task2, task3
 from server.learning.knowledge import Knowledge
-from server.learning.world import Word
+from server.learning.world import PAPER, Word
 from testkit.oracles import perfect_oracle, run_learner
 from testkit.taskgen import random_dfa
 
-N_SYMBOLS = 4
+N_SYMBOLS = PAPER.n_symbols  # the paper's tasks
 LEARNERS = ("ours", "aalpy-lstar-rs", "aalpy-kv", "aalpy-lsharp")
 
 

@@ -202,7 +202,7 @@ class World:
         if not isinstance(data, Mapping):
             raise WorldError("a world is \"paper\" or an object with objects, regions, "
                              "labelling and moves")
-        unknown = set(data) - {"objects", "regions", "labelling", "moves", "name"}
+        unknown = set(data) - {"objects", "regions", "labelling", "moves", "fingerprint"}
         if unknown:
             raise WorldError(f"unknown world field(s): {', '.join(sorted(unknown))}")
         objs = data.get("objects")
@@ -228,7 +228,11 @@ class World:
             regions.append(RegionType(_text(r.get("name"), "region name"), idx, r.get("colour")))
         moves = data.get("moves", 4)
         labelling = data.get("labelling", "majority")
-        return cls(objects, tuple(regions), labelling, moves)  # type: ignore[arg-type]
+        world = cls(objects, tuple(regions), labelling, moves)  # type: ignore[arg-type]
+        given = data.get("fingerprint")
+        if given is not None and given != world.fingerprint:
+            raise WorldError(f"fingerprint {given!r} is not this world's ({world.fingerprint})")
+        return world
 
 
 def _drop_none(d: dict[str, Any]) -> dict[str, Any]:
