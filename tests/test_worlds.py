@@ -304,3 +304,30 @@ def test_no_copy_of_the_paper_world_outside_its_definition():
         text = (ROOT / f).read_text()
         found += [f"{f}: {p}" for p in PAPER_COPIES if re.search(p, text)]
     assert not found
+
+
+# ----------------------------------------------------------------------------- end to end
+
+def test_atig_learns_a_task_of_a_walled_8_move_world():
+    """A lab's own floor: charger, then shelf; learned exactly, and its policy does it on the
+    training map with a network of the world's widths."""
+    from server.learning.atig import run_atig
+    from server.learning.demonstrator import ScriptedDemonstrator
+    from server.learning.params import AtigParams
+    from server.learning.training import TrainingParams
+    from testkit.taskgen import sequences_task
+
+    w = world_of()
+    m = generate_map(12, 12, seed=2, world=w)
+    assert m.blocked.any()
+    task = sequences_task([(0, 1)], w.n_symbols)  # charger, then shelf; anything else fails
+    demonstrator = ScriptedDemonstrator(m, task, demonstrations_per_word=6, seed=1)
+    result = run_atig(m, demonstrator, AtigParams(training=TrainingParams(max_steps=60), seed=0))
+    assert result.dfa is not None and result.dfa.equivalent(task)
+    assert result.iterations[-1]["success_ratio"] >= 0.9
+    assert result.memory is not None and result.training is not None
+    state = result.training.net_state
+    assert state["conv.0.weight"].shape[1] == w.n_objects
+    assert state["fc1.weight"].shape[1] == 200 + result.memory.feature_dim + 8
+    for d in result.demonstrations:
+        assert not m.blocked[d.start]

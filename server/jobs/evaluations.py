@@ -60,8 +60,6 @@ def request_evaluation(db: Database, job_id: str, maps: Sequence[str], generated
         raise Invalid("nothing to evaluate on: give map ids or a count of generated maps")
     with db.session() as s:
         job = get_job(s, job_id)
-        _, dfa = final_model(s, job)
-        _judge_dfa(s, job, dfa)
         known = {r.id: r for r in s.scalars(select(MapRow).where(MapRow.id.in_(list(maps))))}
         missing = next((m for m in maps if m not in known), None)
         if missing is not None:
@@ -73,6 +71,8 @@ def request_evaluation(db: Database, job_id: str, maps: Sequence[str], generated
                 raise Invalid(f"map {m!r} is of another world (fingerprint {other.fingerprint}) "
                               f"than the job's map ({own.fingerprint}); a policy is evaluated "
                               "on maps of its own world")
+        _, dfa = final_model(s, job)
+        _judge_dfa(s, job, dfa)
         g = generated
         row = EvaluationRow(job_id=job.id, status="pending", request={
             "maps": list(maps), "generate": None if g is None else
