@@ -104,6 +104,11 @@ class AtigClient:
     def upload_map(self, grid: list[list[int]], slip: float = 0.0) -> dict[str, Any]:
         return self._json("POST", "/api/maps", json={"grid": grid, "slip": slip})
 
+    def create_map(self, body: dict[str, Any]) -> dict[str, Any]:
+        """``POST /api/maps`` with a body of one's own (a grid or generate, world, labels,
+        slip)."""
+        return self._json("POST", "/api/maps", json=body)
+
     def get_map(self, map_id: str) -> dict[str, Any]:
         return self._json("GET", f"/api/maps/{map_id}")
 

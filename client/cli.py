@@ -72,11 +72,11 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 # -- run -------------------------------------------------------------------------------------------
-def _dfa_table(dfa) -> Table:
+def _dfa_table(dfa, names) -> Table:
     t = Table(title="learned DFA", show_lines=False)
     t.add_column("state")
     for a in range(dfa.n_symbols):
-        t.add_column(f"R{a}")
+        t.add_column(names[a])
     for q in range(dfa.n_states):
         mark = ("→ " if q == dfa.initial else "") + dfa.name(q) + (" ✓" if q in dfa.accepting else "")
         t.add_row(mark, *[dfa.name(dfa.step(q, a)) for a in range(dfa.n_symbols)])
@@ -89,24 +89,32 @@ def cmd_run(args: argparse.Namespace) -> int:
     from server.learning.dfa import DFA, DFAFormatError, load_task
     from server.learning.svg import dfa_svg
 
-    from .api import FINISHED, AtigClient
+    from .api import FINISHED, ApiError, AtigClient
     from .embedded import EmbeddedServer
     from .oracle import ScriptedOracle
 
     torch.set_num_threads(1)
     try:
-        task = load_task(args.task)
+        map_body, world = _map_request(args)
+        task = load_task(args.task, world)
     except DFAFormatError as exc:
+        console.print(f"[red]the task doesn't fit the map's world: {exc}[/]")
+        return 2
+    except ValueError as exc:
         console.print(f"[red]{exc}[/]")
         return 2
-    h, w = args.size
+    h, w = (len(map_body["grid"]), len(map_body["grid"][0])) if "grid" in map_body else args.size
     run_dir = Path(args.out) / time.strftime("%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=True)
     token = secrets.token_urlsafe(16)
     t0 = time.monotonic()
     with EmbeddedServer(run_dir, token) as srv:
         admin = AtigClient(srv.url, token)
-        m = admin.generate_map(h, w, args.map_seed)
+        try:
+            m = admin.create_map(map_body)
+        except ApiError as exc:
+            console.print(f"[red]the map was refused: {exc}[/]")
+            return 2
         params: dict[str, int] = {"seed": args.seed}  # everything else: the service's defaults
         if args.demos is not None:
             params["demonstrations_per_word"] = args.demos
@@ -140,7 +148,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 1
     dfa = DFA.from_json(hyps[-1]["dfa"])
     exact = dfa.equivalent(task)
-    console.print(_dfa_table(dfa))
+    console.print(_dfa_table(dfa, world.short_names))
     colour = "green" if state["status"] == JobStatus.SUCCEEDED else "red"
     console.print(f"job [bold {colour}]{state['status']}[/]"
                   + ("" if state["status"] == JobStatus.SUCCEEDED else f": {state.get('error')}"))
@@ -157,7 +165,7 @@ def cmd_run(args: argparse.Namespace) -> int:
               "questions": state["questions_answered"], "history": state["history"],
               "wall_seconds": round(wall, 2)}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
-    (run_dir / "dfa.svg").write_text(dfa_svg(dfa))
+    (run_dir / "dfa.svg").write_text(dfa_svg(dfa, list(world.short_names)))
     (run_dir / "dfa.dot").write_text(dfa.to_dot())
     lines = [f"# ATIG-DIRL run: {args.task} on a {h}x{w} map (seed {args.map_seed})", "",
              f"- job **{state['status']}**"
@@ -177,6 +185,47 @@ def cmd_run(args: argparse.Namespace) -> int:
     (run_dir / "report.md").write_text("\n".join(lines) + "\n")
     console.print(f"report: {run_dir / 'report.md'}")
     return 0 if exact and state["status"] == JobStatus.SUCCEEDED else 1
+
+
+def _map_request(args: argparse.Namespace):
+    """The ``POST /api/maps`` body of a run and its world: ``--map FILE`` (a map JSON: grid,
+    world, labels, slip), else a generated map of ``--world FILE`` (or the paper's) with
+    ``--size`` and ``--map-seed``; ``--slip`` overrides. ValueError, one line, for anything
+    wrong."""
+    from server.learning.mapgen import MAX_SIZE, MIN_SIZE
+    from server.learning.world import World
+
+    def read(path: str, what: str):
+        try:
+            return json.loads(Path(path).read_text())
+        except OSError as exc:
+            raise ValueError(f"can't read the {what} file {path}: {exc.strerror}") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"the {what} file {path} is not JSON ({exc})") from None
+
+    if args.map:
+        body = read(args.map, "map")
+        if not isinstance(body, dict) or not isinstance(body.get("grid"), list) or not body["grid"]:
+            raise ValueError(f"the map file {args.map} needs a \"grid\" (rows of object ids)")
+        body = {k: body[k] for k in ("grid", "world", "labels", "slip") if k in body}
+        if args.world:
+            body["world"] = read(args.world, "world")
+    else:
+        h, w = args.size
+        if not (MIN_SIZE <= h <= MAX_SIZE and MIN_SIZE <= w <= MAX_SIZE):
+            raise ValueError(f"--size must be {MIN_SIZE}..{MAX_SIZE} a side, got {h}x{w}")
+        body = {"generate": {"height": h, "width": w, "seed": args.map_seed}}
+        if args.world:
+            body["world"] = read(args.world, "world")
+    if args.slip is not None:
+        if not 0.0 <= args.slip < 1.0:
+            raise ValueError(f"--slip must be in [0, 1), got {args.slip}")
+        body["slip"] = args.slip
+    try:
+        world = World.from_json(body.get("world"))
+    except ValueError as exc:
+        raise ValueError(f"the world: {exc}") from None
+    return body, world
 
 
 def _effort_text(e: dict) -> str:
@@ -285,6 +334,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", default="task3", help="task1, task2, task3 or a task file")
     p.add_argument("--map-seed", type=int, default=0)
     p.add_argument("--size", type=int, nargs=2, default=(16, 16), metavar=("H", "W"))
+    p.add_argument("--map", default=None,
+                   help="a map file (JSON: grid, and optionally world, labels, slip)")
+    p.add_argument("--world", default=None,
+                   help="a world file (JSON): generate a map of that world (--size, --map-seed)")
+    p.add_argument("--slip", type=float, default=None, help="chance that a move slips")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--demos", type=int, default=None,
                    help="demonstrations per positive word (default: the service's, none)")

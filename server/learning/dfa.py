@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .world import PAPER, Word
+from .world import PAPER, Word, World
 
 
 class DFAFormatError(ValueError):
@@ -271,12 +271,12 @@ class DFA:
         return json.dumps(self.to_json(), indent=2)
 
     @classmethod
-    def load(cls, path: str | Path) -> DFA:
+    def load(cls, path: str | Path, symbols: Sequence[str] | None = None) -> DFA:
         try:
             data = json.loads(Path(path).read_text())
         except json.JSONDecodeError as exc:
             raise DFAFormatError(f"{path}: not JSON ({exc})") from None
-        return cls.from_json(data)
+        return cls.from_json(data, symbols=symbols)
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(self.dumps() + "\n")
@@ -400,12 +400,20 @@ def task3() -> DFA:
 BUILTIN_TASKS = {"task1": task1, "task2": task2, "task3": task3}
 
 
-def load_task(name_or_path: str | Path) -> DFA:
-    """A built-in task by name, or a task file."""
+def load_task(name_or_path: str | Path, world: World | None = None) -> DFA:
+    """A built-in task by name, or a task file (its symbols by index, or by the region names
+    of ``world``; DFAFormatError when its alphabet isn't the world's)."""
     if str(name_or_path) in BUILTIN_TASKS:
-        return BUILTIN_TASKS[str(name_or_path)]()
+        dfa = BUILTIN_TASKS[str(name_or_path)]()
+        if world is not None and world.n_symbols != dfa.n_symbols:
+            raise DFAFormatError(f"{name_or_path} is a task over {dfa.n_symbols} region types; "
+                                 f"the map's world has {world.n_symbols}")
+        return dfa
     path = Path(name_or_path)
     if not path.exists():
         raise DFAFormatError(
             f"{name_or_path!r} is neither a built-in task ({', '.join(BUILTIN_TASKS)}) nor a file")
-    return DFA.load(path)
+    if world is None:
+        return DFA.load(path)
+    dfa = DFA.load(path, symbols=world.region_names)
+    return dfa
