@@ -14,7 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match, Mount
 
-from .api import jobs, maps, metrics, queries
+from .api import jobs, maps, metrics, queries, webhooks
 from .api.auth import authenticate, ensure_admin_token
 from .api.limits import RequestGate
 from .api.security import SecurityHeaders
@@ -24,6 +24,7 @@ from .jobs.budget import StepBudget
 from .jobs.dispatcher import QueueDispatcher
 from .jobs.executor import IdleExecutor
 from .jobs.runner import JobRunner
+from .jobs.webhooks import WebhookDeliverer, delivery_counts
 from .settings import Settings, get_settings
 from .threads import apply_torch_threads
 from .vocabulary import es_module
@@ -54,10 +55,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             QueueDispatcher(db) if live.executor == "procrastinate"  # on `atig worker`s
             else JobRunner(db, StepBudget.of(live)) if live.run_jobs else IdleExecutor(db))
         await executor.start()
+        # the in-process executor sends the webhooks too (on workers, each worker does)
+        deliverer = WebhookDeliverer(db, live) if isinstance(executor, JobRunner) else None
+        if deliverer is not None:
+            await deliverer.start()
         try:
             yield
         finally:
             await app.state.events.close()
+            if deliverer is not None:
+                await deliverer.stop()
             await executor.stop()
             db.engine.dispose()
 
@@ -70,6 +77,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = db
     app.state.executor = IdleExecutor(db)  # until the lifespan starts the configured one
     app.state.events = EventHub(db, settings.event_poll_seconds)
+    app.state.webhook_deliveries = delivery_counts  # for GET /metrics
     # framing, size (the bytes that arrive, counted) and the token, before a body is read
     app.add_middleware(RequestGate, max_bytes=settings.max_body_bytes,
                        authenticate=lambda token: authenticate(db, token))
@@ -110,6 +118,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(jobs.defaults_router)
     app.include_router(queries.router)
     app.include_router(metrics.router)
+    app.include_router(webhooks.router)
 
     @app.get("/api/health", tags=["meta"], summary="Liveness (no token needed)")
     async def health() -> dict[str, str]:  # on the event loop: no thread hop, nothing blocks

@@ -53,6 +53,27 @@ class Settings(BaseSettings):
     #: a bearer token that reads ``GET /metrics`` and nothing else (unset: the admin token)
     metrics_token: str | None = Field(None, min_length=16)
 
+    # -- webhooks (server/jobs/webhooks.py): signed POSTs of job events, sent by the executor --
+    #: URLs told of every job's events, besides those a job names itself
+    webhooks: list[str] = Field(default_factory=list)
+    #: the HMAC-SHA256 key of ``X-Atig-Signature``; unset: one is generated at first start and
+    #: stored in the database, where every web process and worker reads it
+    webhook_secret: str | None = Field(None, min_length=16)
+    #: one delivery attempt, resolving the name included, ends after this long
+    webhook_timeout_seconds: float = Field(5.0, gt=0, le=60)
+    #: attempts per delivery before it is logged failed; the n-th retry waits
+    #: ``webhook_backoff_seconds * 2**(n-1)`` (at most an hour)
+    webhook_max_attempts: int = Field(6, ge=1, le=20)
+    webhook_backoff_seconds: float = Field(2.0, gt=0)
+    #: a payload larger than this is sent without its ``data`` (``"truncated": true``)
+    webhook_max_body_bytes: int = Field(64 * 1024, ge=1024)
+    #: deliver to loopback, private, link-local and other non-global addresses (checked on
+    #: the resolved address at each attempt). Off by default: a job's creator must not make
+    #: the server call into its own network
+    webhook_allow_private: bool = False
+    #: how often an executor looks for deliveries that are due
+    webhook_poll_seconds: float = Field(1.0, gt=0)
+
     # -- limits: what one request, one demonstration and one learning step may cost ---------
     #: request bodies over this many bytes get 413 (counted as they arrive)
     max_body_bytes: int = Field(1 << 20, gt=0)

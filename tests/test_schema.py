@@ -46,8 +46,9 @@ with app.state.db.session() as s:
 
 KNOWN = {"map_id": "map1", "job_id": "job1", "query_id": "query1"}
 #: rules JSON Schema can't state, so schema-valid bodies may rightly get 422 here: a grid's
-#: rows of equal length, and a map generator that finds no valid map for some seeds
-UNSTATED_RULES = {("POST", "/api/maps")}
+#: rows of equal length, a map generator that finds no valid map for some seeds, and a job
+#: list's cursor, which is one the server handed out (its next_cursor) or a 422
+UNSTATED_RULES = {("POST", "/api/maps"), ("GET", "/api/jobs")}
 
 schema = schemathesis.openapi.from_asgi("/openapi.json", app)
 

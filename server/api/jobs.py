@@ -19,6 +19,7 @@ from ..db.models import EvaluationRow, HypothesisRow
 from ..jobs import evaluations, retention, service
 from ..jobs.evaluations import Generated
 from ..jobs.service import JobView
+from ..jobs.webhooks import job_webhooks
 from ..learning.describe import describe
 from ..learning.dfa import DFA
 from ..learning.svg import dfa_svg
@@ -86,7 +87,8 @@ def _issue_token(job_id: str) -> tuple[str, str]:
 def create_job(body: JobCreate, request: Request, who: AdminDep, db: DbDep,
                executor: ExecutorDep, settings: SettingsDep) -> JobCreated:
     view, token = service.create_job(db, body.map_id, body.method, body.params.model_dump(),
-                                     body.demonstrations_from, _issue_token)
+                                     body.demonstrations_from, _issue_token,
+                                     job_webhooks(body.webhooks, settings.webhooks))
     out = job_out(view)
     executor.submit(out.id)
     return JobCreated(**out.model_dump(), demonstrator_token=token,

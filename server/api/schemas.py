@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, computed_field, model_validator
 
+from ..jobs.webhooks import MAX_URL_LENGTH, MAX_URLS, URL_PATTERN
 from ..learning.mapgen import MAX_SIZE, MIN_SIZE
 from ..learning.params import AtigParams, Method, Solver, TrainingParams
 from ..vocabulary import JobStatus, Phase, QueryKind, QueryStatus, Reason
@@ -223,6 +224,9 @@ class JobCreate(StrictModel):
     method: Method = "atig-dirl"
     params: JobParams = Field(default_factory=JobParams)
     demonstrations_from: str | None = Field(None, min_length=1, max_length=64, pattern=ID_PATTERN)
+    #: told of the job's events by signed POSTs (docs/api.md, "Webhooks")
+    webhooks: list[Annotated[str, Field(max_length=MAX_URL_LENGTH, pattern=URL_PATTERN)]] = Field(
+        default_factory=list, max_length=MAX_URLS)
 
 
 class JobSummary(BaseModel):

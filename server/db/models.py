@@ -89,6 +89,8 @@ class Job(Base):
     revision: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     token_hash: Mapped[str] = mapped_column(String(128))
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    #: URLs told of the job's events (its own and the server's ``ATIG_WEBHOOKS``; null: none)
+    webhooks: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow)
 
@@ -199,3 +201,29 @@ class EvaluationRow(Base):
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
     finished_at: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)
+
+
+class WebhookDelivery(Base):
+    """One job event for one webhook URL: stored with the event, POSTed by an executor
+    (:mod:`server.jobs.webhooks`); the job's delivery log."""
+
+    __tablename__ = "webhook_deliveries"
+    __table_args__ = (Index("ix_webhook_deliveries_due", "status", "next_attempt_at"),)
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    url: Mapped[str] = mapped_column(Text)
+    #: the event's kind (``query``, ``hypothesis``, ``finished``)
+    event: Mapped[str] = mapped_column(String(32))
+    #: the JSON body, exactly as it is signed and sent
+    body: Mapped[str] = mapped_column(Text)
+    #: "pending" | "delivered" | "failed"
+    status: Mapped[str] = mapped_column(String(16), default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    #: when it is due (a claimed attempt pushes it past the attempt's timeout)
+    next_attempt_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+    last_status_code: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    last_error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    #: one ``{"at", "status_code" or "error", "ms"}`` per attempt
+    log: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+    delivered_at: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)

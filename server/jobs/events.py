@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 from ..db.models import JobEvent
 from ..learning.effort import Effort
 from ..vocabulary import Doing, EventKind, JobStatus, Phase, QueryKind
+from . import outbox
 
 
 class Event:
@@ -129,5 +130,8 @@ def row(job_id: str, event: Event) -> dict[str, Any]:
 
 
 def emit(s, job_id: str, event: Event) -> None:
-    """Store ``event`` in the session's transaction (it streams once that commits)."""
-    s.add(JobEvent(**row(job_id, event)))
+    """Store ``event`` in the session's transaction (it streams once that commits), and the
+    deliveries of it to the job's webhooks (:mod:`server.jobs.outbox`)."""
+    stored = row(job_id, event)
+    s.add(JobEvent(**stored))
+    outbox.record(s, job_id, stored["kind"], stored["data"])

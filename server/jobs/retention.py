@@ -25,6 +25,7 @@ from ..db.models import (
     JobEvent,
     MapRow,
     ModelRow,
+    WebhookDelivery,
 )
 from ..db.models import Query as QueryRow
 from ..db.session import Database
@@ -35,7 +36,7 @@ from .state import FINISHED
 
 #: rows of a job, children before parents (demonstrations name answers, answers queries)
 JOB_ROWS = (JobEvent, DemonstrationRow, AnswerRow, QueryRow, HypothesisRow, ModelRow,
-            EvaluationRow)
+            EvaluationRow, WebhookDelivery)
 #: a page's size when the caller names none, and the most it may ask for
 DEFAULT_PAGE = 50
 MAX_PAGE = 500

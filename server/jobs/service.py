@@ -179,9 +179,10 @@ def view_of(s: Session, job: Job) -> JobView:
 
 
 def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
-               demonstrations_from: str | None, issue_token: TokenIssuer) -> tuple[JobView, str]:
+               demonstrations_from: str | None, issue_token: TokenIssuer,
+               webhooks: list[str] | None = None) -> tuple[JobView, str]:
     """Store a queued job on ``map_id`` (borrowing ``demonstrations_from``'s, a job on the
-    same map); returns it and its demonstrator token."""
+    same map; told of its events at ``webhooks``); returns it and its demonstrator token."""
     with db.session() as s:
         get_map(s, map_id)
         if demonstrations_from is not None:
@@ -189,7 +190,8 @@ def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
             if src.map_id != map_id:
                 raise Invalid("demonstrations_from must be a job on the same map")
         job = Job(map_id=map_id, method=method, params=params,
-                  demonstrations_from=demonstrations_from, token_hash="", history=[])
+                  demonstrations_from=demonstrations_from, token_hash="", history=[],
+                  webhooks=webhooks)
         s.add(job)
         s.flush()
         token, job.token_hash = issue_token(job.id)

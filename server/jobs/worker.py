@@ -36,6 +36,7 @@ from .budget import StepBudget, StepGuard
 from .evaluations import pending_evaluations
 from .state import UNFINISHED
 from .steps import JobSteps
+from .webhooks import delivering
 
 log = logging.getLogger("atig.workers")
 
@@ -170,7 +171,7 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
     name = name or f"{socket.gethostname()}-{os.getpid()}"
 
     async def main() -> None:
-        async with app.open_async():
+        async with app.open_async(), delivering(db, settings):  # this worker sends webhooks too
             upkeep = asyncio.create_task(_maintain(app, db, steps, settings))
             try:
                 await app.run_worker_async(
