@@ -159,7 +159,7 @@ def run(args) -> dict:
                               stderr=subprocess.STDOUT) for i, p in enumerate(ports)]
     try:
         for u in urls:
-            _wait_serving(u)
+            _wait_serving(u, timeout=180)  # (a loaded machine: migrations take a while)
         procs += [subprocess.Popen([ATIG, "worker", "--name", f"w{i}", "--log-level", "warning"],
                                    env=env, stdout=_output(args.logs, f"worker-{i}"),
                                    stderr=subprocess.STDOUT) for i in range(args.workers)]

@@ -54,6 +54,9 @@ SMOKE = {
     ".venv/bin/python -m benchmarks.api_load": "--seconds 2 --demonstrators 2",
     ".venv/bin/python -m benchmarks.jobs_throughput": "--workers 1 --jobs 1 --idle-seconds 1 "
                                                       "--rounds 1",
+    ".venv/bin/python -m benchmarks.lab_load": "--seconds 5 --jobs 2 --demonstrators 1 "
+                                               "--jobs-per-demonstrator 2 --idle-seconds 1 "
+                                               "--map-size 8",
     ".venv/bin/python -m benchmarks.queries": "",
     ".venv/bin/python -m benchmarks.task_family": "--tasks 2 --workers 1",
 }
