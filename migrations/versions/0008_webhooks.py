@@ -1,7 +1,7 @@
 """webhooks: a job's webhook URLs and its delivery log
 
-Revision ID: lab_0007
-Revises: 0006
+Revision ID: 0008
+Revises: 0007
 Create Date: 2026-12-17 10:00:00
 """
 
@@ -10,8 +10,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "lab_0007"
-down_revision: str | None = "0006"
+revision: str = "0008"
+down_revision: str | None = "0007"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

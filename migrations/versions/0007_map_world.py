@@ -1,7 +1,7 @@
 """maps.world and maps.labels: the map's world (null: the paper's) and labels given outright
 (null: the world's labelling rule)
 
-Revision ID: worlds_0007
+Revision ID: 0007
 Revises: 0006
 """
 
@@ -10,7 +10,7 @@ from __future__ import annotations
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "worlds_0007"
+revision: str = "0007"
 down_revision: str | None = "0006"
 branch_labels = None
 depends_on = None
