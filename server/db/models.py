@@ -87,6 +87,10 @@ class Job(Base):
     #: counts the ledger's writes: a process's kept session is current while the stored
     #: revision is the one its last write made (no need to read the ledger to know)
     revision: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    #: the step allowed to write the job: each step takes the next number as it starts, and
+    #: every write it makes is conditioned on it (a step that stalled while another took the
+    #: job over writes nothing more: ``server/jobs/state.py``)
+    claim: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     token_hash: Mapped[str] = mapped_column(String(128))
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)

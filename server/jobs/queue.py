@@ -11,20 +11,25 @@ and announce on :data:`CHANNEL` that a job's open queries changed (:func:`notice
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import json
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Awaitable, Callable, Iterable
+from typing import Any, TypeVar
 
 import procrastinate
-from procrastinate.exceptions import AlreadyEnqueued
+from procrastinate.exceptions import AlreadyEnqueued, ConnectorException
 from procrastinate.jobs import Job as ProcrastinateJob
-from procrastinate.manager import JobManager
+from procrastinate.jobs import Status
+from procrastinate.manager import JobManager, NotificationCallback, get_channel_for_queues
 from sqlalchemy import text
 from sqlalchemy.engine import make_url
 
 from ..db.session import Database
 from .evaluations import run_evaluation
 from .steps import JobSteps
+from .transient import BACKOFF
 
 log = logging.getLogger("atig.workers")
 TASK = "atig.advance_job"
@@ -56,7 +61,7 @@ def make_queue(database_url: str, *, sync: bool,
                  else procrastinate.PsycopgConnector(conninfo=conninfo))
     app = procrastinate.App(connector=connector)
     if held is not None:
-        app.job_manager = AffinityJobManager(connector, held, patience)
+        app.job_manager = AffinityJobManager(connector, held, patience, conninfo)
 
     @app.task(name=TASK, queue=QUEUE, pass_context=True)
     def advance_job(context: procrastinate.JobContext, job_id: str) -> None:
@@ -185,23 +190,132 @@ _FETCH_QUERY = (
     "make_interval(secs => %(patience)s))")
 
 
+#: Procrastinate's finish of a step, only while the step is still this worker's: one that
+#: stalled while the sweep gave its step back to the queue (and maybe to another worker)
+#: would otherwise delete the row the other one runs, freeing the job's lock under it.
+FINISH_SQL = """
+CREATE OR REPLACE FUNCTION atig_finish_job(p_job_id bigint, p_worker_id bigint,
+    end_status procrastinate_job_status, delete_job boolean) RETURNS boolean
+    LANGUAGE plpgsql
+AS $$
+BEGIN
+    PERFORM 1 FROM procrastinate_jobs
+        WHERE id = p_job_id AND status = 'doing' AND worker_id = p_worker_id FOR UPDATE;
+    IF NOT FOUND THEN
+        RETURN false;
+    END IF;
+    PERFORM procrastinate_finish_job_v1(p_job_id, end_status, delete_job);
+    RETURN true;
+END;
+$$
+"""
+#: the ``application_name`` of a worker's listening connection (pg_stat_activity shows it)
+LISTENER_NAME = "atig-worker-listener"
+#: how often a worker's listener checks that its connection still answers
+LISTEN_PING_SECONDS = 5.0
+T = TypeVar("T")
+
+
+def _database_error(exc: BaseException) -> bool:
+    import psycopg
+    import psycopg_pool
+
+    return isinstance(exc, ConnectorException | psycopg.Error | psycopg_pool.PoolTimeout | OSError)
+
+
 class AffinityJobManager(JobManager):
     """A worker's job manager: fetches with :data:`FETCH_SQL`'s preference for the jobs whose
     sessions ``held()`` names (job id -> the revision this process stored), over steps
-    queued less than ``patience`` seconds ago."""
+    queued less than ``patience`` seconds ago; finishes a step only while it is still this
+    worker's (:data:`FINISH_SQL`). A database that drops its connections or restarts never
+    stops the worker: the heartbeat and the fetch try again, a step's end is stored once the
+    database answers, and the listener comes back (:meth:`listen_for_jobs`)."""
 
-    def __init__(self, connector, held: Callable[[], dict[str, int]], patience: float) -> None:
+    def __init__(self, connector, held: Callable[[], dict[str, int]], patience: float,
+                 conninfo: str) -> None:
         super().__init__(connector)
         self.held = held
         self.patience = patience
+        self.conninfo = conninfo
+
+    async def _patiently(self, what: str, call: Callable[[], Awaitable[T]],
+                         pauses: Iterable[float] = BACKOFF) -> T:
+        for pause in (*pauses, None):
+            try:
+                return await call()
+            except Exception as exc:
+                if pause is None or not _database_error(exc):
+                    raise
+                log.warning("%s failed (%s); trying again in %g s", what, exc, pause)
+                await asyncio.sleep(pause)
+        raise AssertionError("unreachable")
 
     async def fetch_job(self, queues: Iterable[str] | None, worker_id: int) -> ProcrastinateJob | None:
-        held = self.held()
-        row = await self.connector.execute_query_one_async(
-            query=_FETCH_QUERY, queues=None if queues is None else list(queues),
-            worker_id=worker_id, held_ids=list(held), held_revisions=list(held.values()),
-            patience=self.patience)
+        async def fetch() -> Any:
+            held = self.held()
+            return await self.connector.execute_query_one_async(
+                query=_FETCH_QUERY, queues=None if queues is None else list(queues),
+                worker_id=worker_id, held_ids=list(held), held_revisions=list(held.values()),
+                patience=self.patience)
+
+        try:
+            row = await self._patiently("fetching a step", fetch, (0.1, 0.25, 0.5, 1.0))
+        except Exception as exc:
+            if not _database_error(exc):
+                raise
+            return None  # the worker looks again at its next poll or notice
         return None if row["id"] is None else ProcrastinateJob.from_row(row)
+
+    async def finish_job(self, job: ProcrastinateJob, status: Status, delete_job: bool) -> None:
+        async def finish() -> Any:
+            return await self.connector.execute_query_one_async(
+                query="SELECT atig_finish_job(%(job_id)s, %(worker_id)s, %(status)s, "
+                      "%(delete_job)s) AS mine",
+                job_id=job.id, worker_id=job.worker_id, status=status.value,
+                delete_job=delete_job)
+
+        if not (await self._patiently(f"storing the end of step {job.id}", finish))["mine"]:
+            log.warning("step %s of %s is no longer this worker's (it stalled and the queue "
+                        "gave it back): its end is not stored", job.id, job.lock)
+
+    async def update_heartbeat(self, worker_id: int) -> None:
+        try:
+            await super().update_heartbeat(worker_id)
+        except Exception as exc:  # Procrastinate would stop the worker: the next beat may do
+            if not _database_error(exc):
+                raise
+            log.warning("the worker's heartbeat failed (%s)", exc)
+
+    async def listen_for_jobs(self, *, on_notification: NotificationCallback,
+                              queues: Iterable[str] | None = None) -> None:
+        """Procrastinate's notices of new steps, on a connection of its own that is opened
+        again whenever it is lost (a database restart, a terminated backend, a silent
+        network: it is pinged every :data:`LISTEN_PING_SECONDS`). Each time it is back the
+        worker looks at the queue at once: steps queued meanwhile were announced to nobody."""
+        import psycopg
+        from psycopg import sql
+
+        channels = list(get_channel_for_queues(queues=queues))
+        wake: Any = {"type": "job_inserted", "job_id": None}
+        while True:
+            try:
+                async with await psycopg.AsyncConnection.connect(
+                        self.conninfo, autocommit=True, connect_timeout=5,
+                        application_name=LISTENER_NAME) as conn:
+                    for channel in channels:
+                        await conn.execute(sql.SQL("LISTEN {}").format(sql.Identifier(channel)))
+                    await on_notification(channel=channels[0], notification=wake)
+                    while True:
+                        async for note in conn.notifies(timeout=LISTEN_PING_SECONDS):
+                            await on_notification(channel=note.channel,
+                                                  notification=json.loads(note.payload))
+                        await asyncio.wait_for(conn.execute("SELECT 1"), LISTEN_PING_SECONDS)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                log.warning("the worker's queue listener lost the database (%s); listening "
+                            "again", exc)
+            await asyncio.sleep(0.5)
 
 
 def ensure_queue_schema(db: Database) -> None:
@@ -215,7 +329,7 @@ def ensure_queue_schema(db: Database) -> None:
                 with app.open():
                     app.schema_manager.apply_schema()
                 log.info("created the job queue's tables")
-            for statement in (*LOCK_RELEASED_SQL, FETCH_SQL):
+            for statement in (*LOCK_RELEASED_SQL, FETCH_SQL, FINISH_SQL):
                 c.exec_driver_sql(statement)
             c.commit()
         finally:

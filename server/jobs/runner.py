@@ -35,6 +35,8 @@ log = logging.getLogger("atig.runner")
 UNBOUNDED = StepBudget(seconds=24 * 3600.0, memory_bytes=1 << 40)
 #: a waiting job looks at its stored answers this often even when nobody wakes it
 RECHECK_SECONDS = 30.0
+#: a step deferred by a database that kept failing is tried again this soon
+RETRY_SECONDS = 5.0
 
 
 class JobRunner:
@@ -115,10 +117,13 @@ class JobRunner:
         while True:
             wake.clear()  # an answer stored while the step runs sets it again: not lost
             # (a step that ends the job tells the long polls itself, as on a worker)
-            if await asyncio.to_thread(self.steps.advance, job_id) is not Outcome.WAITING:
+            outcome = await asyncio.to_thread(self.steps.advance, job_id)
+            if outcome not in (Outcome.WAITING, Outcome.DEFERRED):
                 return
+            # the database kept failing: the job goes on once it answers again
+            recheck = RETRY_SECONDS if outcome is Outcome.DEFERRED else RECHECK_SECONDS
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(wake.wait(), timeout=RECHECK_SECONDS)
+                await asyncio.wait_for(wake.wait(), timeout=recheck)
 
     # -- evaluations ------------------------------------------------------------------------
     def _queue_evaluation(self, evaluation_id: str) -> None:

@@ -22,10 +22,10 @@ from ..learning.params import AtigParams
 from ..learning.protocol import AlternativeAnswer, FreeDemonstrations, SessionInput, Vote
 from ..learning.training import Demonstration, TrainingState
 from ..learning.world import GridMap
-from ..vocabulary import UNFINISHED, Doing, JobStatus, Phase, QueryKind
+from ..vocabulary import Doing, JobStatus, Phase, QueryKind
 from . import events
 from .service import world_of
-from .state import job_effort, params_from_job, transition
+from .state import hold, job_effort, lost, params_from_job, take_claim, transition
 
 log = logging.getLogger("atig.steps")
 
@@ -44,6 +44,8 @@ class JobContext:
     hypotheses: dict[int, int] = field(default_factory=dict)
     #: the session's last step asked a person, and nothing has been fed since
     waiting: bool = False
+    #: the job's claim taken by the running step: every write it makes is conditioned on it
+    claim: int = 0
 
     @property
     def acted_on(self) -> int:
@@ -58,6 +60,8 @@ class JobSessions:
     def __init__(self, db: Database) -> None:
         self.db = db
         self._contexts: dict[str, JobContext] = {}
+        #: the claim each job's running step took as it started (:func:`.state.take_claim`)
+        self.claims: dict[str, int] = {}
 
     def held(self) -> dict[str, int]:
         """The jobs whose sessions this process holds, with the revision it stored of each
@@ -73,22 +77,30 @@ class JobSessions:
         stored answers it has not seen; whether there were any; and whether the stored job
         says it waits (not so after another process's restore was cut short: its status
         must be stored again). None if the job ended."""
+        with self.db.session() as s:  # a transaction of its own: the job's row isn't held
+            now = take_claim(s, job_id)
+        if now is None:
+            self.forget(job_id)
+            return None
+        self.claims[job_id] = now.claim
         with self.db.session() as s:
-            now = s.execute(select(Job.status, Job.revision).where(Job.id == job_id)).one_or_none()
-            if now is None or now.status not in UNFINISHED:
-                self.forget(job_id)
-                return None
             ctx = self._contexts.get(job_id)
             if ctx is None or ctx.revision != now.revision:
-                ctx = self._restore(s, s.get(Job, job_id))
+                self.forget(job_id)
+                ctx = self._restore(s, s.get(Job, job_id), now.claim)
                 if ctx is None:
                     return None
                 log.info("job %s: restored from the database (revision %s)", job_id,
                          ctx.revision)
-                self._contexts[job_id] = ctx
-            return ctx, self.feed(s, ctx, self.unseen(s, ctx)), now.status == JobStatus.WAITING
+            ctx.claim = now.claim
+            fed = self.feed(s, ctx, self.unseen(s, ctx))
+            if not hold(s, job_id, ctx.claim):
+                self.forget(job_id)
+                return None
+            self._contexts[job_id] = ctx
+            return ctx, fed, now.status == JobStatus.WAITING
 
-    def _restore(self, s, job: Job) -> JobContext | None:
+    def _restore(self, s, job: Job, claim: int) -> JobContext | None:
         job_id = job.id
         world = world_of(s.get(MapRow, job.map_id))
         params = params_from_job(job)
@@ -102,12 +114,14 @@ class JobSessions:
             self._borrow(s, session, job.demonstrations_from)
         if job.status != JobStatus.WAITING:  # new, or a step that was cut short: say so
             phase = Phase(Doing.RESUMING if job.ledger else Doing.STARTING)
-            if not transition(s, job_id, status=JobStatus.RUNNING, phase=phase):
+            if not transition(s, job_id, status=JobStatus.RUNNING, phase=phase, claim=claim):
+                lost(s, job_id)
                 return None  # cancelled meanwhile
             events.emit(s, job_id, events.Status(JobStatus.RUNNING, phase))
         hypotheses = dict(s.execute(select(HypothesisRow.iteration, HypothesisRow.id)
                                     .where(HypothesisRow.job_id == job_id)).all())
-        return JobContext(job_id, world, params, session, fed, job.revision, hypotheses)
+        return JobContext(job_id, world, params, session, fed, job.revision, hypotheses,
+                          claim=claim)
 
     def _borrow(self, s, session: AtigSession, source_id: str) -> None:
         """A baseline trained on another job's demonstrations, judged by its final DFA."""

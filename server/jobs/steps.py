@@ -42,7 +42,8 @@ from ..vocabulary import UNFINISHED, Doing, JobStatus, Phase, QueryKind, QuerySt
 from . import events
 from .budget import BudgetExceeded, StepCancelled, StepGuard
 from .sessions import JobContext, JobSessions
-from .state import end_job, job_effort, transition, word_key
+from .state import ClaimLost, end_job, hold, job_effort, lost, transition, word_key
+from .transient import BACKOFF, is_transient
 
 log = logging.getLogger("atig.steps")
 
@@ -53,6 +54,10 @@ class Outcome(enum.StrEnum):
     WAITING = "waiting"  # for a person: the next step runs when an answer arrives
     FINISHED = "finished"  # succeeded or failed, by the session's own rule
     ENDED = "ended"  # cancelled, failed on a budget or an error, or gone
+    #: another step took the job over while this one stalled: this one wrote nothing more
+    SUPERSEDED = "superseded"
+    #: the database kept failing (a long outage): nothing was lost, the next step goes on
+    DEFERRED = "deferred"
 
 
 class JobEnded(Exception):
@@ -96,8 +101,16 @@ class JobSteps:
     # -- the step ---------------------------------------------------------------------------
     def advance(self, job_id: str) -> Outcome:
         """Advance ``job_id`` as far as it goes without a person; never raises for the job's
-        own failures (they fail the job, with a reason its demonstrators may read)."""
-        outcome = self._advance_or_end(job_id)
+        own failures (they fail the job, with a reason its demonstrators may read). The
+        database's own errors (:mod:`.transient`) never fail it: the step runs again, after
+        a pause, up to :data:`~.transient.BACKOFF`'s length, then returns ``DEFERRED``."""
+        cancel = self.cancel_flag(job_id)
+        for pause in (*BACKOFF, None):
+            outcome = self._advance_or_end(job_id)
+            if outcome is not Outcome.DEFERRED:
+                break
+            if pause is None or cancel.wait(pause):
+                break
         if outcome is Outcome.ENDED:  # its long polls learn at once that it asks nothing more
             self.on_queries_changed(job_id, None)
         return outcome
@@ -108,19 +121,26 @@ class JobSteps:
         except (StepCancelled, JobEnded):
             self.sessions.forget(job_id)
             return Outcome.ENDED  # cancelled (or ended elsewhere): its stored status says so
+        except ClaimLost:
+            log.warning("job %s: another step took it over while this one stalled; this one "
+                        "stops and writes nothing more", job_id)
+            self.sessions.forget(job_id)
+            return Outcome.SUPERSEDED
         except BudgetExceeded as exc:
             log.warning("job %s failed: %s", job_id, exc)
             self.sessions.forget(job_id)
-            self._fail(job_id, str(exc))
-            return Outcome.ENDED
-        except Exception:  # a bug or a broken stored state: fail the job, keep serving
+            return self._fail(job_id, str(exc))
+        except Exception as exc:  # a bug or a broken stored state: fail the job, keep serving
+            self.sessions.forget(job_id)  # (a session cut short is restored from the database)
+            if is_transient(exc):
+                log.warning("job %s: the database failed during the step (%s); trying it "
+                            "again", job_id, exc)
+                return Outcome.DEFERRED
             incident = uuid.uuid4().hex[:8]
             log.exception("job %s failed (incident %s)", job_id, incident)
-            self.sessions.forget(job_id)
             # the details stay in the server log: job.error is read by demonstrators too
-            self._fail(job_id, "the job stopped on an internal error "
-                       f"(incident {incident}; the server log has the details)")
-            return Outcome.ENDED
+            return self._fail(job_id, "the job stopped on an internal error "
+                              f"(incident {incident}; the server log has the details)")
         finally:
             with self._lock:
                 ev = self._cancel.get(job_id)
@@ -156,6 +176,8 @@ class JobSteps:
                 return Outcome.WAITING
             with self.db.session() as s:  # answers that arrived during the step come in now
                 self.sessions.feed(s, ctx, fresh)
+                if not hold(s, job_id, ctx.claim):
+                    raise JobEnded(job_id)
 
     def _guarded(self, job_id: str, label: str, fn):
         """``fn`` under the step budget, interrupted within a tick when the job is cancelled."""
@@ -170,10 +192,12 @@ class JobSteps:
         job_id = ctx.job_id
         sess = ctx.session
         with self.db.session() as s:
-            job = s.execute(select(Job.status, Job.phase, Job.answers_seen)
+            job = s.execute(select(Job.status, Job.phase, Job.answers_seen, Job.claim)
                             .where(Job.id == job_id)).one_or_none()
             if job is None or job.status not in UNFINISHED:
                 raise JobEnded(job_id)
+            if job.claim != ctx.claim:  # (checked again by the UPDATE that ends this)
+                raise ClaimLost(job_id)
             acted_on, shown = job.answers_seen or 0, (job.status, job.phase)
             values: dict[str, Any] = {"ledger": sess.export_ledger(), "history": sess.history(),
                                       "iteration": len(sess.iterations)}
@@ -192,8 +216,9 @@ class JobSteps:
                                          step.dfa.to_json() if step.dfa is not None else None)
                 status = JobStatus.SUCCEEDED if step.succeeded else JobStatus.FAILED
                 if not end_job(s, job_id, events.Finished(status, verdict=verdict),
-                               success_ratio=step.success_ratio, revision=Job.revision + 1,
-                               **values):
+                               claim=ctx.claim, success_ratio=step.success_ratio,
+                               revision=Job.revision + 1, **values):
+                    lost(s, job_id)
                     raise JobEnded(job_id)
                 return True, []
             last = sess.iterations[-1] if sess.iterations else None
@@ -205,10 +230,10 @@ class JobSteps:
             announce = phase is not None and shown != (JobStatus.WAITING, phase.text)
             if phase is not None:
                 values.update(status=JobStatus.WAITING, phase=phase)
-            revision = transition(s, job_id, returning=Job.revision,
+            revision = transition(s, job_id, returning=Job.revision, claim=ctx.claim,
                                   revision=Job.revision + 1, **values)
             if revision is None:
-                s.rollback()  # no new queries for a job that has ended
+                lost(s, job_id)  # no new queries for a job that has ended
                 raise JobEnded(job_id)
             ctx.revision = revision
             if announce:
@@ -255,7 +280,7 @@ class JobSteps:
     # -- training ---------------------------------------------------------------------------
     def _train(self, ctx: JobContext, step: Train) -> None:
         job_id = ctx.job_id
-        self._set_phase(job_id, JobStatus.RUNNING, Phase(Doing.TRAINING, iteration=step.iteration))
+        self._set_phase(ctx, JobStatus.RUNNING, Phase(Doing.TRAINING, iteration=step.iteration))
         cancel = self.cancel_flag(job_id)
         guard = self.guard
         state = self._checkpoint(job_id, step.iteration)
@@ -273,11 +298,16 @@ class JobSteps:
                         .values(step=st.step, done=st.done, state=blob)).rowcount == 0:
                     s.add(ModelRow(job_id=job_id, iteration=step.iteration, step=st.step,
                                    done=st.done, state=blob, memory_kind=step.memory.kind))
+                s.flush()
+                if not hold(s, job_id, ctx.claim):
+                    raise JobEnded(job_id)
 
         def progress(t: int, beta: float) -> None:
             with guard.shield(), self.db.session() as s:
-                if transition(s, job_id, success_ratio=beta):
+                if transition(s, job_id, success_ratio=beta, claim=ctx.claim):
                     events.emit(s, job_id, events.Progress(step.iteration, t, beta))
+                else:
+                    lost(s, job_id)  # (ended: the cancel flag stops the training)
 
         def work() -> TrainingState:
             trainer = Trainer(ctx.world, step.memory, ctx.session.training_demonstrations(),
@@ -296,16 +326,35 @@ class JobSteps:
                                                   ModelRow.iteration == iteration))
             return TrainingState.from_bytes(row.state) if row is not None else None
 
-    def _set_phase(self, job_id: str, status: JobStatus, phase: Phase) -> None:
+    def _set_phase(self, ctx: JobContext, status: JobStatus, phase: Phase) -> None:
         with self.db.session() as s:
-            if not transition(s, job_id, status=status, phase=phase):
-                raise JobEnded(job_id)
-            events.emit(s, job_id, events.Status(status, phase))
+            if not transition(s, ctx.job_id, status=status, phase=phase, claim=ctx.claim):
+                lost(s, ctx.job_id)
+                raise JobEnded(ctx.job_id)
+            events.emit(s, ctx.job_id, events.Status(status, phase))
 
-    def _fail(self, job_id: str, error: str) -> None:
-        """Fail an unfinished job with ``error`` (shown to its demonstrators too)."""
-        with self.db.session() as s:
-            end_job(s, job_id, events.Finished(JobStatus.FAILED, error=error))
+    def _fail(self, job_id: str, error: str) -> Outcome:
+        """Fail an unfinished job with ``error`` (shown to its demonstrators too), unless
+        another step has claimed it since this one started (then this one's failure is
+        moot: ``SUPERSEDED``)."""
+        claim = self.sessions.claims.get(job_id)
+        if claim is None:  # the step failed before it claimed the job: it wrote nothing
+            return Outcome.DEFERRED
+        try:
+            with self.db.session() as s:
+                if end_job(s, job_id, events.Finished(JobStatus.FAILED, error=error),
+                           claim=claim):
+                    return Outcome.ENDED
+                lost(s, job_id)
+                return Outcome.ENDED  # it had ended already
+        except ClaimLost:
+            log.warning("job %s: the failure above is moot, another step holds the job",
+                        job_id)
+            return Outcome.SUPERSEDED
+        except Exception as exc:
+            if is_transient(exc):
+                return Outcome.DEFERRED
+            raise
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,213 @@
+"""Faults a team install meets, on PostgreSQL with `atig worker` processes: a worker that
+stalls and comes back after the queue gave its step to another, and a database that drops
+every connection again and again while a job trains. Each job ends as a clean run does."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import pytest
+from service_helpers import ServeProcess, run_oracles, start_job, wait_finished
+from sqlalchemy import create_engine, text
+from test_workers import PARAMS, QUEUED, WorkerProcess, _each_query_answered_once, _scalar
+
+from server.learning.dfa import DFA, load_task
+
+pytestmark = [pytest.mark.postgres, pytest.mark.slow]
+
+
+def _rows(db_url: str, sql: str, **params) -> list:
+    eng = create_engine(db_url)
+    try:
+        with eng.begin() as c:
+            return list(c.execute(text(sql), params))
+    finally:
+        eng.dispose()
+
+
+def _training_holder(admin, db_url: str, job_id: str, workers: dict, timeout: float = 240.0):
+    """The worker that trains the job's reward now (its step is 'doing' and its log has it)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        j = admin.job(job_id)
+        assert j["status"] not in ("succeeded", "failed", "cancelled"), j
+        if "training" in j["phase"] and (j["success_ratio"] or 0) > 0:
+            step = _scalar(db_url, "SELECT id FROM procrastinate_jobs WHERE lock = :job "
+                           "AND status = 'doing'", job=job_id)
+            holder = next((n for n, w in workers.items() if step is not None
+                           and f"advance_job[{step}]" in w.log.read_text()), None)
+            if holder is not None:
+                return holder
+        time.sleep(0.05)
+    pytest.fail("the job never trained")
+
+
+def _progress_after(db_url: str, job_id: str, after: int) -> list[tuple[int, int]]:
+    """(iteration, step) of the job's progress events stored after event id ``after``."""
+    rows = _rows(db_url, "SELECT data FROM job_events WHERE job_id = :job AND kind = 'progress' "
+                 "AND id > :after ORDER BY id", job=job_id, after=after)
+    out = []
+    for (data,) in rows:
+        d = data if isinstance(data, dict) else json.loads(data)
+        out.append((d["iteration"], d["step"]))
+    return out
+
+
+def _never_backwards(progress: list[tuple[int, int]]) -> None:
+    last: dict[int, int] = {}
+    for iteration, step in progress:
+        assert step > last.get(iteration, -1), progress  # one writer, moving forward
+        last[iteration] = step
+
+
+def test_a_stalled_worker_that_comes_back_writes_nothing_and_the_job_ends_as_a_clean_run(
+        postgres_url, admin_token, tmp_path):
+    srv = ServeProcess(postgres_url, admin_token, env=QUEUED, log=tmp_path / "serve.log").start()
+    workers = {n: WorkerProcess(postgres_url, n, tmp_path / f"{n}.log").start()
+               for n in ("w1", "w2")}
+    stopped = None
+    try:
+        admin, job = start_job(srv.url, admin_token, params=PARAMS)
+        _, threads = run_oracles(srv.url, job, "task1", retry_for=120.0)
+        stopped = _training_holder(admin, postgres_url, job["id"], workers)
+        other = next(n for n in workers if n != stopped)
+        seen = workers[other].log.read_text().count("restored from the database")
+        workers[stopped].proc.send_signal(signal.SIGSTOP)  # a paused VM, a partition
+        deadline = time.monotonic() + 60
+        while workers[other].log.read_text().count("restored from the database") == seen:
+            assert time.monotonic() < deadline, "the other worker never took the step over"
+            time.sleep(0.1)
+        time.sleep(1.0)  # the replacement trains from the last checkpoint
+        woke_at = _scalar(postgres_url, "SELECT COALESCE(MAX(id), 0) FROM job_events")
+        workers[stopped].proc.send_signal(signal.SIGCONT)
+        stopped = None
+        final = wait_finished(admin, job["id"], timeout=300)
+        for t in threads:
+            t.join(timeout=30)
+        hyps = admin.hypotheses(job["id"])
+    finally:
+        if stopped is not None:
+            workers[stopped].proc.send_signal(signal.SIGCONT)
+        for w in workers.values():
+            w.stop()
+        srv.stop()
+    assert final["status"] == "succeeded", final
+    assert DFA.from_json(hyps[-1]["dfa"]).equivalent(load_task("task1"))
+    # the stale worker stopped at its next write: no second writer of the training's progress
+    _never_backwards(_progress_after(postgres_url, job["id"], woke_at))
+    logs = "".join(w.log.read_text() for w in workers.values())
+    assert "took it over while this one stalled" in logs
+    assert "uq_hypotheses_job_iteration" not in logs and "IntegrityError" not in logs
+    assert [i for i, _ in _rows(postgres_url, "SELECT iteration, COUNT(*) FROM hypotheses "
+                                "GROUP BY iteration HAVING COUNT(*) > 1")] == []
+    assert [h["iteration"] for h in hyps] == sorted({h["iteration"] for h in hyps})
+    _each_query_answered_once(postgres_url)
+
+
+def _terminate_backends(db_url: str, seconds: float, every: float = 0.05) -> int:
+    """pg_terminate_backend on every client backend of the database (but this one), every
+    ``every`` seconds for ``seconds``; how many were terminated."""
+    import psycopg
+
+    from server.jobs.queue import libpq_url
+
+    killed = 0
+    with psycopg.connect(libpq_url(db_url), autocommit=True) as c:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            killed += c.execute(
+                "SELECT COUNT(*) FILTER (WHERE pg_terminate_backend(pid)) FROM pg_stat_activity "
+                "WHERE datname = current_database() AND pid <> pg_backend_pid() "
+                "AND backend_type = 'client backend'").fetchone()[0]
+            time.sleep(every)
+    return killed
+
+
+def test_backends_terminated_every_50_ms_for_8_s_mid_training_and_the_job_succeeds(
+        postgres_url, admin_token, tmp_path):
+    srv = ServeProcess(postgres_url, admin_token, env=QUEUED, log=tmp_path / "serve.log").start()
+    workers = {n: WorkerProcess(postgres_url, n, tmp_path / f"{n}.log").start()
+               for n in ("w1", "w2")}
+    try:
+        admin, job = start_job(srv.url, admin_token, params=PARAMS)
+        _, threads = run_oracles(srv.url, job, "task1", retry_for=120.0)
+        _training_holder(admin, postgres_url, job["id"], workers)
+        killed = _terminate_backends(postgres_url, 8.0)
+        final = wait_finished(admin, job["id"], timeout=300)
+        for t in threads:
+            t.join(timeout=30)
+        hyps = admin.hypotheses(job["id"])
+        alive = [n for n, w in workers.items() if w.proc.poll() is None]
+    finally:
+        for w in workers.values():
+            w.stop()
+        srv.stop()
+    assert killed > 20  # the storm was real
+    assert final["status"] == "succeeded", final
+    assert DFA.from_json(hyps[-1]["dfa"]).equivalent(load_task("task1"))
+    assert alive == list(workers)  # no worker gave up on the database
+    _each_query_answered_once(postgres_url)
+
+
+def test_the_workers_listener_comes_back_after_its_backend_is_terminated(postgres_url):
+    """Steps queued after the listener's connection was killed still reach an idle worker
+    at once (its listener reconnects), not at its next 5 s poll."""
+    import psycopg
+
+    from server.db.session import Database
+    from server.jobs.queue import LISTENER_NAME, QUEUE, ensure_queue_schema, libpq_url, make_queue
+
+    db = Database(postgres_url)
+    db.migrate()
+    ensure_queue_schema(db)
+    db.engine.dispose()
+    heard: list[float] = []
+    woke = threading.Event()
+
+    async def on_notification(*, channel, notification):
+        heard.append(time.monotonic())
+        woke.set()
+
+    import asyncio
+
+    async def listen_for(seconds: float) -> None:
+        app = make_queue(postgres_url, sync=False, held=dict, patience=0.0)
+        async with app.open_async():
+            task = asyncio.create_task(app.job_manager.listen_for_jobs(
+                on_notification=on_notification, queues=[QUEUE]))
+            await asyncio.sleep(seconds)
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+
+    runner = threading.Thread(target=asyncio.run, args=(listen_for(12.0),), daemon=True)
+    runner.start()
+    conninfo = libpq_url(postgres_url)
+    listening = ("SELECT pid FROM pg_stat_activity WHERE datname = current_database() "
+                 f"AND application_name = '{LISTENER_NAME}'")
+    with psycopg.connect(conninfo, autocommit=True) as c:
+        deadline = time.monotonic() + 5
+        while not c.execute(listening).fetchall():
+            assert time.monotonic() < deadline, "the listener never listened"
+            time.sleep(0.05)
+        for round_ in range(2):
+            assert woke.wait(5)
+            woke.clear()
+            pids = [p for (p,) in c.execute(listening).fetchall()]
+            c.execute("SELECT pg_terminate_backend(pid) FROM unnest(%s::int[]) AS pid", (pids,))
+            deadline = time.monotonic() + 2
+            while not c.execute(listening).fetchall() or set(pids) & {
+                    p for (p,) in c.execute(listening).fetchall()}:
+                assert time.monotonic() < deadline, "the listener never came back"
+                time.sleep(0.05)
+            time.sleep(0.2)  # its LISTEN runs; then it wakes the worker once (cleared here)
+            woke.clear()
+            sent = time.monotonic()
+            c.execute(f"SELECT pg_notify('procrastinate_queue_v1#{QUEUE}', %s)",
+                      (json.dumps({"type": "job_inserted", "job_id": round_}),))
+            assert woke.wait(2.0), f"round {round_}: no notice after the listener was killed"
+            assert heard[-1] - sent < 0.5
+            woke.set()
+    runner.join(timeout=20)
