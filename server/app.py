@@ -20,6 +20,7 @@ from .api.auth import authenticate, ensure_admin_token
 from .api.limits import RequestGate
 from .api.security import SecurityHeaders
 from .api.streams import EventHub
+from .connections import GuardedH11Protocol
 from .db.session import Database
 from .jobs.budget import StepBudget
 from .jobs.dispatcher import QueueDispatcher
@@ -30,15 +31,17 @@ from .vocabulary import es_module
 
 log = logging.getLogger("atig")
 WEB = Path(__file__).resolve().parents[1] / "web"
-#: the HTTP protocol uvicorn serves the app with, by name: left to choose, it takes httptools
+#: the HTTP protocol uvicorn serves the app with: h11 (left to choose, uvicorn takes httptools
 #: wherever that is installed, and httptools answers a malformed request itself, in plain
-#: text, where the API promises JSON (the request gate's 400s and 413s)
-HTTP_PROTOCOL = "h11"
+#: text, where the API promises JSON), guarded by a request-head timeout and a connection
+#: cap (:mod:`server.connections`)
+HTTP_PROTOCOL = GuardedH11Protocol
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     db = Database(settings.resolved_database_url())
+    GuardedH11Protocol.configure(settings.header_timeout_seconds, settings.max_connections)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

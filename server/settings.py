@@ -64,6 +64,12 @@ class Settings(BaseSettings):
     step_time_budget_s: float = Field(300.0, gt=0)
     #: how much the server's resident memory may grow during one learning step
     step_memory_budget_mb: float = Field(2048.0, gt=0)
+    #: a connection must send a whole request head within this many seconds of opening (or
+    #: of its previous response), or it is closed (``server/connections.py``)
+    header_timeout_seconds: float = Field(10.0, gt=0)
+    #: open client connections; one more evicts the longest idle (unset: the open-file limit
+    #: less a reserve)
+    max_connections: int | None = Field(None, ge=1)
     #: event streams one token may hold open at once (more get 429)
     max_streams_per_token: int = Field(8, ge=1)
     #: how often the one shared poller looks for new job events

@@ -1,5 +1,6 @@
 """The request gate: what every HTTP request must get past before its body is read.
 
+* HEAD is answered as GET without the body, where GET is (not on event streams).
 * Framing: a request with both ``Content-Length`` and ``Transfer-Encoding`` (the classic
   request-smuggling shape, and how a body once slipped past the cap) gets 400, and so does
   an unreadable ``Content-Length``.
@@ -8,6 +9,9 @@
   raises a 413 that the app's handler answers as JSON. (FastAPI's own
   ``max_body_size`` counts too, but replaces any answer to an over-long declared body with
   a plain-text 413, and the API promises JSON errors.)
+* Text no database stores, and JSON too deep to parse (:mod:`.inputs`): 422 for a NUL in
+  the query, the path or the token before the token is looked up; for one in the body (and
+  400 for a body nested too deeply) once the body has come, before a route parses it.
 * Authentication: an ``/api`` call (other than ``/api/health``) without a known bearer token
   gets 401 before a byte of its body is read; the principal found is handed to the
   :func:`~server.api.auth.principal` dependency, so the token is looked up once. Tokens
@@ -30,6 +34,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .auth import PRINCIPAL_SCOPE_KEY, Caller, digest
+from .inputs import NUL_DETAIL, body_refusal, query_refusal
 
 #: paths under /api that need no token
 OPEN_API_PATHS = frozenset({"/api/health"})
@@ -70,9 +75,13 @@ class RequestGate:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        if scope.get("method") == "HEAD" and not scope.get("path", "").endswith("/events"):
+            # HEAD wherever GET is (an event stream's HEAD would hold the stream open)
+            scope, send = {**scope, "method": "GET"}, _headers_only(send)
         lengths: list[bytes] = []
         encodings: list[bytes] = []
         authorization: bytes | None = None
+        content_type: bytes | None = None
         for k, v in scope.get("headers", ()):
             if k == b"content-length":
                 lengths.append(v)
@@ -80,6 +89,8 @@ class RequestGate:
                 encodings.append(v)
             elif k == b"authorization" and authorization is None:
                 authorization = v
+            elif k == b"content-type" and content_type is None:
+                content_type = v
         if lengths and encodings:
             await refuse(send, 400, "a request may carry Content-Length or Transfer-Encoding, "
                                     "not both")
@@ -94,6 +105,12 @@ class RequestGate:
                                         f"{self.max_bytes}-byte limit")
                 return
         path: str = scope.get("path", "")
+        if (why := query_refusal(scope.get("query_string", b""), path)) is not None:
+            await refuse(send, 422, why)
+            return
+        if authorization is not None and b"\x00" in authorization:
+            await refuse(send, 422, f"the token: {NUL_DETAIL}")
+            return
         body_token = authorization is None and BODY_TOKEN_PATHS.fullmatch(path) is not None
         if path.startswith("/api/") and path not in OPEN_API_PATHS and not body_token:
             who = await self._principal(authorization)
@@ -102,6 +119,32 @@ class RequestGate:
                 await refuse(send, 401, detail, [(b"www-authenticate", b"Bearer")])
                 return
             scope[PRINCIPAL_SCOPE_KEY] = who
+        if scope.get("method") not in ("POST", "PUT", "PATCH", "DELETE"):
+            await self.app(scope, self._counted(receive), send)
+            return
+        # the whole body (at most max_bytes, counted as it arrives), checked, then replayed
+        chunks: list[bytes] = []
+        total = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # the client left
+                await self.app(scope, _replay([message]), send)
+                return
+            chunks.append(message.get("body", b""))
+            total += len(chunks[-1])
+            if total > self.max_bytes:
+                await refuse(send, 413, f"request body is over the {self.max_bytes}-byte limit")
+                return
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        if (refusal := body_refusal(body, content_type)) is not None:
+            await refuse(send, *refusal)
+            return
+        await self.app(scope, _replay([{"type": "http.request", "body": body,
+                                        "more_body": False}], receive), send)
+
+    def _counted(self, receive: Receive) -> Receive:
         total = 0
 
         async def counted() -> Message:
@@ -114,7 +157,7 @@ class RequestGate:
                                              "limit")
             return message
 
-        await self.app(scope, counted, send)
+        return counted
 
     async def _principal(self, authorization: bytes | None) -> Caller | None:
         if authorization is None:
@@ -132,3 +175,28 @@ class RequestGate:
                     self._known.clear()
                 self._known[key] = who
         return who
+
+
+def _replay(messages: list[Message], then: Receive | None = None) -> Receive:
+    """A ``receive`` that gives ``messages`` first, then what ``then`` gives (a disconnect)."""
+    pending = list(messages)
+
+    async def receive() -> Message:
+        if pending:
+            return pending.pop(0)
+        if then is None:
+            return {"type": "http.disconnect"}
+        return await then()
+
+    return receive
+
+
+def _headers_only(send: Send) -> Send:
+    """``send`` for a HEAD answered as GET: the status and headers, no body bytes."""
+
+    async def headers_only(message: Message) -> None:
+        if message["type"] == "http.response.body":
+            message = {**message, "body": b""}
+        await send(message)
+
+    return headers_only
