@@ -151,4 +151,6 @@ def allowed_methods(app: FastAPI, scope) -> set[str]:
                 # a mount here is the static files, which take GET and HEAD only
                 allowed |= {"GET", "HEAD"} if isinstance(route, Mount) else {method}
                 break
+    if "GET" in allowed and not scope.get("path", "").endswith("/events"):
+        allowed.add("HEAD")  # the request gate answers HEAD as GET (not on event streams)
     return allowed

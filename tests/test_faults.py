@@ -211,3 +211,50 @@ def test_the_workers_listener_comes_back_after_its_backend_is_terminated(postgre
             assert heard[-1] - sent < 0.5
             woke.set()
     runner.join(timeout=20)
+
+
+@pytest.mark.parametrize("backend", ["postgresql"])
+def test_an_event_committed_after_a_later_one_still_reaches_an_open_stream(
+        live_server, admin_token, backend):
+    """Transaction A stores an event, B stores one and commits, then A commits: PostgreSQL
+    gave A's event the lower id, and a stream that had read B's skipped it for ever."""
+    from client.api import AtigClient
+    from server.db.session import Database
+    from server.jobs import events
+
+    admin = AtigClient(live_server.url, admin_token)
+    m = admin.generate_map(8, 8, 1)
+    job = admin.create_job(m["id"])
+    wait_for = time.monotonic() + 60
+    while admin.job(job["id"])["status"] != "waiting":
+        assert time.monotonic() < wait_for
+        time.sleep(0.1)
+    got: list[tuple[int, str, dict]] = []
+
+    def follow() -> None:
+        for ev_id, kind, data in admin.events(job["id"]):
+            got.append((ev_id, kind, json.loads(data)))
+
+    streaming = threading.Thread(target=follow, daemon=True)
+    streaming.start()
+    time.sleep(1.0)  # the stream has sent what there was and waits
+    db = Database(live_server.app.state.db.url)
+    try:
+        with db.session() as a:
+            events.emit(a, job["id"], events.Progress(99, 1, 0.25))
+            a.flush()
+            with db.session() as b:
+                events.emit(b, job["id"], events.Progress(99, 2, 0.5))
+                b.commit()  # (it would wait here for A's lock if A held it: it doesn't)
+            time.sleep(1.5)  # the stream's poller reads B's event meanwhile
+    finally:
+        db.engine.dispose()
+    deadline = time.monotonic() + 10
+    while len([g for g in got if g[1] == "progress"]) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    admin.cancel(job["id"])
+    streaming.join(timeout=20)
+    steps = [d["step"] for _, kind, d in got if kind == "progress"]
+    assert sorted(steps) == [1, 2], got
+    ids = [i for i, _, _ in got]
+    assert ids == sorted(ids)  # in id order, as streams promise

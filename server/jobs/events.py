@@ -6,7 +6,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar
 
-from ..db.models import JobEvent
+from sqlalchemy import event as sa_event
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from ..db.models import Job, JobEvent
 from ..learning.effort import Effort
 from ..vocabulary import Doing, EventKind, JobStatus, Phase, QueryKind
 
@@ -128,6 +132,33 @@ def row(job_id: str, event: Event) -> dict[str, Any]:
     return {"job_id": job_id, "kind": event.name.value, "data": event.data()}
 
 
+#: ``Session.info`` key of the events a transaction will store as it commits
+_PENDING = "atig_events"
+
+
 def emit(s, job_id: str, event: Event) -> None:
-    """Store ``event`` in the session's transaction (it streams once that commits)."""
-    s.add(JobEvent(**row(job_id, event)))
+    """Store ``event`` in the session's transaction (it streams once that commits).
+
+    It is inserted as the transaction commits, after its job's row is locked: the events of
+    one job then take their ids in the order they commit. Streams read "the job's events
+    after the last id sent", and PostgreSQL hands out ids as rows are inserted, not as they
+    commit: an event inserted early in a long transaction and committed after another
+    transaction's later one would never reach an open or resumed stream. (The job's row is
+    the last lock a transaction takes, as in every writer: queries first, then the job.
+    An answer's event, a Core insert, comes after its UPDATE of the job.)"""
+    s.info.setdefault(_PENDING, []).append((job_id, event))
+
+
+@sa_event.listens_for(Session, "before_commit")
+def _store_pending(s: Session) -> None:
+    pending = s.info.pop(_PENDING, None)
+    if not pending:
+        return
+    for job_id in sorted({job_id for job_id, _ in pending}):
+        s.execute(select(Job.id).where(Job.id == job_id).with_for_update())
+    s.add_all([JobEvent(**row(job_id, e)) for job_id, e in pending])
+
+
+@sa_event.listens_for(Session, "after_rollback")
+def _drop_pending(s: Session) -> None:
+    s.info.pop(_PENDING, None)
