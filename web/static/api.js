@@ -130,8 +130,9 @@ export class Api {
 
   /**
    * Read a job's event stream; calls onEvent({id, event, data}) for each event. Reconnects with
-   * Last-Event-ID after a dropped connection; resolves when the server ends the stream (the job
-   * finished) or the signal aborts.
+   * Last-Event-ID after a dropped connection; a 429 (the token holds its quota of streams: other
+   * tabs) or a 503 is tried again too, with a longer, jittered backoff (state "busy") until a
+   * slot frees; resolves when the server ends the stream (the job finished) or the signal aborts.
    */
   async events(jobId, onEvent, { after = 0, signal, onState } = {}) {
     let last = after;
@@ -144,7 +145,9 @@ export class Api {
         if (!r.ok) {
           let detail = null;
           try { detail = (await r.json()).detail; } catch { /* not JSON */ }
-          throw new ApiError(r.status, detail);
+          const refused = new ApiError(r.status, detail);
+          refused.retryAfter = Number(r.headers.get("Retry-After")) || 0;
+          throw refused;
         }
         onState?.("live");
         delay = 500;
@@ -185,13 +188,16 @@ export class Api {
         return last; // the server closes the stream once the job has finished
       } catch (err) {
         if (signal?.aborted) return last;
-        if (err instanceof ApiError && err.status >= 400 && err.status < 500) {
+        const busy = err instanceof ApiError && (err.status === 429 || err.status === 503);
+        if (!busy && err instanceof ApiError && err.status >= 400 && err.status < 500) {
           onState?.("error", err);
           throw err;
         }
-        onState?.("reconnecting", err);
-        await new Promise((res) => setTimeout(res, delay));
-        delay = Math.min(delay * 2, 8000);
+        onState?.(busy ? "busy" : "reconnecting", err);
+        const pause = busy ? Math.max(delay, 2000, 1000 * err.retryAfter) * (0.75 + Math.random() / 2)
+          : delay;
+        await new Promise((res) => setTimeout(res, pause));
+        delay = Math.min(delay * 2, busy ? 30000 : 8000);
       }
     }
     return last;

@@ -99,7 +99,7 @@ let refitTimer = 0;
 function streamState(state) {
   const s = $("stream-state");
   s.className = `stream ${state}`;
-  s.textContent = { live: "● live", ended: "stream ended (job finished)", reconnecting: "reconnecting…", error: "stream error" }[state] || state;
+  s.textContent = { live: "● live", ended: "stream ended (job finished)", reconnecting: "reconnecting…", busy: "waiting for a free stream (other tabs hold them)…", error: "stream error" }[state] || state;
 }
 
 async function stream() {
