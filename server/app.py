@@ -75,7 +75,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.events = EventHub(db, settings.event_poll_seconds)
     # framing, size (the bytes that arrive, counted) and the token, before a body is read
     app.add_middleware(RequestGate, max_bytes=settings.max_body_bytes,
-                       authenticate=lambda token: authenticate(db, token))
+                       authenticate=lambda token: authenticate(db, token),
+                       cache_seconds=settings.token_cache_seconds)
     app.add_middleware(SecurityHeaders)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,

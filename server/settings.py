@@ -70,6 +70,9 @@ class Settings(BaseSettings):
     #: open client connections; one more evicts the longest idle (unset: the open-file limit
     #: less a reserve)
     max_connections: int | None = Field(None, ge=1)
+    #: how long a web process trusts a token it looked up: an admin token rotated elsewhere
+    #: stops working here within this time
+    token_cache_seconds: float = Field(5.0, ge=0)
     #: event streams one token may hold open at once (more get 429)
     max_streams_per_token: int = Field(8, ge=1)
     #: how often the one shared poller looks for new job events

@@ -15,9 +15,9 @@
 * Authentication: an ``/api`` call (other than ``/api/health``) without a known bearer token
   gets 401 before a byte of its body is read; the principal found is handed to the
   :func:`~server.api.auth.principal` dependency, so the token is looked up once. Tokens
-  once found are remembered by digest (a token never changes what it stands for while the
-  process runs: the admin token is set at start, a job's at its creation), so a known
-  token costs no database query.
+  once found are remembered by digest for ``cache_seconds`` (``ATIG_TOKEN_CACHE_SECONDS``),
+  so a known token mostly costs no database query, and an admin token rotated by another
+  process (restarted with a new ``ATIG_ADMIN_TOKEN``) stops working here within that time.
 
 Every refusal is JSON ``{"detail": ...}``; the server then closes the connection (the
 unread body is never drained).
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import re
+import time
 from collections.abc import Callable
 
 from fastapi import HTTPException
@@ -65,11 +66,14 @@ class RequestGate:
     """
 
     def __init__(self, app: ASGIApp, max_bytes: int,
-                 authenticate: Callable[[str], Caller | None]) -> None:
+                 authenticate: Callable[[str], Caller | None],
+                 cache_seconds: float = 5.0) -> None:
         self.app = app
         self.max_bytes = max_bytes
         self.authenticate = authenticate
-        self._known: dict[str, Caller] = {}
+        self.cache_seconds = cache_seconds
+        #: token digest -> (its caller, when it was looked up)
+        self._known: dict[str, tuple[Caller, float]] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -167,13 +171,17 @@ class RequestGate:
         if scheme.lower() != "bearer" or not token or len(token) > 512:
             return None
         key = digest(token)
-        who = self._known.get(key)
+        now = time.monotonic()
+        known = self._known.get(key)
+        if known is not None and now - known[1] < self.cache_seconds:
+            return known[0]
+        who = await run_in_threadpool(self.authenticate, token)
         if who is None:
-            who = await run_in_threadpool(self.authenticate, token)
-            if who is not None:
-                if len(self._known) >= KNOWN_TOKENS:
-                    self._known.clear()
-                self._known[key] = who
+            self._known.pop(key, None)
+        else:
+            if len(self._known) >= KNOWN_TOKENS:
+                self._known.clear()
+            self._known[key] = (who, now)
         return who
 
 
