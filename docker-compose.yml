@@ -1,5 +1,6 @@
 # A team installation: PostgreSQL, the ATIG-DIRL web server (it serves and enqueues job steps,
-# ATIG_EXECUTOR=procrastinate) and two workers that run the job steps (`atig worker`).
+# ATIG_EXECUTOR=procrastinate) behind nginx on port 8000, and two workers that run the job
+# steps (`atig worker`).
 # Set ATIG_ADMIN_TOKEN (and POSTGRES_PASSWORD) in the environment or an .env file, then
 #   docker compose up -d --build                  # more workers: --scale worker=4
 name: atig
@@ -37,8 +38,8 @@ services:
       <<: *atig-database
       ATIG_EXECUTOR: procrastinate
       ATIG_ADMIN_TOKEN: ${ATIG_ADMIN_TOKEN:?set ATIG_ADMIN_TOKEN}
-    ports:
-      - "8000:8000"
+    expose:
+      - "8000"
     volumes:
       - atig-data:/data
     healthcheck:
@@ -47,6 +48,24 @@ services:
       timeout: 5s
       retries: 12
       start_period: 30s
+    restart: unless-stopped
+
+  # the only published port: nginx in front of the server (deploy/nginx.conf), bounding idle
+  # and slow connections at the edge, per client address
+  proxy:
+    image: nginx:1.27
+    ports:
+      - "8000:8000"
+    volumes:
+      - ./deploy/nginx.conf:/etc/nginx/nginx.conf:ro
+    depends_on:
+      server:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:8000/api/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 12
     restart: unless-stopped
 
   worker:
