@@ -18,6 +18,7 @@ from starlette.routing import Match, Mount
 from .api import jobs, maps, queries
 from .api.auth import authenticate, ensure_admin_token
 from .api.limits import RequestGate
+from .api.quotas import Quota
 from .api.security import SecurityHeaders
 from .api.streams import EventHub
 from .connections import GuardedH11Protocol
@@ -73,6 +74,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = db
     app.state.executor = IdleExecutor(db)  # until the lifespan starts the configured one
     app.state.events = EventHub(db, settings.event_poll_seconds)
+    app.state.long_polls = Quota()
     # framing, size (the bytes that arrive, counted) and the token, before a body is read
     app.add_middleware(RequestGate, max_bytes=settings.max_body_bytes,
                        authenticate=lambda token: authenticate(db, token),

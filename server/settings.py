@@ -73,6 +73,8 @@ class Settings(BaseSettings):
     #: how long a web process trusts a token it looked up: an admin token rotated elsewhere
     #: stops working here within this time
     token_cache_seconds: float = Field(5.0, ge=0)
+    #: long polls (a lease with ``wait``) one token may hold at once (more get 429)
+    max_long_polls_per_token: int = Field(64, ge=1)
     #: event streams one token may hold open at once (more get 429)
     max_streams_per_token: int = Field(8, ge=1)
     #: how often the one shared poller looks for new job events

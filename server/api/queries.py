@@ -3,6 +3,7 @@ The rules are in ``server.jobs.queries``; these routes parse, call it and shape 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import urllib.parse
 
@@ -29,8 +30,11 @@ async def lease(job_id: IdPath, request: Request, who: JobCallerDep, db: DbDep,
                 demonstrator: str | None = Query(None, min_length=1, max_length=100,
                                                  description="who leases; one open lease each"),
                 ) -> LeaseOut | Response:
-    got = await queries.lease(db, job_id, queries.holder_of(who, demonstrator), settings, wait,
-                              executor.wakeups, request.is_disconnected)
+    polls = request.app.state.long_polls
+    with (polls.hold(who.name, settings.max_long_polls_per_token, "long polls") if wait > 0
+          else contextlib.nullcontext()):
+        got = await queries.lease(db, job_id, queries.holder_of(who, demonstrator), settings,
+                                  wait, executor.wakeups, request.is_disconnected)
     if got is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     return LeaseOut.model_validate(got, from_attributes=True)
