@@ -39,5 +39,9 @@ class Conflict(DomainError):
     """Refused by the current state: the job ended, the query was answered or leased."""
 
 
+class Busy(DomainError):
+    """Too much of this is already waiting (evaluations of one job): try again later."""
+
+
 class Invalid(DomainError):
     """Well-formed but against the rules (a demonstration that does not replay, say)."""

@@ -75,6 +75,8 @@ class Settings(BaseSettings):
     token_cache_seconds: float = Field(5.0, ge=0)
     #: long polls (a lease with ``wait``) one token may hold at once (more get 429)
     max_long_polls_per_token: int = Field(64, ge=1)
+    #: evaluations of one job that may wait at once (one more gets 429)
+    max_pending_evaluations: int = Field(4, ge=1)
     #: event streams one token may hold open at once (more get 429)
     max_streams_per_token: int = Field(8, ge=1)
     #: how often the one shared poller looks for new job events

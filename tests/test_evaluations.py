@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 from service_helpers import ServeProcess, run_oracles, start_job, wait_finished
-from sqlalchemy import create_engine, text
+from sqlalchemy import create_engine, text, update
 
 from client.api import AtigClient
 from server.db.models import EvaluationRow
@@ -263,3 +263,27 @@ def test_without_a_runner_the_web_process_runs_it_itself(trained, tmp_path):
     finally:
         bare.stop()
         t.srv.start()
+
+
+def test_evaluations_waiting_at_once_are_capped_per_job(trained):
+    """ATIG_MAX_PENDING_EVALUATIONS (4) of a job pending: one more is refused 429 at once, not
+    queued behind them; once they are done, it is taken again."""
+    t = trained
+    db = Database(t.srv.db_url)
+    try:
+        with db.session() as s:
+            waiting = [EvaluationRow(job_id=t.job["id"], status="pending", request={
+                "maps": [t.job["map_id"]], "generate": None, "count": 0, "rollouts": 20})
+                for _ in range(4)]
+            s.add_all(waiting)
+            s.flush()
+            ids = [w.id for w in waiting]
+        r = post(t, {"maps": [t.job["map_id"]], "rollouts": 20}, wait=0)
+        assert r.status_code == 429 and "still pending" in r.json()["detail"], r.text
+        with db.session() as s:
+            s.execute(update(EvaluationRow).where(EvaluationRow.id.in_(ids))
+                      .values(status="failed", error="cleared by the test"))
+        r = post(t, {"maps": [t.job["map_id"]], "rollouts": 20}, wait=0)
+        assert r.status_code in (200, 202), r.text
+    finally:
+        db.engine.dispose()

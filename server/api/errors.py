@@ -8,7 +8,7 @@ import uuid
 from fastapi import FastAPI, Request, status
 from fastapi.responses import JSONResponse
 
-from ..errors import Conflict, DomainError, Forbidden, Invalid, NotFound
+from ..errors import Busy, Conflict, DomainError, Forbidden, Invalid, NotFound
 from ..jobs.transient import is_transient
 
 log = logging.getLogger("atig")
@@ -21,6 +21,7 @@ STATUS: dict[type[DomainError], int] = {
     Forbidden: status.HTTP_403_FORBIDDEN,
     Conflict: status.HTTP_409_CONFLICT,
     Invalid: status.HTTP_422_UNPROCESSABLE_CONTENT,
+    Busy: status.HTTP_429_TOO_MANY_REQUESTS,
 }
 
 

@@ -57,18 +57,24 @@ def body_refusal(body: bytes, content_type: bytes | None) -> tuple[int, str] | N
 
 
 def _walk(data: Any) -> tuple[int, str] | None:
-    stack: list[tuple[Any, int]] = [(data, 1)]
+    """The first string (value or key) that can't be stored, named by where it is
+    (``maps.0``), or a nesting past :data:`MAX_JSON_DEPTH`."""
+    stack: list[tuple[Any, tuple[str, ...]]] = [(data, ())]
     while stack:
-        value, depth = stack.pop()
+        value, where = stack.pop()
         if isinstance(value, str):
             if unstorable(value):
-                return 422, f"the body: {NUL_DETAIL}"
+                return 422, f"the body's {_named(where)}: {NUL_DETAIL}"
         elif isinstance(value, dict | list):
-            if depth > MAX_JSON_DEPTH:
+            if len(where) >= MAX_JSON_DEPTH:
                 return 400, f"the JSON body nests deeper than {MAX_JSON_DEPTH} levels"
-            if isinstance(value, dict):
-                if any(unstorable(k) for k in value):
-                    return 422, f"the body: {NUL_DETAIL}"
-                value = value.values()
-            stack.extend((v, depth + 1) for v in value)
+            items = value.items() if isinstance(value, dict) else enumerate(value)
+            for k, v in items:
+                if isinstance(k, str) and unstorable(k):
+                    return 422, f"a key in the body's {_named(where)}: {NUL_DETAIL}"
+                stack.append((v, (*where, str(k))))
     return None
+
+
+def _named(where: tuple[str, ...]) -> str:
+    return ".".join(where) if where else "top level"

@@ -196,14 +196,15 @@ def evaluation_path(job_id: str, evaluation_id: str) -> str:
                          "`pending` and a `Location` to poll "
                          "(`GET /api/jobs/{job_id}/evaluations/{evaluation_id}`).")
 async def evaluate(job_id: IdPath, body: EvaluationIn, request: Request, response: Response,
-                   who: AdminDep, db: DbDep, executor: ExecutorDep,
+                   who: AdminDep, db: DbDep, executor: ExecutorDep, settings: SettingsDep,
                    wait: float = Query(60.0, ge=0.0, le=300.0,
                                        description="seconds to wait for the result"),
                    ) -> EvaluationOut:
     g = body.generate
     generated = None if g is None else Generated(g.height, g.width, g.seed, body.count)
     evaluation_id = await run_in_threadpool(evaluations.request_evaluation, db, job_id,
-                                            body.maps, generated, body.rollouts)
+                                            body.maps, generated, body.rollouts,
+                                            settings.max_pending_evaluations)
     try:
         await run_in_threadpool(executor.submit_evaluation, evaluation_id)
     except Exception:  # stored pending: a worker's sweep enqueues it after all

@@ -18,12 +18,12 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from sqlalchemy import select, update
+from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from ..db.models import EvaluationRow, HypothesisRow, Job, MapRow, utcnow
 from ..db.session import Database
-from ..errors import Conflict, DomainError, Invalid, NotFound
+from ..errors import Busy, Conflict, DomainError, Invalid, NotFound
 from ..learning.atig import memory_for
 from ..learning.dfa import DFA
 from ..learning.evaluate import success_on, task_judge
@@ -52,14 +52,19 @@ class Generated:
 
 # -- the web tier's side ---------------------------------------------------------------------
 def request_evaluation(db: Database, job_id: str, maps: Sequence[str], generated: Generated | None,
-                       rollouts: int) -> str:
+                       rollouts: int, max_pending: int | None = None) -> str:
     """Store a pending evaluation of the job's final policy on ``maps`` (ids) and the
     ``generated`` ones; returns its id. NotFound for an unknown job or map, Conflict while the
-    job has no trained model or no DFA to judge by."""
+    job has no trained model or no DFA to judge by, Busy while ``max_pending`` of the job's
+    evaluations wait already (each is seconds of CPU on whatever runs job work)."""
     if not maps and (generated is None or generated.count < 1):
         raise Invalid("nothing to evaluate on: give map ids or a count of generated maps")
     with db.session() as s:
         job = get_job(s, job_id)
+        if max_pending is not None and s.scalar(select(func.count()).where(
+                EvaluationRow.job_id == job.id, EvaluationRow.status == "pending")) >= max_pending:
+            raise Busy(f"{max_pending} evaluations of this job are still pending: ask again "
+                       "once one is done")
         _, dfa = final_model(s, job)
         _judge_dfa(s, job, dfa)
         known = set(s.scalars(select(MapRow.id).where(MapRow.id.in_(list(maps)))))
