@@ -258,3 +258,78 @@ def test_an_event_committed_after_a_later_one_still_reaches_an_open_stream(
     assert sorted(steps) == [1, 2], got
     ids = [i for i, _, _ in got]
     assert ids == sorted(ids)  # in id order, as streams promise
+
+
+def _restartable_cluster() -> list[str] | None:
+    """``[version, name]`` of the throwaway cluster the PG* variables name (pg_virtualenv's,
+    which pg_ctlcluster can restart), or None."""
+    import os
+    import shutil
+    import subprocess
+
+    if shutil.which("pg_lsclusters") is None or shutil.which("pg_ctlcluster") is None:
+        return None
+    port = os.environ.get("PGPORT", "5432")
+    out = subprocess.run(["pg_lsclusters", "-h"], capture_output=True, text=True).stdout
+    found = [line.split()[:2] for line in out.splitlines()
+             if len(line.split()) > 3 and line.split()[2] == port and line.split()[3] == "online"]
+    return found[0] if len(found) == 1 and found[0][1] == "regress" else None
+
+
+def test_after_a_postgresql_restart_an_idle_worker_takes_new_steps_at_once(
+        postgres_url, tmp_path):
+    """The cluster restarts under a running worker: the worker stays up, its listener comes
+    back, and a step queued then is taken within a fraction of a second (it waited for the
+    5 s poll once the listener was gone)."""
+    import statistics
+    import subprocess
+
+    from server.db.session import Database
+    from server.jobs import queue
+
+    cluster = _restartable_cluster()
+    if cluster is None:
+        pytest.skip("needs a throwaway cluster pg_ctlcluster may restart (pg_virtualenv's)")
+    db = Database(postgres_url)
+    db.migrate()
+    queue.ensure_queue_schema(db)
+    db.engine.dispose()
+    worker = WorkerProcess(postgres_url, "w", tmp_path / "w.log").start()
+    listening = ("SELECT COUNT(*) FROM pg_stat_activity WHERE datname = current_database() "
+                 f"AND application_name = '{queue.LISTENER_NAME}'")
+
+    def wait_listening(timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                if _scalar(postgres_url, listening):
+                    return
+            except Exception:  # the cluster is still starting
+                pass
+            assert time.monotonic() < deadline, "the worker's listener never came back"
+            time.sleep(0.1)
+
+    def gap(n: int) -> float:
+        """Seconds from a step queued to the worker having run it (its row is deleted)."""
+        app = queue.make_queue(postgres_url, sync=True)
+        with app.open():
+            t0 = time.monotonic()
+            queue.defer(app, queue.TASK, f"nosuchjob{n}", job_id=f"nosuchjob{n}")
+        while _scalar(postgres_url, "SELECT COUNT(*) FROM procrastinate_jobs WHERE lock = :l",
+                      l=f"nosuchjob{n}"):
+            assert time.monotonic() - t0 < 30
+            time.sleep(0.02)
+        return time.monotonic() - t0
+
+    try:
+        wait_listening(60)
+        before = [gap(i) for i in range(3)]
+        subprocess.run(["pg_ctlcluster", *cluster, "restart"], check=True, timeout=120)
+        wait_listening(30)
+        time.sleep(0.5)
+        after = [gap(10 + i) for i in range(5)]
+        alive = worker.proc.poll() is None
+    finally:
+        worker.stop()
+    assert alive, (tmp_path / "w.log").read_text()[-3000:]
+    assert statistics.median(after) < 0.5, (before, after)
