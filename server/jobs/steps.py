@@ -104,12 +104,11 @@ class JobSteps:
         own failures (they fail the job, with a reason its demonstrators may read). The
         database's own errors (:mod:`.transient`) never fail it: the step runs again, after
         a pause, up to :data:`~.transient.BACKOFF`'s length, then returns ``DEFERRED``."""
-        cancel = self.cancel_flag(job_id)
         for pause in (*BACKOFF, None):
             outcome = self._advance_or_end(job_id)
             if outcome is not Outcome.DEFERRED:
                 break
-            if pause is None or cancel.wait(pause):
+            if pause is None or self.cancel_flag(job_id).wait(pause):  # (a cancel: at once)
                 break
         if outcome is Outcome.ENDED:  # its long polls learn at once that it asks nothing more
             self.on_queries_changed(job_id, None)
