@@ -271,9 +271,9 @@ def _restartable_cluster() -> list[str] | None:
         return None
     port = os.environ.get("PGPORT", "5432")
     out = subprocess.run(["pg_lsclusters", "-h"], capture_output=True, text=True).stdout
-    found = [line.split()[:2] for line in out.splitlines()
-             if len(line.split()) > 3 and line.split()[2] == port and line.split()[3] == "online"]
-    return found[0] if len(found) == 1 and found[0][1] == "regress" else None
+    rows = [line.split() for line in out.splitlines() if len(line.split()) > 3]
+    found = [r[:2] for r in rows if r[1] == "regress" and (r[2] == port or len(rows) == 1)]
+    return found[0] if len(found) == 1 else None
 
 
 def test_after_a_postgresql_restart_an_idle_worker_takes_new_steps_at_once(
