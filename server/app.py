@@ -17,8 +17,10 @@ from starlette.routing import Match, Mount
 from .api import jobs, maps, metrics, queries, webhooks
 from .api.auth import authenticate, ensure_admin_token
 from .api.limits import RequestGate
+from .api.quotas import Quota
 from .api.security import SecurityHeaders
 from .api.streams import EventHub
+from .connections import GuardedH11Protocol
 from .db.session import Database
 from .jobs.budget import StepBudget
 from .jobs.dispatcher import QueueDispatcher
@@ -31,15 +33,17 @@ from .vocabulary import es_module
 
 log = logging.getLogger("atig")
 WEB = Path(__file__).resolve().parents[1] / "web"
-#: the HTTP protocol uvicorn serves the app with, by name: left to choose, it takes httptools
+#: the HTTP protocol uvicorn serves the app with: h11 (left to choose, uvicorn takes httptools
 #: wherever that is installed, and httptools answers a malformed request itself, in plain
-#: text, where the API promises JSON (the request gate's 400s and 413s)
-HTTP_PROTOCOL = "h11"
+#: text, where the API promises JSON), guarded by a request-head timeout and a connection
+#: cap (:mod:`server.connections`)
+HTTP_PROTOCOL = GuardedH11Protocol
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     db = Database(settings.resolved_database_url())
+    GuardedH11Protocol.configure(settings.header_timeout_seconds, settings.max_connections)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -78,9 +82,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.executor = IdleExecutor(db)  # until the lifespan starts the configured one
     app.state.events = EventHub(db, settings.event_poll_seconds)
     app.state.webhook_deliveries = delivery_counts  # for GET /metrics
+    app.state.long_polls = Quota()
     # framing, size (the bytes that arrive, counted) and the token, before a body is read
     app.add_middleware(RequestGate, max_bytes=settings.max_body_bytes,
-                       authenticate=lambda token: authenticate(db, token))
+                       authenticate=lambda token: authenticate(db, token),
+                       cache_seconds=settings.token_cache_seconds)
     app.add_middleware(SecurityHeaders)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
@@ -158,4 +164,6 @@ def allowed_methods(app: FastAPI, scope) -> set[str]:
                 # a mount here is the static files, which take GET and HEAD only
                 allowed |= {"GET", "HEAD"} if isinstance(route, Mount) else {method}
                 break
+    if "GET" in allowed and not scope.get("path", "").endswith("/events"):
+        allowed.add("HEAD")  # the request gate answers HEAD as GET (not on event streams)
     return allowed
