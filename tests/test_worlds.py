@@ -289,17 +289,20 @@ DEFINITIONS = {"server/learning/worlds.py", "testkit/paper.py"}
 PAPER_COPIES = [
     r"\b_REGION_OBJECTS\b", r"\bREGION_OBJECT\s*[:=]", r"le=5\b", r"object ids 0\.\.5",
     r"N_SYMBOLS\s*=\s*4", r"N_ACTIONS\s*=\s*4", r"N_OBJECTS\s*=\s*6",
-    r"\(\s*\"building\",\s*\"grass\"", r"\"R0 building\"", r"action4",
+    r"[(\[]\s*\"building\",\s*\"grass\"", r"\"R0 building\"", r"action4",
+    # the browser's copies: region keys and colours, per-region counts, a fixed set of moves
+    r"key:\s*\"R0\"", r"#7c5cd6|#13875f|#d9780b|#2f6db5", r"counts\[3\]",
+    r"\[\s*0,\s*0,\s*0,\s*0\s*\]", r"\bOBJECT_(FILL|MARK)\b", r"a\s*<\s*4;",
 ]
 
 
 def test_no_copy_of_the_paper_world_outside_its_definition():
     """The paper's objects, region types and moves are defined once, in worlds.py."""
-    files = subprocess.run(["git", "ls-files", "server", "client", "benchmarks", "testkit"],
+    files = subprocess.run(["git", "ls-files", "server", "client", "benchmarks", "testkit", "web"],
                            cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
     found = []
     for f in files:
-        if f in DEFINITIONS or not f.endswith((".py", ".js")):
+        if f in DEFINITIONS or not f.endswith((".py", ".js", ".html", ".css")):
             continue
         text = (ROOT / f).read_text()
         found += [f"{f}: {p}" for p in PAPER_COPIES if re.search(p, text)]

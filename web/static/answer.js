@@ -5,7 +5,8 @@ import {
   Api, ApiError, adminToken, demonstratorName, describeDetail, el, fitDrawing, safeSvg, tokenFromFragment,
 } from "./api.js";
 import {
-  MapView, centralFreeCell, legend, planRoute, progress, regionChip, regionName, replay, step,
+  MapView, blocked, centralFreeCell, legend, movesOf, planRoute, progress, regionChip, regionName, replay, step,
+  useWorld, wordWords,
 } from "./map.js";
 import { effortWords, purposeWords, verdict } from "./status.js";
 import { FINISHED, JobStatus, KINDS, QueryKind, Reason } from "./vocabulary.js";
@@ -17,7 +18,16 @@ const jobPath = `/api/jobs/${encodeURIComponent(jobId)}`;
 const KEYMOVES = {
   ArrowUp: "up", ArrowDown: "down", ArrowLeft: "left", ArrowRight: "right",
   w: "up", s: "down", a: "left", d: "right", W: "up", S: "down", A: "left", D: "right",
+  // the diagonals of an 8-move world
+  q: "up-left", e: "up-right", z: "down-left", c: "down-right",
+  Q: "up-left", E: "up-right", Z: "down-left", C: "down-right",
 };
+/** The numeric keypad by position, whether Num Lock is on or off. */
+const PADMOVES = {
+  Numpad8: "up", Numpad2: "down", Numpad4: "left", Numpad6: "right",
+  Numpad7: "up-left", Numpad9: "up-right", Numpad1: "down-left", Numpad3: "down-right",
+};
+let moves = [];          // the map's world's moves
 /** Input is ignored this long after a new question appears (a double tap can't answer it). */
 const GUARD_MS = 400;
 const coarse = window.matchMedia("(pointer: coarse)");
@@ -74,7 +84,6 @@ function setStatus(msg, pending = false) {
 
 // -- start ---------------------------------------------------------------------------------------
 async function main() {
-  $("legend-slot").append(legend());
   const fromLink = tokenFromFragment();
   if (fromLink) sessionStorage.setItem(tokenKey, fromLink);
   const t = fromLink || sessionStorage.getItem(tokenKey) || adminToken.get();
@@ -113,15 +122,33 @@ async function begin(t) {
     return;
   }
   showJob(job);
+  moves = useWorld(map.world).moves;
+  $("legend-slot").append(legend());
+  showMoves();
   // the map, its controls and the answer bar fit on one screen
   view = new MapView($("map"), map, {
     maxCell: 44, fitHeight: () => window.innerHeight - Math.max($("answer-card").offsetHeight, 80) - 250,
   });
   $("map").setAttribute("aria-label", `Grid map, ${map.height} rows by ${map.width} columns. ` +
-    "Use the arrow keys or W A S D to move the agent; click or tap a cell to start there.");
+    `Use the arrow keys or W A S D${moves.length === 8 ? " (Q E Z C for the diagonals)" : ""} to move the agent; ` +
+    "click or tap a cell to start there.");
   wire();
   keepBarClear();
   nextQuery();
+}
+
+/** The pad, the keys help and the hints show the world's moves: the diagonals only in an 8-move world. */
+function showMoves() {
+  const diagonal = moves.length === 8;
+  const pad = $("pad").querySelector(".dpad");
+  pad.classList.toggle("diagonal", diagonal);
+  for (const n of document.querySelectorAll(".if-diagonal")) n.hidden = !diagonal;
+  if (!diagonal) return;
+  const arrows = { "up-left": "◤", "up-right": "◥", "down-left": "◣", "down-right": "◢" };
+  for (const [mv, arrow] of Object.entries(arrows)) {
+    pad.append(el("button", { class: `btn pad-btn pad-${mv}`, type: "button", "data-move": mv,
+      "aria-label": `Move ${mv.replace("-", " and ")}`, text: arrow }));
+  }
 }
 
 function showJob(j) {
@@ -328,7 +355,7 @@ function present(q) {
   $("btn-no").classList.toggle("placeholder", !kind || !kind.no);
   $("btn-no").setAttribute("aria-hidden", String(!kind || !kind.no));
   log(q.kind === QueryKind.DEMONSTRATE ? "New question: show the task done."
-    : q.word ? `New question: ${q.word.length ? q.word.map(regionName).join(" → ") : "no subgoals"}.`
+    : q.word ? `New question: ${q.word.length ? wordWords(q.word) : "no subgoals"}.`
       : `New question (${q.kind}).`, "q");
   // visibly new, and deaf to input for a moment: a second tap meant for the last one is lost
   armedAt = performance.now() + GUARD_MS;
@@ -453,6 +480,12 @@ function current() {
 
 function startAt(cell) {
   if (!query || busy) return;
+  if (blocked(map, cell)) {
+    cursor = cell;
+    setStatus(`Row ${cell[0]}, column ${cell[1]} is a wall: the agent can't start there. Pick another cell.`);
+    render();
+    return;
+  }
   recordOpen = true;
   rec = { start: cell, actions: [] };
   cursor = cell;
@@ -465,10 +498,10 @@ function startAt(cell) {
 }
 
 function move(action) {
-  if (!query || busy) return;
+  if (!query || busy || !movesOf(map).includes(action)) return;
   recordOpen = true;
   if (!rec.start) {
-    cursor = step(map, cursor, action);
+    cursor = moveCursor(cursor, action);
     render();
     return;
   }
@@ -479,6 +512,9 @@ function move(action) {
   if (r.events[t] != null) announceEvent(r, t);
   render();
 }
+
+/** The start-cell mark moves over walls too (it only picks a cell; a wall is refused on start). */
+function moveCursor(cell, action) { return step(map, cell, action, { walls: false }); }
 
 function announceEvent(r, t) {
   const k = r.events[t];
@@ -587,7 +623,7 @@ function renderWord(r) {
   const wordBox = $("q-word");
   wordBox.textContent = "";
   if (query.word) {
-    const row = el("ol", { class: `word big${query.word.length > 8 ? " long" : ""}`, "aria-label": "The word, subgoal by subgoal" });
+    const row = el("ol", { class: `word big${query.word.length > 8 ? " long" : ""}`, "aria-label": `The word, subgoal by subgoal: ${wordWords(query.word)}` });
     if (!query.word.length) row.append(el("li", { class: "empty-word", text: "ε — no subgoals at all (visit no region)" }));
     query.word.forEach((k, i) => {
       let state = "pending";
@@ -598,6 +634,7 @@ function renderWord(r) {
       row.append(el("li", { class: `subgoal ${state}` }, el("span", { class: "idx", text: String(i + 1) }), chip));
     });
     wordBox.append(row);
+    if (query.word.length) wordBox.append(el("p", { class: "word-words muted small", text: `In words: ${wordWords(query.word)}.` }));
   }
   if (produced.length && (!query.word || p.state === "off")) {
     // the page knows a membership word, so it can say where a path left it; for a free
@@ -658,7 +695,8 @@ function renderRecording(r) {
     : total >= n ? `${total} of ${n} wanted: all there`
       : total ? `${total} of ${n} wanted: ${n - total} more would help` : `0 of ${n} wanted: at least one needed`;
   $("rec-hint").textContent = r
-    ? "Move with the arrow keys, W A S D, the arrows under the map, or a swipe on it. Each region you enter is marked on the map."
+    ? `Move with the arrow keys, W A S D${moves.length === 8 ? " (Q E Z C or the keypad's 7 9 1 3 for the diagonals)" : ""}, ` +
+      "the arrows under the map, or a swipe on it. Each region you enter is marked on the map. Walls stop the agent."
     : "Choose where the agent starts.";
   $("btn-start").disabled = !!r;
   $("btn-start").innerHTML = "";
@@ -795,7 +833,7 @@ function wireTouch(canvas) {
     // one step per cell's length of swipe, so a long swipe moves several cells
     const stride = Math.max(24, view.cell * 0.9);
     if (Math.max(Math.abs(dx), Math.abs(dy)) < stride) return;
-    const action = Math.abs(dx) > Math.abs(dy) ? (dx > 0 ? "right" : "left") : (dy > 0 ? "down" : "up");
+    const action = swipeMove(dx, dy);
     touch.x = ev.clientX;
     touch.y = ev.clientY;
     touch.moved = true;
@@ -809,6 +847,14 @@ function wireTouch(canvas) {
   };
   canvas.addEventListener("pointerup", end);
   canvas.addEventListener("pointercancel", end);
+}
+
+/** A swipe's move: the nearest of the world's directions (a diagonal within 22.5 degrees of one). */
+function swipeMove(dx, dy) {
+  const ax = Math.abs(dx), ay = Math.abs(dy);
+  const v = dy > 0 ? "down" : "up", h = dx > 0 ? "right" : "left";
+  if (moves.length === 8 && Math.min(ax, ay) > Math.tan(Math.PI / 8) * Math.max(ax, ay)) return `${v}-${h}`;
+  return ax > ay ? h : v;
 }
 
 /** Room under the page for the fixed answer bar, however tall it grows. */
@@ -869,12 +915,15 @@ function onKey(ev) {
   const onControl = tag === "BUTTON" || tag === "A" || tag === "SUMMARY";
   if (!query) return;
   const key = ev.key;
-  const known = KEYMOVES[key] || ((key === "Enter" || key === " ") && !onControl) ||
+  const mv = PADMOVES[ev.code] || KEYMOVES[key];
+  const movesKey = mv && moves.includes(mv);
+  if (mv && !movesKey) return; // a diagonal in a 4-move world: not a key of this page
+  const known = movesKey || ((key === "Enter" || key === " ") && !onControl) ||
     ["u", "backspace", "r", "k", "h", "y", "n"].includes(key.toLowerCase());
   if (!known) return;
   ev.preventDefault();
   if (!ready()) return;
-  if (KEYMOVES[key]) { move(KEYMOVES[key]); return; }
+  if (movesKey) { move(mv); return; }
   if (key === "Enter" || key === " ") { if (!rec.start) startAt(cursor); return; }
   switch (key.toLowerCase()) {
     case "u": case "backspace": undo(); break;

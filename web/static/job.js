@@ -4,7 +4,7 @@ import {
   Api, ApiError, adminToken, answerLinks, answerUrlFor, askTokenForm, el, fmtRatio,
   fitDrawing, safeSvg, tokenFromFragment,
 } from "./api.js";
-import { MapView, REGIONS, legend, replay, wordChips } from "./map.js";
+import { MapView, legend, replay, shownWorld, symbolOf, useWorld, wordChips } from "./map.js";
 import { aboveTarget, effortWords, phaseWords, verdict } from "./status.js";
 import { EventKind, FINISHED, QueryKind } from "./vocabulary.js";
 
@@ -75,6 +75,7 @@ async function begin(t) {
   }
   setupLink();
   map = await api.get(`/api/maps/${encodeURIComponent(job.map_id)}`);
+  useWorld(map.world);
   demoView = new MapView($("demo-map"), map, { maxCell: 28, minCell: 3 });
   $("demo-legend").append(legend());
   $("dfa-legend").append(legend());
@@ -479,17 +480,18 @@ async function showHypothesis(iteration) {
     title.textContent = `state ${name}${acc ? " (accepting: task complete)" : ""}${name === dfa.initial ? " (initial)" : ""}`;
     g.prepend(title);
   });
-  // colour the edge labels by region type
+  // colour the edge labels by region type (the drawing names them as the map's world does)
+  const regions = shownWorld().regions;
   svg.querySelectorAll("text").forEach((t) => {
     if (t.closest("g.state")) return;
     const parts = t.textContent.split(",");
-    if (!parts.every((p) => /^R\d$/.test(p))) return;
+    const syms = parts.map(symbolOf);
+    if (syms.some((k) => k < 0)) return;
     t.textContent = "";
     parts.forEach((p, i) => {
       const span = doc.createElementNS("http://www.w3.org/2000/svg", "tspan");
       span.textContent = (i ? "," : "") + p;
-      const k = Number(p.slice(1));
-      if (REGIONS[k]) span.setAttribute("fill", REGIONS[k].color);
+      span.setAttribute("fill", regions[syms[i]].color);
       span.setAttribute("font-weight", "600");
       t.append(span);
     });
@@ -520,7 +522,7 @@ async function loadDemonstrations() {
   const prev = sel.value;
   sel.textContent = "";
   demos.forEach((d, i) => {
-    sel.append(el("option", { value: String(i), text: `${i + 1}. from (${d.start[0]}, ${d.start[1]}), ${d.actions.length} steps: ${d.word.map((k) => REGIONS[k] ? REGIONS[k].key : k).join(" ") || "ε"}` }));
+    sel.append(el("option", { value: String(i), text: `${i + 1}. from (${d.start[0]}, ${d.start[1]}), ${d.actions.length} steps: ${d.word.map((k) => shownWorld().regions[k]?.name ?? k).join(" → ") || "ε"}` }));
   });
   sel.disabled = !demos.length;
   $("demo-play").disabled = !demos.length;

@@ -2,7 +2,7 @@
 import {
   Api, ApiError, adminToken, answerLinks, askTokenForm, el, fmtRatio, fmtTime, tokenFromFragment,
 } from "./api.js";
-import { MapView, legend } from "./map.js";
+import { MapView, legend, useWorld } from "./map.js";
 import { aboveTarget, phaseWords, verdict } from "./status.js";
 import { FINISHED, JobStatus } from "./vocabulary.js";
 
@@ -138,7 +138,6 @@ let formReady = false;
 function setupForm() {
   if (formReady) return;
   formReady = true;
-  $("preview-wrap").after(legend());
   for (const r of document.querySelectorAll('input[name="map-source"]')) {
     r.addEventListener("change", () => sourceChanged());
   }
@@ -201,11 +200,18 @@ function showMap(m) {
   chosen = m;
   if (preview) preview.destroy();
   preview = new MapView($("preview"), m, { maxCell: 22, minCell: 2 });
-  const counts = [0, 0, 0, 0];
+  const look = useWorld(m.world);
+  // the legend is the previewed map's world's
+  const key = legend();
+  key.id = "preview-legend";
+  if ($("preview-legend")) $("preview-legend").replaceWith(key); else $("preview-wrap").after(key);
+  const counts = look.regions.map(() => 0);
   for (const row of m.labels) for (const k of row) if (k != null) counts[k]++;
+  const walls = m.grid.flat().filter((o) => look.objects[o].blocks).length;
   $("preview").setAttribute("aria-label", `Preview of map ${m.id}, ${m.height} by ${m.width}`);
   $("preview-info").textContent = `Map ${m.id}: ${m.height}×${m.width}${m.seed != null ? `, seed ${m.seed}` : ""}; ` +
-    `region centres R0 ${counts[0]}, R1 ${counts[1]}, R2 ${counts[2]}, R3 ${counts[3]}.`;
+    `region cells ${look.regions.map((r) => `${r.key} ${r.name} ${counts[r.k]}`).join(", ")}` +
+    `${walls ? `; ${walls} wall cells` : ""}; ${look.moves.length} moves.`;
 }
 
 async function startJob() {

@@ -1,31 +1,101 @@
 // The grid world in the browser: colours, drawing on a canvas, the subgoal-event rule, replay
 // and a shortest-route search (the same rules as server/learning/world.py and planner.py).
 
-export const OBJECTS = ["building", "grass", "tree", "rock", "barrel", "tile"];
-export const ACTIONS = ["up", "down", "left", "right"];
-export const DELTAS = { up: [-1, 0], down: [1, 0], left: [0, -1], right: [0, 1] };
-
-/** Region types: R0 building, R1 tree, R2 barrel, R3 rock; one colour each on every page. */
-export const REGIONS = [
-  { key: "R0", name: "building", object: 0, color: "#7c5cd6", tint: "#ddd3f5" },
-  { key: "R1", name: "tree", object: 2, color: "#13875f", tint: "#bfe3cf" },
-  { key: "R2", name: "barrel", object: 4, color: "#d9780b", tint: "#f7dcb6" },
-  { key: "R3", name: "rock", object: 3, color: "#2f6db5", tint: "#c9d9ec" },
+/** Every move a world may have, in the server's order: a 4-move world has the first four. */
+export const MOVES = [
+  ["up", -1, 0], ["down", 1, 0], ["left", 0, -1], ["right", 0, 1],
+  ["up-left", -1, -1], ["up-right", -1, 1], ["down-left", 1, -1], ["down-right", 1, 1],
 ];
-const OBJECT_FILL = ["#e6e0f6", "#eef4e6", "#d6ecdc", "#dde6f1", "#f8ead4", "#f2efe9"];
-const OBJECT_MARK = ["#9d89d9", null, "#3f9b72", "#6a8fbc", "#d89a4a", "#cfc7b8"];
+const DELTA = Object.fromEntries(MOVES.map(([name, dr, dc]) => [name, [dr, dc]]));
+
+/**
+ * Colours for a world that names none, picked by index: every region colour carries white
+ * labels at WCAG AA contrast (4.5:1 or more), and the object fills are light backgrounds.
+ */
+export const REGION_PALETTE = ["#6741d9", "#087f5b", "#b3500b", "#1864ab", "#c2255c", "#5c6b00", "#0b7285", "#8a5a00"];
+const OBJECT_PALETTE = ["#f2efe9", "#eef4e6", "#e9edf3", "#f6f1e4", "#efe9f3", "#e6f0ef", "#f3ece6", "#ecebe4"];
+const WALL_FILL = "#3d4350";
+
+// -- colour arithmetic (WCAG 2 relative luminance and contrast) -------------------------------
+const rgb = (hex) => [1, 3, 5].map((i) => parseInt(hex.slice(i, i + 2), 16));
+const toHex = (c) => `#${c.map((x) => Math.round(x).toString(16).padStart(2, "0")).join("")}`;
+/** `a` mixed with `b`, `t` of `a`. */
+export function mix(a, b, t) { const x = rgb(a), y = rgb(b); return toHex(x.map((v, i) => t * v + (1 - t) * y[i])); }
+export function luminance(hex) {
+  const [r, g, b] = rgb(hex).map((v) => { const c = v / 255; return c <= 0.03928 ? c / 12.92 : ((c + 0.055) / 1.055) ** 2.4; });
+  return 0.2126 * r + 0.7152 * g + 0.0722 * b;
+}
+export function contrast(a, b) {
+  const la = luminance(a), lb = luminance(b);
+  return (Math.max(la, lb) + 0.05) / (Math.min(la, lb) + 0.05);
+}
+/** Text colour for labels drawn on `bg`: white, or black where white falls short of AA. */
+export function inkOn(bg) { return contrast(bg, "#ffffff") >= 4.5 || contrast(bg, "#ffffff") >= contrast(bg, "#000000") ? "#ffffff" : "#000000"; }
+
+/**
+ * How a world looks in the browser, from the map's `world` as the server sends it: objects
+ * (name, blocks, fill; `region`: the region type it makes, if any), region types (key, name,
+ * colour, label ink) and the moves. Colours the world gives are kept; the rest come from the
+ * palettes above.
+ */
+const looks = new WeakMap();
+export function worldLook(world) {
+  if (!world || !Array.isArray(world.objects) || !Array.isArray(world.regions)) {
+    throw new Error("the server sent a map without its world");
+  }
+  if (looks.has(world)) return looks.get(world);
+  const names = world.objects.map((o) => o.name);
+  const regions = world.regions.map((r, k) => {
+    const color = r.colour || REGION_PALETTE[k % REGION_PALETTE.length];
+    const object = typeof r.object === "number" ? r.object : names.indexOf(r.object);
+    return { k, key: `R${k}`, name: r.name, object, color, ink: inkOn(color) };
+  });
+  let plain = 0;
+  const objects = world.objects.map((o, i) => {
+    const region = regions.find((r) => r.object === i) || null;
+    let fill = o.colour;
+    if (!fill) fill = o.blocks ? WALL_FILL : region ? mix(region.color, "#ffffff", 0.16) : OBJECT_PALETTE[plain++ % OBJECT_PALETTE.length];
+    return { name: o.name, blocks: !!o.blocks, fill, region };
+  });
+  const moves = MOVES.slice(0, world.moves === 8 ? 8 : 4).map(([name]) => name);
+  const look = { objects, regions, moves, diagonal: moves.length === 8, labelling: world.labelling };
+  looks.set(world, look);
+  return look;
+}
+
+// The world the page's chips, legend and words speak of (a page shows one map's world).
+let shown = null;
+/** Use `world` (a map's `world`) for the chips, the legend and region names; returns its look. */
+export function useWorld(world) { shown = worldLook(world); return shown; }
+export function shownWorld() { return shown; }
+const regionOf = (k) => (shown ? shown.regions[k] : null);
 
 export function regionName(k) {
-  const r = REGIONS[k];
+  const r = regionOf(k);
   return r ? `${r.key} ${r.name}` : `symbol ${k}`;
+}
+
+/** A word in plain words with the world's names: "visit charger, then dock". */
+export function wordWords(word) {
+  if (!word || !word.length) return "visit no region";
+  return `visit ${word.map((k) => { const r = regionOf(k); return r ? r.name : `symbol ${k}`; }).join(", then ")}`;
+}
+
+/** The symbol an edge label of the server's DFA drawing names (`R2`, or a region name), or -1. */
+export function symbolOf(text) {
+  if (!shown) return -1;
+  const m = /^R(\d+)$/.exec(text);
+  if (m && Number(m[1]) < shown.regions.length) return Number(m[1]);
+  return shown.regions.findIndex((r) => r.name === text);
 }
 
 /** A coloured chip for one region type (the word's symbols, legends, counterexamples). */
 export function regionChip(k, extraClass = "") {
-  const r = REGIONS[k];
+  const r = regionOf(k);
   const chip = document.createElement("span");
   chip.className = `chip region-${k} ${extraClass}`.trim();
   chip.style.setProperty("--region", r ? r.color : "#666");
+  chip.style.setProperty("--region-ink", r ? r.ink : "#fff");
   chip.innerHTML = `<span class="chip-key">${r ? r.key : "?"}</span><span class="chip-name">${r ? r.name : k}</span>`;
   chip.title = regionName(k);
   return chip;
@@ -61,13 +131,22 @@ export function legend() {
   const box = document.createElement("div");
   box.className = "legend";
   box.setAttribute("aria-label", "Region types");
-  for (let k = 0; k < REGIONS.length; k++) {
+  for (const r of shown ? shown.regions : []) {
     const item = document.createElement("span");
     item.className = "legend-item";
     const sw = document.createElement("span");
     sw.className = "swatch";
-    sw.style.background = REGIONS[k].color;
-    item.append(sw, `${REGIONS[k].key} ${REGIONS[k].name}`);
+    sw.style.background = r.color;
+    item.append(sw, `${r.key} ${r.name}`);
+    box.append(item);
+  }
+  if (shown && shown.objects.some((o) => o.blocks)) {
+    const item = document.createElement("span");
+    item.className = "legend-item legend-wall";
+    const sw = document.createElement("span");
+    sw.className = "swatch wall";
+    sw.style.background = shown.objects.find((o) => o.blocks).fill;
+    item.append(sw, `wall (${shown.objects.filter((o) => o.blocks).map((o) => o.name).join(", ")}): no way through`);
     box.append(item);
   }
   return box;
@@ -84,11 +163,22 @@ export function emits(map, prev, cur) {
   return k;
 }
 
-export function step(map, cell, action) {
-  const [dr, dc] = DELTAS[action];
-  const r = cell[0] + dr;
-  const c = cell[1] + dc;
-  if (r < 0 || c < 0 || r >= map.height || c >= map.width) return cell;
+/** Whether a cell's object blocks movement (a wall). */
+export function blocked(map, cell) {
+  return worldLook(map.world).objects[map.grid[cell[0]][cell[1]]].blocks;
+}
+
+/** The map's world's moves (4, or 8 with the diagonals). */
+export function movesOf(map) { return worldLook(map.world).moves; }
+
+/** Where `action` takes the agent: a move off the grid or into a wall stays put (`walls: false`:
+ * only the grid's edge stops it). */
+export function step(map, cell, action, { walls = true } = {}) {
+  const d = DELTA[action];
+  if (!d || !movesOf(map).includes(action)) return cell;
+  const r = cell[0] + d[0];
+  const c = cell[1] + d[1];
+  if (r < 0 || c < 0 || r >= map.height || c >= map.width || (walls && blocked(map, [r, c]))) return cell;
   return [r, c];
 }
 
@@ -135,8 +225,12 @@ export function planRoute(map, word, start = null) {
   const queue = new Int32Array(size);
   let head = 0, tail = 0;
   const label = (i) => map.labels[Math.floor(i / W)][i % W];
+  const look = worldLook(map.world);
+  const wall = (i) => look.objects[map.grid[Math.floor(i / W)][i % W]].blocks;
+  const moves = look.moves;
   const starts = start ? [start[0] * W + start[1]] : Array.from({ length: N }, (_, i) => i);
   for (const s of starts) {
+    if (wall(s)) continue;
     const k = label(s);
     let p;
     if (k == null) p = 0;
@@ -153,17 +247,18 @@ export function planRoute(map, word, start = null) {
     if (p === n) {
       const actions = [];
       let cur = z;
-      while (prev[cur] >= 0) { actions.push(ACTIONS[act[cur]]); cur = prev[cur]; }
+      while (prev[cur] >= 0) { actions.push(moves[act[cur]]); cur = prev[cur]; }
       actions.reverse();
       const s = cur % N;
       return { start: [Math.floor(s / W), s % W], actions };
     }
     const r = Math.floor(i / W), c = i % W;
-    for (let a = 0; a < 4; a++) {
-      const [dr, dc] = DELTAS[ACTIONS[a]];
+    for (let a = 0; a < moves.length; a++) {
+      const [dr, dc] = DELTA[moves[a]];
       const r2 = r + dr, c2 = c + dc;
       if (r2 < 0 || c2 < 0 || r2 >= H || c2 >= W) continue;
       const j = r2 * W + c2;
+      if (wall(j)) continue;
       const k = label(j);
       let p2 = p;
       if (k != null && k !== label(i)) {
@@ -180,13 +275,13 @@ export function planRoute(map, word, start = null) {
   return null;
 }
 
-/** An unlabelled cell near the middle of the map (a start for a free demonstration). */
+/** An unlabelled open cell near the middle of the map (a start for a free demonstration). */
 export function centralFreeCell(map) {
   const cr = (map.height - 1) / 2, cc = (map.width - 1) / 2;
   let best = [0, 0], bd = Infinity;
   for (let r = 0; r < map.height; r++) {
     for (let c = 0; c < map.width; c++) {
-      if (map.labels[r][c] != null) continue;
+      if (map.labels[r][c] != null || blocked(map, [r, c])) continue;
       const d = Math.abs(r - cr) + Math.abs(c - cc);
       if (d < bd) { bd = d; best = [r, c]; }
     }
@@ -253,28 +348,26 @@ export class MapView {
   draw() {
     const ctx = this.canvas.getContext("2d");
     const { map, cell: s } = this;
+    const look = worldLook(map.world);
     ctx.setTransform(this.dpr, 0, 0, this.dpr, 0, 0);
     ctx.clearRect(0, 0, map.width * s, map.height * s);
     for (let r = 0; r < map.height; r++) {
       for (let c = 0; c < map.width; c++) {
-        const o = map.grid[r][c];
+        const o = look.objects[map.grid[r][c]];
         const x = c * s, y = r * s;
-        ctx.fillStyle = OBJECT_FILL[o];
+        ctx.fillStyle = o.fill;
         ctx.fillRect(x, y, s, s);
-        const mark = OBJECT_MARK[o];
-        if (mark && s >= 10) drawObject(ctx, o, x, y, s, mark);
+        if (o.blocks) drawWall(ctx, x, y, s, o.fill);
+        else if (o.region && s >= 10) drawObject(ctx, o.region.k, x, y, s, mix(o.region.color, o.fill, 0.5));
       }
     }
-    // region centres: the cells that emit events
+    // labelled cells: the ones that emit events
     for (let r = 0; r < map.height; r++) {
       for (let c = 0; c < map.width; c++) {
         const k = map.labels[r][c];
         if (k == null) continue;
-        const x = c * s, y = r * s;
-        ctx.fillStyle = REGIONS[k].color;
-        ctx.globalAlpha = 0.88;
-        ctx.fillRect(x + 1, y + 1, s - 2, s - 2);
-        ctx.globalAlpha = 1;
+        ctx.fillStyle = look.regions[k].color;
+        ctx.fillRect(c * s + 1, r * s + 1, s - 2, s - 2);
       }
     }
     // grid lines
@@ -311,11 +404,12 @@ export class MapView {
         for (let c = 0; c < map.width; c++) {
           const k = map.labels[r][c];
           if (k == null) continue;
+          const reg = look.regions[k];
           ctx.lineWidth = 3;
-          ctx.strokeStyle = REGIONS[k].color;
-          ctx.strokeText(REGIONS[k].key, c * s + s / 2, r * s + s / 2 + 1);
-          ctx.fillStyle = "#fff";
-          ctx.fillText(REGIONS[k].key, c * s + s / 2, r * s + s / 2 + 1);
+          ctx.strokeStyle = reg.color;
+          ctx.strokeText(reg.key, c * s + s / 2, r * s + s / 2 + 1);
+          ctx.fillStyle = reg.ink;
+          ctx.fillText(reg.key, c * s + s / 2, r * s + s / 2 + 1);
         }
       }
     }
@@ -368,32 +462,36 @@ export class MapView {
   }
 }
 
-function drawObject(ctx, o, x, y, s, color) {
+/** A region type's object: one shape per region type (block, crown, drum, peak, diamond...). */
+function drawObject(ctx, k, x, y, s, color) {
   const cx = x + s / 2, cy = y + s / 2, u = s * 0.22;
   ctx.fillStyle = color;
   ctx.beginPath();
-  if (o === 0) { // building: a block with a roof line
-    ctx.fillRect(cx - u, cy - u * 0.8, 2 * u, 1.8 * u);
-  } else if (o === 2) { // tree: a crown
-    ctx.arc(cx, cy, u * 1.05, 0, Math.PI * 2);
-    ctx.fill();
-  } else if (o === 3) { // rock: a triangle
-    ctx.moveTo(cx - u * 1.2, cy + u * 0.9);
-    ctx.lineTo(cx, cy - u);
-    ctx.lineTo(cx + u * 1.2, cy + u * 0.9);
-    ctx.closePath();
-    ctx.fill();
-  } else if (o === 4) { // barrel: a rounded drum
-    ctx.ellipse(cx, cy, u * 0.8, u * 1.1, 0, 0, Math.PI * 2);
-    ctx.fill();
-  } else if (o === 5) { // tile: a small diamond
-    ctx.moveTo(cx, cy - u * 0.7);
-    ctx.lineTo(cx + u * 0.7, cy);
-    ctx.lineTo(cx, cy + u * 0.7);
-    ctx.lineTo(cx - u * 0.7, cy);
-    ctx.closePath();
-    ctx.fill();
+  const poly = (pts) => { pts.forEach(([px, py], i) => (i ? ctx.lineTo(cx + px * u, cy + py * u) : ctx.moveTo(cx + px * u, cy + py * u))); ctx.closePath(); ctx.fill(); };
+  switch (k % 8) {
+    case 0: ctx.fillRect(cx - u, cy - u * 0.8, 2 * u, 1.8 * u); break; // a block
+    case 1: ctx.arc(cx, cy, u * 1.05, 0, Math.PI * 2); ctx.fill(); break; // a crown
+    case 2: ctx.ellipse(cx, cy, u * 0.8, u * 1.1, 0, 0, Math.PI * 2); ctx.fill(); break; // a drum
+    case 3: poly([[-1.2, 0.9], [0, -1], [1.2, 0.9]]); break; // a peak
+    case 4: poly([[0, -1], [1, 0], [0, 1], [-1, 0]]); break; // a diamond
+    case 5: poly([[-1, -0.35], [-0.35, -0.35], [-0.35, -1], [0.35, -1], [0.35, -0.35], [1, -0.35], [1, 0.35],
+      [0.35, 0.35], [0.35, 1], [-0.35, 1], [-0.35, 0.35], [-1, 0.35]]); break; // a cross
+    case 6: poly([[-0.5, -0.9], [0.5, -0.9], [1, 0], [0.5, 0.9], [-0.5, 0.9], [-1, 0]]); break; // a hexagon
+    default: poly([[-1, 0.9], [1, 0.9], [0, -1]].map(([px, py]) => [px, -py])); break; // a funnel
   }
+}
+
+/** A blocking cell: its fill with a brick pattern, so it reads as a wall in any colour. */
+function drawWall(ctx, x, y, s, fill) {
+  if (s < 6) return;
+  ctx.strokeStyle = mix(fill, luminance(fill) > 0.4 ? "#000000" : "#ffffff", 0.72);
+  ctx.lineWidth = Math.max(1, s * 0.05);
+  ctx.beginPath();
+  const h = s / 2;
+  ctx.moveTo(x, y + h + 0.5); ctx.lineTo(x + s, y + h + 0.5);
+  ctx.moveTo(x + s / 2 + 0.5, y); ctx.lineTo(x + s / 2 + 0.5, y + h);
+  ctx.moveTo(x + 0.5, y + h); ctx.lineTo(x + 0.5, y + s);
+  ctx.stroke();
 }
 
 function drawAgent(ctx, [r, c], s) {
