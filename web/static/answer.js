@@ -28,6 +28,7 @@ const PADMOVES = {
   Numpad7: "up-left", Numpad9: "up-right", Numpad1: "down-left", Numpad3: "down-right",
 };
 let moves = [];          // the map's world's moves
+let walled = false;      // whether any cell of the map blocks
 /** Input is ignored this long after a new question appears (a double tap can't answer it). */
 const GUARD_MS = 400;
 const coarse = window.matchMedia("(pointer: coarse)");
@@ -122,7 +123,9 @@ async function begin(t) {
     return;
   }
   showJob(job);
-  moves = useWorld(map.world).moves;
+  const look = useWorld(map.world);
+  moves = look.moves;
+  walled = map.grid.some((row) => row.some((o) => look.objects[o].blocks));
   $("legend-slot").append(legend());
   showMoves();
   // the map, its controls and the answer bar fit on one screen
@@ -696,7 +699,7 @@ function renderRecording(r) {
       : total ? `${total} of ${n} wanted: ${n - total} more would help` : `0 of ${n} wanted: at least one needed`;
   $("rec-hint").textContent = r
     ? `Move with the arrow keys, W A S D${moves.length === 8 ? " (Q E Z C or the keypad's 7 9 1 3 for the diagonals)" : ""}, ` +
-      "the arrows under the map, or a swipe on it. Each region you enter is marked on the map. Walls stop the agent."
+      `the arrows under the map, or a swipe on it. Each region you enter is marked on the map.${walled ? " Walls stop the agent." : ""}`
     : "Choose where the agent starts.";
   $("btn-start").disabled = !!r;
   $("btn-start").innerHTML = "";

@@ -53,9 +53,13 @@ export function worldLook(world) {
   let plain = 0;
   const objects = world.objects.map((o, i) => {
     const region = regions.find((r) => r.object === i) || null;
+    // the first object that is neither a region's nor a wall is the ground, drawn plain; any
+    // other such object gets a small mark of its own
+    const ground = !o.blocks && !region && plain === 0;
     let fill = o.colour;
-    if (!fill) fill = o.blocks ? WALL_FILL : region ? mix(region.color, "#ffffff", 0.16) : OBJECT_PALETTE[plain++ % OBJECT_PALETTE.length];
-    return { name: o.name, blocks: !!o.blocks, fill, region };
+    if (!fill) fill = o.blocks ? WALL_FILL : region ? mix(region.color, "#ffffff", 0.16) : OBJECT_PALETTE[plain % OBJECT_PALETTE.length];
+    if (!o.blocks && !region) plain++;
+    return { name: o.name, blocks: !!o.blocks, fill, region, marked: !o.blocks && !region && !ground };
   });
   const moves = MOVES.slice(0, world.moves === 8 ? 8 : 4).map(([name]) => name);
   const look = { objects, regions, moves, diagonal: moves.length === 8, labelling: world.labelling };
@@ -359,6 +363,7 @@ export class MapView {
         ctx.fillRect(x, y, s, s);
         if (o.blocks) drawWall(ctx, x, y, s, o.fill);
         else if (o.region && s >= 10) drawObject(ctx, o.region.k, x, y, s, mix(o.region.color, o.fill, 0.5));
+        else if (o.marked && s >= 10) drawDot(ctx, x, y, s, mix("#6b6152", o.fill, 0.35));
       }
     }
     // labelled cells: the ones that emit events
@@ -479,6 +484,16 @@ function drawObject(ctx, k, x, y, s, color) {
     case 6: poly([[-0.5, -0.9], [0.5, -0.9], [1, 0], [0.5, 0.9], [-0.5, 0.9], [-1, 0]]); break; // a hexagon
     default: poly([[-1, 0.9], [1, 0.9], [0, -1]].map(([px, py]) => [px, -py])); break; // a funnel
   }
+}
+
+/** An object no region type is made of (the paper's tiles, say): a small diamond. */
+function drawDot(ctx, x, y, s, color) {
+  const cx = x + s / 2, cy = y + s / 2, u = s * 0.22 * 0.7;
+  ctx.fillStyle = color;
+  ctx.beginPath();
+  ctx.moveTo(cx, cy - u); ctx.lineTo(cx + u, cy); ctx.lineTo(cx, cy + u); ctx.lineTo(cx - u, cy);
+  ctx.closePath();
+  ctx.fill();
 }
 
 /** A blocking cell: its fill with a brick pattern, so it reads as a wall in any colour. */
