@@ -184,6 +184,21 @@ def test_a_walled_8_move_world_on_a_desktop_keys_and_the_job_page(client, browse
         page.wait_for_selector("#demo-select option", state="attached")
         assert "charger → dock" in page.locator("#demo-select option").first.inner_text()
         check_drawn(page, gm, "#demo-map", "#demo-legend .legend", near=[states[-1]])
+        # the DFA drawings name edges as the world does (region names); the page colours them
+        symbols = page.evaluate("""async () => { const m = await import('/static/map.js');
+          return ['dock', 'R7', 'bench', 'lava'].map(m.symbolOf); }""")
+        assert symbols == [2, 7, 7, -1]
+
+        # the jobs page previews the map in its world: its region names, walls and moves
+        page.goto(f"{client.http.base_url}/#token={ADMIN}")
+        page.wait_for_selector("#jobs-body tr")
+        page.check("input[name='map-source'][value='existing']")
+        page.wait_for_selector(f"#map-select option[value='{m['id']}']", state="attached")
+        page.select_option("#map-select", m["id"])
+        info = page.wait_for_selector(f"#preview-info:has-text('Map {m['id']}')").inner_text()
+        assert "R0 charger" in info and "R7 bench" in info and "wall cells" in info and "8 moves" in info
+        legend = page.inner_text("#preview-legend")
+        assert all(n in legend for n in NAMES) and "wall" in legend
         watch.check()
     finally:
         context.close()
