@@ -11,6 +11,7 @@ from ..errors import Invalid
 from ..jobs.retention import delete_map
 from ..jobs.service import get_map, world_of
 from ..learning.mapgen import GenerationError, generate_map
+from ..learning.minigrid_maps import MiniGridUnavailable, minigrid_map
 from ..learning.world import NO_LABEL, PAPER, GridMap, World
 from ..learning.worlds import WorldError
 from .auth import AdminDep, MapReaderDep
@@ -51,7 +52,11 @@ def create_map(body: MapCreate, who: AdminDep, db: DbDep) -> MapOut:
     kind = _world(body)
     labels = _labels(body)
     try:
-        if body.generate is not None:
+        if body.minigrid is not None:
+            mg = body.minigrid
+            world = minigrid_map(mg.env_id, mg.seed, mg.regions_by, slip=body.slip)
+            kind, seed = world.world, None
+        elif body.generate is not None:
             g = body.generate
             world = generate_map(g.height, g.width, g.seed, slip=body.slip, world=kind)
             seed = g.seed
@@ -60,7 +65,7 @@ def create_map(body: MapCreate, who: AdminDep, db: DbDep) -> MapOut:
             seed = None
         if labels is not None:
             world = GridMap(world.grid, slip=body.slip, world=kind, given_labels=labels)
-    except (ValueError, GenerationError) as exc:
+    except (ValueError, GenerationError, MiniGridUnavailable) as exc:
         raise Invalid(str(exc)) from None
     stored_world = None if kind.to_json() == PAPER.to_json() else kind.to_json()
     with db.session() as s:

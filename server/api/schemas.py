@@ -120,17 +120,28 @@ def _one_of(*branches: dict[str, Any]) -> dict[str, Any]:
     return {"oneOf": list(branches)}
 
 
+class MiniGridSpec(StrictModel):
+    """A MiniGrid environment's grid after ``reset(seed)`` (the optional ``minigrid`` extra)."""
+
+    env_id: str = Field(min_length=1, max_length=100, examples=["MiniGrid-KeyCorridorS3R3-v0"])
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    regions_by: Literal["type", "type_and_colour"] = "type"
+
+
 class MapCreate(StrictModel):
-    """Exactly one of ``generate`` and ``grid`` (rows of equal length, each cell an object of
-    the map's world by index); ``world`` (default the paper's) and ``labels`` as DESIGN.md
-    says (checked against each other when the map is made)."""
+    """Exactly one of ``generate``, ``grid`` (rows of equal length, each cell an object of
+    the map's world by index) and ``minigrid``; ``world`` (default the paper's) and ``labels``
+    as DESIGN.md says (checked against each other when the map is made)."""
 
     model_config = ConfigDict(json_schema_extra=_one_of(
         {"required": ["generate"], "properties": {"generate": {"type": "object"}}},
-        {"required": ["grid"], "properties": {"grid": {"type": "array"}}}))
+        {"required": ["grid"], "properties": {"grid": {"type": "array"}}},
+        {"required": ["minigrid"], "properties": {"minigrid": {"type": "object"}}}))
 
     generate: GenerateSpec | None = None
     grid: list[Row] | None = Field(None, min_length=1, max_length=MAX_SIZE, fail_fast=True)
+    minigrid: MiniGridSpec | None = Field(None, description=(
+        "a MiniGrid map: its world comes from the environment (no 'world' or 'labels')"))
     slip: float = Field(0.0, ge=0.0, lt=1.0)
     world: Literal["paper"] | dict[str, Any] | None = Field(None, description=(
         "the map's world: \"paper\" (the default) or {objects, regions, labelling, moves}"))
@@ -140,8 +151,11 @@ class MapCreate(StrictModel):
 
     @model_validator(mode="after")
     def _one_source(self) -> MapCreate:
-        if (self.generate is None) == (self.grid is None):
-            raise ValueError("give exactly one of 'generate' and 'grid'")
+        if sum(x is not None for x in (self.generate, self.grid, self.minigrid)) != 1:
+            raise ValueError("give exactly one of 'generate', 'grid' and 'minigrid'")
+        if self.minigrid is not None and (self.world is not None or self.labels is not None):
+            raise ValueError("a MiniGrid map takes its world and labels from the environment: "
+                             "no 'world' or 'labels' with 'minigrid'")
         if self.grid is not None:
             if not self.grid or not self.grid[0]:
                 raise ValueError("'grid' must be a non-empty list of rows")
