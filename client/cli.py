@@ -115,6 +115,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ApiError as exc:
             console.print(f"[red]the map was refused: {exc}[/]")
             return 2
+        h, w = m["height"], m["width"]
         params: dict[str, int] = {"seed": args.seed}  # everything else: the service's defaults
         if args.demos is not None:
             params["demonstrations_per_word"] = args.demos
@@ -205,6 +206,8 @@ def _map_request(args: argparse.Namespace):
 
     if args.map:
         body = read(args.map, "map")
+        if isinstance(body, dict) and isinstance(body.get("minigrid"), dict):
+            return _minigrid_request(body, args)
         if not isinstance(body, dict) or not isinstance(body.get("grid"), list) or not body["grid"]:
             raise ValueError(f"the map file {args.map} needs a \"grid\" (rows of object ids)")
         body = {k: body[k] for k in ("grid", "world", "labels", "slip") if k in body}
@@ -225,6 +228,23 @@ def _map_request(args: argparse.Namespace):
         world = World.from_json(body.get("world"))
     except ValueError as exc:
         raise ValueError(f"the world: {exc}") from None
+    return body, world
+
+
+def _minigrid_request(body: dict, args: argparse.Namespace):
+    """A map file ``{"minigrid": {"env_id", "seed", "regions_by"?}, "slip"?}``: the body as
+    it is, and the world of that environment's map (the optional ``minigrid`` extra)."""
+    from server.learning.minigrid_maps import MiniGridUnavailable, minigrid_map
+
+    body = {k: body[k] for k in ("minigrid", "slip") if k in body}
+    if args.slip is not None:
+        body["slip"] = args.slip
+    mg = body["minigrid"]
+    try:
+        world = minigrid_map(mg.get("env_id"), mg.get("seed", 0),
+                             mg.get("regions_by", "type")).world
+    except MiniGridUnavailable as exc:
+        raise ValueError(str(exc)) from None
     return body, world
 
 

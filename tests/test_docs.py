@@ -12,6 +12,8 @@ changes before it runs (:func:`rewrite`, one rule per kind of command):
 * long commands run in a smoke mode: the documented command with tiny budgets appended (the
   last value of an option wins), e.g. ``atig reproduce --quick`` on one task; the README's
   main job (``atig run``, about a minute) runs as documented;
+* a command on a MiniGrid map runs where the optional ``minigrid`` extra is installed (CI's
+  ``scripts/setup.sh --dev`` installs it) and is skipped elsewhere;
 * ``docker compose`` needs a Docker daemon: the compose file is validated instead (the same
   check ``scripts/test.sh`` makes);
 * a server's port 8000 becomes a free one, ``0.0.0.0`` becomes loopback, and the example
@@ -60,6 +62,8 @@ SMOKE = {
 #: benchmarks that compare with AALpy or imitation (``scripts/setup.sh --bench``)
 NEEDS_COMPARATORS = (".venv/bin/python -m benchmarks.queries",
                      ".venv/bin/python -m benchmarks.task_family")
+#: commands on MiniGrid maps need the optional extra (``scripts/setup.sh --dev`` installs it)
+NEEDS_MINIGRID = re.compile(r"minigrid", re.I)
 #: what CI runs itself: the set-up and the README's test command (``.ci/run``)
 CI_COMMANDS = re.compile(r"^bash scripts/(setup\.sh(?P<flags>( --dev| --bench)*)|test\.sh)$")
 
@@ -100,6 +104,8 @@ def rewrite(line: str, *, smoke: bool, port: int, pg_url: str | None) -> str:
                     seg = f"{stripped} {extra}".rstrip()
                 if prefix in NEEDS_COMPARATORS:  # where they are installed
                     seg = f"{{ ! .venv/bin/python -c 'import aalpy' 2>/dev/null || {seg}; }}"
+            if NEEDS_MINIGRID.search(stripped):  # where the extra is installed
+                seg = f"{{ ! .venv/bin/python -c 'import minigrid' 2>/dev/null || {seg}; }}"
         segments.append(seg)
     return " && ".join(segments) + (hash_ + comment if hash_ else "")
 
@@ -294,3 +300,7 @@ def test_rewrite_rules() -> None:
                    pg_url=None) == \
         ("{ ! .venv/bin/python -c 'import aalpy' 2>/dev/null"
          " || .venv/bin/python -m benchmarks.queries --json; }")
+    assert rewrite(".venv/bin/atig run --map minigrid-corridor.json --task t.json", smoke=False,
+                   port=5, pg_url=None) == \
+        ("{ ! .venv/bin/python -c 'import minigrid' 2>/dev/null"
+         " || .venv/bin/atig run --map minigrid-corridor.json --task t.json; }")

@@ -190,3 +190,33 @@ def test_atig_learns_a_task_on_a_minigrid_map_and_it_carries_to_other_seeds():
     scores = list(success_on(unseen, result.memory, result.training.net_state,
                              params.training.gamma, task_judge(task), n=50, seed=0))
     assert min(scores) >= 0.8, scores
+
+
+@needs_minigrid
+def test_atig_run_takes_a_minigrid_map_file(tmp_path):
+    import argparse
+
+    from client.cli import _map_request
+
+    f = tmp_path / "corridor.json"
+    f.write_text('{"minigrid": {"env_id": "MiniGrid-KeyCorridorS3R3-v0", "seed": 3}}')
+    args = argparse.Namespace(map=str(f), world=None, slip=0.2, size=(16, 16), map_seed=0)
+    body, world = _map_request(args)
+    assert body == {"minigrid": {"env_id": "MiniGrid-KeyCorridorS3R3-v0", "seed": 3}, "slip": 0.2}
+    assert world.region_names == ("key", "ball", "door")
+    f.write_text('{"minigrid": {"env_id": "MiniGrid-Nowhere-v0"}}')
+    with pytest.raises(ValueError, match="unknown MiniGrid environment"):
+        _map_request(args)
+
+
+def test_atig_run_without_the_extra_says_so_in_one_line(tmp_path, monkeypatch):
+    import argparse
+
+    from client.cli import _map_request
+
+    monkeypatch.setitem(sys.modules, "minigrid", None)
+    f = tmp_path / "corridor.json"
+    f.write_text('{"minigrid": {"env_id": "MiniGrid-KeyCorridorS3R3-v0", "seed": 3}}')
+    args = argparse.Namespace(map=str(f), world=None, slip=None, size=(16, 16), map_seed=0)
+    with pytest.raises(ValueError, match=r"optional 'minigrid' extra"):
+        _map_request(args)
