@@ -26,20 +26,26 @@ import numpy as np
 MAPS = 4
 
 
-def make_tasks(n: int, seed: int) -> list[tuple[int, object]]:
-    """(map seed, task) pairs: tasks that their map lets a demonstrator complete."""
+def make_tasks(n: int, seed: int, map_of=None, maps: int = MAPS) -> list[tuple[int, object]]:
+    """(map seed, task) pairs: tasks over the map's world's alphabet that their map lets a
+    demonstrator complete (from one of every 7th cell one can stand on). ``map_of(seed)``: the
+    training maps (16x16 maps of the paper's world by default)."""
     from server.learning.demonstrator import shortest_completion
     from server.learning.mapgen import generate_map
     from testkit.taskgen import generate_task
 
+    if map_of is None:
+        def map_of(s: int):
+            return generate_map(16, 16, s)
     rng = np.random.default_rng(seed)
     out = []
     while len(out) < n:
-        task = generate_task(rng)
-        map_seed = len(out) % MAPS
-        world = generate_map(16, 16, map_seed)
-        if any(shortest_completion(world, task.dfa, world.cell(c)) is not None
-               for c in range(0, world.n_cells, 7)):
+        map_seed = len(out) % maps
+        world = map_of(map_seed)
+        task = generate_task(rng, n_symbols=world.n_symbols)
+        free = np.flatnonzero(~world.blocked.reshape(-1))
+        if any(shortest_completion(world, task.dfa, world.cell(int(c))) is not None
+               for c in free[::7]):
             out.append((map_seed, task))
     return out
 

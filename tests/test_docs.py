@@ -58,6 +58,8 @@ SMOKE = {
                                                       "--rounds 1",
     ".venv/bin/python -m benchmarks.queries": "",
     ".venv/bin/python -m benchmarks.task_family": "--tasks 2 --workers 1",
+    ".venv/bin/python -m benchmarks.worlds": "--tasks 1 --maps 1 --workers 1 --worlds warehouse "
+                                             "minigrid",
 }
 #: benchmarks that compare with AALpy or imitation (``scripts/setup.sh --bench``)
 NEEDS_COMPARATORS = (".venv/bin/python -m benchmarks.queries",

@@ -1,0 +1,192 @@
+"""The task family of :mod:`benchmarks.task_family` on worlds besides the paper's: generated
+tasks over each world's alphabet, learned in-process by the session the service runs (service
+defaults) with the scripted demonstrator, each on one of a world's training maps; the learned
+reward's policy is then judged by the true task on unseen maps of that world.
+
+Worlds: ``paper`` (16x16, as in ``docs/task_family.md``); ``warehouse`` (walls, 6 ``cell``
+region types, 8 moves, 24x24, at least 15% wall cells and two regions of every type);
+``eight`` (8 ``majority`` region types, 32x32); ``minigrid`` (MiniGrid-KeyCorridorS6R3 seeds:
+keys, balls and doors behind walls; needs the optional ``minigrid`` extra).
+
+    .venv/bin/python -m benchmarks.worlds --json --markdown docs/worlds.md       # 50 tasks a world
+    .venv/bin/python -m benchmarks.worlds --tasks 3 --maps 2 --worlds paper warehouse
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from functools import lru_cache, partial
+
+import numpy as np
+
+from benchmarks.task_family import make_tasks
+
+WORLDS = ("paper", "warehouse", "eight", "minigrid")
+#: unseen maps of a world each task's policy is judged on, and rollouts on each
+TEST_MAPS, ROLLOUTS = 5, 50
+#: map seeds of the test maps start here (training maps are 0 .. --maps - 1)
+TEST_SEED = 1000
+MINIGRID_ENV = "MiniGrid-KeyCorridorS6R3-v0"
+WALL_SHARE_MIN = 0.15
+
+
+def _warehouse():
+    from server.learning.worlds import World
+    kinds = ("charger", "shelf", "dock", "packing", "wet floor", "lift")
+    return World.from_json({
+        "objects": [{"name": "floor"}, {"name": "wall", "blocks": True},
+                    *({"name": k} for k in kinds)],
+        "regions": [{"name": k, "object": k} for k in kinds],
+        "labelling": "cell", "moves": 8})
+
+
+def _eight():
+    from server.learning.worlds import World
+    kinds = ("pond", "field", "forest", "quarry", "yard", "depot", "garden", "roof")
+    return World.from_json({
+        "objects": [{"name": "grass"}, {"name": "path"}, *({"name": k} for k in kinds)],
+        "regions": [{"name": k, "object": k} for k in kinds],
+        "labelling": "majority", "moves": 4})
+
+
+@lru_cache(maxsize=32)
+def map_of(world: str, seed: int):
+    """Map ``seed`` of ``world`` (the same map for the same pair, in any process)."""
+    from server.learning.mapgen import generate_map
+    if world == "paper":
+        return generate_map(16, 16, seed)
+    if world == "warehouse":
+        return generate_map(24, 24, seed, world=_warehouse())
+    if world == "eight":
+        return generate_map(32, 32, seed, world=_eight())
+    if world == "minigrid":
+        from server.learning.minigrid_maps import minigrid_map
+        return minigrid_map(MINIGRID_ENV, seed)
+    raise ValueError(f"unknown world {world!r}; one of {', '.join(WORLDS)}")
+
+
+def map_facts(world: str, seeds: list[int]) -> dict:
+    """What the world's maps are like: size, wall share, kinds, fewest regions of a type."""
+    from server.learning.mapgen import labelled_components
+    maps = [map_of(world, s) for s in seeds]
+    fewest = []
+    for m in maps:
+        counts = [0] * m.n_symbols
+        for k, _ in labelled_components(m.labels, m.world.deltas):
+            counts[k] += 1
+        fewest.append(min(counts))
+    w = maps[0].world
+    return {"size": f"{maps[0].height}x{maps[0].width}", "regions": list(w.region_names),
+            "labelling": w.labelling, "moves": w.moves,
+            "wall_share_min": round(min(float(m.blocked.mean()) for m in maps), 3),
+            "fewest_regions_of_a_type": min(fewest)}
+
+
+def run_one(world: str, k: int, map_seed: int, task) -> dict:
+    from server.learning.atig import AtigParams, run_atig
+    from server.learning.demonstrator import ScriptedDemonstrator
+    from server.learning.evaluate import success_on, task_judge
+    from server.threads import apply_torch_threads
+    apply_torch_threads()
+    m = map_of(world, map_seed)
+    base = AtigParams()
+    params = replace(base, seed=k, training=replace(base.training, seed=k))
+    t0 = time.perf_counter()
+    res = run_atig(m, ScriptedDemonstrator(m, task.dfa, seed=k + 10_000), params)
+    test = []
+    if res.training is not None and res.memory is not None:
+        test = list(success_on((map_of(world, TEST_SEED + j) for j in range(TEST_MAPS)),
+                               res.memory, res.training.net_state, params.training.gamma,
+                               task_judge(task.dfa), ROLLOUTS, seed=k))
+    return {"world": world, "task": task.description, "family": task.family,
+            "states": task.dfa.n_states, "map_seed": map_seed,
+            "questions": res.effort.answers,
+            "dfa_exact": res.dfa is not None and res.dfa.equivalent(task.dfa),
+            "succeeded": res.succeeded, "test_success": round(float(np.mean(test)), 3)
+            if test else 0.0, "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def summarise(rows: list[dict], world: str, facts: dict) -> dict:
+    rs = [r for r in rows if r["world"] == world]
+    return {"world": world, **facts, "tasks": len(rs),
+            "dfa_exact": sum(r["dfa_exact"] for r in rs),
+            "exact_share": round(sum(r["dfa_exact"] for r in rs) / max(len(rs), 1), 3),
+            "questions_mean": round(float(np.mean([r["questions"] for r in rs])), 1),
+            "test_success_mean": round(float(np.mean([r["test_success"] for r in rs])), 3),
+            "seconds_per_task": round(float(np.mean([r["seconds"] for r in rs])), 1)}
+
+
+def markdown(rows: list[dict], summary: list[dict], args: argparse.Namespace) -> str:
+    out = [f"# `benchmarks/worlds.py --json --tasks {args.tasks} --maps {args.maps} "
+           f"--seed {args.seed}`", "",
+           f"Service defaults, the scripted demonstrator; test success: the learned reward's "
+           f"policy on {TEST_MAPS} unseen maps of the world ({ROLLOUTS} rollouts each), judged "
+           "by the true task.", "",
+           "| world | maps | tasks | exact DFA | questions (mean) | test success (mean) | "
+           "s/task |", "|---|---|---|---|---|---|---|"]
+    for s in summary:
+        out.append(f"| {s['world']} | {s['size']}, {len(s['regions'])} {s['labelling']} region "
+                   f"types, {s['moves']} moves, walls >= {s['wall_share_min']:.0%}, >= "
+                   f"{s['fewest_regions_of_a_type']} of each | {s['tasks']} | {s['dfa_exact']} "
+                   f"({s['exact_share']:.0%}) | {s['questions_mean']} | "
+                   f"{s['test_success_mean']:.3f} | {s['seconds_per_task']} |")
+    out += ["", "| world | task | family | states | questions | exact | test success |",
+            "|---|---|---|---|---|---|---|"]
+    out += [f"| {r['world']} | {r['task']} | {r['family']} | {r['states']} | {r['questions']} "
+            f"| {r['dfa_exact']} | {r['test_success']:.3f} |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", type=int, default=50, help="generated tasks a world")
+    ap.add_argument("--maps", type=int, default=4, help="training maps a world")
+    ap.add_argument("--worlds", nargs="+", choices=WORLDS, default=list(WORLDS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--markdown", metavar="FILE", help="also write the tables as Markdown here")
+    args = ap.parse_args(argv)
+    worlds = list(args.worlds)
+    if "minigrid" in worlds:
+        try:
+            import minigrid  # noqa: F401
+        except ImportError:
+            print("minigrid world skipped: the optional 'minigrid' extra is not installed",
+                  file=sys.stderr)
+            worlds.remove("minigrid")
+    facts = {w: map_facts(w, [*range(args.maps), *(TEST_SEED + j for j in range(TEST_MAPS))])
+             for w in worlds}
+    jobs = [(w, k, ms, t) for w in worlds
+            for k, (ms, t) in enumerate(make_tasks(args.tasks, args.seed, partial(map_of, w),
+                                                   args.maps))]
+    rows = []
+    with ProcessPoolExecutor(args.workers) as pool:
+        futures = [pool.submit(run_one, *j) for j in jobs]
+        for i, f in enumerate(futures, 1):
+            row = f.result()
+            rows.append(row)
+            print(f"[{i}/{len(jobs)}] {row['world']}: {row['family']} ({row['states']} states): "
+                  f"exact {row['dfa_exact']}, {row['questions']} questions, test "
+                  f"{row['test_success']:.2f}, {row['seconds']} s", file=sys.stderr, flush=True)
+            if args.json:
+                print(json.dumps(row), flush=True)
+    summary = [summarise(rows, w, facts[w]) for w in worlds]
+    if args.json:
+        print(json.dumps({"summary": summary}))
+    else:
+        for s in summary:
+            print(s)
+    if args.markdown:
+        with open(args.markdown, "w") as f:
+            f.write(markdown(rows, summary, args))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,34 @@
+"""The worlds ``benchmarks/worlds.py`` runs are the ones it claims (sizes, walls, region
+types and counts, moves), and the paper's world gets the task family's own tasks."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import pytest
+
+from benchmarks.task_family import make_tasks
+from benchmarks.worlds import TEST_MAPS, TEST_SEED, map_facts, map_of
+
+SEEDS = [0, 1, *(TEST_SEED + j for j in range(TEST_MAPS))]
+
+
+def test_warehouse_and_eight_region_worlds():
+    w = map_facts("warehouse", SEEDS)
+    assert (w["size"], w["labelling"], w["moves"], len(w["regions"])) == ("24x24", "cell", 8, 6)
+    assert w["wall_share_min"] >= 0.15 and w["fewest_regions_of_a_type"] >= 2
+    e = map_facts("eight", SEEDS)
+    assert (e["size"], e["labelling"], len(e["regions"])) == ("32x32", "majority", 8)
+    assert e["fewest_regions_of_a_type"] >= 2
+
+
+@pytest.mark.skipif(importlib.util.find_spec("minigrid") is None, reason="no minigrid extra")
+def test_minigrid_maps_hold_three_kinds_of_object():
+    m = map_facts("minigrid", SEEDS)
+    assert len(m["regions"]) >= 3 and m["fewest_regions_of_a_type"] >= 1
+
+
+def test_paper_tasks_are_the_task_familys():
+    default = make_tasks(3, 0)
+    via = make_tasks(3, 0, lambda s: map_of("paper", s))
+    assert [(s, t.description) for s, t in default] == [(s, t.description) for s, t in via]
