@@ -61,6 +61,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import get_args
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMOS = 30
@@ -274,7 +275,7 @@ def worker(args: argparse.Namespace) -> None:
         out = run_imitation(args.size, args.task, args.seed, args.warmup, args.steps)
     else:
         out = run_ours(args.size, args.task, args.seed, args.warmup, args.steps,
-                       None if args.worker == "ours" else args.worker)
+                       args.solver if args.worker == "ours" else args.worker)
     print(json.dumps(out))
 
 
@@ -308,6 +309,8 @@ def measure(impl: str, size: int, args: argparse.Namespace) -> dict:
     cmd = [python, str(Path(__file__).resolve()), "--worker", impl, "--size", str(size),
            "--task", args.task, "--seed", str(args.seed), "--warmup", str(warmup),
            "--steps", str(steps), "--threads", str(args.threads)]
+    if args.solver:
+        cmd += ["--solver", args.solver]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     before = machine_reference_ms() if impl != "imitation" else None
@@ -354,7 +357,7 @@ def summary(rows: list[dict]) -> list[dict]:
 def main(argv: list[str] | None = None) -> None:
     import torch
 
-    from server.learning.params import TrainingParams
+    from server.learning.params import Solver, TrainingParams
 
     torch.set_num_threads(1)  # the machine reference runs in this process too
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -373,6 +376,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="interpreter with imitation 1.0.1 installed (default: this one)")
     ap.add_argument("--max-dense-gib", type=float, default=8.0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    ap.add_argument("--solver", choices=get_args(Solver), default=None,
+                    help="the solver 'ours' runs (default: the service's, TrainingParams().solver)")
     ap.add_argument("--worker", choices=IMPLS, help=argparse.SUPPRESS)
     ap.add_argument("--size", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -380,8 +385,11 @@ def main(argv: list[str] | None = None) -> None:
         worker(args)
         return
     params = TrainingParams()
-    if not args.json:
-        print(f"gamma {params.gamma} (the service's), ours = {params.solver!r}")
+    ours = args.solver or params.solver
+    if args.json:
+        print(json.dumps({"gamma": params.gamma, "ours": ours, "reference": "soft-vi"}))
+    else:
+        print(f"gamma {params.gamma} (the service's), ours = {ours!r}, reference = 'soft-vi'")
     rows = []
 
     def run(impl: str, size: int) -> None:

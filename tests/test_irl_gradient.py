@@ -12,7 +12,7 @@ from server.learning.planner import plan
 from server.learning.product import ProductMDP, dfa_memory, visited_bits
 from server.learning.reward_net import RewardNet, map_from_patches, neighbourhoods
 from server.learning.soft_bellman import Dynamics
-from server.learning.world import GridMap, parse_action
+from server.learning.world import N_SYMBOLS, GridMap, parse_action
 from testkit.irl_reference import DenseSoftVI
 
 #: the service's solvers, each held to autograd and to the dense reference
@@ -225,3 +225,45 @@ def test_bfloat16_tail_stays_close_to_float64():
     ref_t, ref_g = table_and_grad(net.double(), torch.float64, False)
     assert float((fast_t - ref_t).abs().max()) < 1e-2 * float(ref_t.abs().max())
     assert float((fast_g - ref_g).norm()) < 1e-2 * float(ref_g.norm())
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_trainer_reward_factored_by_cell_equals_the_plain_network(seed):
+    """What the trainer evaluates (``live_reward``: the convolutions once over the map, FC 1
+    split into its cell block and a per-(action, memory) bias) against the plain network on
+    every live (cell, memory state, action), values and gradients, on random products with
+    random weights (float64, so equal to rounding)."""
+    from testkit.taskgen import random_dfa
+
+    rng = np.random.default_rng(seed)
+    dfa = random_dfa(int(rng.integers(3, 7)), N_SYMBOLS, rng, absorbing_accepting=seed % 2 == 0)
+    h, w = (int(x) for x in rng.integers(5, 13, size=2))
+    mdp = ProductMDP(GridMap(generate_map(13, 13, seed=seed).grid[:h, :w]), dfa_memory(dfa))
+    torch.manual_seed(seed)
+    net = RewardNet(mdp.memory.feature_dim).double()
+    with torch.no_grad():  # wider than the initialisation: many units on both sides of 0
+        for p in net.parameters():
+            p.normal_(0.0, 0.5)
+    solver = IRLObjective.for_product(mdp, DemoPairs.from_arrays([]), 0.995, 1e-8, torch.float64)
+    dyn = solver.dyn
+    live_m = dyn.live_states // dyn.n_cells  # (L,) the memory state of each
+    cells = dyn.live_states % dyn.n_cells
+    weight = torch.randn((dyn.n_actions, dyn.n_live), dtype=torch.float64,
+                         generator=torch.Generator().manual_seed(seed))
+    weight *= torch.rand(weight.shape, generator=torch.Generator().manual_seed(seed + 9)) < 0.3
+
+    net.zero_grad()
+    table = solver.live_reward(net)  # (A, L)
+    (table * weight).sum().backward()
+    ours = _flat_grad(net)
+
+    net.zero_grad()
+    a_idx = torch.arange(dyn.n_actions).repeat_interleave(dyn.n_live)
+    l_idx = torch.arange(dyn.n_live).repeat(dyn.n_actions)
+    feats = solver.memory_features[live_m[l_idx]]
+    direct = net(solver.patches[cells[l_idx]], feats,
+                 torch.eye(dyn.n_actions, dtype=torch.float64)[a_idx])
+    (direct * weight.reshape(-1)).sum().backward()
+    reference = _flat_grad(net)
+    assert torch.allclose(table.reshape(-1), direct, rtol=1e-12, atol=1e-12)
+    assert float((ours - reference).abs().max()) < 1e-10 * max(1.0, float(reference.abs().max()))
