@@ -2,6 +2,7 @@
 gradients against the dense reference on random products (random task DFAs, slip, terminal
 states), in float64."""
 
+from functools import cached_property
 from types import SimpleNamespace
 
 import numpy as np
@@ -123,3 +124,72 @@ def test_layered_vi_takes_fewer_sweeps_where_a_sink_converges_slowly():
     assert it1 < 0.6 * it2
     # both within gamma / (1 - gamma) tol (float32: the tolerance floor) of the fixed point
     assert float((v1 - v2).abs().max()) < 0.1
+
+
+class _KingsMap(GridMap):
+    """A map with the four diagonal moves too and some walls (cells a move into stays put):
+    the layered solver must not rely on four moves or on a two-colouring."""
+
+    @cached_property
+    def next_cell(self) -> np.ndarray:
+        h, w = self.shape
+        row, col = np.divmod(np.arange(h * w), w)
+        wall = (np.arange(h * w) % 5 == 2)  # a fixed scatter of walls
+        out = []
+        for dr, dc in KING_MOVES:
+            r2, c2 = row + dr, col + dc
+            inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
+            to = np.where(inside, np.clip(r2, 0, h - 1) * w + np.clip(c2, 0, w - 1), -1)
+            blocked = (to < 0) | wall[np.maximum(to, 0)]
+            out.append(np.where(blocked, np.arange(h * w), to))
+        return np.stack(out, 1)
+
+
+KING_MOVES = [(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)]
+
+
+class _KingsProduct(ProductMDP):
+    @cached_property
+    def next_state(self) -> np.ndarray:
+        s, m_n, d = self.n_cells, self.memory.n_states, len(KING_MOVES)
+        ev = self.cell_events
+        m = np.arange(m_n)[:, None, None]
+        m2 = np.where(ev[None] >= 0, self.memory.transitions[m, np.maximum(ev, 0)[None]], m)
+        return (m2 * s + self.world.next_cell[None]).reshape(m_n * s, d).astype(np.int64)
+
+    @cached_property
+    def direction_probs(self) -> np.ndarray:
+        d, slip = len(KING_MOVES), self.world.slip
+        return np.full((d, d), slip / (d - 1)) + np.eye(d) * (1.0 - slip - slip / (d - 1))
+
+
+@pytest.mark.parametrize("slip", [0.0, 0.2])
+def test_eight_moves_and_walls_match_the_dense_reference(slip):
+    """Eight moves (no proper two-colouring: the 4-colouring, or any, gives the same fixed
+    point) and walls: values, policy, likelihood and gradient against the dense oracle."""
+    rng = np.random.default_rng(7)
+    dfa = random_dfa(4, N_SYMBOLS, rng, absorbing_accepting=True)
+    world = _KingsMap(generate_map(8, 8, seed=5).grid[:6, :7], slip=slip)
+    mdp = _KingsProduct(world, dfa_memory(dfa))
+    assert mdp.next_state.shape == (mdp.n_states, 8)
+    assert len(set(cell_colours(world).tolist())) == 4
+    demos = DemoPairs(torch.from_numpy(rng.integers(0, mdp.n_states, 30)),
+                      torch.from_numpy(rng.integers(0, 8, 30)))
+    torch.manual_seed(3)
+    net = RewardNet(mdp.memory.feature_dim, n_actions=8).double()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.mul_(3.0)
+    layered = LayeredSoftVI.for_product(mdp, demos, 0.995, 1e-12, torch.float64)
+    layered.occ_tol = 1e-15
+    dense = DenseSoftVI(mdp, demos, 0.995)
+    grads, steps = [], []
+    for s in (layered, dense):
+        net.zero_grad()
+        steps.append(s.accumulate_gradient(net))
+        grads.append(torch.cat([p.grad.reshape(-1) for p in net.parameters()]))
+    scale = max(1.0, float(grads[1].abs().max()))
+    assert float((grads[0] - grads[1]).abs().max()) < 1e-8 * scale
+    assert abs(steps[0].log_likelihood - steps[1].log_likelihood) < 1e-9 * max(
+        1.0, abs(steps[1].log_likelihood))
+    assert float((steps[0].policy - steps[1].policy).abs().max()) < 1e-9
