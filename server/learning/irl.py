@@ -102,7 +102,9 @@ SolverFactory = Callable[[ProductMDP, DemoPairs, float, float], SoftBellmanSolve
 
 @dataclass
 class IRLObjective:
-    """The service's solver (``"soft-vi"``): the kernels of :mod:`.soft_bellman`.
+    """The reference solver (``"soft-vi"``): the kernels of :mod:`.soft_bellman` over the
+    whole product (the service's default, and the speed reference of :class:`LayeredSoftVI`,
+    which solves the same equation layer by layer).
 
     Soft VI is warm-started from the previous solve, extrapolated along the last two steps'
     change, with a correction for the change of the mean reward (which moves every value by
