@@ -334,7 +334,10 @@ def measure(impl: str, size: int, args: argparse.Namespace) -> dict:
 
 def summary(rows: list[dict]) -> list[dict]:
     """Per size: the medians of each part over the repeats, ours and soft-vi, and the
-    speed-ups (soft-vi / ours) of the step, of solver + occupancy and of the network."""
+    speed-ups (soft-vi / ours) of the step, of solver + occupancy and of the network; the
+    ``*_ref`` speed-ups take the ratio of the parts in machine-reference units (each run's
+    time over the reference measured around it), which a shared machine's load changing
+    between two runs moves less."""
     out = []
     for size in dict.fromkeys(r["size"] for r in rows):
         med = {}
@@ -345,12 +348,21 @@ def summary(rows: list[dict]) -> list[dict]:
                 med[impl] = {k: round(statistics.median(r[k] for r in got), 4)
                              for k in (*PARTS, "vi_iterations", "machine_ref_ms")}
                 med[impl]["solve_s"] = round(med[impl]["solver_s"] + med[impl]["occupancy_s"], 4)
+                if all("machine_ref_ms" in r for r in got):
+                    med[impl].update({f"{k}_ref": round(statistics.median(
+                        r[f"{k}_ref"] for r in got), 3) for k in PARTS})
+                    med[impl]["solve_ref"] = round(statistics.median(
+                        r["solver_s_ref"] + r["occupancy_s_ref"] for r in got), 3)
         if len(med) == 2:
             a, b = med["ours"], med["soft-vi"]
             out.append({"size": size, "summary": True, "ours": a, "soft-vi": b,
                         "speedup_step": round(b["seconds_per_step"] / a["seconds_per_step"], 2),
                         "speedup_solver_occupancy": round(b["solve_s"] / a["solve_s"], 2),
                         "speedup_network": round(b["network_s"] / a["network_s"], 2)})
+            if "solve_ref" in a and "solve_ref" in b:
+                out[-1].update(
+                    speedup_step_ref=round(b["seconds_per_step_ref"] / a["seconds_per_step_ref"], 2),
+                    speedup_solver_occupancy_ref=round(b["solve_ref"] / a["solve_ref"], 2))
     return out
 
 
@@ -426,7 +438,10 @@ def main(argv: list[str] | None = None) -> None:
     for t in totals:
         print(f"{t['size']:>5}: soft-vi / ours = {t['speedup_step']}x a step, "
               f"{t['speedup_solver_occupancy']}x solver + occupancy, "
-              f"{t['speedup_network']}x network (medians)")
+              f"{t['speedup_network']}x network (medians)"
+              + (f"; in machine-reference units {t['speedup_step_ref']}x a step, "
+                 f"{t['speedup_solver_occupancy_ref']}x solver + occupancy"
+                 if "speedup_step_ref" in t else ""))
     print("ref ms: a fixed one-thread workload timed before and after each run (about 50 on "
           "a quiet machine; more means the shared cores were busy); step/ref: the step in "
           "units of it")
