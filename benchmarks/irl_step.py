@@ -61,6 +61,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import get_args
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMOS = 30
@@ -274,7 +275,7 @@ def worker(args: argparse.Namespace) -> None:
         out = run_imitation(args.size, args.task, args.seed, args.warmup, args.steps)
     else:
         out = run_ours(args.size, args.task, args.seed, args.warmup, args.steps,
-                       None if args.worker == "ours" else args.worker)
+                       args.solver if args.worker == "ours" else args.worker)
     print(json.dumps(out))
 
 
@@ -308,6 +309,8 @@ def measure(impl: str, size: int, args: argparse.Namespace) -> dict:
     cmd = [python, str(Path(__file__).resolve()), "--worker", impl, "--size", str(size),
            "--task", args.task, "--seed", str(args.seed), "--warmup", str(warmup),
            "--steps", str(steps), "--threads", str(args.threads)]
+    if args.solver:
+        cmd += ["--solver", args.solver]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     before = machine_reference_ms() if impl != "imitation" else None
@@ -331,7 +334,10 @@ def measure(impl: str, size: int, args: argparse.Namespace) -> dict:
 
 def summary(rows: list[dict]) -> list[dict]:
     """Per size: the medians of each part over the repeats, ours and soft-vi, and the
-    speed-ups (soft-vi / ours) of the step, of solver + occupancy and of the network."""
+    speed-ups (soft-vi / ours) of the step, of solver + occupancy and of the network; the
+    ``*_ref`` speed-ups take the ratio of the parts in machine-reference units (each run's
+    time over the reference measured around it), which a shared machine's load changing
+    between two runs moves less."""
     out = []
     for size in dict.fromkeys(r["size"] for r in rows):
         med = {}
@@ -342,18 +348,27 @@ def summary(rows: list[dict]) -> list[dict]:
                 med[impl] = {k: round(statistics.median(r[k] for r in got), 4)
                              for k in (*PARTS, "vi_iterations", "machine_ref_ms")}
                 med[impl]["solve_s"] = round(med[impl]["solver_s"] + med[impl]["occupancy_s"], 4)
+                if all("machine_ref_ms" in r for r in got):
+                    med[impl].update({f"{k}_ref": round(statistics.median(
+                        r[f"{k}_ref"] for r in got), 3) for k in PARTS})
+                    med[impl]["solve_ref"] = round(statistics.median(
+                        r["solver_s_ref"] + r["occupancy_s_ref"] for r in got), 3)
         if len(med) == 2:
             a, b = med["ours"], med["soft-vi"]
             out.append({"size": size, "summary": True, "ours": a, "soft-vi": b,
                         "speedup_step": round(b["seconds_per_step"] / a["seconds_per_step"], 2),
                         "speedup_solver_occupancy": round(b["solve_s"] / a["solve_s"], 2),
                         "speedup_network": round(b["network_s"] / a["network_s"], 2)})
+            if "solve_ref" in a and "solve_ref" in b:
+                out[-1].update(
+                    speedup_step_ref=round(b["seconds_per_step_ref"] / a["seconds_per_step_ref"], 2),
+                    speedup_solver_occupancy_ref=round(b["solve_ref"] / a["solve_ref"], 2))
     return out
 
 
 def main(argv: list[str] | None = None) -> None:
 
-    from server.learning.params import TrainingParams
+    from server.learning.params import Solver, TrainingParams
     from server.threads import apply_torch_threads
     apply_torch_threads()  # the machine reference runs in this process too
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -372,6 +387,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="interpreter with imitation 1.0.1 installed (default: this one)")
     ap.add_argument("--max-dense-gib", type=float, default=8.0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    ap.add_argument("--solver", choices=get_args(Solver), default=None,
+                    help="the solver 'ours' runs (default: the service's, TrainingParams().solver)")
     ap.add_argument("--worker", choices=IMPLS, help=argparse.SUPPRESS)
     ap.add_argument("--size", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -379,8 +396,11 @@ def main(argv: list[str] | None = None) -> None:
         worker(args)
         return
     params = TrainingParams()
-    if not args.json:
-        print(f"gamma {params.gamma} (the service's), ours = {params.solver!r}")
+    ours = args.solver or params.solver
+    if args.json:
+        print(json.dumps({"gamma": params.gamma, "ours": ours, "reference": "soft-vi"}))
+    else:
+        print(f"gamma {params.gamma} (the service's), ours = {ours!r}, reference = 'soft-vi'")
     rows = []
 
     def run(impl: str, size: int) -> None:
@@ -417,7 +437,10 @@ def main(argv: list[str] | None = None) -> None:
     for t in totals:
         print(f"{t['size']:>5}: soft-vi / ours = {t['speedup_step']}x a step, "
               f"{t['speedup_solver_occupancy']}x solver + occupancy, "
-              f"{t['speedup_network']}x network (medians)")
+              f"{t['speedup_network']}x network (medians)"
+              + (f"; in machine-reference units {t['speedup_step_ref']}x a step, "
+                 f"{t['speedup_solver_occupancy_ref']}x solver + occupancy"
+                 if "speedup_step_ref" in t else ""))
     print("ref ms: a fixed one-thread workload timed before and after each run (about 50 on "
           "a quiet machine; more means the shared cores were busy); step/ref: the step in "
           "units of it")

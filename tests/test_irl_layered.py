@@ -16,6 +16,7 @@ from server.learning.product import ProductMDP, dfa_memory, memoryless, visited_
 from server.learning.reward_net import RewardNet
 from server.learning.soft_bellman import Dynamics
 from server.learning.world import GridMap
+from server.learning.worlds import World
 from testkit.irl_reference import DenseSoftVI
 from testkit.paper import N_SYMBOLS
 from testkit.taskgen import random_dfa
@@ -124,3 +125,51 @@ def test_layered_vi_takes_fewer_sweeps_where_a_sink_converges_slowly():
     assert it1 < 0.6 * it2
     # both within gamma / (1 - gamma) tol (float32: the tolerance floor) of the fixed point
     assert float((v1 - v2).abs().max()) < 0.1
+
+
+#: eight moves and a blocking object: a move into a wall stays put, and no two-colouring of
+#: the cells is proper
+KINGS = World.from_json({
+    "objects": [{"name": "floor"}, {"name": "wall", "blocks": True}, {"name": "a"},
+                {"name": "b"}, {"name": "c"}, {"name": "d"}],
+    "regions": [{"name": k, "object": k} for k in "abcd"],
+    "labelling": "cell", "moves": 8})
+
+
+def _kings_map(slip: float) -> GridMap:
+    rng = np.random.default_rng(5)
+    grid = rng.choice(6, size=(6, 7), p=[0.45, 0.2, 0.1, 0.1, 0.1, 0.05])
+    return GridMap(grid, slip=slip, world=KINGS)
+
+
+@pytest.mark.parametrize("slip", [0.0, 0.2])
+def test_eight_moves_and_walls_match_the_dense_reference(slip):
+    """Eight moves (no proper two-colouring: the 4-colouring, or any, gives the same fixed
+    point) and walls: values, policy, likelihood and gradient against the dense oracle."""
+    rng = np.random.default_rng(7)
+    dfa = random_dfa(4, KINGS.n_symbols, rng, absorbing_accepting=True)
+    world = _kings_map(slip)
+    assert world.blocked.any()
+    mdp = ProductMDP(world, dfa_memory(dfa))
+    assert mdp.next_state.shape == (mdp.n_states, 8)
+    assert len(set(cell_colours(world).tolist())) == 4
+    demos = DemoPairs(torch.from_numpy(rng.integers(0, mdp.n_states, 30)),
+                      torch.from_numpy(rng.integers(0, 8, 30)))
+    torch.manual_seed(3)
+    net = RewardNet(mdp.memory.feature_dim, n_actions=8).double()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.mul_(3.0)
+    layered = LayeredSoftVI.for_product(mdp, demos, 0.995, 1e-12, torch.float64)
+    layered.occ_tol = 1e-15
+    dense = DenseSoftVI(mdp, demos, 0.995)
+    grads, steps = [], []
+    for s in (layered, dense):
+        net.zero_grad()
+        steps.append(s.accumulate_gradient(net))
+        grads.append(torch.cat([p.grad.reshape(-1) for p in net.parameters()]))
+    scale = max(1.0, float(grads[1].abs().max()))
+    assert float((grads[0] - grads[1]).abs().max()) < 1e-8 * scale
+    assert abs(steps[0].log_likelihood - steps[1].log_likelihood) < 1e-9 * max(
+        1.0, abs(steps[1].log_likelihood))
+    assert float((steps[0].policy - steps[1].policy).abs().max()) < 1e-9
