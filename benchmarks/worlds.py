@@ -5,8 +5,12 @@ reward's policy is then judged by the true task on unseen maps of that world.
 
 Worlds: ``paper`` (16x16, as in ``docs/task_family.md``); ``warehouse`` (walls, 6 ``cell``
 region types, 8 moves, 24x24, at least 15% wall cells and two regions of every type);
-``eight`` (8 ``majority`` region types, 32x32); ``minigrid`` (MiniGrid-KeyCorridorS6R3 seeds:
-keys, balls and doors behind walls; needs the optional ``minigrid`` extra).
+``eight`` (8 ``majority`` region types, 32x32); ``minigrid`` (BabyAI-GoToLocalS8N7 seeds: keys,
+balls and boxes in one walled room) and ``minigrid-rooms`` (MiniGrid-KeyCorridorS6R3 seeds: keys,
+balls and doors, rooms that open only through a door); both need the optional ``minigrid``
+extra. On ``minigrid-rooms`` a door lies between any two rooms' objects, so words such as
+"key, then ball" can't happen there and a task that differs from another only on them can't be
+told apart from it on such a map: its exact-DFA share measures that, not the learner.
 
     .venv/bin/python -m benchmarks.worlds --json --markdown docs/worlds.md       # 50 tasks a world
     .venv/bin/python -m benchmarks.worlds --tasks 3 --maps 2 --worlds paper warehouse
@@ -26,12 +30,14 @@ import numpy as np
 
 from benchmarks.task_family import make_tasks
 
-WORLDS = ("paper", "warehouse", "eight", "minigrid")
+WORLDS = ("paper", "warehouse", "eight", "minigrid", "minigrid-rooms")
 #: unseen maps of a world each task's policy is judged on, and rollouts on each
 TEST_MAPS, ROLLOUTS = 5, 50
 #: map seeds of the test maps start here (training maps are 0 .. --maps - 1)
 TEST_SEED = 1000
-MINIGRID_ENV = "MiniGrid-KeyCorridorS6R3-v0"
+#: the MiniGrid environments behind the two MiniGrid worlds
+MINIGRID_ENVS = {"minigrid": "BabyAI-GoToLocalS8N7-v0",
+                 "minigrid-rooms": "MiniGrid-KeyCorridorS6R3-v0"}
 WALL_SHARE_MIN = 0.15
 
 
@@ -64,10 +70,24 @@ def map_of(world: str, seed: int):
         return generate_map(24, 24, seed, world=_warehouse())
     if world == "eight":
         return generate_map(32, 32, seed, world=_eight())
-    if world == "minigrid":
+    if world in MINIGRID_ENVS:
         from server.learning.minigrid_maps import minigrid_map
-        return minigrid_map(MINIGRID_ENV, seed)
+        return minigrid_map(MINIGRID_ENVS[world], seed)
     raise ValueError(f"unknown world {world!r}; one of {', '.join(WORLDS)}")
+
+
+@lru_cache(maxsize=8)
+def unseen_seeds(world: str) -> tuple[int, ...]:
+    """The seeds of ``world``'s unseen test maps: the first ``TEST_MAPS`` from ``TEST_SEED``
+    on whose map every region type occurs (a MiniGrid seed may lack one, and a task over a
+    missing region can't be done there; the generated worlds' maps always hold them all)."""
+    out, seed = [], TEST_SEED
+    while len(out) < TEST_MAPS:
+        m = map_of(world, seed)
+        if all((m.labels == k).any() for k in range(m.n_symbols)):
+            out.append(seed)
+        seed += 1
+    return tuple(out)
 
 
 def map_facts(world: str, seeds: list[int]) -> dict:
@@ -100,7 +120,7 @@ def run_one(world: str, k: int, map_seed: int, task) -> dict:
     res = run_atig(m, ScriptedDemonstrator(m, task.dfa, seed=k + 10_000), params)
     test = []
     if res.training is not None and res.memory is not None:
-        test = list(success_on((map_of(world, TEST_SEED + j) for j in range(TEST_MAPS)),
+        test = list(success_on((map_of(world, s) for s in unseen_seeds(world)),
                                res.memory, res.training.net_state, params.training.gamma,
                                task_judge(task.dfa), ROLLOUTS, seed=k))
     return {"world": world, "task": task.description, "family": task.family,
@@ -153,14 +173,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", metavar="FILE", help="also write the tables as Markdown here")
     args = ap.parse_args(argv)
     worlds = list(args.worlds)
-    if "minigrid" in worlds:
+    if any(w in MINIGRID_ENVS for w in worlds):
         try:
             import minigrid  # noqa: F401
         except ImportError:
-            print("minigrid world skipped: the optional 'minigrid' extra is not installed",
+            print("MiniGrid worlds skipped: the optional 'minigrid' extra is not installed",
                   file=sys.stderr)
-            worlds.remove("minigrid")
-    facts = {w: map_facts(w, [*range(args.maps), *(TEST_SEED + j for j in range(TEST_MAPS))])
+            worlds = [w for w in worlds if w not in MINIGRID_ENVS]
+    facts = {w: map_facts(w, [*range(args.maps), *unseen_seeds(w)])
              for w in worlds}
     jobs = [(w, k, ms, t) for w in worlds
             for k, (ms, t) in enumerate(make_tasks(args.tasks, args.seed, partial(map_of, w),

@@ -8,7 +8,7 @@ import importlib.util
 import pytest
 
 from benchmarks.task_family import make_tasks
-from benchmarks.worlds import TEST_MAPS, TEST_SEED, map_facts, map_of
+from benchmarks.worlds import TEST_MAPS, TEST_SEED, map_facts, map_of, unseen_seeds
 
 SEEDS = [0, 1, *(TEST_SEED + j for j in range(TEST_MAPS))]
 
@@ -23,9 +23,15 @@ def test_warehouse_and_eight_region_worlds():
 
 
 @pytest.mark.skipif(importlib.util.find_spec("minigrid") is None, reason="no minigrid extra")
-def test_minigrid_maps_hold_three_kinds_of_object():
-    m = map_facts("minigrid", SEEDS)
+@pytest.mark.parametrize("world", ["minigrid", "minigrid-rooms"])
+def test_minigrid_maps_hold_three_kinds_of_object(world):
+    m = map_facts(world, [0, 1, *unseen_seeds(world)])
     assert len(m["regions"]) >= 3 and m["fewest_regions_of_a_type"] >= 1
+
+
+def test_generated_worlds_test_on_the_first_seeds():
+    for world in ("paper", "warehouse", "eight"):
+        assert unseen_seeds(world) == tuple(TEST_SEED + j for j in range(TEST_MAPS))
 
 
 def test_paper_tasks_are_the_task_familys():
