@@ -72,6 +72,18 @@ def _drop(name: str) -> None:
         c.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
+def _stop(procs: list[subprocess.Popen], name: str) -> None:
+    """Stop the run's processes (the last started first) and drop its database ``name``."""
+    for p in reversed(procs):
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    _drop(name)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -227,14 +239,7 @@ def run_row(workers: int, jobs: int, idle_s: float, interval: float,
                 "cpu_s": {"web": cpu[0][0], "workers": cpu[0][1:], "demonstrators": cpu[1],
                           "postgres": cpu[2]}}
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        _drop(name)
+        _stop(procs, name)
 
 
 def training_seconds(db_url: str, job_id: str) -> dict[int, float]:
@@ -291,14 +296,7 @@ def same_job_row(mode: str, logs: Path | None = None) -> dict:
         return {"mode": mode, "status": status, "job_seconds": round(seconds, 1),
                 "training_s": per_iteration, "training_total_s": round(sum(per_iteration.values()), 2)}
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        _drop(name)
+        _stop(procs, name)
 
 
 def same_job(rounds: int, logs: Path | None, as_json: bool) -> int:

@@ -42,12 +42,12 @@ from benchmarks.jobs_throughput import (
     ATIG,
     _cpu_seconds,
     _database,
-    _drop,
     _environment,
     _free_port,
     _health,
     _output,
     _postgres_cpu,
+    _stop,
     _wait_registered,
     _wait_serving,
 )
@@ -230,14 +230,7 @@ def run(args) -> dict:
             "health_p99_ms": _pct(busy, 99), "health_idle_p99_ms": _pct(idle, 99),
         }
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        _drop(name)
+        _stop(procs, name)
 
 
 def main(argv: list[str] | None = None) -> int:
