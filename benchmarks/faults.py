@@ -54,7 +54,9 @@ def _sql(db_url: str, sql: str, **params) -> list:
         eng.dispose()
 
 
-def _terminate_all(db_url: str, seconds: float, every: float = 0.05) -> int:
+def terminate_backends(db_url: str, seconds: float, every: float = 0.05) -> int:
+    """pg_terminate_backend on every client backend of the database (but this one), every
+    ``every`` seconds for ``seconds``; how many were terminated."""
     import psycopg
 
     from server.jobs.queue import libpq_url
@@ -104,7 +106,7 @@ class Faults(threading.Thread):
                 proc.send_signal(signal.SIGCONT)
                 self.stalls += 1
             else:
-                self.terminated += _terminate_all(self.db_url, 1.0)
+                self.terminated += terminate_backends(self.db_url, 1.0)
                 self.storms += 1
             self.done.wait(self.pause)
 

@@ -14,6 +14,7 @@ from service_helpers import ServeProcess, run_oracles, start_job, wait_finished
 from sqlalchemy import create_engine, text
 from test_workers import PARAMS, QUEUED, WorkerProcess, _each_query_answered_once, _scalar
 
+from benchmarks.faults import terminate_backends
 from server.learning.dfa import DFA, load_task
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
@@ -107,25 +108,6 @@ def test_a_stalled_worker_that_comes_back_writes_nothing_and_the_job_ends_as_a_c
     _each_query_answered_once(postgres_url)
 
 
-def _terminate_backends(db_url: str, seconds: float, every: float = 0.05) -> int:
-    """pg_terminate_backend on every client backend of the database (but this one), every
-    ``every`` seconds for ``seconds``; how many were terminated."""
-    import psycopg
-
-    from server.jobs.queue import libpq_url
-
-    killed = 0
-    with psycopg.connect(libpq_url(db_url), autocommit=True) as c:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            killed += c.execute(
-                "SELECT COUNT(*) FILTER (WHERE pg_terminate_backend(pid)) FROM pg_stat_activity "
-                "WHERE datname = current_database() AND pid <> pg_backend_pid() "
-                "AND backend_type = 'client backend'").fetchone()[0]
-            time.sleep(every)
-    return killed
-
-
 def test_backends_terminated_every_50_ms_for_8_s_mid_training_and_the_job_succeeds(
         postgres_url, admin_token, tmp_path):
     srv = ServeProcess(postgres_url, admin_token, env=QUEUED, log=tmp_path / "serve.log").start()
@@ -135,7 +117,7 @@ def test_backends_terminated_every_50_ms_for_8_s_mid_training_and_the_job_succee
         admin, job = start_job(srv.url, admin_token, params=PARAMS)
         _, threads = run_oracles(srv.url, job, "task1", retry_for=120.0)
         _training_holder(admin, postgres_url, job["id"], workers)
-        killed = _terminate_backends(postgres_url, 8.0)
+        killed = terminate_backends(postgres_url, 8.0)
         final = wait_finished(admin, job["id"], timeout=300)
         for t in threads:
             t.join(timeout=30)
