@@ -197,6 +197,10 @@ class AtigClient:
     def evaluation(self, job_id: str, evaluation_id: str) -> dict[str, Any]:
         return self._json("GET", f"/api/jobs/{job_id}/evaluations/{evaluation_id}")
 
+    def cancel_evaluation(self, job_id: str, evaluation_id: str) -> dict[str, Any]:
+        """Cancel a pending evaluation (409 for one that is finished)."""
+        return self._json("POST", f"/api/jobs/{job_id}/evaluations/{evaluation_id}/cancel")
+
     def events(self, job_id: str, after: int = 0) -> Iterator[tuple[int, str, str]]:
         """(id, event, data) from the job's Server-Sent Events stream, until it ends."""
         with self.http.stream("GET", f"/api/jobs/{job_id}/events", params={"after": after},

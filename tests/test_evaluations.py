@@ -287,3 +287,87 @@ def test_evaluations_waiting_at_once_are_capped_per_job(trained):
         assert r.status_code in (200, 202), r.text
     finally:
         db.engine.dispose()
+
+
+#: the largest evaluation a request may ask for on generated maps: tens of seconds of CPU
+LONG = {"generate": {"height": 128, "width": 128, "seed": 31}, "count": 20, "rollouts": 5000}
+
+
+def _short(t: Trained) -> dict:
+    return {"maps": [t.job["map_id"]], "rollouts": 20}
+
+
+def test_a_running_evaluation_is_cancelled_within_a_second_and_a_finished_one_is_409(trained):
+    """The runner computes evaluations one at a time: one queued behind a long one finishes
+    seconds after the long one is cancelled, not minutes; a queued one cancelled never runs;
+    a finished or cancelled one is 409, another job's 404, a demonstrator's token 403."""
+    t = trained
+    job_id, http = t.job["id"], t.admin.http
+    long = post(t, LONG, wait=0).json()
+    queued = post(t, _short(t), wait=0).json()
+    behind = post(t, _short(t), wait=0).json()
+    time.sleep(2.0)  # the long one is planning its first maps by now
+    assert t.admin.evaluation(job_id, long["id"])["status"] == "pending"
+    # the one queued first is cancelled before it runs: it never does
+    gone = t.admin.cancel_evaluation(job_id, queued["id"])
+    assert gone["status"] == "cancelled" and gone["results"] is None, gone
+    assert gone["finished_at"] is not None and gone["error"]
+    r = http.post(f"/api/jobs/{job_id}/evaluations/{long['id']}/cancel",
+                  headers={"Authorization": f"Bearer {t.token}"})
+    assert r.status_code == 403, r.text
+    cancelled_at = time.monotonic()
+    r = http.post(f"/api/jobs/{job_id}/evaluations/{long['id']}/cancel")
+    assert r.status_code == 200 and r.json()["status"] == "cancelled", r.text
+    done = poll(t, f"/api/jobs/{job_id}/evaluations/{behind['id']}", timeout=60)
+    took = time.monotonic() - cancelled_at
+    assert done["status"] == "done", done
+    # (the short one's own compute, a tick and the polls; the long one would have held the
+    # runner for a further 15 s or more)
+    assert took < 5.0, took
+    for ev_id in (long["id"], queued["id"]):
+        ev = t.admin.evaluation(job_id, ev_id)
+        assert ev["status"] == "cancelled" and ev["results"] is None and ev["mean"] is None, ev
+    for ev_id, was in ((long["id"], "cancelled"), (behind["id"], "done")):
+        r = http.post(f"/api/jobs/{job_id}/evaluations/{ev_id}/cancel")
+        assert r.status_code == 409 and f"is {was} already" in r.json()["detail"], r.text
+    assert t.admin.evaluation(job_id, behind["id"]) == done  # a refused cancel changes nothing
+    assert http.post(f"/api/jobs/{job_id}/evaluations/nosuchid/cancel").status_code == 404
+    other = t.admin.create_job(t.job["map_id"], "atig-dirl", {"max_steps": 1})
+    t.admin.cancel(other["id"])
+    assert http.post(f"/api/jobs/{other['id']}/evaluations/{behind['id']}/cancel"
+                     ).status_code == 404
+
+
+def test_a_cancel_stops_a_run_between_maps_without_a_flag(trained, monkeypatch):
+    """Whatever runs an evaluation looks at its row between two maps: a run with no cancel
+    flag (a process that never heard of the cancel) stops at the next map. (The row is
+    stored here, never submitted: the server's runner doesn't take it.)"""
+    from server.jobs import evaluations
+
+    t = trained
+    db = Database(t.srv.db_url)
+    try:
+        with db.session() as s:
+            row = EvaluationRow(job_id=t.job["id"], status="pending", request={
+                "maps": [], "generate": {"height": 48, "width": 48, "seed": 5}, "count": 20,
+                "rollouts": 2000})
+            s.add(row)
+            s.flush()
+            ev_id = row.id
+        calls = []
+        real = evaluations._status
+
+        def status_then_cancel(db_, eid):  # the first look between maps: cancelled meanwhile
+            calls.append(eid)
+            if len(calls) == 1:
+                evaluations.cancel_evaluation(db, t.job["id"], ev_id)
+            return real(db_, eid)
+
+        monkeypatch.setattr(evaluations, "_status", status_then_cancel)
+        assert run_evaluation(db, ev_id) == "cancelled"
+        assert len(calls) == 2  # one look after the first map, one to say what it stays
+        with db.session() as s:
+            row = s.get(EvaluationRow, ev_id)
+            assert row.status == "cancelled" and row.results is None
+    finally:
+        db.engine.dispose()

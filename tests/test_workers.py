@@ -32,6 +32,9 @@ pytestmark = pytest.mark.postgres
 FAST_FAILOVER = {"ATIG_WORKER_HEARTBEAT_SECONDS": "0.5", "ATIG_WORKER_STALLED_SECONDS": "3",
                  "ATIG_WORKER_SWEEP_SECONDS": "1"}
 QUEUED = {"ATIG_EXECUTOR": "procrastinate"}
+#: the largest evaluation a request may ask for on generated maps: tens of seconds of CPU
+LONG_EVALUATION = {"generate": {"height": 128, "width": 128, "seed": 31}, "count": 20,
+                   "rollouts": 5000}
 PARAMS = {"max_steps": 60, "min_steps": 30}
 
 
@@ -224,6 +227,19 @@ def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
             time.sleep(0.2)
         # with a worker running, the client's evaluate waits for the result
         again = admin.evaluate(job["id"], **body)
+        # a long one cancelled while the worker runs it: the worker's sweep stops it, and
+        # the one queued behind it runs at once
+        evals = f"/api/jobs/{job['id']}/evaluations"
+        long = admin.http.post(evals, json=LONG_EVALUATION, params={"wait": 0}).json()
+        behind = admin.http.post(evals, json={"maps": [job["map_id"]], "rollouts": 20},
+                                 params={"wait": 0}).json()
+        time.sleep(2.0)
+        cancelled_at = time.monotonic()
+        assert admin.cancel_evaluation(job["id"], long["id"])["status"] == "cancelled"
+        while (after := admin.evaluation(job["id"], behind["id"]))["status"] == "pending" \
+                and time.monotonic() < cancelled_at + 60:
+            time.sleep(0.2)
+        took = time.monotonic() - cancelled_at
     finally:
         if worker is not None:
             worker.stop()
@@ -237,6 +253,10 @@ def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
     log = (tmp_path / "w.log").read_text()
     assert f"evaluate[{task}]" in log  # the worker ran the task the web process queued
     assert f"evaluation {lost} is pending and not queued" in log
+    assert after["status"] == "done" and took < 6.0, (after, took)
+    assert f"evaluation {long['id']} was cancelled: stopping it" in log
+    assert _scalar(postgres_url, "SELECT status FROM evaluations WHERE id = :id",
+                   id=long["id"]) == "cancelled"
 
 
 def test_a_released_lock_wakes_idle_workers(postgres_url):

@@ -264,6 +264,17 @@ def read_evaluation(job_id: IdPath, evaluation_id: IdPath, who: AdminDep,
     return evaluation_out(evaluations.read_evaluation(db, job_id, evaluation_id))
 
 
+@router.post("/{job_id}/evaluations/{evaluation_id}/cancel", response_model=EvaluationOut,
+             summary="Cancel a pending evaluation (a running one stops within a second)",
+             description="Stores it `cancelled` and stops its run wherever it runs; 409 for one "
+                         "that is `done`, `failed` or `cancelled` already.")
+def cancel_evaluation(job_id: IdPath, evaluation_id: IdPath, who: AdminDep, db: DbDep,
+                      executor: ExecutorDep) -> EvaluationOut:
+    row = evaluations.cancel_evaluation(db, job_id, evaluation_id)
+    executor.notify_evaluation_cancel(evaluation_id)
+    return evaluation_out(row)
+
+
 async def _events_from(job_id: IdPath, request: Request, who: JobCallerDep, db: DbDep,
                        settings: SettingsDep,
                        last_event_id: str = Header(

@@ -409,11 +409,11 @@ class EvaluationResult(BaseModel):
 
 class EvaluationOut(BaseModel):
     """An evaluation: ``pending`` while a worker (or the server's runner) computes it, then
-    ``done`` with ``results`` and ``mean``, or ``failed`` with ``error``."""
+    ``done`` with ``results`` and ``mean``, ``failed`` with ``error``, or ``cancelled``."""
 
     id: str
     job_id: str
-    status: Literal["pending", "done", "failed"]
+    status: Literal["pending", "done", "failed", "cancelled"]
     #: what was asked: ``maps``, ``generate``, ``count``, ``rollouts``
     request: dict[str, Any]
     #: which DFA judged success (null until done)

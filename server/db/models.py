@@ -191,8 +191,8 @@ class JobEvent(Base):
 
 class EvaluationRow(Base):
     """An evaluation of a job's trained policy on other maps: stored ``pending`` when asked,
-    run as job work (the in-process runner or a worker), then ``done`` with its results or
-    ``failed`` with why."""
+    run as job work (the in-process runner or a worker), then ``done`` with its results,
+    ``failed`` with why, or ``cancelled`` (by the admin, before it was done)."""
 
     __tablename__ = "evaluations"
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
@@ -200,7 +200,7 @@ class EvaluationRow(Base):
     #: what was asked, as given: ``maps`` (ids), ``generate`` (spec or null), ``count``,
     #: ``rollouts``
     request: Mapped[dict[str, Any]] = mapped_column(JSON)
-    #: "pending" | "done" | "failed"
+    #: "pending" | "done" | "failed" | "cancelled"
     status: Mapped[str] = mapped_column(String(16), default="pending", index=True)
     judged_by: Mapped[str | None] = mapped_column(String(128), nullable=True)
     #: one ``{"map", "success_ratio"}`` per map, in the order asked (null until done)

@@ -70,6 +70,10 @@ class StepBudget:
         return cls(settings.step_time_budget_s, int(settings.step_memory_budget_mb * 2**20))
 
 
+#: no step budget given: generous enough never to stop a real job
+UNBOUNDED = StepBudget(seconds=24 * 3600.0, memory_bytes=1 << 40)
+
+
 @dataclass
 class _Step:
     label: str

@@ -56,6 +56,10 @@ class QueueDispatcher:
         queue.defer(self.app, queue.EVALUATE_TASK, queue.evaluation_lock(evaluation_id),
                     evaluation_id=evaluation_id)
 
+    def notify_evaluation_cancel(self, evaluation_id: str) -> None:
+        """Stored cancelled already: the worker running it sees that in its next sweep
+        tick (a second) and stops it."""
+
     async def _listen(self) -> None:
         import psycopg
 

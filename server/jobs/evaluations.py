@@ -6,6 +6,12 @@ the in-process runner (:mod:`server.jobs.runner`) or a Procrastinate worker
 (:mod:`server.jobs.worker`) — computes it (:func:`run_evaluation`: soft value iteration
 and rollouts on every map, seconds of CPU each on a large one) and stores the outcome. The
 web tier only reads the stored row (:func:`read_evaluation`), so it never plans or rolls out.
+
+A pending evaluation can be cancelled (:func:`cancel_evaluation`): the row is stored
+``cancelled`` at once, and a run of it stops, writing nothing. Whatever runs it looks at the
+row between two maps, and an executor that holds the run's :class:`EvaluationFlags` flag (set
+by the same process, or by a worker's sweep that saw the row change) stops it within a tick
+of the step guard, in the middle of a map's planning or rollouts.
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ from .service import final_model, get_job, get_map, world_of
 from .state import params_from_job
 
 log = logging.getLogger("atig.evaluations")
-EvaluationStatus = Literal["pending", "done", "failed"]
+EvaluationStatus = Literal["pending", "done", "failed", "cancelled"]
 #: the longest error message stored on a failed evaluation
 MAX_ERROR = 500
 
@@ -52,19 +58,26 @@ class Generated:
 
 # -- the web tier's side ---------------------------------------------------------------------
 def request_evaluation(db: Database, job_id: str, maps: Sequence[str], generated: Generated | None,
-                       rollouts: int, max_pending: int | None = None) -> str:
+                       rollouts: int, max_pending: int | None = None,
+                       max_pending_total: int | None = None) -> str:
     """Store a pending evaluation of the job's final policy on ``maps`` (ids) and the
     ``generated`` ones; returns its id. NotFound for an unknown job or map, Conflict while the
     job has no trained model or no DFA to judge by, Busy while ``max_pending`` of the job's
-    evaluations wait already (each is seconds of CPU on whatever runs job work)."""
+    evaluations wait already, or ``max_pending_total`` of all jobs' (each is seconds of CPU
+    on whatever runs job work)."""
     if not maps and (generated is None or generated.count < 1):
         raise Invalid("nothing to evaluate on: give map ids or a count of generated maps")
     with db.session() as s:
         job = get_job(s, job_id)
+        pending = EvaluationRow.status == "pending"
         if max_pending is not None and s.scalar(select(func.count()).where(
-                EvaluationRow.job_id == job.id, EvaluationRow.status == "pending")) >= max_pending:
+                EvaluationRow.job_id == job.id, pending)) >= max_pending:
             raise Busy(f"{max_pending} evaluations of this job are still pending: ask again "
                        "once one is done")
+        if max_pending_total is not None and s.scalar(
+                select(func.count()).where(pending)) >= max_pending_total:
+            raise Busy(f"{max_pending_total} evaluations are still pending on this server (of "
+                       "all jobs): ask again once one is done")
         known = {r.id: r for r in s.scalars(select(MapRow).where(MapRow.id.in_(list(maps))))}
         missing = next((m for m in maps if m not in known), None)
         if missing is not None:
@@ -96,6 +109,70 @@ def read_evaluation(db: Database, job_id: str, evaluation_id: str) -> Evaluation
         if row is None or row.job_id != job_id:
             raise NotFound(f"no evaluation {evaluation_id!r} of job {job_id!r}")
         return row
+
+
+def cancel_evaluation(db: Database, job_id: str, evaluation_id: str) -> EvaluationRow:
+    """Store a pending evaluation ``cancelled`` (a run of it then stops and writes nothing);
+    NotFound as :func:`read_evaluation`, Conflict for one that is finished already."""
+    with db.session() as s:
+        get_job(s, job_id)
+        row = s.get(EvaluationRow, evaluation_id)
+        if row is None or row.job_id != job_id:
+            raise NotFound(f"no evaluation {evaluation_id!r} of job {job_id!r}")
+        # conditional: a run that stores its outcome meanwhile wins, and this one says so
+        done = s.execute(update(EvaluationRow).where(EvaluationRow.id == evaluation_id,
+                                                     EvaluationRow.status == "pending")
+                         .values(status="cancelled", finished_at=utcnow(),
+                                 error="cancelled before it was done")).rowcount
+        s.refresh(row)
+        if not done:
+            raise Conflict(f"evaluation {evaluation_id!r} is {row.status} already: only a "
+                           "pending one can be cancelled")
+        return row
+
+
+class EvaluationFlags:
+    """The cancel flags of the evaluations running in this process (thread-safe): a run
+    takes its flag (:meth:`flag`) and hands it to the step guard; :meth:`cancel` stops it."""
+
+    def __init__(self) -> None:
+        self._flags: dict[str, threading.Event] = {}
+        self._lock = threading.Lock()
+
+    def flag(self, evaluation_id: str) -> threading.Event:
+        with self._lock:
+            return self._flags.setdefault(evaluation_id, threading.Event())
+
+    def cancel(self, evaluation_id: str) -> None:
+        """Stop the evaluation's run here, if one runs (else nothing)."""
+        with self._lock:
+            ev = self._flags.get(evaluation_id)
+        if ev is not None:
+            ev.set()
+
+    def cancel_all(self) -> None:
+        with self._lock:
+            for ev in self._flags.values():
+                ev.set()
+
+    def forget(self, evaluation_id: str) -> None:
+        with self._lock:
+            self._flags.pop(evaluation_id, None)
+
+    def running(self) -> list[str]:
+        """Evaluations running here and not told to stop yet."""
+        with self._lock:
+            return [e for e, ev in self._flags.items() if not ev.is_set()]
+
+
+def no_longer_pending(db: Database, evaluation_ids: Sequence[str]) -> list[str]:
+    """Those of ``evaluation_ids`` that are not pending any more (cancelled, most likely)."""
+    if not evaluation_ids:
+        return []
+    with db.session() as s:
+        still = set(s.scalars(select(EvaluationRow.id).where(
+            EvaluationRow.id.in_(list(evaluation_ids)), EvaluationRow.status == "pending")))
+    return [e for e in evaluation_ids if e not in still]
 
 
 def list_evaluations(db: Database, job_id: str) -> list[EvaluationRow]:
@@ -156,32 +233,35 @@ class _Plan:
 def run_evaluation(db: Database, evaluation_id: str, guard: StepGuard | None = None,
                    cancel: threading.Event | None = None) -> EvaluationStatus | None:
     """Compute a pending evaluation and store it ``done`` (results, mean) or ``failed`` (a
-    short error); a row that is not pending (or not there) is left alone. With ``guard``
-    each map runs under the step budget; a ``cancel`` (a ``threading.Event``) set meanwhile
-    leaves the row pending for the next executor. Returns the stored status."""
+    short error); a row that is not pending (or not there) is left alone, and a run whose
+    row stops being pending (cancelled) stops at the next map. With ``guard`` each map runs
+    under the step budget and a ``cancel`` (a ``threading.Event``) set meanwhile stops it
+    within a tick, leaving the row as it is: ``cancelled``, or ``pending`` for the next
+    executor when this one is stopping. Returns the stored status."""
     try:
         plan = _plan(db, evaluation_id)
         if plan is None:
-            with db.session() as s:
-                row = s.get(EvaluationRow, evaluation_id)
-                return None if row is None else row.status  # type: ignore[return-value]
+            return _status(db, evaluation_id)
 
         def measure() -> list[dict[str, Any]]:
             memory = memory_for(plan.method, plan.dfa, plan.world.n_symbols)
             figures = success_on(plan.all_worlds(), memory, plan.state.net_state, plan.gamma,
                                  task_judge(plan.judge_dfa), plan.rollouts, plan.seed)
-            results = []
-            for name, beta in zip(plan.all_names(), figures, strict=True):
+            names, results = plan.all_names(), []
+            for name, beta in zip(names, figures, strict=True):
                 results.append({"map": name, "success_ratio": beta})
                 if guard is not None:
                     guard.rearm()  # the budget is per map
+                if len(results) < len(names) and _status(db, evaluation_id) != "pending":
+                    raise StepCancelled(evaluation_id)  # cancelled: the next map isn't wanted
             return results
 
         results = (guard.call(measure, f"evaluation {evaluation_id}", cancel)
                    if guard is not None else measure())
     except StepCancelled:
-        log.info("evaluation %s interrupted; it stays pending", evaluation_id)
-        return "pending"
+        now = _status(db, evaluation_id)
+        log.info("evaluation %s interrupted; it stays %s", evaluation_id, now)
+        return now
     except (DomainError, BudgetExceeded, GenerationError) as exc:
         return _finish(db, evaluation_id, "failed", error=_message(exc))
     except Exception as exc:
@@ -229,6 +309,12 @@ def _judge_dfa(s: Session, job: Job, dfa: DFA | None) -> tuple[DFA, str]:
     raise Conflict("no learned DFA to judge success by")
 
 
+def _status(db: Database, evaluation_id: str) -> EvaluationStatus | None:
+    with db.session() as s:
+        return s.scalar(select(EvaluationRow.status)  # type: ignore[return-value]
+                        .where(EvaluationRow.id == evaluation_id))
+
+
 def _message(exc: Exception) -> str:
     text = exc.message if isinstance(exc, DomainError) else str(exc)
     return text if len(text) <= MAX_ERROR else text[: MAX_ERROR - 3] + "..."
@@ -242,7 +328,7 @@ def _finish(db: Database, evaluation_id: str, status: EvaluationStatus,
         s.execute(update(EvaluationRow).where(EvaluationRow.id == evaluation_id,
                                               EvaluationRow.status == "pending")
                   .values(status=status, finished_at=utcnow(), **values))
-        now = s.scalar(select(EvaluationRow.status).where(EvaluationRow.id == evaluation_id))
+    now = _status(db, evaluation_id)
     if status == "failed":
         log.warning("evaluation %s failed: %s", evaluation_id, values.get("error"))
     return now  # type: ignore[return-value]

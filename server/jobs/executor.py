@@ -12,7 +12,8 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 from ..db.session import Database
-from .evaluations import run_evaluation
+from .budget import UNBOUNDED, StepGuard
+from .evaluations import EvaluationFlags, run_evaluation
 from .wakeups import QueryWakeups
 
 log = logging.getLogger("atig")
@@ -45,6 +46,9 @@ class Executor(Protocol):
 
     def submit_evaluation(self, evaluation_id: str) -> None: ...  # a stored pending one
 
+    # stored cancelled: stop a run of it here, if one runs
+    def notify_evaluation_cancel(self, evaluation_id: str) -> None: ...
+
 
 class IdleExecutor(Executor):
     """Runs no job steps (``ATIG_RUN_JOBS=false``, and until the lifespan starts the
@@ -55,13 +59,21 @@ class IdleExecutor(Executor):
 
     def __init__(self, db: Database) -> None:
         self.db = db
+        self.guard = StepGuard(UNBOUNDED)  # (for prompt cancels)
+        self.evaluation_flags = EvaluationFlags()
+
+    def notify_evaluation_cancel(self, evaluation_id: str) -> None:
+        self.evaluation_flags.cancel(evaluation_id)
 
     def submit_evaluation(self, evaluation_id: str) -> None:
         threading.Thread(target=self._evaluate, args=(evaluation_id,), daemon=True,
                          name=f"evaluation-{evaluation_id}").start()
 
     def _evaluate(self, evaluation_id: str) -> None:
+        cancel = self.evaluation_flags.flag(evaluation_id)
         try:
-            run_evaluation(self.db, evaluation_id)
+            run_evaluation(self.db, evaluation_id, self.guard, cancel)
         except Exception:  # the database, most likely; the row says pending
             log.exception("evaluation %s could not be run", evaluation_id)
+        finally:
+            self.evaluation_flags.forget(evaluation_id)

@@ -27,7 +27,7 @@ from sqlalchemy import text
 from sqlalchemy.engine import make_url
 
 from ..db.session import Database
-from .evaluations import run_evaluation
+from .evaluations import EvaluationFlags, run_evaluation
 from .steps import JobSteps
 from .transient import BACKOFF
 
@@ -72,7 +72,12 @@ def make_queue(database_url: str, *, sync: bool,
     @app.task(name=EVALUATE_TASK, queue=QUEUE, pass_context=True)
     def evaluate(context: procrastinate.JobContext, evaluation_id: str) -> None:
         steps: JobSteps = context.additional_context["steps"]
-        status = run_evaluation(steps.db, evaluation_id, steps.guard)
+        flags: EvaluationFlags = context.additional_context["evaluations"]
+        try:  # (the flag is the worker's sweep's way to stop it: cancelled elsewhere)
+            status = run_evaluation(steps.db, evaluation_id, steps.guard,
+                                    flags.flag(evaluation_id))
+        finally:
+            flags.forget(evaluation_id)
         log.info("evaluation %s: %s", evaluation_id, status)
 
     return app

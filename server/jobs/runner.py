@@ -23,16 +23,15 @@ from sqlalchemy import select
 
 from ..db.models import Job
 from ..db.session import Database
-from .budget import StepBudget, StepGuard
-from .evaluations import pending_evaluations, run_evaluation
+from .budget import UNBOUNDED, StepBudget, StepGuard
+from .evaluations import EvaluationFlags, pending_evaluations, run_evaluation
 from .executor import on_loop
 from .state import UNFINISHED
 from .steps import JobSteps, Outcome
 from .wakeups import QueryWakeups
 
 log = logging.getLogger("atig.runner")
-#: no step budget given: generous enough never to stop a real job
-UNBOUNDED = StepBudget(seconds=24 * 3600.0, memory_bytes=1 << 40)
+__all__ = ["UNBOUNDED", "JobRunner"]
 #: a waiting job looks at its stored answers this often even when nobody wakes it
 RECHECK_SECONDS = 30.0
 #: a step deferred by a database that kept failing is tried again this soon
@@ -59,6 +58,8 @@ class JobRunner:
         self._queued: set[str] = set()
         self._evaluator: asyncio.Task | None = None
         self._stopping = threading.Event()
+        #: the running evaluation's cancel flag (a cancel, or this runner stopping)
+        self.evaluation_flags = EvaluationFlags()
 
     # -- lifecycle --------------------------------------------------------------------------
     async def start(self) -> None:
@@ -74,6 +75,7 @@ class JobRunner:
 
     async def stop(self) -> None:
         self._stopping.set()  # a running evaluation is interrupted and stays pending
+        self.evaluation_flags.cancel_all()
         if self._evaluator is not None:
             self._evaluations.put_nowait(None)
             await asyncio.wait({self._evaluator}, timeout=10)
@@ -108,6 +110,10 @@ class JobRunner:
         """Run a stored pending evaluation (after those submitted before it)."""
         on_loop(self.loop, self._queue_evaluation, evaluation_id)
 
+    def notify_evaluation_cancel(self, evaluation_id: str) -> None:
+        """Stored cancelled already: a run of it here stops within a tick."""
+        self.evaluation_flags.cancel(evaluation_id)
+
     def _wake_event(self, job_id: str) -> asyncio.Event:
         return self._wake.setdefault(job_id, asyncio.Event())
 
@@ -141,12 +147,16 @@ class JobRunner:
                 log.exception("evaluation %s could not be run", evaluation_id)
 
     def _evaluate(self, evaluation_id: str) -> None:
-        while not self.training.acquire(timeout=0.5):
-            if self._stopping.is_set():
-                return
+        cancel = self.evaluation_flags.flag(evaluation_id)  # (before the row is read)
         try:
-            if not self._stopping.is_set():
-                status = run_evaluation(self.db, evaluation_id, self.guard, self._stopping)
-                log.info("evaluation %s: %s", evaluation_id, status)
+            while not self.training.acquire(timeout=0.5):
+                if cancel.is_set():
+                    return
+            try:
+                if not cancel.is_set():
+                    status = run_evaluation(self.db, evaluation_id, self.guard, cancel)
+                    log.info("evaluation %s: %s", evaluation_id, status)
+            finally:
+                self.training.release()
         finally:
-            self.training.release()
+            self.evaluation_flags.forget(evaluation_id)

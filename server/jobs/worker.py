@@ -33,7 +33,7 @@ from ..threads import apply_torch_threads, available_cores
 from ..vocabulary import JobStatus
 from . import queue
 from .budget import StepBudget, StepGuard
-from .evaluations import pending_evaluations
+from .evaluations import EvaluationFlags, no_longer_pending, pending_evaluations
 from .state import UNFINISHED
 from .steps import JobSteps
 from .webhooks import delivering
@@ -109,7 +109,7 @@ def _ended(db: Database, job_ids: list[str]) -> list[str]:
 
 
 async def _maintain(app: procrastinate.App, db: Database, steps: JobSteps,
-                    settings: Settings) -> None:
+                    settings: Settings, evaluations: EvaluationFlags) -> None:
     sweep_every = max(1, round(settings.worker_sweep_seconds))
     tick = 0
     while True:
@@ -117,6 +117,10 @@ async def _maintain(app: procrastinate.App, db: Database, steps: JobSteps,
             for job_id in await asyncio.to_thread(_ended, db, steps.active()):
                 log.info("job %s ended elsewhere: stopping its step", job_id)
                 steps.cancel(job_id)
+            for evaluation_id in await asyncio.to_thread(no_longer_pending, db,
+                                                         evaluations.running()):
+                log.info("evaluation %s was cancelled: stopping it", evaluation_id)
+                evaluations.cancel(evaluation_id)
             if tick % sweep_every == 0:
                 await _requeue_stalled(app, settings)
                 for job_id in await asyncio.to_thread(_orphans, db):
@@ -166,17 +170,18 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
     warm_up()
     announce = Announcer(db.url)
     steps = JobSteps(db, StepGuard(StepBudget.of(settings)), on_queries_changed=announce)
+    evaluations = EvaluationFlags()
     app = queue.make_queue(db.url, sync=False, held=steps.sessions.held,
                            patience=settings.worker_affinity_seconds)
     name = name or f"{socket.gethostname()}-{os.getpid()}"
 
     async def main() -> None:
         async with app.open_async(), delivering(db, settings):  # this worker sends webhooks too
-            upkeep = asyncio.create_task(_maintain(app, db, steps, settings))
+            upkeep = asyncio.create_task(_maintain(app, db, steps, settings, evaluations))
             try:
                 await app.run_worker_async(
                     queues=[queue.QUEUE], name=name, concurrency=concurrency, wait=True,
-                    additional_context={"steps": steps},
+                    additional_context={"steps": steps, "evaluations": evaluations},
                     update_heartbeat_interval=settings.worker_heartbeat_seconds,
                     stalled_worker_timeout=settings.worker_stalled_seconds,
                     delete_jobs="successful")
