@@ -57,7 +57,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         live: Settings = app.state.settings
         app.state.executor = executor = (
             QueueDispatcher(db) if live.executor == "procrastinate"  # on `atig worker`s
-            else JobRunner(db, StepBudget.of(live)) if live.run_jobs else IdleExecutor(db))
+            else JobRunner(db, StepBudget.of(live), live.evaluation_slots) if live.run_jobs
+            else IdleExecutor(db))
         await executor.start()
         # the in-process executor sends the webhooks too (on workers, each worker does)
         deliverer = WebhookDeliverer(db, live) if isinstance(executor, JobRunner) else None

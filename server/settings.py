@@ -103,6 +103,11 @@ class Settings(BaseSettings):
     max_long_polls_per_token: int = Field(64, ge=1)
     #: evaluations of one job that may wait at once (one more gets 429)
     max_pending_evaluations: int = Field(4, ge=1)
+    #: evaluations of all jobs that may wait at once (one more gets 429)
+    max_pending_evaluations_total: int = Field(32, ge=1)
+    #: evaluations one executor process runs at once, each in a thread of its own beside the
+    #: training (the in-process runner; on workers, each ``atig worker``)
+    evaluation_slots: int = Field(1, ge=1)
     #: event streams one token may hold open at once (more get 429)
     max_streams_per_token: int = Field(8, ge=1)
     #: how often the one shared poller looks for new job events

@@ -371,3 +371,38 @@ def test_a_cancel_stops_a_run_between_maps_without_a_flag(trained, monkeypatch):
             assert row.status == "cancelled" and row.results is None
     finally:
         db.engine.dispose()
+
+
+def test_a_job_trains_while_a_long_evaluation_runs(trained):
+    """Evaluations have a slot of their own: a job that reaches training while the runner
+    evaluates reports training progress at once, not once the evaluation is done (which
+    took the training lock for its whole run)."""
+    t = trained
+    job_id = t.job["id"]
+    long = [post(t, {**LONG, "generate": {**LONG["generate"], "seed": seed}}, wait=0).json()
+            for seed in (41, 61, 81)]  # about a minute of evaluating, one after another
+    _, job = start_job(t.srv.url, t.srv.token, map_seed=3, params=PARAMS)
+    _, threads = run_oracles(t.srv.url, job, "task1")
+    training_at = progress_at = None
+    deadline = time.monotonic() + 120
+    try:
+        while progress_at is None and time.monotonic() < deadline:
+            now = t.admin.job(job["id"])
+            if training_at is None and now["stage"]["doing"] == "training":
+                training_at = time.monotonic()
+            if training_at is not None and now["success_ratio"] is not None:
+                progress_at = time.monotonic()
+                running = [e["id"] for e in t.admin.evaluations(job_id)
+                           if e["id"] in {x["id"] for x in long} and e["status"] == "pending"]
+            time.sleep(0.1)
+        assert progress_at is not None, "the job never reported training progress"
+        assert running, "the evaluations were over before the job trained: nothing was shown"
+        # (seconds: its first gradient steps; behind the evaluation it waited 20 s or more)
+        assert progress_at - training_at < 6.0, progress_at - training_at
+    finally:
+        for e in long:
+            if t.admin.evaluation(job_id, e["id"])["status"] == "pending":
+                t.admin.cancel_evaluation(job_id, e["id"])
+        t.admin.cancel(job["id"])
+        for th in threads:
+            th.join(timeout=10)

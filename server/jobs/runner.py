@@ -7,9 +7,11 @@ database when the process (re)starts, so a server killed at any moment picks eve
 job up where it was (:mod:`server.jobs.steps`). With PostgreSQL and several processes, use
 the Procrastinate workers instead (:mod:`server.jobs.worker`).
 
-Evaluations (:mod:`server.jobs.evaluations`) are heavy CPU too: one task runs them one at a
-time, in a thread, under the same training lock, so a request never waits behind one; those
-left pending by a server that was killed run again at start.
+Evaluations (:mod:`server.jobs.evaluations`) are heavy CPU too, and one may take a minute:
+they run in slots of their own (``evaluation_slots``, 1), each a thread at a lower CPU
+priority (:data:`EVALUATION_NICE`), never under the training lock, so a job's training never
+waits for one and wins the CPU from it; those left pending by a server that was killed run
+again at start.
 """
 
 from __future__ import annotations
@@ -17,7 +19,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 
 from sqlalchemy import select
 
@@ -32,6 +36,8 @@ from .wakeups import QueryWakeups
 
 log = logging.getLogger("atig.runner")
 __all__ = ["UNBOUNDED", "JobRunner"]
+#: how much nicer than the process an evaluation's thread runs (Linux: a thread's own nice)
+EVALUATION_NICE = 10
 #: a waiting job looks at its stored answers this often even when nobody wakes it
 RECHECK_SECONDS = 30.0
 #: a step deferred by a database that kept failing is tried again this soon
@@ -41,10 +47,11 @@ RETRY_SECONDS = 5.0
 class JobRunner:
     """The :class:`~server.jobs.executor.Executor` that runs job steps in this process."""
 
-    def __init__(self, db: Database, budget: StepBudget = UNBOUNDED) -> None:
+    def __init__(self, db: Database, budget: StepBudget = UNBOUNDED,
+                 evaluation_slots: int = 1) -> None:
         self.db = db
         self.guard = StepGuard(budget)
-        #: one heavy CPU task at a time: a training run or an evaluation
+        #: one training run at a time (evaluations have slots of their own)
         self.training = threading.Lock()
         self.steps = JobSteps(db, self.guard, training_slot=lambda: self.training,
                               on_queries_changed=lambda job_id, acted_on: on_loop(
@@ -53,10 +60,14 @@ class JobRunner:
         self.tasks: dict[str, asyncio.Task] = {}
         self._wake: dict[str, asyncio.Event] = {}
         self.wakeups = QueryWakeups()
-        # evaluations: ids waiting (None: stop), those queued, the task that runs them
+        # evaluations: ids waiting (None: stop), those queued, the tasks that run them (one
+        # per slot) and their threads
         self._evaluations: asyncio.Queue[str | None] = asyncio.Queue()
         self._queued: set[str] = set()
-        self._evaluator: asyncio.Task | None = None
+        self._slots = evaluation_slots
+        self._evaluators: list[asyncio.Task] = []
+        self._evaluation_threads = ThreadPoolExecutor(
+            evaluation_slots, thread_name_prefix="atig-evaluation", initializer=_lower_priority)
         self._stopping = threading.Event()
         #: the running evaluation's cancel flag (a cancel, or this runner stopping)
         self.evaluation_flags = EvaluationFlags()
@@ -69,18 +80,22 @@ class JobRunner:
                             .order_by(Job.created_at)).all()
         for job_id in ids:
             self._spawn(job_id)
-        self._evaluator = asyncio.create_task(self._run_evaluations(), name="evaluations")
+        self._evaluators = [asyncio.create_task(self._run_evaluations(), name=f"evaluations-{i}")
+                            for i in range(self._slots)]
         for evaluation_id in pending_evaluations(self.db):  # left by a server that was killed
             self._queue_evaluation(evaluation_id)
 
     async def stop(self) -> None:
         self._stopping.set()  # a running evaluation is interrupted and stays pending
         self.evaluation_flags.cancel_all()
-        if self._evaluator is not None:
-            self._evaluations.put_nowait(None)
-            await asyncio.wait({self._evaluator}, timeout=10)
-            self._evaluator.cancel()
-            await asyncio.gather(self._evaluator, return_exceptions=True)
+        if self._evaluators:
+            for _ in self._evaluators:
+                self._evaluations.put_nowait(None)
+            await asyncio.wait(self._evaluators, timeout=10)
+            for t in self._evaluators:
+                t.cancel()
+            await asyncio.gather(*self._evaluators, return_exceptions=True)
+        self._evaluation_threads.shutdown(wait=False)
         for job_id in self.tasks:
             self.steps.cancel(job_id)
         for t in self.tasks.values():
@@ -138,25 +153,29 @@ class JobRunner:
             self._evaluations.put_nowait(evaluation_id)
 
     async def _run_evaluations(self) -> None:
-        """One at a time, each in a thread: at most one thread waits for the training lock."""
+        """One slot: the queued evaluations one at a time, each in the slot's thread."""
+        loop = asyncio.get_running_loop()
         while (evaluation_id := await self._evaluations.get()) is not None:
             self._queued.discard(evaluation_id)
             try:
-                await asyncio.to_thread(self._evaluate, evaluation_id)
+                await loop.run_in_executor(self._evaluation_threads, self._evaluate, evaluation_id)
             except Exception:  # the database, most likely: it stays pending until a restart
                 log.exception("evaluation %s could not be run", evaluation_id)
 
     def _evaluate(self, evaluation_id: str) -> None:
         cancel = self.evaluation_flags.flag(evaluation_id)  # (before the row is read)
         try:
-            while not self.training.acquire(timeout=0.5):
-                if cancel.is_set():
-                    return
-            try:
-                if not cancel.is_set():
-                    status = run_evaluation(self.db, evaluation_id, self.guard, cancel)
-                    log.info("evaluation %s: %s", evaluation_id, status)
-            finally:
-                self.training.release()
+            if not cancel.is_set():
+                status = run_evaluation(self.db, evaluation_id, self.guard, cancel)
+                log.info("evaluation %s: %s", evaluation_id, status)
         finally:
             self.evaluation_flags.forget(evaluation_id)
+
+
+def _lower_priority() -> None:
+    """An evaluation thread yields the CPU to training and requests (where threads have a
+    nice value of their own: Linux)."""
+    with contextlib.suppress(OSError, AttributeError):
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid)
+                       + EVALUATION_NICE)
