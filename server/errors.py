@@ -40,7 +40,10 @@ class Conflict(DomainError):
 
 
 class Busy(DomainError):
-    """Too much of this is already waiting (evaluations of one job): try again later."""
+    """Too much of this is already waiting (evaluations): try again later, in about
+    ``retry_after`` seconds (the answer's ``Retry-After``)."""
+
+    retry_after: int = 5
 
 
 class Invalid(DomainError):

@@ -280,6 +280,7 @@ def test_evaluations_waiting_at_once_are_capped_per_job(trained):
             ids = [w.id for w in waiting]
         r = post(t, {"maps": [t.job["map_id"]], "rollouts": 20}, wait=0)
         assert r.status_code == 429 and "still pending" in r.json()["detail"], r.text
+        assert r.headers["retry-after"] == "5"
         with db.session() as s:
             s.execute(update(EvaluationRow).where(EvaluationRow.id.in_(ids))
                       .values(status="failed", error="cleared by the test"))
@@ -406,3 +407,44 @@ def test_a_job_trains_while_a_long_evaluation_runs(trained):
         t.admin.cancel(job["id"])
         for th in threads:
             th.join(timeout=10)
+
+
+def test_evaluations_waiting_at_once_are_capped_server_wide(trained, tmp_path):
+    """ATIG_MAX_PENDING_EVALUATIONS_TOTAL of all jobs' pending: one more of any job is 429
+    with Retry-After, though that job has none pending; one fewer and it is taken."""
+    t = trained
+    other = t.admin.create_job(t.job["map_id"], "atig-dirl", {"max_steps": 1})
+    t.admin.cancel(other["id"])
+    t.srv.stop()
+    capped = ServeProcess(t.srv.db_url, t.srv.token, log=tmp_path / "capped.log",
+                          env={"ATIG_MAX_PENDING_EVALUATIONS_TOTAL": "3"}).start()
+    db = Database(t.srv.db_url)
+    ids: list[str] = []
+    try:
+        with db.session() as s:  # (stored after the runner started: it doesn't take them)
+            waiting = [EvaluationRow(job_id=other["id"], status="pending", request={
+                "maps": [t.job["map_id"]], "generate": None, "count": 0, "rollouts": 20})
+                for _ in range(3)]
+            s.add_all(waiting)
+            s.flush()
+            ids = [w.id for w in waiting]
+        http = capped.client().http
+        url = f"/api/jobs/{t.job['id']}/evaluations"
+        body = {"maps": [t.job["map_id"]], "rollouts": 20}
+        r = http.post(url, json=body, params={"wait": 0})
+        assert r.status_code == 429 and "on this server" in r.json()["detail"], r.text
+        assert r.headers["retry-after"] == "5"
+        # (not the job's own cap: it has none pending)
+        assert "pending" not in {e["status"] for e in capped.client().evaluations(t.job["id"])}
+        with db.session() as s:
+            s.execute(update(EvaluationRow).where(EvaluationRow.id == ids[0])
+                      .values(status="failed", error="cleared by the test"))
+        r = http.post(url, json=body, params={"wait": 30})
+        assert r.status_code == 200 and r.json()["status"] == "done", r.text
+    finally:
+        with db.session() as s:
+            s.execute(update(EvaluationRow).where(EvaluationRow.id.in_(ids))
+                      .values(status="failed", error="cleared by the test"))
+        db.engine.dispose()
+        capped.stop()
+        t.srv.start()

@@ -35,10 +35,11 @@ def status_of(exc: DomainError) -> int:
 
 async def domain_error(request: Request, exc: Exception) -> JSONResponse:
     """``{"detail": ...}`` with the error's status, like every other error of the API, and
-    the error's ``code`` where it has one."""
+    the error's ``code`` where it has one (and a ``Retry-After`` with a 429)."""
     assert isinstance(exc, DomainError)
     body = {"detail": exc.detail} if exc.code is None else {"detail": exc.detail, "code": exc.code}
-    return JSONResponse(body, status_code=status_of(exc))
+    headers = {"Retry-After": str(exc.retry_after)} if isinstance(exc, Busy) else None
+    return JSONResponse(body, status_code=status_of(exc), headers=headers)
 
 
 async def unexpected_error(request: Request, exc: Exception) -> JSONResponse:

@@ -231,7 +231,8 @@ async def evaluate(job_id: IdPath, body: EvaluationIn, request: Request, respons
     generated = None if g is None else Generated(g.height, g.width, g.seed, body.count)
     evaluation_id = await run_in_threadpool(evaluations.request_evaluation, db, job_id,
                                             body.maps, generated, body.rollouts,
-                                            settings.max_pending_evaluations)
+                                            settings.max_pending_evaluations,
+                                            settings.max_pending_evaluations_total)
     try:
         await run_in_threadpool(executor.submit_evaluation, evaluation_id)
     except Exception:  # stored pending: a worker's sweep enqueues it after all
