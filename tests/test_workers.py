@@ -240,6 +240,24 @@ def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
                 and time.monotonic() < cancelled_at + 60:
             time.sleep(0.2)
         took = time.monotonic() - cancelled_at
+        # the one worker (one step at a time) evaluates for a minute: a new job's steps run
+        # meanwhile, training included (before, they waited on the queue behind it)
+        slow = [admin.http.post(evals, params={"wait": 0}, json={
+            **LONG_EVALUATION, "generate": {**LONG_EVALUATION["generate"], "seed": seed}}).json()
+            for seed in (41, 61, 81)]
+        _, second = start_job(srv.url, admin_token, map_seed=3, params=PARAMS)
+        _, threads = run_oracles(srv.url, second, "task1", retry_for=120.0)
+        deadline = time.monotonic() + 60
+        while (trained := admin.job(second["id"]))["success_ratio"] is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.2)
+        meanwhile = [admin.evaluation(job["id"], e["id"])["status"] for e in slow]
+        for e, st in zip(slow, meanwhile, strict=True):
+            if st == "pending":
+                admin.cancel_evaluation(job["id"], e["id"])
+        admin.cancel(second["id"])
+        for t in threads:
+            t.join(timeout=30)
     finally:
         if worker is not None:
             worker.stop()
@@ -257,6 +275,8 @@ def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
     assert f"evaluation {long['id']} was cancelled: stopping it" in log
     assert _scalar(postgres_url, "SELECT status FROM evaluations WHERE id = :id",
                    id=long["id"]) == "cancelled"
+    assert trained["success_ratio"] is not None, trained  # it trained, within a minute
+    assert "pending" in meanwhile, meanwhile  # while the worker was still evaluating
 
 
 def test_a_released_lock_wakes_idle_workers(postgres_url):

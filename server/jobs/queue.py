@@ -4,7 +4,8 @@ Each step of a job is one Procrastinate job of the task :data:`TASK`, locked by 
 (``lock``: steps of one job never overlap, whichever worker takes them; ``queueing_lock``: at
 most one waiting in the queue, however many answers arrive meanwhile). Evaluations of a job's
 policy on other maps (:mod:`server.jobs.evaluations`) are a second task, :data:`EVALUATE_TASK`,
-on the same queue, locked by ``evaluation:<id>``. Web processes enqueue
+on a queue of its own (:data:`EVALUATION_QUEUE`: each worker takes them in slots of their own,
+so a step never waits behind one), locked by ``evaluation:<id>``. Web processes enqueue
 (:mod:`server.jobs.dispatcher`); ``atig worker`` processes take them (:mod:`server.jobs.worker`),
 and announce on :data:`CHANNEL` that a job's open queries changed (:func:`notice`).
 """
@@ -35,6 +36,9 @@ log = logging.getLogger("atig.workers")
 TASK = "atig.advance_job"
 EVALUATE_TASK = "atig.evaluate"
 QUEUE = "atig-jobs"
+EVALUATION_QUEUE = "atig-evaluations"
+#: every queue a worker takes from (its steps, its evaluations)
+QUEUES = (QUEUE, EVALUATION_QUEUE)
 CHANNEL = "atig_queries"
 #: the advisory lock held while a process creates or upgrades the queue's schema
 SCHEMA_LOCK = 0x61746967  # "atig"
@@ -69,7 +73,7 @@ def make_queue(database_url: str, *, sync: bool,
         outcome = steps.advance(job_id)
         log.info("job %s: step done (%s)", job_id, outcome)
 
-    @app.task(name=EVALUATE_TASK, queue=QUEUE, pass_context=True)
+    @app.task(name=EVALUATE_TASK, queue=EVALUATION_QUEUE, pass_context=True)
     def evaluate(context: procrastinate.JobContext, evaluation_id: str) -> None:
         steps: JobSteps = context.additional_context["steps"]
         flags: EvaluationFlags = context.additional_context["evaluations"]

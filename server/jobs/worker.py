@@ -143,8 +143,8 @@ async def _maintain(app: procrastinate.App, db: Database, steps: JobSteps,
 
 async def _requeue_stalled(app: procrastinate.App, settings: Settings) -> None:
     """Steps and evaluations of workers whose heartbeat stopped go back to the queue."""
-    stalled = await app.job_manager.get_stalled_jobs(
-        queue=queue.QUEUE, seconds_since_heartbeat=settings.worker_stalled_seconds)
+    stalled = [job for name in queue.QUEUES for job in await app.job_manager.get_stalled_jobs(
+        queue=name, seconds_since_heartbeat=settings.worker_stalled_seconds)]
     for job in stalled:
         log.warning("%s %s of %s stalled (its worker stopped): retrying it", job.task_name,
                     job.id, job.lock)
@@ -178,17 +178,25 @@ def run_worker(settings: Settings, name: str | None = None, concurrency: int = 1
     async def main() -> None:
         async with app.open_async(), delivering(db, settings):  # this worker sends webhooks too
             upkeep = asyncio.create_task(_maintain(app, db, steps, settings, evaluations))
+            options = dict(wait=True, additional_context={"steps": steps, "evaluations": evaluations},
+                           update_heartbeat_interval=settings.worker_heartbeat_seconds,
+                           stalled_worker_timeout=settings.worker_stalled_seconds,
+                           delete_jobs="successful")
+            # evaluations in slots of their own, beside the steps: a step never waits for one
+            # (stopped with the steps' worker, which has the signal handlers)
+            evaluating = asyncio.create_task(app.run_worker_async(
+                queues=[queue.EVALUATION_QUEUE], name=f"{name}-evaluations",
+                concurrency=settings.evaluation_slots, install_signal_handlers=False,
+                **options))
             try:
-                await app.run_worker_async(
-                    queues=[queue.QUEUE], name=name, concurrency=concurrency, wait=True,
-                    additional_context={"steps": steps, "evaluations": evaluations},
-                    update_heartbeat_interval=settings.worker_heartbeat_seconds,
-                    stalled_worker_timeout=settings.worker_stalled_seconds,
-                    delete_jobs="successful")
+                await app.run_worker_async(queues=[queue.QUEUE], name=name,
+                                           concurrency=concurrency, **options)
             finally:
-                upkeep.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await upkeep
+                evaluations.cancel_all()  # a running one stops, stays pending and is requeued
+                for task in (evaluating, upkeep):
+                    task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await task
                 steps.guard.stop()
                 announce.close()
 
