@@ -280,6 +280,7 @@ def test_evaluations_waiting_at_once_are_capped_per_job(trained):
             ids = [w.id for w in waiting]
         r = post(t, {"maps": [t.job["map_id"]], "rollouts": 20}, wait=0)
         assert r.status_code == 429 and "still pending" in r.json()["detail"], r.text
+        assert r.headers["retry-after"] == "5"
         with db.session() as s:
             s.execute(update(EvaluationRow).where(EvaluationRow.id.in_(ids))
                       .values(status="failed", error="cleared by the test"))
@@ -287,3 +288,163 @@ def test_evaluations_waiting_at_once_are_capped_per_job(trained):
         assert r.status_code in (200, 202), r.text
     finally:
         db.engine.dispose()
+
+
+#: the largest evaluation a request may ask for on generated maps: tens of seconds of CPU
+LONG = {"generate": {"height": 128, "width": 128, "seed": 31}, "count": 20, "rollouts": 5000}
+
+
+def _short(t: Trained) -> dict:
+    return {"maps": [t.job["map_id"]], "rollouts": 20}
+
+
+def test_a_running_evaluation_is_cancelled_within_a_second_and_a_finished_one_is_409(trained):
+    """The runner computes evaluations one at a time: one queued behind a long one finishes
+    seconds after the long one is cancelled, not minutes; a queued one cancelled never runs;
+    a finished or cancelled one is 409, another job's 404, a demonstrator's token 403."""
+    t = trained
+    job_id, http = t.job["id"], t.admin.http
+    long = post(t, LONG, wait=0).json()
+    queued = post(t, _short(t), wait=0).json()
+    behind = post(t, _short(t), wait=0).json()
+    time.sleep(2.0)  # the long one is planning its first maps by now
+    assert t.admin.evaluation(job_id, long["id"])["status"] == "pending"
+    # the one queued first is cancelled before it runs: it never does
+    gone = t.admin.cancel_evaluation(job_id, queued["id"])
+    assert gone["status"] == "cancelled" and gone["results"] is None, gone
+    assert gone["finished_at"] is not None and gone["error"]
+    r = http.post(f"/api/jobs/{job_id}/evaluations/{long['id']}/cancel",
+                  headers={"Authorization": f"Bearer {t.token}"})
+    assert r.status_code == 403, r.text
+    cancelled_at = time.monotonic()
+    r = http.post(f"/api/jobs/{job_id}/evaluations/{long['id']}/cancel")
+    assert r.status_code == 200 and r.json()["status"] == "cancelled", r.text
+    done = poll(t, f"/api/jobs/{job_id}/evaluations/{behind['id']}", timeout=60)
+    took = time.monotonic() - cancelled_at
+    assert done["status"] == "done", done
+    # (the short one's own compute, a tick and the polls; the long one would have held the
+    # runner for a further 15 s or more)
+    assert took < 5.0, took
+    for ev_id in (long["id"], queued["id"]):
+        ev = t.admin.evaluation(job_id, ev_id)
+        assert ev["status"] == "cancelled" and ev["results"] is None and ev["mean"] is None, ev
+    for ev_id, was in ((long["id"], "cancelled"), (behind["id"], "done")):
+        r = http.post(f"/api/jobs/{job_id}/evaluations/{ev_id}/cancel")
+        assert r.status_code == 409 and f"is {was} already" in r.json()["detail"], r.text
+    assert t.admin.evaluation(job_id, behind["id"]) == done  # a refused cancel changes nothing
+    assert http.post(f"/api/jobs/{job_id}/evaluations/nosuchid/cancel").status_code == 404
+    other = t.admin.create_job(t.job["map_id"], "atig-dirl", {"max_steps": 1})
+    t.admin.cancel(other["id"])
+    assert http.post(f"/api/jobs/{other['id']}/evaluations/{behind['id']}/cancel"
+                     ).status_code == 404
+
+
+def test_a_cancel_stops_a_run_between_maps_without_a_flag(trained, monkeypatch):
+    """Whatever runs an evaluation looks at its row between two maps: a run with no cancel
+    flag (a process that never heard of the cancel) stops at the next map. (The row is
+    stored here, never submitted: the server's runner doesn't take it.)"""
+    from server.jobs import evaluations
+
+    t = trained
+    db = Database(t.srv.db_url)
+    try:
+        with db.session() as s:
+            row = EvaluationRow(job_id=t.job["id"], status="pending", request={
+                "maps": [], "generate": {"height": 48, "width": 48, "seed": 5}, "count": 20,
+                "rollouts": 2000})
+            s.add(row)
+            s.flush()
+            ev_id = row.id
+        calls = []
+        real = evaluations._status
+
+        def status_then_cancel(db_, eid):  # the first look between maps: cancelled meanwhile
+            calls.append(eid)
+            if len(calls) == 1:
+                evaluations.cancel_evaluation(db, t.job["id"], ev_id)
+            return real(db_, eid)
+
+        monkeypatch.setattr(evaluations, "_status", status_then_cancel)
+        assert run_evaluation(db, ev_id) == "cancelled"
+        assert len(calls) == 2  # one look after the first map, one to say what it stays
+        with db.session() as s:
+            row = s.get(EvaluationRow, ev_id)
+            assert row.status == "cancelled" and row.results is None
+    finally:
+        db.engine.dispose()
+
+
+def test_a_job_trains_while_a_long_evaluation_runs(trained):
+    """Evaluations have a slot of their own: a job that reaches training while the runner
+    evaluates reports training progress at once, not once the evaluation is done (which
+    took the training lock for its whole run)."""
+    t = trained
+    job_id = t.job["id"]
+    long = [post(t, {**LONG, "generate": {**LONG["generate"], "seed": seed}}, wait=0).json()
+            for seed in (41, 61, 81)]  # about a minute of evaluating, one after another
+    _, job = start_job(t.srv.url, t.srv.token, map_seed=3, params=PARAMS)
+    _, threads = run_oracles(t.srv.url, job, "task1")
+    training_at = progress_at = None
+    deadline = time.monotonic() + 120
+    try:
+        while progress_at is None and time.monotonic() < deadline:
+            now = t.admin.job(job["id"])
+            if training_at is None and now["stage"]["doing"] == "training":
+                training_at = time.monotonic()
+            if training_at is not None and now["success_ratio"] is not None:
+                progress_at = time.monotonic()
+                running = [e["id"] for e in t.admin.evaluations(job_id)
+                           if e["id"] in {x["id"] for x in long} and e["status"] == "pending"]
+            time.sleep(0.1)
+        assert progress_at is not None, "the job never reported training progress"
+        assert running, "the evaluations were over before the job trained: nothing was shown"
+        # (seconds: its first gradient steps; behind the evaluation it waited 20 s or more)
+        assert progress_at - training_at < 6.0, progress_at - training_at
+    finally:
+        for e in long:
+            if t.admin.evaluation(job_id, e["id"])["status"] == "pending":
+                t.admin.cancel_evaluation(job_id, e["id"])
+        t.admin.cancel(job["id"])
+        for th in threads:
+            th.join(timeout=10)
+
+
+def test_evaluations_waiting_at_once_are_capped_server_wide(trained, tmp_path):
+    """ATIG_MAX_PENDING_EVALUATIONS_TOTAL of all jobs' pending: one more of any job is 429
+    with Retry-After, though that job has none pending; one fewer and it is taken."""
+    t = trained
+    other = t.admin.create_job(t.job["map_id"], "atig-dirl", {"max_steps": 1})
+    t.admin.cancel(other["id"])
+    t.srv.stop()
+    capped = ServeProcess(t.srv.db_url, t.srv.token, log=tmp_path / "capped.log",
+                          env={"ATIG_MAX_PENDING_EVALUATIONS_TOTAL": "3"}).start()
+    db = Database(t.srv.db_url)
+    ids: list[str] = []
+    try:
+        with db.session() as s:  # (stored after the runner started: it doesn't take them)
+            waiting = [EvaluationRow(job_id=other["id"], status="pending", request={
+                "maps": [t.job["map_id"]], "generate": None, "count": 0, "rollouts": 20})
+                for _ in range(3)]
+            s.add_all(waiting)
+            s.flush()
+            ids = [w.id for w in waiting]
+        http = capped.client().http
+        url = f"/api/jobs/{t.job['id']}/evaluations"
+        body = {"maps": [t.job["map_id"]], "rollouts": 20}
+        r = http.post(url, json=body, params={"wait": 0})
+        assert r.status_code == 429 and "on this server" in r.json()["detail"], r.text
+        assert r.headers["retry-after"] == "5"
+        # (not the job's own cap: it has none pending)
+        assert "pending" not in {e["status"] for e in capped.client().evaluations(t.job["id"])}
+        with db.session() as s:
+            s.execute(update(EvaluationRow).where(EvaluationRow.id == ids[0])
+                      .values(status="failed", error="cleared by the test"))
+        r = http.post(url, json=body, params={"wait": 30})
+        assert r.status_code == 200 and r.json()["status"] == "done", r.text
+    finally:
+        with db.session() as s:
+            s.execute(update(EvaluationRow).where(EvaluationRow.id.in_(ids))
+                      .values(status="failed", error="cleared by the test"))
+        db.engine.dispose()
+        capped.stop()
+        t.srv.start()

@@ -32,6 +32,9 @@ pytestmark = pytest.mark.postgres
 FAST_FAILOVER = {"ATIG_WORKER_HEARTBEAT_SECONDS": "0.5", "ATIG_WORKER_STALLED_SECONDS": "3",
                  "ATIG_WORKER_SWEEP_SECONDS": "1"}
 QUEUED = {"ATIG_EXECUTOR": "procrastinate"}
+#: the largest evaluation a request may ask for on generated maps: tens of seconds of CPU
+LONG_EVALUATION = {"generate": {"height": 128, "width": 128, "seed": 31}, "count": 20,
+                   "rollouts": 5000}
 PARAMS = {"max_steps": 60, "min_steps": 30}
 
 
@@ -224,6 +227,37 @@ def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
             time.sleep(0.2)
         # with a worker running, the client's evaluate waits for the result
         again = admin.evaluate(job["id"], **body)
+        # a long one cancelled while the worker runs it: the worker's sweep stops it, and
+        # the one queued behind it runs at once
+        evals = f"/api/jobs/{job['id']}/evaluations"
+        long = admin.http.post(evals, json=LONG_EVALUATION, params={"wait": 0}).json()
+        behind = admin.http.post(evals, json={"maps": [job["map_id"]], "rollouts": 20},
+                                 params={"wait": 0}).json()
+        time.sleep(2.0)
+        cancelled_at = time.monotonic()
+        assert admin.cancel_evaluation(job["id"], long["id"])["status"] == "cancelled"
+        while (after := admin.evaluation(job["id"], behind["id"]))["status"] == "pending" \
+                and time.monotonic() < cancelled_at + 60:
+            time.sleep(0.2)
+        took = time.monotonic() - cancelled_at
+        # the one worker (one step at a time) evaluates for a minute: a new job's steps run
+        # meanwhile, training included (before, they waited on the queue behind it)
+        slow = [admin.http.post(evals, params={"wait": 0}, json={
+            **LONG_EVALUATION, "generate": {**LONG_EVALUATION["generate"], "seed": seed}}).json()
+            for seed in (41, 61, 81)]
+        _, second = start_job(srv.url, admin_token, map_seed=3, params=PARAMS)
+        _, threads = run_oracles(srv.url, second, "task1", retry_for=120.0)
+        deadline = time.monotonic() + 60
+        while (trained := admin.job(second["id"]))["success_ratio"] is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.2)
+        meanwhile = [admin.evaluation(job["id"], e["id"])["status"] for e in slow]
+        for e, st in zip(slow, meanwhile, strict=True):
+            if st == "pending":
+                admin.cancel_evaluation(job["id"], e["id"])
+        admin.cancel(second["id"])
+        for t in threads:
+            t.join(timeout=30)
     finally:
         if worker is not None:
             worker.stop()
@@ -237,6 +271,12 @@ def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
     log = (tmp_path / "w.log").read_text()
     assert f"evaluate[{task}]" in log  # the worker ran the task the web process queued
     assert f"evaluation {lost} is pending and not queued" in log
+    assert after["status"] == "done" and took < 6.0, (after, took)
+    assert f"evaluation {long['id']} was cancelled: stopping it" in log
+    assert _scalar(postgres_url, "SELECT status FROM evaluations WHERE id = :id",
+                   id=long["id"]) == "cancelled"
+    assert trained["success_ratio"] is not None, trained  # it trained, within a minute
+    assert "pending" in meanwhile, meanwhile  # while the worker was still evaluating
 
 
 def test_a_released_lock_wakes_idle_workers(postgres_url):

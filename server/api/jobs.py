@@ -231,7 +231,8 @@ async def evaluate(job_id: IdPath, body: EvaluationIn, request: Request, respons
     generated = None if g is None else Generated(g.height, g.width, g.seed, body.count)
     evaluation_id = await run_in_threadpool(evaluations.request_evaluation, db, job_id,
                                             body.maps, generated, body.rollouts,
-                                            settings.max_pending_evaluations)
+                                            settings.max_pending_evaluations,
+                                            settings.max_pending_evaluations_total)
     try:
         await run_in_threadpool(executor.submit_evaluation, evaluation_id)
     except Exception:  # stored pending: a worker's sweep enqueues it after all
@@ -262,6 +263,17 @@ def list_evaluations(job_id: IdPath, who: AdminDep, db: DbDep) -> list[Evaluatio
 def read_evaluation(job_id: IdPath, evaluation_id: IdPath, who: AdminDep,
                     db: DbDep) -> EvaluationOut:
     return evaluation_out(evaluations.read_evaluation(db, job_id, evaluation_id))
+
+
+@router.post("/{job_id}/evaluations/{evaluation_id}/cancel", response_model=EvaluationOut,
+             summary="Cancel a pending evaluation (a running one stops within a second)",
+             description="Stores it `cancelled` and stops its run wherever it runs; 409 for one "
+                         "that is `done`, `failed` or `cancelled` already.")
+def cancel_evaluation(job_id: IdPath, evaluation_id: IdPath, who: AdminDep, db: DbDep,
+                      executor: ExecutorDep) -> EvaluationOut:
+    row = evaluations.cancel_evaluation(db, job_id, evaluation_id)
+    executor.notify_evaluation_cancel(evaluation_id)
+    return evaluation_out(row)
 
 
 async def _events_from(job_id: IdPath, request: Request, who: JobCallerDep, db: DbDep,
