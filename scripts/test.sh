@@ -29,7 +29,7 @@ if [ "$fast" = 1 ]; then
   exec "${pytest[@]}" -m "not slow and not browser and not postgres" \
     --ignore=tests/test_schema.py --ignore=tests/test_web.py "$@"
 fi
-pytest+=("$@")
+pytest+=(--durations=20 "$@")
 if command -v pg_virtualenv >/dev/null 2>&1 && [ -x /usr/lib/postgresql/15/bin/postgres ]; then
   # -t: the cluster's files in a temporary directory even as root (two runs side by side do
   # not share /etc/postgresql/15/regress). fsync off: nothing here must outlive the run.
