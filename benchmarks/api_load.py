@@ -25,7 +25,7 @@ import numpy as np
 
 from client.embedded import EmbeddedServer
 from server.db.models import Query
-from server.learning.world import ACTIONS, GridMap, replay
+from server.learning.world import GridMap, replay
 
 
 def _pct(xs: list[float], p: float) -> float:
@@ -55,8 +55,8 @@ def main() -> None:
                 word: list[int] = []
                 while not word:  # a yes to the empty word needs a confirmation: walk again
                     start = [int(rng.integers(0, 16)), int(rng.integers(0, 16))]
-                    actions = [ACTIONS[int(a)]
-                               for a in rng.integers(0, 4, size=int(rng.integers(5, 40)))]
+                    actions = [world.world.actions[int(a)] for a in rng.integers(
+                        0, world.world.n_actions, size=int(rng.integers(5, 40)))]
                     word = list(replay(world, start, actions).word)
                 key = f"m:{','.join(map(str, word))}:{i}"
                 q = Query(job_id=job["id"], seq=i + 1, kind="membership", key=key, word=word,

@@ -59,10 +59,13 @@ def test_the_job_list_comes_by_pages_newest_first_with_a_status_filter(live_serv
                 {"status": "sleeping"}):
         r = admin.http.get("/api/jobs", params=bad)
         assert r.status_code == 422, (bad, r.text)
+    typo = admin.http.get("/api/jobs", params={"stauts": "cancelled"})
+    assert typo.status_code == 422 and "'stauts'" in typo.json()["detail"], typo.text
     # the list is the admin's
     job = admin.create_job(m, "atig-dirl")
     mine = AtigClient(live_server.url, job["demonstrator_token"])
     assert mine.http.get("/api/jobs").status_code == 403
+    assert mine.http.get("/api/jobs", params={"stauts": "x"}).status_code == 403
 
 
 @BOTH_BACKENDS

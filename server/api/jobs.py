@@ -16,6 +16,7 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from starlette.concurrency import run_in_threadpool
 
 from ..db.models import EvaluationRow, HypothesisRow
+from ..errors import Invalid
 from ..jobs import evaluations, retention, service
 from ..jobs.evaluations import Generated
 from ..jobs.service import JobView
@@ -111,8 +112,16 @@ def public_base(request: Request, settings: Settings) -> str:
     return f"{scheme}://{host}:{port}"
 
 
+def _only_page_params(request: Request) -> None:
+    """A parameter the list doesn't know (``?stauts=``) is a 422, not a silently whole list."""
+    unknown = sorted(set(request.query_params) - {"status", "limit", "cursor"})
+    if unknown:
+        raise Invalid(f"unknown query parameter(s) {', '.join(map(repr, unknown))}: the job "
+                      "list takes status, limit and cursor")
+
+
 @router.get("", response_model=JobPage, summary="The jobs by pages, newest first")
-def list_jobs(who: AdminDep, db: DbDep,
+def list_jobs(who: AdminDep, db: DbDep, request: Request,
               statuses: Annotated[list[JobStatus] | None, Query(
                   alias="status", description="only jobs in this status (repeat for several)")
               ] = None,
@@ -120,6 +129,7 @@ def list_jobs(who: AdminDep, db: DbDep,
               cursor: Annotated[str | None, Query(
                   max_length=200, description="a page's next_cursor: the page after it")
               ] = None) -> JobPage:
+    _only_page_params(request)  # after the token's check: a stranger learns no parameter
     views, after = retention.list_page(db, statuses or (), limit, cursor)
     return JobPage(jobs=[job_summary(v) for v in views], next_cursor=after)
 
