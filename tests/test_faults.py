@@ -306,7 +306,15 @@ def test_after_a_postgresql_restart_an_idle_worker_takes_new_steps_at_once(
     try:
         wait_listening(60)
         before = [gap(i) for i in range(3)]
-        subprocess.run(["pg_ctlcluster", *cluster, "restart"], check=True, timeout=120)
+        # stop, wait for the postmaster to be gone, start: `restart` may find the old one
+        # still there on a loaded machine ("Cluster is already running.")
+        subprocess.run(["pg_ctlcluster", *cluster, "stop", "-m", "fast"], check=True, timeout=120)
+        deadline = time.monotonic() + 60
+        while subprocess.run(["pg_ctlcluster", *cluster, "status"], capture_output=True,
+                             timeout=30).returncode == 0:
+            assert time.monotonic() < deadline, "the cluster never stopped"
+            time.sleep(0.2)
+        subprocess.run(["pg_ctlcluster", *cluster, "start"], check=True, timeout=120)
         wait_listening(30)
         time.sleep(0.5)
         after = [gap(10 + i) for i in range(5)]

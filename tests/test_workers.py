@@ -233,7 +233,13 @@ def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
         long = admin.http.post(evals, json=LONG_EVALUATION, params={"wait": 0}).json()
         behind = admin.http.post(evals, json={"maps": [job["map_id"]], "rollouts": 20},
                                  params={"wait": 0}).json()
-        time.sleep(2.0)
+        # cancel it once the worker runs it (a loaded machine may take a while to start it)
+        deadline = time.monotonic() + 60
+        while _scalar(postgres_url, "SELECT COUNT(*) FROM procrastinate_jobs WHERE status = "
+                      "'doing' AND args->>'evaluation_id' = :e", e=long["id"]) == 0:
+            assert time.monotonic() < deadline, "the worker never started the long evaluation"
+            time.sleep(0.1)
+        time.sleep(0.5)
         cancelled_at = time.monotonic()
         assert admin.cancel_evaluation(job["id"], long["id"])["status"] == "cancelled"
         while (after := admin.evaluation(job["id"], behind["id"]))["status"] == "pending" \
