@@ -43,7 +43,8 @@ PARAMS = {"max_steps": 60, "min_steps": 30, "demonstrations_per_word": 5, "seed"
 JOB_TIMEOUT_S = 900
 
 
-def _sql(db_url: str, sql: str, **params) -> list:
+def query_rows(db_url: str, sql: str, **params) -> list:
+    """The rows of one statement, in its own committed transaction."""
     from sqlalchemy import create_engine, text
 
     eng = create_engine(db_url)
@@ -86,9 +87,9 @@ class Faults(threading.Thread):
         self.woke_at: list[int] = []
 
     def _holder(self) -> subprocess.Popen:
-        rows = _sql(self.db_url, "SELECT p.worker_id FROM procrastinate_jobs p WHERE "
+        rows = query_rows(self.db_url, "SELECT p.worker_id FROM procrastinate_jobs p WHERE "
                     "p.status = 'doing' AND p.task_name = 'atig.advance_job'")
-        ids = sorted(r[0] for r in _sql(self.db_url, "SELECT id FROM procrastinate_workers"))
+        ids = sorted(r[0] for r in query_rows(self.db_url, "SELECT id FROM procrastinate_workers"))
         # workers register in start order: w1 first (a worker that restarted would not)
         names = sorted(self.workers)
         if rows and rows[0][0] in ids and len(ids) == len(names):
@@ -101,7 +102,7 @@ class Faults(threading.Thread):
                 proc = self._holder()
                 proc.send_signal(signal.SIGSTOP)
                 self.done.wait(self.stall)
-                self.woke_at.append(_sql(self.db_url, "SELECT COALESCE(MAX(id), 0) FROM "
+                self.woke_at.append(query_rows(self.db_url, "SELECT COALESCE(MAX(id), 0) FROM "
                                          "job_events")[0][0])
                 proc.send_signal(signal.SIGCONT)
                 self.stalls += 1
@@ -116,7 +117,7 @@ def _backwards(db_url: str, job_id: str, after: int) -> int:
     one of the same iteration (two writers of one training)."""
     last: dict[int, int] = {}
     n = 0
-    for (data,) in _sql(db_url, "SELECT data FROM job_events WHERE job_id = :j AND kind = "
+    for (data,) in query_rows(db_url, "SELECT data FROM job_events WHERE job_id = :j AND kind = "
                         "'progress' AND id > :a ORDER BY id", j=job_id, a=after):
         d = data if isinstance(data, dict) else json.loads(data)
         if d["step"] <= last.get(d["iteration"], -1):
@@ -165,12 +166,12 @@ def run(faulty: bool, cycles: int, stall: float, pause: float, logs: Path) -> di
             faults.join(timeout=60)
         answering.join(timeout=30)
         hyps = admin.hypotheses(job["id"])
-        twice = _sql(db_url, "SELECT COUNT(*) FROM (SELECT query_id FROM answers GROUP BY "
+        twice = query_rows(db_url, "SELECT COUNT(*) FROM (SELECT query_id FROM answers GROUP BY "
                      "query_id HAVING COUNT(*) > 1) a")[0][0]
-        same_key = _sql(db_url, "SELECT COUNT(*) FROM (SELECT key FROM queries GROUP BY key "
+        same_key = query_rows(db_url, "SELECT COUNT(*) FROM (SELECT key FROM queries GROUP BY key "
                         "HAVING COUNT(*) > 1) q")[0][0]
-        answers = _sql(db_url, "SELECT COUNT(*) FROM answers")[0][0]
-        queries = _sql(db_url, "SELECT COUNT(*) FROM queries")[0][0]
+        answers = query_rows(db_url, "SELECT COUNT(*) FROM answers")[0][0]
+        queries = query_rows(db_url, "SELECT COUNT(*) FROM queries")[0][0]
         workers_alive = [w for w in ("w1", "w2") if procs[w].poll() is None]
         backwards = sum(_backwards(db_url, job["id"], after) for after in faults.woke_at)
     finally:

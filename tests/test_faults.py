@@ -11,22 +11,12 @@ import time
 
 import pytest
 from service_helpers import ServeProcess, run_oracles, start_job, wait_finished
-from sqlalchemy import create_engine, text
 from test_workers import PARAMS, QUEUED, WorkerProcess, _each_query_answered_once, _scalar
 
-from benchmarks.faults import terminate_backends
+from benchmarks.faults import query_rows, terminate_backends
 from server.learning.dfa import DFA, load_task
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
-
-
-def _rows(db_url: str, sql: str, **params) -> list:
-    eng = create_engine(db_url)
-    try:
-        with eng.begin() as c:
-            return list(c.execute(text(sql), params))
-    finally:
-        eng.dispose()
 
 
 def _training_holder(admin, db_url: str, job_id: str, workers: dict, timeout: float = 240.0):
@@ -48,7 +38,7 @@ def _training_holder(admin, db_url: str, job_id: str, workers: dict, timeout: fl
 
 def _progress_after(db_url: str, job_id: str, after: int) -> list[tuple[int, int]]:
     """(iteration, step) of the job's progress events stored after event id ``after``."""
-    rows = _rows(db_url, "SELECT data FROM job_events WHERE job_id = :job AND kind = 'progress' "
+    rows = query_rows(db_url, "SELECT data FROM job_events WHERE job_id = :job AND kind = 'progress' "
                  "AND id > :after ORDER BY id", job=job_id, after=after)
     out = []
     for (data,) in rows:
@@ -102,7 +92,7 @@ def test_a_stalled_worker_that_comes_back_writes_nothing_and_the_job_ends_as_a_c
     logs = "".join(w.log.read_text() for w in workers.values())
     assert "took it over while this one stalled" in logs
     assert "uq_hypotheses_job_iteration" not in logs and "IntegrityError" not in logs
-    assert [i for i, _ in _rows(postgres_url, "SELECT iteration, COUNT(*) FROM hypotheses "
+    assert [i for i, _ in query_rows(postgres_url, "SELECT iteration, COUNT(*) FROM hypotheses "
                                 "GROUP BY iteration HAVING COUNT(*) > 1")] == []
     assert [h["iteration"] for h in hyps] == sorted({h["iteration"] for h in hyps})
     _each_query_answered_once(postgres_url)
