@@ -13,11 +13,13 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from service_helpers import BOTH_BACKENDS, FAST, ServeProcess, run_oracles, wait_finished
 from test_metrics import parse
 
 from client.api import AtigClient
-from server.jobs.webhooks import check_url, refusal, sign, verify
+from server.jobs.webhooks import MAX_URL_LENGTH, URL_PATTERN, check_url, refusal, sign, verify
 
 SECRET = "test-webhook-secret-0123456789"
 QUICK = {"ATIG_WEBHOOK_SECRET": SECRET, "ATIG_WEBHOOK_TIMEOUT_SECONDS": "1",
@@ -224,6 +226,13 @@ def test_webhook_urls_are_http_or_https_with_a_host(live_server, admin_token):
         r = admin.http.post("/api/jobs", json={"map_id": m, "webhooks": bad})
         assert r.status_code == 422, (bad, r.text)
     assert check_url("https://hooks.example.org/atig?x=1") == "https://hooks.example.org/atig?x=1"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.from_regex(URL_PATTERN, fullmatch=True).filter(lambda u: len(u) <= MAX_URL_LENGTH))
+def test_every_url_the_published_pattern_admits_is_one_a_job_accepts(url):
+    """The schema's pattern is the whole rule: a client that follows it never meets a 422."""
+    assert check_url(url) == url
 
 
 @pytest.mark.parametrize("address,refused", [

@@ -54,7 +54,8 @@ SECRET_NAME = "webhook_secret"
 MAX_URLS = 5
 MAX_URL_LENGTH = 2048
 #: what a webhook URL looks like: http(s), a host name or IPv4 address, a port, the rest
-URL_PATTERN = r"^https?://[A-Za-z0-9._-]+(:[0-9]{1,5})?([/?][^\s]*)?$"
+#: (no spaces or control characters, which no HTTP client sends)
+URL_PATTERN = r"^https?://[A-Za-z0-9._-]+(:[0-9]{1,5})?([/?][^\s\x00-\x1F\x7F]*)?$"
 #: a claimed attempt stays claimed this long past its timeout
 CLAIM_GRACE = dt.timedelta(seconds=30)
 MAX_BACKOFF_SECONDS = 3600.0
