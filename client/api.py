@@ -114,11 +114,23 @@ class AtigClient:
 
     # -- jobs -----------------------------------------------------------------------------
     def create_job(self, map_id: str, method: str = "atig-dirl", params: dict | None = None,
-                   demonstrations_from: str | None = None) -> dict[str, Any]:
+                   demonstrations_from: str | None = None, task: dict | None = None,
+                   demonstrations: list[dict] | None = None) -> dict[str, Any]:
+        """``task``: the known task (task-file JSON) of an "irl" job; ``demonstrations``:
+        recorded ones (``{"start", "actions"}``), there before the job asks for any."""
         body: dict[str, Any] = {"map_id": map_id, "method": method, "params": params or {}}
         if demonstrations_from:
             body["demonstrations_from"] = demonstrations_from
+        if task is not None:
+            body["task"] = task
+        if demonstrations:
+            body["demonstrations"] = demonstrations
         return self._json("POST", "/api/jobs", json=body)
+
+    def hand_in(self, job_id: str, demonstrations: list[dict]) -> dict[str, Any]:
+        """Recorded demonstrations for a running job, in bulk (all taken, or none)."""
+        return self._json("POST", f"/api/jobs/{job_id}/demonstrations",
+                          json={"demonstrations": demonstrations})
 
     def jobs_page(self, status: str | list[str] | None = None, limit: int | None = None,
                   cursor: str | None = None) -> dict[str, Any]:

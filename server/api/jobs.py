@@ -19,6 +19,7 @@ from ..db.models import EvaluationRow, HypothesisRow
 from ..errors import Invalid
 from ..jobs import evaluations, retention, service
 from ..jobs.evaluations import Generated
+from ..jobs.replays import GivenDemonstration
 from ..jobs.service import JobView
 from ..jobs.webhooks import job_webhooks
 from ..learning.describe import describe
@@ -44,6 +45,8 @@ from .schemas import (
     JobParams,
     JobSummary,
     QueryOut,
+    RecordedIn,
+    RecordedOut,
 )
 from .streams import EventHub, StreamLimitReached
 
@@ -74,7 +77,7 @@ def job_summary(v: JobView) -> JobSummary:
         questions_answered=v.questions_answered, effort=v.effort.to_dict(),
         confirmed_by=v.confirmed_by,
         error=job.error, params=job.params,
-        demonstrations_from=job.demonstrations_from, created_at=job.created_at,
+        demonstrations_from=job.demonstrations_from, task=job.task, created_at=job.created_at,
         updated_at=job.updated_at)
 
 
@@ -90,11 +93,17 @@ def create_job(body: JobCreate, request: Request, who: AdminDep, db: DbDep,
                executor: ExecutorDep, settings: SettingsDep) -> JobCreated:
     view, token = service.create_job(db, body.map_id, body.method, body.params.model_dump(),
                                      body.demonstrations_from, _issue_token,
-                                     job_webhooks(body.webhooks, settings.webhooks))
+                                     job_webhooks(body.webhooks, settings.webhooks),
+                                     task=body.task, demonstrations=given(body.demonstrations),
+                                     limits=settings)
     out = job_out(view)
     executor.submit(out.id)
     return JobCreated(**out.model_dump(), demonstrator_token=token,
                       answer_url=f"{public_base(request, settings)}/answer/{out.id}#token={token}")
+
+
+def given(demonstrations) -> list[GivenDemonstration]:
+    return [GivenDemonstration(d.start, d.actions) for d in demonstrations]
 
 
 def public_base(request: Request, settings: Settings) -> str:
@@ -168,7 +177,24 @@ def list_queries(job_id: IdPath, who: JobCallerDep, db: DbDep,
 def list_demonstrations(job_id: IdPath, who: JobCallerDep,
                         db: DbDep) -> list[DemonstrationOut]:
     return [DemonstrationOut(id=d.id, start=[d.start_row, d.start_col], actions=d.actions,
-                             word=d.word) for d in service.demonstrations_of(db, job_id)]
+                             word=d.word, source="answer" if d.answer_id is not None else "upload")
+            for d in service.demonstrations_of(db, job_id)]
+
+
+@router.post("/{job_id}/demonstrations", response_model=RecordedOut,
+             status_code=status.HTTP_201_CREATED,
+             summary="Hand in demonstrations recorded elsewhere, in bulk",
+             description="Each is replayed on the job's map and checked like any other "
+                         "demonstration (for an `irl` job: its word must complete the task); "
+                         "one bad one refuses the whole batch with 422 naming it "
+                         "(`demonstration`) and the `step`, and nothing is stored. Taken by a "
+                         "job that has not ended (409 after), from the admin or the job's "
+                         "token; they are evidence like the job's other demonstrations.")
+def hand_in(job_id: IdPath, body: RecordedIn, who: JobCallerDep, db: DbDep,
+            executor: ExecutorDep, settings: SettingsDep) -> RecordedOut:
+    upload_id = service.upload(db, job_id, given(body.demonstrations), who, settings)
+    executor.notify_answer(job_id)  # its next step takes them
+    return RecordedOut(upload_id=upload_id, demonstrations=len(body.demonstrations))
 
 
 @router.get("/{job_id}/hypotheses", response_model=list[HypothesisOut],

@@ -245,11 +245,29 @@ class EffortOut(BaseModel):
     minutes_estimate: float
 
 
+class DemonstrationIn(StrictModel):
+    start: list[int] = Field(min_length=2, max_length=2, fail_fast=True)
+    actions: list[ActionName] = Field(max_length=100_000, fail_fast=True)
+
+
+#: recorded demonstrations one request may hand in
+MAX_RECORDED = 1000
+
+
 class JobCreate(StrictModel):
     map_id: str = Field(min_length=1, max_length=64, pattern=ID_PATTERN)
     method: Method = "atig-dirl"
     params: JobParams = Field(default_factory=JobParams)
     demonstrations_from: str | None = Field(None, min_length=1, max_length=64, pattern=ID_PATTERN)
+    #: method "irl" only: the known task (task-file JSON, symbols by index or region name)
+    task: dict[str, Any] | None = Field(None, description=(
+        "for method 'irl' (and only for it): the task, as a task file (DFA JSON); its "
+        "symbols by index or by the map's region names"))
+    #: recorded elsewhere, there before the job asks for any (checked like any other)
+    demonstrations: list[DemonstrationIn] = Field(
+        default_factory=list, max_length=MAX_RECORDED, fail_fast=True, description=(
+            "demonstrations recorded elsewhere, on the job's map: each replayed and checked "
+            "like any other; one bad one refuses the job (422 naming it and the step)"))
     #: told of the job's events by signed POSTs (docs/api.md, "Webhooks")
     webhooks: list[Annotated[str, Field(max_length=MAX_URL_LENGTH, pattern=URL_PATTERN)]] = Field(
         default_factory=list, max_length=MAX_URLS)
@@ -274,6 +292,8 @@ class JobSummary(BaseModel):
     error: str | None
     params: dict[str, Any]
     demonstrations_from: str | None
+    #: the task given outright (method "irl"; task-file JSON, symbols by index)
+    task: dict[str, Any] | None = None
     created_at: UTCDatetime
     updated_at: UTCDatetime
 
@@ -318,9 +338,18 @@ class LeaseOut(BaseModel):
     reason: str | None = None
 
 
-class DemonstrationIn(StrictModel):
-    start: list[int] = Field(min_length=2, max_length=2, fail_fast=True)
-    actions: list[ActionName] = Field(max_length=100_000, fail_fast=True)
+class RecordedIn(StrictModel):
+    """Demonstrations recorded elsewhere, handed in in bulk."""
+
+    demonstrations: list[DemonstrationIn] = Field(min_length=1, max_length=MAX_RECORDED,
+                                                  fail_fast=True)
+
+
+class RecordedOut(BaseModel):
+    """A batch of recorded demonstrations, stored (all of them: a bad one stores none)."""
+
+    upload_id: int
+    demonstrations: int
 
 
 class AnswerIn(StrictModel):
@@ -377,6 +406,8 @@ class DemonstrationOut(BaseModel):
     start: list[int]
     actions: list[str]
     word: list[int]
+    #: where it came from: an answer to a query, or an upload (recorded elsewhere)
+    source: Literal["answer", "upload"] = "answer"
 
 
 # -- evaluation ----------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ from typing import Any
 from sqlalchemy import (
     JSON,
     Boolean,
+    CheckConstraint,
     DateTime,
     Float,
     ForeignKey,
@@ -73,6 +74,8 @@ class Job(Base):
     method: Mapped[str] = mapped_column(String(32))
     params: Mapped[dict[str, Any]] = mapped_column(JSON)
     demonstrations_from: Mapped[str | None] = mapped_column(ForeignKey("jobs.id"), nullable=True)
+    #: the task given outright (method "irl"; task-file JSON, symbols by index); null: none
+    task: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     status: Mapped[str] = mapped_column(String(16), default=JobStatus.QUEUED, index=True)
     phase: Mapped[str] = mapped_column(String(64), default="queued")
     iteration: Mapped[int] = mapped_column(Integer, default=0)
@@ -144,11 +147,32 @@ class AnswerRow(Base):
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
 
 
-class DemonstrationRow(Base):
-    __tablename__ = "demonstrations"
+class UploadRow(Base):
+    """Demonstrations recorded elsewhere and handed in without a query: with the job
+    (``POST /api/jobs``) or later in bulk (``POST /api/jobs/{id}/demonstrations``)."""
+
+    __tablename__ = "uploads"
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
-    answer_id: Mapped[int] = mapped_column(ForeignKey("answers.id"))
+    #: who handed them in: the admin, or the job's token
+    uploaded_by: Mapped[str] = mapped_column(String(128))
+    #: the job's newest answer id when they were stored (0: none): their place among the
+    #: job's inputs, which its session is given in one order on every restore
+    after_answer: Mapped[int] = mapped_column(Integer, default=0)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class DemonstrationRow(Base):
+    """A demonstration, from exactly one source: an answer, or an upload."""
+
+    __tablename__ = "demonstrations"
+    __table_args__ = (
+        CheckConstraint("(answer_id IS NULL) <> (upload_id IS NULL)", name="one_source"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    answer_id: Mapped[int | None] = mapped_column(ForeignKey("answers.id"), nullable=True)
+    upload_id: Mapped[int | None] = mapped_column(ForeignKey("uploads.id"), nullable=True,
+                                                  index=True)
     start_row: Mapped[int] = mapped_column(Integer)
     start_col: Mapped[int] = mapped_column(Integer)
     actions: Mapped[list[Any]] = mapped_column(JSON)

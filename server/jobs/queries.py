@@ -41,11 +41,12 @@ from ..db.models import Query as QueryRow
 from ..db.session import Database
 from ..errors import Conflict, Invalid, NotFound
 from ..learning.dfa import DFA
-from ..learning.world import GridMap, Replay, ReplayError, check_demonstration
+from ..learning.world import Replay
 from ..settings import Settings
 from ..vocabulary import UNFINISHED, KindSpec, QueryKind, QueryStatus, Reason
 from .events import Answered, row
-from .service import Caller, authorize, world_for
+from .replays import GivenDemonstration, check_demonstrations
+from .service import Caller, authorize, task_of, world_for
 from .wakeups import QueryWakeups
 
 #: demonstrations an answer may carry beyond those its query wants
@@ -220,14 +221,6 @@ def release(db: Database, query_id: str, who: Caller, demonstrator: str | None) 
 
 # -- answers ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class GivenDemonstration:
-    """A demonstration as sent: its start cell and its actions' names."""
-
-    start: Sequence[int]
-    actions: Sequence[str]
-
-
-@dataclass(frozen=True)
 class GivenAnswer:
     """An answer as sent (see ``server.api.schemas.AnswerIn``)."""
 
@@ -276,6 +269,8 @@ class _Answering:
     hypothesis_id: int | None
     job_status: str
     map_id: str
+    #: the job's task given outright ("irl"; stored JSON), or None
+    task: dict[str, Any] | None
 
 
 def _answer_statements() -> dict[str, Executable]:
@@ -284,7 +279,7 @@ def _answer_statements() -> dict[str, Executable]:
     query, job = bindparam("b_query"), bindparam("b_job")
     return {
         "read": select(q.id, q.job_id, q.kind, q.word, q.status, q.demonstrations_wanted,
-                       q.hypothesis_id, j.status, j.map_id)
+                       q.hypothesis_id, j.status, j.map_id, j.task)
         .join_from(QueryRow.__table__, Job.__table__, j.id == q.job_id).where(q.id == query),
         "previous": select(a.accepted, a.completed_at, a.digest).where(a.query_id == query),
         # of two answers racing for a query one takes it; the other waits for the row, then
@@ -326,8 +321,8 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
         word = tuple(q.word or ()) if spec.word else None  # else the demonstrator picks it
         _check_answer(q, spec, body, word)
         world = world_for(c, q.map_id)
-        replays = [_replay(world, i, demo, word, limits)
-                   for i, demo in enumerate(body.demonstrations)]
+        replays = check_demonstrations(world, body.demonstrations, word, limits,
+                                       task_of(q.task, world))
         if spec.hypothesis:
             _missed_by_hypothesis(c, q, replays)
         if c.execute(_ANSWER["take"], ids).rowcount != 1:
@@ -413,36 +408,3 @@ def _missed_by_hypothesis(c: Connection, q: _Answering, replays: list[Replay]) -
                           "answer accepted=false if there is none",
                           code=Reason.ALREADY_ACCEPTED, demonstration=i, step=-1,
                           reason="already accepted", hypothesis=row.iteration)
-
-
-def _replay(world: GridMap, i: int, demo: GivenDemonstration, word: tuple[int, ...] | None,
-            limits: Settings) -> Replay:
-    """Replay one demonstration within the limits; Invalid naming the step where it went
-    wrong."""
-    def refuse(step: int, reason: str, message: str) -> Invalid:
-        return Invalid(f"demonstration {i}: {message}", code=Reason.DEMONSTRATION_REFUSED,
-                       demonstration=i, step=step, reason=reason)
-
-    most = limits.max_actions(world.height, world.width)
-    if len(demo.actions) > most:
-        raise refuse(most, "too many actions",
-                     f"{len(demo.actions)} actions; at most {most} are taken on this "
-                     f"{world.height}x{world.width} map")
-    try:
-        rep = check_demonstration(world, demo.start, demo.actions, word)
-    except ReplayError as exc:
-        raise refuse(exc.step, exc.reason, str(exc)) from None
-    if word is None:  # a free demonstration: its word is the demonstrator's choice
-        if not rep.word:
-            raise refuse(max(len(demo.actions) - 1, -1), "no subgoal",
-                         "it visits no region, so it completes no subgoal (a free "
-                         "demonstration shows the task done)")
-        if len(rep.word) > limits.max_word_length:
-            # the step where the word passed the limit
-            step = rep.step_events.index(limits.max_word_length) \
-                if limits.max_word_length in rep.step_events else -1
-            raise refuse(step, "too many subgoals",
-                         f"it produces {len(rep.word)} subgoal events; at most "
-                         f"{limits.max_word_length} are taken")
-    return rep
-

@@ -25,6 +25,7 @@ from ..db.models import (
     JobEvent,
     MapRow,
     ModelRow,
+    UploadRow,
     WebhookDelivery,
 )
 from ..db.models import Query as QueryRow
@@ -34,9 +35,10 @@ from ..vocabulary import JobStatus
 from .service import JobView, get_job, get_map, views_of
 from .state import FINISHED
 
-#: rows of a job, children before parents (demonstrations name answers, answers queries)
-JOB_ROWS = (JobEvent, DemonstrationRow, AnswerRow, QueryRow, HypothesisRow, ModelRow,
-            EvaluationRow, WebhookDelivery)
+#: rows of a job, children before parents (demonstrations name answers or uploads, answers
+#: queries)
+JOB_ROWS = (JobEvent, DemonstrationRow, UploadRow, AnswerRow, QueryRow, HypothesisRow,
+            ModelRow, EvaluationRow, WebhookDelivery)
 #: a page's size when the caller names none, and the most it may ask for
 DEFAULT_PAGE = 50
 MAX_PAGE = 500

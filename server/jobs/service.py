@@ -19,20 +19,31 @@ from typing import Any
 
 import numpy as np
 import torch
-from sqlalchemy import Connection, Row, func, select
+from sqlalchemy import Connection, Row, func, insert, select, update
 from sqlalchemy.orm import Session
 
-from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, MapRow, ModelRow
+from ..db.models import (
+    AnswerRow,
+    DemonstrationRow,
+    HypothesisRow,
+    Job,
+    MapRow,
+    ModelRow,
+    UploadRow,
+    utcnow,
+)
 from ..db.models import Query as QueryRow
 from ..db.session import Database
 from ..errors import Conflict, Forbidden, Invalid, NotFound
-from ..learning.dfa import DFA
+from ..learning.dfa import DFA, DFAFormatError
 from ..learning.effort import Effort
 from ..learning.training import TrainingState
-from ..learning.world import NO_LABEL, GridMap, World
-from ..vocabulary import Doing, JobStatus, Phase, QueryStatus
-from .events import Finished, Status, emit
-from .state import FINISHED, end_job, job_efforts, params_from_job
+from ..learning.world import NO_LABEL, GridMap, Replay, World
+from ..settings import Settings
+from ..vocabulary import UNFINISHED, Doing, JobStatus, Phase, QueryStatus
+from .events import EffortSpent, Finished, Status, emit
+from .replays import GivenDemonstration, check_demonstrations
+from .state import FINISHED, end_job, job_effort, job_efforts, params_from_job
 
 #: given a new job's id: the demonstrator token to hand out, and the digest stored for it
 TokenIssuer = Callable[[str], tuple[str, str]]
@@ -190,26 +201,97 @@ def view_of(s: Session, job: Job) -> JobView:
     return views_of(s, [job])[0]
 
 
+def parse_task(method: str, task: Any, world: GridMap) -> dict[str, Any] | None:
+    """A new job's task as stored (task-file JSON, symbols by index): required for method
+    "irl", refused for the others; Invalid saying what is wrong with one that doesn't parse
+    (its symbols by index or by the map's region names)."""
+    if method != "irl":
+        if task is not None:
+            raise Invalid(f"a task is given only to method 'irl' (this job's is {method!r}: "
+                          "it infers the task)")
+        return None
+    if task is None:
+        raise Invalid("method 'irl' learns the reward for a known task: give it as 'task' "
+                      "(task-file JSON)")
+    try:
+        dfa = DFA.from_json(task, symbols=world.world.region_names)
+    except DFAFormatError as exc:
+        raise Invalid(f"task: {exc}") from None
+    if dfa.completes(()):
+        raise Invalid("task: its initial state accepts, so it is complete before anything "
+                      "is done; there is nothing to learn")
+    return dfa.to_json()
+
+
+def task_of(stored: dict[str, Any] | None, world: GridMap) -> DFA | None:
+    """A job's stored task (None: it infers its task)."""
+    return None if stored is None else DFA.from_json(stored, n_symbols=world.n_symbols)
+
+
 def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
                demonstrations_from: str | None, issue_token: TokenIssuer,
-               webhooks: list[str] | None = None) -> tuple[JobView, str]:
+               webhooks: list[str] | None = None, task: Any = None,
+               demonstrations: Sequence[GivenDemonstration] = (),
+               limits: Settings | None = None) -> tuple[JobView, str]:
     """Store a queued job on ``map_id`` (borrowing ``demonstrations_from``'s, a job on the
-    same map; told of its events at ``webhooks``); returns it and its demonstrator token."""
+    same map; told of its events at ``webhooks``; given its ``task`` for method "irl", and
+    recorded ``demonstrations``, checked as every demonstration is: Invalid, and nothing
+    stored, for a bad one); returns it and its demonstrator token."""
     with db.session() as s:
-        get_map(s, map_id)
+        world = world_for(s, map_id)
+        stored_task = parse_task(method, task, world)
+        replays = check_demonstrations(world, demonstrations, None, limits or Settings(),
+                                       task_of(stored_task, world))
         if demonstrations_from is not None:
             src = get_job(s, demonstrations_from)
             if src.map_id != map_id:
                 raise Invalid("demonstrations_from must be a job on the same map")
         job = Job(map_id=map_id, method=method, params=params,
                   demonstrations_from=demonstrations_from, token_hash="", history=[],
-                  webhooks=webhooks)
+                  webhooks=webhooks, task=stored_task)
         s.add(job)
         s.flush()
         token, job.token_hash = issue_token(job.id)
+        if demonstrations:
+            store_recorded(s, job.id, demonstrations, replays, "admin", after_answer=0)
         emit(s, job.id, Status(JobStatus.QUEUED, Phase(Doing.QUEUED)))
         s.flush()
         return view_of(s, job), token
+
+
+def store_recorded(s: Session, job_id: str, demos: Sequence[GivenDemonstration],
+                   replays: Sequence[Replay], by: str, after_answer: int) -> int:
+    """Store checked recorded demonstrations as one upload (their source); its id."""
+    upload_id = s.scalar(insert(UploadRow).values(
+        job_id=job_id, uploaded_by=by, after_answer=after_answer).returning(UploadRow.id))
+    s.execute(insert(DemonstrationRow), [
+        {"job_id": job_id, "upload_id": upload_id, "start_row": d.start[0],
+         "start_col": d.start[1], "actions": list(d.actions), "word": list(rep.word)}
+        for d, rep in zip(demos, replays, strict=True)])
+    return upload_id
+
+
+def upload(db: Database, job_id: str, demos: Sequence[GivenDemonstration], who: Caller,
+           limits: Settings) -> int:
+    """Recorded demonstrations handed in for a running job, checked as every demonstration
+    is (Invalid naming the first bad one and its step: nothing of the batch is stored);
+    Conflict once the job has ended. Returns the upload's id."""
+    with db.session() as s:
+        job = get_job(s, job_id)
+        authorize(who, job_id)
+        world = world_for(s, job.map_id)
+        replays = check_demonstrations(world, demos, None, limits, task_of(job.task, world))
+        # taken only while the job still runs (the job's row, locked by this UPDATE, orders
+        # the upload against a step that ends it)
+        if s.execute(update(Job).where(Job.id == job_id, Job.status.in_(UNFINISHED))
+                     .values(updated_at=utcnow())
+                     .execution_options(synchronize_session=False)).rowcount != 1:
+            s.rollback()
+            raise Conflict("the job has ended: it takes no more demonstrations")
+        newest = s.scalar(select(func.max(AnswerRow.id)).where(AnswerRow.job_id == job_id))
+        upload_id = store_recorded(s, job_id, demos, replays, who.name, newest or 0)
+        emit(s, job_id, EffortSpent(job_effort(s, job_id)))
+        return upload_id
 
 
 def read_job(db: Database, job_id: str) -> JobView:

@@ -13,21 +13,47 @@ from dataclasses import dataclass, field
 
 from sqlalchemy import select
 
-from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, MapRow, ModelRow, Query
+from ..db.models import (
+    AnswerRow,
+    DemonstrationRow,
+    HypothesisRow,
+    Job,
+    MapRow,
+    ModelRow,
+    Query,
+    UploadRow,
+)
 from ..db.session import Database
 from ..learning.atig import AtigSession
 from ..learning.dfa import DFA
 from ..learning.knowledge import Answer
 from ..learning.params import AtigParams
-from ..learning.protocol import AlternativeAnswer, FreeDemonstrations, SessionInput, Vote
+from ..learning.protocol import (
+    AlternativeAnswer,
+    FreeDemonstrations,
+    Recorded,
+    SessionInput,
+    Vote,
+)
 from ..learning.training import Demonstration, TrainingState
 from ..learning.world import GridMap, World
 from ..vocabulary import Doing, JobStatus, Phase, QueryKind
 from . import events
-from .service import world_of
+from .service import task_of, world_of
 from .state import hold, job_effort, lost, params_from_job, take_claim, transition
 
 log = logging.getLogger("atig.steps")
+
+
+@dataclass(frozen=True, order=True)
+class InputKey:
+    """A stored input's place in the order its session is given them (the same on every
+    restore): an answer by its id; an upload right after the answer it followed."""
+
+    #: the answer's id; for an upload, its ``after_answer``
+    position: int
+    #: 0 for an answer; the upload's id
+    upload: int = 0
 
 
 @dataclass
@@ -46,6 +72,8 @@ class JobContext:
     waiting: bool = False
     #: the job's claim taken by the running step: every write it makes is conditioned on it
     claim: int = 0
+    #: ids of the stored uploads the session has been given
+    uploads: set[int] = field(default_factory=set)
 
     @property
     def acted_on(self) -> int:
@@ -104,12 +132,13 @@ class JobSessions:
         job_id = job.id
         world = world_of(s.get(MapRow, job.map_id))
         params = params_from_job(job)
-        given, fed = _inputs(s, job_id, world.world)
+        given, fed, uploads = _inputs(s, job_id, world.world)
         training = {
             r.iteration: TrainingState.from_bytes(r.state)
             for r in s.scalars(select(ModelRow).where(ModelRow.job_id == job_id))
         }
-        session = AtigSession.restore(world, params, job.ledger, given, training)
+        session = AtigSession.restore(world, params, job.ledger, given, training,
+                                      task_of(job.task, world))
         if job.demonstrations_from:
             self._borrow(s, session, job.demonstrations_from)
         if job.status != JobStatus.WAITING:  # new, or a step that was cut short: say so
@@ -121,14 +150,14 @@ class JobSessions:
         hypotheses = dict(s.execute(select(HypothesisRow.iteration, HypothesisRow.id)
                                     .where(HypothesisRow.job_id == job_id)).all())
         return JobContext(job_id, world, params, session, fed, job.revision, hypotheses,
-                          claim=claim)
+                          claim=claim, uploads=uploads)
 
     def _borrow(self, s, session: AtigSession, source_id: str) -> None:
         """A baseline trained on another job's demonstrations, judged by its final DFA."""
         src = s.get(Job, source_id)
-        given, _ = _inputs(s, source_id, session.world.world)
+        given, _, _ = _inputs(s, source_id, session.world.world)
         for g in given:
-            if isinstance(g, FreeDemonstrations):
+            if isinstance(g, FreeDemonstrations | Recorded):
                 session.borrowed.extend(g.demonstrations)
             elif isinstance(g, Vote):
                 session.knowledge.record(g.answer)
@@ -138,23 +167,33 @@ class JobSessions:
             session.reference = DFA.from_json(src.ledger["finished"]["dfa"])
 
     @staticmethod
-    def unseen(s, ctx: JobContext) -> list[int]:
-        """Ids of the stored answers the session has not been given. All ids are read: an
-        answer committed late can carry a lower id than one already fed, so "ids above the
-        last" would skip it."""
+    def unseen(s, ctx: JobContext) -> list[InputKey]:
+        """The stored answers and uploads the session has not been given, in its order. All
+        ids are read: an answer committed late can carry a lower id than one already fed, so
+        "ids above the last" would skip it."""
         ids = s.scalars(select(AnswerRow.id).where(AnswerRow.job_id == ctx.job_id)).all()
-        return [i for i in ids if i not in ctx.fed]
+        ups = s.execute(select(UploadRow.id, UploadRow.after_answer)
+                        .where(UploadRow.job_id == ctx.job_id)).all()
+        return sorted([InputKey(i) for i in ids if i not in ctx.fed]
+                      + [InputKey(after, u) for u, after in ups if u not in ctx.uploads])
 
-    def feed(self, s, ctx: JobContext, fresh: list[int]) -> bool:
-        """Give the session the stored answers ``fresh`` names; True if there were any."""
+    def feed(self, s, ctx: JobContext, fresh: list[InputKey]) -> bool:
+        """Give the session the stored inputs ``fresh`` names; True if there were any."""
         if not fresh:
             return False
-        new = _answers(s, AnswerRow.id.in_(fresh))
+        new = _answers(s, AnswerRow.id.in_([k.position for k in fresh if not k.upload]))
         demos = _demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]),
                                ctx.world.world)
-        for a, q in new:
-            ctx.fed.add(a.id)
-            for conflict in ctx.session.receive(_as_input(a, q, demos.get(a.id, []))):
+        recorded = _recorded(s, UploadRow.id.in_([k.upload for k in fresh if k.upload]),
+                             ctx.world.world)
+        inputs = sorted([(InputKey(a.id), _as_input(a, q, demos.get(a.id, [])))
+                         for a, q in new] + recorded, key=lambda kv: kv[0])
+        for key, given in inputs:
+            if key.upload:
+                ctx.uploads.add(key.upload)
+            else:
+                ctx.fed.add(key.position)
+            for conflict in ctx.session.receive(given):
                 events.emit(s, ctx.job_id, events.Conflicted(conflict.reason,
                             [list(w) for w in conflict.words]))
         events.emit(s, ctx.job_id, events.EffortSpent(job_effort(s, ctx.job_id)))
@@ -169,21 +208,38 @@ def _answers(s, condition) -> list[tuple[AnswerRow, Query]]:
         .where(condition).order_by(AnswerRow.id)).all())
 
 
-def _demonstrations(s, condition, world: World) -> dict[int, list[Demonstration]]:
-    """Stored demonstrations by answer id, in the order they were given (moves named as in
-    the job's world)."""
+def _demonstrations(s, condition, world: World,
+                    source: str = "answer_id") -> dict[int, list[Demonstration]]:
+    """Stored demonstrations by their source's id (``source``: the answer's, or the
+    upload's), in the order they were given (moves named as in the job's world)."""
     demos: dict[int, list[Demonstration]] = {}
     for d in s.scalars(select(DemonstrationRow).where(condition).order_by(DemonstrationRow.id)):
-        demos.setdefault(d.answer_id, []).append(
+        demos.setdefault(getattr(d, source), []).append(
             Demonstration.of((d.start_row, d.start_col), d.actions, world))
     return demos
 
 
-def _inputs(s, job_id: str, world: World) -> tuple[list[SessionInput], set[int]]:
+def _recorded(s, condition, world: World) -> list[tuple[InputKey, SessionInput]]:
+    """Stored uploads as the session's inputs, each with its place in their order."""
+    ups = s.execute(select(UploadRow.id, UploadRow.after_answer).where(condition)).all()
+    if not ups:
+        return []
+    demos = _demonstrations(s, DemonstrationRow.upload_id.in_([u for u, _ in ups]), world,
+                            source="upload_id")
+    return [(InputKey(after, u), Recorded(tuple(demos.get(u, [])))) for u, after in ups]
+
+
+def _inputs(s, job_id: str, world: World) -> tuple[list[SessionInput], set[int], set[int]]:
+    """Everything the job's session was given, in its order; the answers' ids and the
+    uploads'."""
     rows = _answers(s, AnswerRow.job_id == job_id)
-    demos = _demonstrations(s, DemonstrationRow.job_id == job_id, world)
-    given = [_as_input(ans, q, demos.get(ans.id, [])) for ans, q in rows]
-    return given, {ans.id for ans, _ in rows}
+    demos = _demonstrations(s, (DemonstrationRow.job_id == job_id)
+                            & DemonstrationRow.answer_id.is_not(None), world)
+    recorded = _recorded(s, UploadRow.job_id == job_id, world)
+    inputs = sorted([(InputKey(ans.id), _as_input(ans, q, demos.get(ans.id, [])))
+                     for ans, q in rows] + recorded, key=lambda kv: kv[0])
+    return ([g for _, g in inputs], {ans.id for ans, _ in rows},
+            {k.upload for k, _ in recorded})
 
 
 def _as_input(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> SessionInput:

@@ -41,7 +41,7 @@ from ..learning.training import Trainer, TrainingState
 from ..vocabulary import UNFINISHED, Doing, JobStatus, Phase, QueryKind, QueryStatus
 from . import events
 from .budget import BudgetExceeded, StepCancelled, StepGuard
-from .sessions import JobContext, JobSessions
+from .sessions import InputKey, JobContext, JobSessions
 from .state import ClaimLost, end_job, hold, job_effort, lost, transition, word_key
 from .transient import BACKOFF, is_transient
 
@@ -183,11 +183,11 @@ class JobSteps:
         return self.guard.call(fn, label, self.cancel_flag(job_id))
 
     # -- storing ----------------------------------------------------------------------------
-    def _store(self, ctx: JobContext, step: Step) -> tuple[bool, list[int]]:
+    def _store(self, ctx: JobContext, step: Step) -> tuple[bool, list[InputKey]]:
         """Store what ``step`` leaves — the ledger, new hypotheses, and either the job's end
         or its open queries made exactly what the step asks (none for training), every answer
         fed so far marked acted on — in one transaction. Returns whether the open queries
-        changed, and the answers stored meanwhile that the session has not seen."""
+        changed, and the answers and uploads stored meanwhile that the session has not seen."""
         job_id = ctx.job_id
         sess = ctx.session
         with self.db.session() as s:

@@ -40,6 +40,7 @@ from .protocol import (
     AskMembership,
     Finished,
     FreeDemonstrations,
+    Recorded,
     SessionInput,
     Step,
     Train,
@@ -51,8 +52,9 @@ from .world import GridMap, Word, replay
 
 
 def memory_for(method: str, hypothesis: DFA | None, n_symbols: int) -> Memory:
-    """The method's memory over a world of ``n_symbols`` region types."""
-    if method == "atig-dirl":
+    """The method's memory over a world of ``n_symbols`` region types (``hypothesis``: the
+    DFA it tracks, the learned one's or, for "irl", the task given)."""
+    if method in ("atig-dirl", "irl"):
         assert hypothesis is not None
         return dfa_memory(hypothesis)
     if method == "memoryless":
@@ -67,9 +69,14 @@ class AtigSession:
     iteration's policy does (:attr:`policies`), the hunt for counterexamples to a trained
     hypothesis (:attr:`conjecture`) and what one is asked before it is final (:attr:`final`)."""
 
-    def __init__(self, world: GridMap, params: AtigParams | None = None) -> None:
+    def __init__(self, world: GridMap, params: AtigParams | None = None,
+                 task: DFA | None = None) -> None:
         self.world = world
         self.params = params or AtigParams()
+        if (self.params.method == "irl") != (task is not None):
+            raise ValueError("a task goes with method 'irl', and method 'irl' needs one")
+        #: the task given outright (method "irl": no task inference, no questions)
+        self.task = task
         self.knowledge = Knowledge(task_like=True, executable=lambda w: executable(world, w))
         self.learner = LStar(world.n_symbols, self.knowledge)
         self.beliefs = Beliefs(self.knowledge, lambda: self.learner.rebuild())
@@ -100,6 +107,8 @@ class AtigSession:
             return self.receive_answer(given.answer, given.demonstrations)
         if isinstance(given, FreeDemonstrations):
             self.receive_free_demonstrations(given.demonstrations)
+        elif isinstance(given, Recorded):
+            self.receive_recorded(given.demonstrations)
         else:
             self.receive_alternative(given.index, given.demonstrations)
         return []
@@ -125,6 +134,12 @@ class AtigSession:
         if self.free_requested > 1 and last is not None and last.hypothesis is not None \
                 and last.training is not None and last.training.done and demos:
             self.policies.agreements.append(self.policies.agreement(last, demos))
+        self._take_positives(demos)
+
+    def receive_recorded(self, demos: Sequence[Demonstration]) -> None:
+        """Demonstrations recorded elsewhere (not asked for): evidence like free ones, each
+        one's event word a positive; they answer no request."""
+        self.inputs += 1
         self._take_positives(demos)
 
     def receive_alternative(self, index: int, demos: Sequence[Demonstration]) -> None:
@@ -163,7 +178,7 @@ class AtigSession:
             return again
         if p.method != "atig-dirl":
             return self._baseline_step()
-        if self.free_requested == 0:
+        if self.free_requested == 0 and not self.beliefs.free_words:  # (none recorded either)
             return AskDemonstration(0, p.demonstrations_per_request)
         while True:
             st = self.learner.status()
@@ -215,14 +230,16 @@ class AtigSession:
             if self.free_requested == 0:
                 return AskDemonstration(0, self.params.demonstrations_per_request)
             return self._finish_without("no demonstrations to learn from")
-        if not self.iterations:
-            self.iterations.append(Iteration(0, None, questions_before=self.questions))
+        if not self.iterations:  # (IRL alone trains for the task, as its one hypothesis)
+            self.iterations.append(Iteration(0, self.task, questions_before=self.questions))
         it = self.iterations[0]
         if it.training is None or not it.training.done:
-            return Train(0, None, memory_for(self.params.method, None, self.world.n_symbols))
+            it.demonstrations_used = len(self.training_demonstrations())
+            return Train(0, it.hypothesis,
+                         memory_for(self.params.method, it.hypothesis, self.world.n_symbols))
         it.success_ratio = it.training.success_ratio
         it.closed = True
-        return self._outcome(None, it.success_ratio, "trained")
+        return self._outcome(it.hypothesis, it.success_ratio, "trained")
 
     def _finish_without(self, reason: str) -> Finished:
         self._finished = Finished(None, 0.0, reason, succeeded=False)
@@ -305,10 +322,10 @@ class AtigSession:
     @classmethod
     def restore(cls, world: GridMap, params: AtigParams, ledger: dict[str, Any] | None,
                 given: Sequence[SessionInput],
-                training: dict[int, TrainingState]) -> AtigSession:
+                training: dict[int, TrainingState], task: DFA | None = None) -> AtigSession:
         """Rebuild a session from its ledger and the inputs it was given, in their order;
-        ``training`` maps iteration -> state."""
-        s = cls(world, params)
+        ``training`` maps iteration -> state; ``task``: the one given outright ("irl")."""
+        s = cls(world, params, task)
         stored = from_json(Ledger, ledger) if ledger else None
         # The inputs the ledger reflects are replayed, then settled once from the ledger
         # (settling after each, as the live session did, would only be undone, at a cost

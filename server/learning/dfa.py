@@ -94,6 +94,29 @@ class DFA:
         so some prefix of it is accepted."""
         return self.first_acceptance(word) is not None
 
+    def dead_end(self, word: Sequence[int]) -> int | None:
+        """For a word this DFA does not complete: the index of the event after which no
+        continuation completes it (None: it still could, the word just stops short)."""
+        live = self._live()
+        q = self.initial
+        for i, a in enumerate(word):
+            q = int(self.transitions[q, a])
+            if q not in live:
+                return i
+        return None
+
+    def _live(self) -> set[int]:
+        """The states from which some word reaches an accepting state."""
+        live = set(self.accepting)
+        grew = True
+        while grew:
+            grew = False
+            for q in range(self.n_states):
+                if q not in live and any(int(r) in live for r in self.transitions[q]):
+                    live.add(q)
+                    grew = True
+        return live
+
     def first_disagreement(self, words: Iterable[Word],
                            truth: Callable[[Word], bool | None]) -> Word | None:
         """The first of ``words`` whose known judgement (``truth``; None where unknown) is

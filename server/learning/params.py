@@ -5,10 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-Method = Literal["atig-dirl", "memoryless", "irl-ib"]
+#: "irl": IRL alone, on the product with a task given outright (no task inference)
+Method = Literal["atig-dirl", "memoryless", "irl-ib", "irl"]
 #: the soft Bellman solvers (:data:`~.irl.SOLVERS` builds each)
 Solver = Literal["soft-vi", "layered-vi"]
-METHODS: tuple[str, ...] = ("atig-dirl", "memoryless", "irl-ib")
+METHODS: tuple[str, ...] = ("atig-dirl", "memoryless", "irl-ib", "irl")
 
 
 @dataclass(frozen=True)

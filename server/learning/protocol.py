@@ -38,8 +38,17 @@ class AlternativeAnswer:
     demonstrations: tuple[Demonstration, ...] = ()
 
 
+@dataclass(frozen=True)
+class Recorded:
+    """Demonstrations recorded elsewhere and handed in without being asked for (an upload):
+    evidence like free demonstrations (each one's word is a positive), but no answer to a
+    request."""
+
+    demonstrations: tuple[Demonstration, ...]
+
+
 #: everything a demonstrator gives a session, in the order it was given
-SessionInput = FreeDemonstrations | Vote | AlternativeAnswer
+SessionInput = FreeDemonstrations | Vote | AlternativeAnswer | Recorded
 
 
 # -- what the session asks for ----------------------------------------------------------------
