@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from ..errors import Invalid
-from ..learning.dfa import DFA
+from ..learning.dfa import DFA, dead_end
 from ..learning.world import GridMap, Replay, ReplayError, check_demonstration
 from ..settings import Settings
 from ..vocabulary import Reason
@@ -45,7 +45,7 @@ def _completes_task(world: GridMap, task: DFA, i: int, demo: GivenDemonstration,
     if task.completes(rep.word):
         return
     names = [world.world.symbol_name(k) for k in rep.word]
-    dead = task.dead_end(rep.word)
+    dead = dead_end(task, rep.word)
     if dead is None:
         step, why = len(demo.actions) - 1, "it stops before the task is complete"
     else:

@@ -73,10 +73,7 @@ class AtigSession:
                  task: DFA | None = None) -> None:
         self.world = world
         self.params = params or AtigParams()
-        if (self.params.method == "irl") != (task is not None):
-            raise ValueError("a task goes with method 'irl', and method 'irl' needs one")
-        #: the task given outright (method "irl": no task inference, no questions)
-        self.task = task
+        self.task = task  # given outright (method "irl": no task inference, no questions)
         self.knowledge = Knowledge(task_like=True, executable=lambda w: executable(world, w))
         self.learner = LStar(world.n_symbols, self.knowledge)
         self.beliefs = Beliefs(self.knowledge, lambda: self.learner.rebuild())
@@ -107,8 +104,9 @@ class AtigSession:
             return self.receive_answer(given.answer, given.demonstrations)
         if isinstance(given, FreeDemonstrations):
             self.receive_free_demonstrations(given.demonstrations)
-        elif isinstance(given, Recorded):
-            self.receive_recorded(given.demonstrations)
+        elif isinstance(given, Recorded):  # not asked for: evidence, answering no request
+            self.inputs += 1
+            self._take_positives(given.demonstrations)
         else:
             self.receive_alternative(given.index, given.demonstrations)
         return []
@@ -134,12 +132,6 @@ class AtigSession:
         if self.free_requested > 1 and last is not None and last.hypothesis is not None \
                 and last.training is not None and last.training.done and demos:
             self.policies.agreements.append(self.policies.agreement(last, demos))
-        self._take_positives(demos)
-
-    def receive_recorded(self, demos: Sequence[Demonstration]) -> None:
-        """Demonstrations recorded elsewhere (not asked for): evidence like free ones, each
-        one's event word a positive; they answer no request."""
-        self.inputs += 1
         self._take_positives(demos)
 
     def receive_alternative(self, index: int, demos: Sequence[Demonstration]) -> None:
@@ -177,7 +169,7 @@ class AtigSession:
         if again is not None:
             return again
         if p.method != "atig-dirl":
-            return self._baseline_step()
+            return train_once(self)
         if self.free_requested == 0 and not self.beliefs.free_words:  # (none recorded either)
             return AskDemonstration(0, p.demonstrations_per_request)
         while True:
@@ -225,22 +217,6 @@ class AtigSession:
             return self._finish(hyp, it, "no counterexample found; success ratio below kappa")
 
     # -- pieces ---------------------------------------------------------------------------
-    def _baseline_step(self) -> Step:
-        if not self.demonstrations:
-            if self.free_requested == 0:
-                return AskDemonstration(0, self.params.demonstrations_per_request)
-            return self._finish_without("no demonstrations to learn from")
-        if not self.iterations:  # (IRL alone trains for the task, as its one hypothesis)
-            self.iterations.append(Iteration(0, self.task, questions_before=self.questions))
-        it = self.iterations[0]
-        if it.training is None or not it.training.done:
-            it.demonstrations_used = len(self.training_demonstrations())
-            return Train(0, it.hypothesis,
-                         memory_for(self.params.method, it.hypothesis, self.world.n_symbols))
-        it.success_ratio = it.training.success_ratio
-        it.closed = True
-        return self._outcome(it.hypothesis, it.success_ratio, "trained")
-
     def _finish_without(self, reason: str) -> Finished:
         self._finished = Finished(None, 0.0, reason, succeeded=False)
         return self._finished
@@ -377,6 +353,25 @@ class AtigSession:
 
     def history(self) -> list[dict[str, Any]]:
         return [it.summary() for it in self.iterations]
+
+
+def train_once(session: AtigSession) -> Step:
+    """The baselines' and IRL alone's steps: one training run on every demonstration (for
+    "irl" on the product with the task given, its one hypothesis), once there are any."""
+    if not session.demonstrations:
+        if session.free_requested == 0:
+            return AskDemonstration(0, session.params.demonstrations_per_request)
+        return session._finish_without("no demonstrations to learn from")
+    if not session.iterations:  # (IRL alone trains for the task, as its one hypothesis)
+        session.iterations.append(Iteration(0, session.task, questions_before=session.questions))
+    it = session.iterations[0]
+    if it.training is None or not it.training.done:
+        it.demonstrations_used = len(session.training_demonstrations())
+        return Train(0, it.hypothesis,
+                     memory_for(session.params.method, it.hypothesis, session.world.n_symbols))
+    it.success_ratio = it.training.success_ratio
+    it.closed = True
+    return session._outcome(it.hypothesis, it.success_ratio, "trained")
 
 
 # -- the in-process driver ----------------------------------------------------------------------

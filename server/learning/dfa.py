@@ -94,29 +94,6 @@ class DFA:
         so some prefix of it is accepted."""
         return self.first_acceptance(word) is not None
 
-    def dead_end(self, word: Sequence[int]) -> int | None:
-        """For a word this DFA does not complete: the index of the event after which no
-        continuation completes it (None: it still could, the word just stops short)."""
-        live = self._live()
-        q = self.initial
-        for i, a in enumerate(word):
-            q = int(self.transitions[q, a])
-            if q not in live:
-                return i
-        return None
-
-    def _live(self) -> set[int]:
-        """The states from which some word reaches an accepting state."""
-        live = set(self.accepting)
-        grew = True
-        while grew:
-            grew = False
-            for q in range(self.n_states):
-                if q not in live and any(int(r) in live for r in self.transitions[q]):
-                    live.add(q)
-                    grew = True
-        return live
-
     def first_disagreement(self, words: Iterable[Word],
                            truth: Callable[[Word], bool | None]) -> Word | None:
         """The first of ``words`` whose known judgement (``truth``; None where unknown) is
@@ -336,6 +313,25 @@ class DFA:
                 lines.append(f"  n{q} -> n{r} [label={dot_quote(','.join(sym[a] for a in syms))}];")
         lines.append("}")
         return "\n".join(lines) + "\n"
+
+
+def dead_end(dfa: DFA, word: Sequence[int]) -> int | None:
+    """For a word ``dfa`` does not complete: the index of the event after which no
+    continuation completes it (None: it still could, the word just stops short)."""
+    live = set(dfa.accepting)  # the states from which some word reaches acceptance
+    grew = True
+    while grew:
+        grew = False
+        for q in range(dfa.n_states):
+            if q not in live and any(int(r) in live for r in dfa.transitions[q]):
+                live.add(q)
+                grew = True
+    q = dfa.initial
+    for i, a in enumerate(word):
+        q = int(dfa.transitions[q, a])
+        if q not in live:
+            return i
+    return None
 
 
 def _alphabet_size(trans: Mapping[str, Any]) -> int:
