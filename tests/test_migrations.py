@@ -57,3 +57,53 @@ def test_the_migrations_have_one_head_and_one_base():
     assert len(script.get_bases()) == 1, script.get_bases()
     # every file is on the chain (none left dangling beside it)
     assert len(list(script.walk_revisions())) == len(list((MIGRATIONS / "versions").glob("*.py")))
+
+
+@BOTH_BACKENDS
+def test_every_demonstration_keeps_one_source_across_0010(database_url):
+    # before 0010 a demonstration came only with an answer; after it, from an answer or an
+    # upload, never both, never neither; going back drops the uploaded ones
+    from sqlalchemy.exc import IntegrityError
+
+    url = database_url
+    upgrade(url, "0009")
+    engine = create_engine(url)
+    rows = [
+        "INSERT INTO maps (id, height, width, grid, slip, created_at) "
+        "VALUES ('m', 1, 1, '[[0]]', 0, '2027-01-01')",
+        "INSERT INTO jobs (id, map_id, method, params, status, phase, iteration, history, "
+        "questions_asked, questions_answered, answers_seen, revision, claim, token_hash, "
+        "cancel_requested, created_at, updated_at) VALUES ('j', 'm', 'atig-dirl', '{}', "
+        "'waiting', 'w', 0, '[]', 0, 0, 0, 0, 0, 'h', false, '2027-01-01', '2027-01-01')",
+        "INSERT INTO queries (id, job_id, seq, kind, key, purpose, demonstrations_wanted, "
+        "status, created_at) VALUES ('q', 'j', 1, 'demonstrate', 'd:0', '', 1, 'answered', "
+        "'2027-01-01')",
+        "INSERT INTO answers (id, query_id, job_id, accepted, digest, created_at) "
+        "VALUES (1, 'q', 'j', true, 'x', '2027-01-01')",
+        "INSERT INTO demonstrations (job_id, answer_id, start_row, start_col, actions, word) "
+        "VALUES ('j', 1, 0, 0, '[]', '[0]')",
+    ]
+    try:
+        with engine.begin() as c:
+            for r in rows:
+                c.execute(text(r))
+        upgrade(url)
+        with engine.begin() as c:
+            assert c.execute(text("SELECT answer_id, upload_id FROM demonstrations")).all() \
+                == [(1, None)]
+            assert c.scalar(text("SELECT task FROM jobs")) is None
+            c.execute(text("INSERT INTO uploads (id, job_id, uploaded_by, after_answer, "
+                           "created_at) VALUES (1, 'j', 'admin', 1, '2027-01-01')"))
+            c.execute(text("INSERT INTO demonstrations (job_id, upload_id, start_row, "
+                           "start_col, actions, word) VALUES ('j', 1, 0, 0, '[]', '[0]')"))
+        for answer_id, upload_id in (("NULL", "NULL"), ("1", "1")):
+            with pytest.raises(IntegrityError), engine.begin() as c:
+                c.execute(text(f"INSERT INTO demonstrations (job_id, answer_id, upload_id, "
+                               f"start_row, start_col, actions, word) VALUES ('j', "
+                               f"{answer_id}, {upload_id}, 0, 0, '[]', '[0]')"))
+        downgrade(url, "0009")
+        with engine.begin() as c:
+            assert c.execute(text("SELECT answer_id FROM demonstrations")).all() == [(1,)]
+            assert "uploads" not in inspect(c).get_table_names()
+    finally:
+        engine.dispose()

@@ -126,6 +126,9 @@ class SlipsOn:
     def demonstrate(self, n=None, start=None):
         return self.truth.demonstrate(n, start=start)
 
+    def alternative(self, hypothesis):
+        return self.truth.alternative(hypothesis)
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task_name", ["task1", "task3"])

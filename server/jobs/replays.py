@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from ..errors import Invalid
-from ..learning.dfa import DFA, dead_end
+from ..learning.dfa import DFA, check_completes
 from ..learning.world import GridMap, Replay, ReplayError, check_demonstration
 from ..settings import Settings
 from ..vocabulary import Reason
@@ -33,28 +33,18 @@ def check_demonstrations(world: GridMap, demos: Sequence[GivenDemonstration],
     demonstration is checked here, whatever brought it (an answer, or an upload)."""
     replays = [_replay(world, i, demo, word, limits) for i, demo in enumerate(demos)]
     if task is not None:
-        for i, (demo, rep) in enumerate(zip(demos, replays, strict=True)):
-            _completes_task(world, task, i, demo, rep)
+        for i, rep in enumerate(replays):
+            _completes_task(world, task, i, rep)
     return replays
 
 
-def _completes_task(world: GridMap, task: DFA, i: int, demo: GivenDemonstration,
-                    rep: Replay) -> None:
-    """Invalid unless the demonstration's word completes the job's task, naming the step
-    after which it no longer could (or the last one, for a word that stops short)."""
-    if task.completes(rep.word):
-        return
-    names = [world.world.symbol_name(k) for k in rep.word]
-    dead = dead_end(task, rep.word)
-    if dead is None:
-        step, why = len(demo.actions) - 1, "it stops before the task is complete"
-    else:
-        step = rep.step_events.index(dead) if dead in rep.step_events else -1
-        why = (f"entering region {names[dead]} (subgoal {dead + 1}) leaves no way to "
-               "complete it")
-    raise Invalid(f"demonstration {i}: the job's task rejects its word {names}: {why}",
-                  code=Reason.DEMONSTRATION_REFUSED, demonstration=i, step=step,
-                  reason="the task rejects it")
+def _completes_task(world: GridMap, task: DFA, i: int, rep: Replay) -> None:
+    """Invalid unless the demonstration's word completes the job's task (naming the step)."""
+    try:
+        check_completes(task, rep, world.world)
+    except ReplayError as exc:
+        raise Invalid(f"demonstration {i}: {exc}", code=Reason.DEMONSTRATION_REFUSED,
+                      demonstration=i, step=exc.step, reason="the task rejects it") from None
 
 
 def _replay(world: GridMap, i: int, demo: GivenDemonstration, word: tuple[int, ...] | None,

@@ -38,6 +38,7 @@ from .protocol import (
     AskAlternative,
     AskDemonstration,
     AskMembership,
+    Demonstrator,
     Finished,
     FreeDemonstrations,
     Recorded,
@@ -45,6 +46,7 @@ from .protocol import (
     Step,
     Train,
     Vote,
+    require_demonstrator,
 )
 from .training import Demonstration, Trainer, TrainingState
 from .votes import MAX_VOTES
@@ -392,13 +394,13 @@ class AtigResult:
     confirmed_by: str = ""
 
 
-def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
+def run_atig(world: GridMap, demonstrator: Demonstrator, params: AtigParams | None = None,
              on_progress: Callable[[str, dict[str, Any]], None] | None = None,
              session: AtigSession | None = None, train_judge: Callable | None = None) -> AtigResult:
-    """Drive a session to the end with an in-process demonstrator (tests, experiments).
-
-    ``demonstrator`` has ``answer(word) -> (Answer, demos)`` and ``demonstrate() -> demos``.
-    """
+    """Drive a session to the end with an in-process demonstrator (a
+    :class:`~.protocol.Demonstrator`: TypeError for one without all its methods). The public
+    entry points are :mod:`.library`'s."""
+    demonstrator = require_demonstrator(demonstrator)
     session = session or AtigSession(world, params)
     p = session.params
     notify = on_progress or (lambda *_: None)
@@ -419,8 +421,7 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
                 session.receive_answer(demonstrator.answer(w, 0)[0])
         elif isinstance(step, AskAlternative):
             notify("alternative", {"index": step.index})
-            other = getattr(demonstrator, "alternative", None)
-            session.receive_alternative(step.index, other(step.hypothesis) if other else [])
+            session.receive_alternative(step.index, demonstrator.alternative(step.hypothesis))
         elif isinstance(step, Train):
             notify("train", {"iteration": step.iteration})
             judge = train_judge or session.judge(step.hypothesis)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .world import PAPER, Word, World
+from .world import PAPER, Replay, ReplayError, Word, World
 
 
 class DFAFormatError(ValueError):
@@ -332,6 +332,21 @@ def dead_end(dfa: DFA, word: Sequence[int]) -> int | None:
         if q not in live:
             return i
     return None
+
+
+def check_completes(task: DFA, rep: Replay, world: World = PAPER) -> None:
+    """ReplayError unless the replayed demonstration's word completes ``task``: at the step
+    after which it no longer could, or at its last step for a word that stops short."""
+    if task.completes(rep.word):
+        return
+    names = [world.symbol_name(k) for k in rep.word]
+    dead = dead_end(task, rep.word)
+    if dead is None:
+        step, why = len(rep.step_events) - 1, "it stops before the task is complete"
+    else:
+        step = rep.step_events.index(dead) if dead in rep.step_events else -1
+        why = f"entering region {names[dead]} (subgoal {dead + 1}) leaves no way to complete it"
+    raise ReplayError(step, f"the task rejects its word {names}: {why}")
 
 
 def _alphabet_size(trans: Mapping[str, Any]) -> int:

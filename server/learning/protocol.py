@@ -4,7 +4,9 @@ in-process :func:`.atig.run_atig`, the service's job steps)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 from .dfa import DFA
 from .knowledge import Answer
@@ -110,3 +112,42 @@ class AskAlternative:
 
 
 Step = AskDemonstration | AskMembership | AskAgain | AskAlternative | Train | Finished
+
+
+# -- who answers ---------------------------------------------------------------------------
+@runtime_checkable
+class Demonstrator(Protocol):
+    """Whoever answers the learner: a person behind a UI, or a script that knows the task
+    (:class:`~.demonstrator.ScriptedDemonstrator`). Every method is required."""
+
+    def answer(self, word: Word, n: int) -> tuple[Answer, Sequence[Demonstration]]:
+        """Does visiting the regions of ``word`` in this order complete the task? The answer
+        and, for a yes, up to ``n`` demonstrations that visit exactly those regions."""
+        ...
+
+    def demonstrate(self, n: int, start: tuple[int, int] | None = None
+                    ) -> Sequence[Demonstration]:
+        """``n`` demonstrations of the task done, any way (the first from ``start`` if the
+        learner suggests one and it can be done from there)."""
+        ...
+
+    def alternative(self, hypothesis: DFA) -> Sequence[Demonstration]:
+        """Demonstrations of a way of doing the task that ``hypothesis`` misses, or none:
+        "there is no other way"."""
+        ...
+
+
+#: the methods a demonstrator must have, in the protocol's order
+REQUIRED = ("answer", "demonstrate", "alternative")
+
+
+def require_demonstrator(demonstrator: object) -> Demonstrator:
+    """``demonstrator`` itself; TypeError naming what it lacks if it is not a
+    :class:`Demonstrator` (a missing ``alternative`` is not taken as "no other way")."""
+    missing = [m for m in REQUIRED if not callable(getattr(demonstrator, m, None))]
+    if missing:
+        raise TypeError(
+            f"{type(demonstrator).__name__} is not a Demonstrator: it has no "
+            f"{', '.join(f'{m}()' for m in missing)} (every one of {', '.join(REQUIRED)} is "
+            "required; an alternative() that returns [] says there is no other way)")
+    return demonstrator  # type: ignore[return-value]
