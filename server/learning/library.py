@@ -22,12 +22,13 @@ from typing import Any
 
 from .atig import AtigResult, AtigSession, run_atig
 from .dfa import DFA, check_completes
+from .evaluate import success_on, task_judge
 from .params import AtigParams
 from .protocol import Demonstrator, Recorded, require_demonstrator
 from .world import Demonstration, GridMap, ReplayError, replay
 
 __all__ = ["AtigParams", "AtigResult", "Demonstration", "Demonstrator", "learn",
-           "learn_reward", "require_demonstrator"]
+           "learn_reward", "require_demonstrator", "success_on_maps"]
 
 Progress = Callable[[str, dict[str, Any]], None]
 
@@ -62,6 +63,20 @@ def learn_reward(world: GridMap, task: DFA, demonstrations: Sequence[Demonstrati
     session = AtigSession(world, params, task)
     session.receive(Recorded(tuple(demonstrations)))
     return run_atig(world, _AsksNothing(), params, on_progress, session=session)
+
+
+def success_on_maps(result: AtigResult, maps: Sequence[GridMap], task: DFA | None = None,
+                    rollouts: int = 200, seed: int = 0,
+                    params: AtigParams | None = None) -> list[float]:
+    """The success ratio of the learned reward's soft-optimal policy on each of ``maps``
+    (maps it may never have seen, of the same world): ``rollouts`` each, judged by ``task``
+    (default: the result's DFA)."""
+    judge_by = task if task is not None else result.dfa
+    if judge_by is None or result.training is None or result.memory is None:
+        raise ValueError("the result has no trained reward to judge (or no task to judge by)")
+    gamma = (params or AtigParams()).training.gamma
+    return list(success_on(maps, result.memory, result.training.net_state, gamma,
+                           task_judge(judge_by), rollouts, seed))
 
 
 class _AsksNothing:
