@@ -53,6 +53,7 @@ def test_the_scripted_demonstrator_is_a_demonstrator(world):
     assert require_demonstrator(d) is d
 
 
+@pytest.mark.slow
 def test_irl_alone_learns_task_3_from_10_recorded_demonstrations_without_a_question(world):
     demos = ScriptedDemonstrator(world, task3(), seed=0).demonstrate(10)
     result = learn_reward(world, task3(), demos, AtigParams(seed=0))

@@ -41,7 +41,9 @@ def stored_demonstrations(srv) -> list[DemonstrationRow]:
         return list(s.scalars(select(DemonstrationRow)))
 
 
+@pytest.mark.slow
 # -- IRL alone ---------------------------------------------------------------------------------
+@pytest.mark.slow
 @BOTH_BACKENDS
 def test_an_irl_job_given_the_task_and_recorded_demonstrations_asks_nothing(
         live_server, admin_token):
@@ -157,6 +159,7 @@ def test_an_irl_job_refuses_a_recorded_demonstration_its_task_rejects(live_serve
     assert stored_demonstrations(live_server) == []
 
 
+@pytest.mark.slow
 def test_demonstrations_handed_in_later_are_stored_as_an_upload_and_taken(
         live_server, admin_token):
     admin, map_id = admin_and_map(live_server.url, admin_token)
