@@ -87,3 +87,40 @@ def test_a_process_that_never_saw_the_job_takes_the_same_step(db, steps):
     assert steps().advance(job_id) is Outcome.WAITING  # restored from the database
     assert service.read_job(db, job_id).job.answers_seen == taken.answer_id
     assert open_queries(db, job_id) == [("membership", [])]
+
+
+def recorded(world: GridMap, n: int, key: int) -> list[queries.GivenDemonstration]:
+    demos = ScriptedDemonstrator(world, load_task("task1")).demonstrate(n, key=key)
+    return [queries.GivenDemonstration(list(d.start), [ACTIONS[a] for a in d.actions])
+            for d in demos]
+
+
+@BOTH_BACKENDS
+def test_recorded_demonstrations_stand_for_the_first_request_and_survive_a_restore(db, steps):
+    from server.db.models import Job
+
+    def ledger() -> dict:
+        with db.session() as s:
+            return s.get(Job, job_id).ledger
+
+    _, map_id, world = stored_job(db)
+    view, _ = service.create_job(db, map_id, "atig-dirl", {"seed": 0}, None,
+                                 lambda j: ("t2", "h2"), demonstrations=recorded(world, 2, 1))
+    job_id = view.job.id
+    assert view.effort.demonstrations == 2
+    runner = steps()
+    assert runner.advance(job_id) is Outcome.WAITING
+    # task inference starts from them: L*'s first question, no free demonstration asked for
+    assert open_queries(db, job_id) == [("membership", [])]
+    before = ledger()
+    # more come later, by the job's token, while it waits; its next step takes them
+    upload_id = service.upload(db, job_id, recorded(world, 1, 2),
+                               Caller(admin=False, job_id=job_id), Settings())
+    assert runner.advance(job_id) is Outcome.WAITING
+    taken = ledger()
+    assert taken["inputs"] == before["inputs"] + 1
+    # a process that never saw the job restores the same session from what is stored
+    assert steps().advance(job_id) is Outcome.WAITING
+    assert ledger() == taken
+    assert {d.upload_id for d in service.demonstrations_of(db, job_id)} == {1, upload_id}
+    service.cancel(db, job_id)
