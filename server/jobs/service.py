@@ -271,6 +271,9 @@ def store_recorded(s: Session, job_id: str, demos: Sequence[GivenDemonstration],
     return upload_id
 
 
+ENDED = "the job has ended: it takes no more demonstrations"
+
+
 def upload(db: Database, job_id: str, demos: Sequence[GivenDemonstration], who: Caller,
            limits: Settings) -> int:
     """Recorded demonstrations handed in for a running job, checked as every demonstration
@@ -279,6 +282,8 @@ def upload(db: Database, job_id: str, demos: Sequence[GivenDemonstration], who: 
     with db.session() as s:
         job = get_job(s, job_id)
         authorize(who, job_id)
+        if job.status not in UNFINISHED:
+            raise Conflict(ENDED)
         world = world_for(s, job.map_id)
         replays = check_demonstrations(world, demos, None, limits, task_of(job.task, world))
         # taken only while the job still runs (the job's row, locked by this UPDATE, orders
@@ -287,7 +292,7 @@ def upload(db: Database, job_id: str, demos: Sequence[GivenDemonstration], who: 
                      .values(updated_at=utcnow())
                      .execution_options(synchronize_session=False)).rowcount != 1:
             s.rollback()
-            raise Conflict("the job has ended: it takes no more demonstrations")
+            raise Conflict(ENDED)
         newest = s.scalar(select(func.max(AnswerRow.id)).where(AnswerRow.job_id == job_id))
         upload_id = store_recorded(s, job_id, demos, replays, who.name, newest or 0)
         emit(s, job_id, EffortSpent(job_effort(s, job_id)))

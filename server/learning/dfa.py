@@ -229,10 +229,11 @@ class DFA:
             raise DFAFormatError("state names must be unique")
         index = {s: i for i, s in enumerate(states)}
         initial = data["initial"]
-        if initial not in index:
+        if not isinstance(initial, str) or initial not in index:
             raise DFAFormatError(f"initial state {initial!r} is not in 'states'")
         accepting = data["accepting"]
-        if not isinstance(accepting, list) or any(a not in index for a in accepting):
+        if not isinstance(accepting, list) or any(not isinstance(a, str) or a not in index
+                                                      for a in accepting):
             raise DFAFormatError("'accepting' must list states from 'states'")
         trans = data["transitions"]
         if not isinstance(trans, Mapping):
@@ -259,7 +260,7 @@ class DFA:
                 if target is None:
                     raise DFAFormatError(
                         f"state {s!r} has no move on symbol {a} (DFA not complete)")
-                if target not in index:
+                if not isinstance(target, str) or target not in index:
                     raise DFAFormatError(f"state {s!r} on {a} goes to unknown state {target!r}")
                 table[index[s], a] = index[target]
         extra_states = set(trans) - set(index)
