@@ -86,7 +86,7 @@ def test_an_irl_job_without_demonstrations_asks_for_them_and_checks_them_by_its_
 @pytest.mark.parametrize("task, says", [
     (None, "give it as 'task'"),
     ({"states": ["a"], "initial": [], "accepting": [], "transitions": {}}, "initial state []"),
-    ("task3", "a JSON object"),
+    ("task3", "a valid dictionary"),  # a task file, not a name
     ({"states": ["a"], "initial": "b", "accepting": [], "transitions": {"a": {}}},
      "initial state 'b'"),
     ({"states": ["a"], "initial": "a", "accepting": [],
