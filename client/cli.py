@@ -121,7 +121,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             params["demonstrations_per_word"] = args.demos
         if args.max_steps:
             params["max_steps"] = args.max_steps
-        job = admin.create_job(m["id"], "atig-dirl", params)
+        # "irl": IRL alone, given the task (the oracle only demonstrates it)
+        job = admin.create_job(m["id"], args.method, params,
+                               task=task.to_json() if args.method == "irl" else None)
         stop = threading.Event()
         oracle = ScriptedOracle(AtigClient(srv.url, job["demonstrator_token"]), job["id"], task,
                                 seed=args.seed, stop=stop, noise=args.noise)
@@ -383,6 +385,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=0.0,
                    help="chance that the scripted demonstrator slips on an answer")
     p.add_argument("--max-steps", type=int, default=0, help="gradient step budget per iteration")
+    p.add_argument("--method", choices=("atig-dirl", "irl"), default="atig-dirl",
+                   help="irl: IRL alone, the reward learned for the task given (no inference)")
     p.add_argument("--out", default="runs", help="where the run's database and report go")
     p.set_defaults(func=cmd_run)
 

@@ -3,6 +3,12 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import httpx
 import pytest
 from service_helpers import BOTH_BACKENDS, FAST, wait_finished
@@ -196,3 +202,15 @@ def test_only_the_admin_and_the_jobs_token_hand_in(live_server, admin_token):
     assert stored_demonstrations(live_server) == []
     for j in (one, other):
         admin.cancel(j["id"])
+
+
+@pytest.mark.slow
+def test_atig_run_with_method_irl_learns_the_reward_for_the_task_given(tmp_path):
+    atig = str(Path(sys.executable).with_name("atig"))
+    proc = subprocess.run([atig, "run", "--method", "irl", "--size", "10", "10",
+                           "--max-steps", "40", "--out", str(tmp_path)], capture_output=True,
+                          text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    report = json.loads(next(tmp_path.glob("*/report.json")).read_text())
+    assert report["dfa"] == task3().to_json() and report["status"] == "succeeded"
+    assert report["questions"] == 1  # the one request for a demonstration, no membership
