@@ -11,7 +11,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_helpers import BOTH_BACKENDS, FAST, wait_finished
+from service_helpers import BOTH_BACKENDS, FAST, ServeProcess, wait_finished
 from sqlalchemy import select, text
 
 from client.api import AtigClient
@@ -47,13 +47,20 @@ def stored_demonstrations(srv) -> list[DemonstrationRow]:
         return list(s.scalars(select(DemonstrationRow)))
 
 
-@pytest.mark.slow
 # -- IRL alone ---------------------------------------------------------------------------------
 @pytest.mark.slow
 @BOTH_BACKENDS
 def test_an_irl_job_given_the_task_and_recorded_demonstrations_asks_nothing(
-        live_server, admin_token):
-    admin, map_id = admin_and_map(live_server.url, admin_token)
+        database_url, admin_token):
+    srv = ServeProcess(database_url, admin_token).start()  # `atig serve`, as deployed
+    try:
+        irl_job_asks_nothing(srv.url, admin_token)
+    finally:
+        srv.stop()
+
+
+def irl_job_asks_nothing(url: str, admin_token: str) -> None:
+    admin, map_id = admin_and_map(url, admin_token)
     job = admin.create_job(map_id, "irl", {"seed": 0}, task=task3().to_json(),
                            demonstrations=recorded(10))
     assert job["task"] == task3().to_json()
@@ -62,7 +69,7 @@ def test_an_irl_job_given_the_task_and_recorded_demonstrations_asks_nothing(
     assert done["success_ratio"] > 0.95
     assert admin.queries(job["id"]) == []  # not one question, not even a demonstration
     assert done["questions_asked"] == 0
-    # trained for the task given: the one hypothesis is the task, and the model says so
+    # trained for the task given: its one hypothesis is the task
     hyps = admin._json("GET", f"/api/jobs/{job['id']}/hypotheses")
     assert [h["dfa"] for h in hyps] == [task3().to_json()]
     sources = {d["source"] for d in admin._json("GET", f"/api/jobs/{job['id']}/demonstrations")}
