@@ -38,12 +38,15 @@ from .protocol import (
     AskAlternative,
     AskDemonstration,
     AskMembership,
+    Demonstrator,
     Finished,
     FreeDemonstrations,
+    Recorded,
     SessionInput,
     Step,
     Train,
     Vote,
+    require_demonstrator,
 )
 from .training import Demonstration, Trainer, TrainingState
 from .votes import MAX_VOTES
@@ -51,8 +54,9 @@ from .world import GridMap, Word, replay
 
 
 def memory_for(method: str, hypothesis: DFA | None, n_symbols: int) -> Memory:
-    """The method's memory over a world of ``n_symbols`` region types."""
-    if method == "atig-dirl":
+    """The method's memory over a world of ``n_symbols`` region types (``hypothesis``: the
+    DFA it tracks, the learned one's or, for "irl", the task given)."""
+    if method in ("atig-dirl", "irl"):
         assert hypothesis is not None
         return dfa_memory(hypothesis)
     if method == "memoryless":
@@ -67,9 +71,11 @@ class AtigSession:
     iteration's policy does (:attr:`policies`), the hunt for counterexamples to a trained
     hypothesis (:attr:`conjecture`) and what one is asked before it is final (:attr:`final`)."""
 
-    def __init__(self, world: GridMap, params: AtigParams | None = None) -> None:
+    def __init__(self, world: GridMap, params: AtigParams | None = None,
+                 task: DFA | None = None) -> None:
         self.world = world
         self.params = params or AtigParams()
+        self.task = task  # given outright (method "irl": no task inference, no questions)
         self.knowledge = Knowledge(task_like=True, executable=lambda w: executable(world, w))
         self.learner = LStar(world.n_symbols, self.knowledge)
         self.beliefs = Beliefs(self.knowledge, lambda: self.learner.rebuild())
@@ -100,6 +106,9 @@ class AtigSession:
             return self.receive_answer(given.answer, given.demonstrations)
         if isinstance(given, FreeDemonstrations):
             self.receive_free_demonstrations(given.demonstrations)
+        elif isinstance(given, Recorded):  # not asked for: evidence, answering no request
+            self.inputs += 1
+            self._take_positives(given.demonstrations)
         else:
             self.receive_alternative(given.index, given.demonstrations)
         return []
@@ -162,8 +171,8 @@ class AtigSession:
         if again is not None:
             return again
         if p.method != "atig-dirl":
-            return self._baseline_step()
-        if self.free_requested == 0:
+            return train_once(self)
+        if self.free_requested == 0 and not self.beliefs.free_words:  # (none recorded either)
             return AskDemonstration(0, p.demonstrations_per_request)
         while True:
             st = self.learner.status()
@@ -210,20 +219,6 @@ class AtigSession:
             return self._finish(hyp, it, "no counterexample found; success ratio below kappa")
 
     # -- pieces ---------------------------------------------------------------------------
-    def _baseline_step(self) -> Step:
-        if not self.demonstrations:
-            if self.free_requested == 0:
-                return AskDemonstration(0, self.params.demonstrations_per_request)
-            return self._finish_without("no demonstrations to learn from")
-        if not self.iterations:
-            self.iterations.append(Iteration(0, None, questions_before=self.questions))
-        it = self.iterations[0]
-        if it.training is None or not it.training.done:
-            return Train(0, None, memory_for(self.params.method, None, self.world.n_symbols))
-        it.success_ratio = it.training.success_ratio
-        it.closed = True
-        return self._outcome(None, it.success_ratio, "trained")
-
     def _finish_without(self, reason: str) -> Finished:
         self._finished = Finished(None, 0.0, reason, succeeded=False)
         return self._finished
@@ -305,10 +300,10 @@ class AtigSession:
     @classmethod
     def restore(cls, world: GridMap, params: AtigParams, ledger: dict[str, Any] | None,
                 given: Sequence[SessionInput],
-                training: dict[int, TrainingState]) -> AtigSession:
+                training: dict[int, TrainingState], task: DFA | None = None) -> AtigSession:
         """Rebuild a session from its ledger and the inputs it was given, in their order;
-        ``training`` maps iteration -> state."""
-        s = cls(world, params)
+        ``training`` maps iteration -> state; ``task``: the one given outright ("irl")."""
+        s = cls(world, params, task)
         stored = from_json(Ledger, ledger) if ledger else None
         # The inputs the ledger reflects are replayed, then settled once from the ledger
         # (settling after each, as the live session did, would only be undone, at a cost
@@ -362,6 +357,25 @@ class AtigSession:
         return [it.summary() for it in self.iterations]
 
 
+def train_once(session: AtigSession) -> Step:
+    """The baselines' and IRL alone's steps: one training run on every demonstration (for
+    "irl" on the product with the task given, its one hypothesis), once there are any."""
+    if not session.demonstrations:
+        if session.free_requested == 0:
+            return AskDemonstration(0, session.params.demonstrations_per_request)
+        return session._finish_without("no demonstrations to learn from")
+    if not session.iterations:  # (IRL alone trains for the task, as its one hypothesis)
+        session.iterations.append(Iteration(0, session.task, questions_before=session.questions))
+    it = session.iterations[0]
+    if it.training is None or not it.training.done:
+        it.demonstrations_used = len(session.training_demonstrations())
+        return Train(0, it.hypothesis,
+                     memory_for(session.params.method, it.hypothesis, session.world.n_symbols))
+    it.success_ratio = it.training.success_ratio
+    it.closed = True
+    return session._outcome(it.hypothesis, it.success_ratio, "trained")
+
+
 # -- the in-process driver ----------------------------------------------------------------------
 @dataclass
 class AtigResult:
@@ -380,13 +394,13 @@ class AtigResult:
     confirmed_by: str = ""
 
 
-def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
+def run_atig(world: GridMap, demonstrator: Demonstrator, params: AtigParams | None = None,
              on_progress: Callable[[str, dict[str, Any]], None] | None = None,
              session: AtigSession | None = None, train_judge: Callable | None = None) -> AtigResult:
-    """Drive a session to the end with an in-process demonstrator (tests, experiments).
-
-    ``demonstrator`` has ``answer(word) -> (Answer, demos)`` and ``demonstrate() -> demos``.
-    """
+    """Drive a session to the end with an in-process demonstrator (a
+    :class:`~.protocol.Demonstrator`: TypeError for one without all its methods). The public
+    entry points are :mod:`.library`'s."""
+    demonstrator = require_demonstrator(demonstrator)
     session = session or AtigSession(world, params)
     p = session.params
     notify = on_progress or (lambda *_: None)
@@ -407,8 +421,7 @@ def run_atig(world: GridMap, demonstrator, params: AtigParams | None = None,
                 session.receive_answer(demonstrator.answer(w, 0)[0])
         elif isinstance(step, AskAlternative):
             notify("alternative", {"index": step.index})
-            other = getattr(demonstrator, "alternative", None)
-            session.receive_alternative(step.index, other(step.hypothesis) if other else [])
+            session.receive_alternative(step.index, demonstrator.alternative(step.hypothesis))
         elif isinstance(step, Train):
             notify("train", {"iteration": step.iteration})
             judge = train_judge or session.judge(step.hypothesis)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .world import PAPER, Word, World
+from .world import PAPER, Replay, ReplayError, Word, World
 
 
 class DFAFormatError(ValueError):
@@ -229,10 +229,11 @@ class DFA:
             raise DFAFormatError("state names must be unique")
         index = {s: i for i, s in enumerate(states)}
         initial = data["initial"]
-        if initial not in index:
+        if not isinstance(initial, str) or initial not in index:
             raise DFAFormatError(f"initial state {initial!r} is not in 'states'")
         accepting = data["accepting"]
-        if not isinstance(accepting, list) or any(a not in index for a in accepting):
+        if not isinstance(accepting, list) or any(not isinstance(a, str) or a not in index
+                                                      for a in accepting):
             raise DFAFormatError("'accepting' must list states from 'states'")
         trans = data["transitions"]
         if not isinstance(trans, Mapping):
@@ -259,7 +260,7 @@ class DFA:
                 if target is None:
                     raise DFAFormatError(
                         f"state {s!r} has no move on symbol {a} (DFA not complete)")
-                if target not in index:
+                if not isinstance(target, str) or target not in index:
                     raise DFAFormatError(f"state {s!r} on {a} goes to unknown state {target!r}")
                 table[index[s], a] = index[target]
         extra_states = set(trans) - set(index)
@@ -313,6 +314,40 @@ class DFA:
                 lines.append(f"  n{q} -> n{r} [label={dot_quote(','.join(sym[a] for a in syms))}];")
         lines.append("}")
         return "\n".join(lines) + "\n"
+
+
+def dead_end(dfa: DFA, word: Sequence[int]) -> int | None:
+    """For a word ``dfa`` does not complete: the index of the event after which no
+    continuation completes it (None: it still could, the word just stops short)."""
+    live = set(dfa.accepting)  # the states from which some word reaches acceptance
+    grew = True
+    while grew:
+        grew = False
+        for q in range(dfa.n_states):
+            if q not in live and any(int(r) in live for r in dfa.transitions[q]):
+                live.add(q)
+                grew = True
+    q = dfa.initial
+    for i, a in enumerate(word):
+        q = int(dfa.transitions[q, a])
+        if q not in live:
+            return i
+    return None
+
+
+def check_completes(task: DFA, rep: Replay, world: World = PAPER) -> None:
+    """ReplayError unless the replayed demonstration's word completes ``task``: at the step
+    after which it no longer could, or at its last step for a word that stops short."""
+    if task.completes(rep.word):
+        return
+    names = [world.symbol_name(k) for k in rep.word]
+    dead = dead_end(task, rep.word)
+    if dead is None:
+        step, why = len(rep.step_events) - 1, "it stops before the task is complete"
+    else:
+        step = rep.step_events.index(dead) if dead in rep.step_events else -1
+        why = f"entering region {names[dead]} (subgoal {dead + 1}) leaves no way to complete it"
+    raise ReplayError(step, f"the task rejects its word {names}: {why}")
 
 
 def _alphabet_size(trans: Mapping[str, Any]) -> int:
