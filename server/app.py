@@ -14,7 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match, Mount
 
-from .api import jobs, maps, metrics, queries, webhooks
+from .api import demonstrators, jobs, maps, metrics, queries, webhooks
 from .api.auth import authenticate, ensure_admin_token
 from .api.limits import RequestGate
 from .api.quotas import Quota
@@ -124,6 +124,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(jobs.router)
     app.include_router(jobs.defaults_router)
     app.include_router(queries.router)
+    app.include_router(demonstrators.router)
     app.include_router(metrics.router)
     app.include_router(webhooks.router)
 

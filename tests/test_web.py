@@ -192,6 +192,23 @@ def next_question(p, after: str | None) -> tuple[str, tuple[int, ...]]:
     )
 
 
+def send_reviewed(page, words: list[tuple[int, ...]], regions: list[str], tap: bool = False) -> None:
+    """A free or `alternative` demonstration is shown back before it goes: the regions each
+    visited, in order and by name (``regions``: the map's "R<k> name"s); then sent."""
+    page.wait_for_selector("#review:not([hidden])")
+    assert page.locator("#answer-buttons").is_hidden()
+    items = page.locator("#review-list > li").all()
+    got = [tuple(int(x) for x in (li.get_attribute("data-word") or "").split(",") if x) for li in items]
+    assert got == words
+    shown = [" ".join(c.inner_text().split()) for c in page.locator("#review-list .chip").all()]
+    assert shown == [regions[k] for w in words for k in w]
+    page.wait_for_selector("#answer-card:not(.arming)")
+    if tap:
+        page.tap("#btn-send")
+    else:
+        page.keyboard.press("y")
+
+
 def test_answer_page_negative_positive_and_a_rejected_path(client, watched, world_map):
     page, watch = watched
     watch.allow(r"HTTP 422|status of 422")  # the path cut short, refused on purpose
@@ -532,6 +549,8 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     assert page.locator("#q-word .chip.done").count() == 0 and "✓" not in page.inner_text("#track")
     assert "✓" not in marks(page, "#q-word")
     page.keyboard.press("y")
+    regions = client.get_map(created["map_id"])["regions"]
+    send_reviewed(page, [tuple(replay_word(world, start, actions))], regions)
     page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
     stored = client.demonstrations(created["id"])
     assert len(stored) == 1 and stored[0]["start"] == list(start) and stored[0]["actions"] == actions
@@ -656,6 +675,7 @@ def test_phone_free_demonstration_by_touch(client, browser, world_map):
         assert "✓" not in page.inner_text("#track") and "✓" not in marks(page, "#q-word")
         qid = page.locator("#question").get_attribute("data-query-id")
         page.tap("#btn-yes")
+        send_reviewed(page, [tuple(produced)], world_map["regions"], tap=True)
         page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
         stored = client.demonstrations(job["id"])
         assert [(d["start"], d["actions"]) for d in stored] == [(list(start), actions)]
@@ -813,6 +833,7 @@ def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, serv
     for a in actions:
         page.keyboard.press(KEYS[a])
     page.keyboard.press("y")
+    send_reviewed(page, [tuple(replay_word(world, start, actions))], world_map["regions"])
     page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
 
     qid, word = next_question(page, first["id"])
@@ -933,8 +954,9 @@ def test_another_way_shows_the_hypothesis_refuses_a_way_it_has_and_takes_none(cl
     for a in found[1]:
         page.keyboard.press(KEYS[a])
     page.keyboard.press("y")
+    send_reviewed(page, [tuple(free["word"])], world_map["regions"])
     err = page.wait_for_selector("#answer-error:not([hidden])")
-    assert "completes the task in hypothesis" in err.inner_text()
+    assert "the learner already knows that way" in err.inner_text()
     # no other way: the job ends, resting on that answer
     page.keyboard.press("n")
     final = wait_finished(client, job["id"], timeout=120)

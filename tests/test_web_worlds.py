@@ -174,6 +174,7 @@ def test_a_walled_8_move_world_on_a_desktop_keys_and_the_job_page(client, browse
         assert "charger" in page.inner_text("#log") and "dock" in page.inner_text("#log")
         screenshot(page, "screenshot-world.png", full_page=False)
         page.keyboard.press("y")
+        web.send_reviewed(page, [(0, 2)], m["regions"])
         page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
         stored = client.demonstrations(job["id"])
         assert [(d["start"], d["actions"], d["word"]) for d in stored] == [(list(start), actions, [0, 2])]
@@ -241,6 +242,7 @@ def test_a_walled_8_move_world_on_a_phone_pad_and_swipes(client, browser, walled
             assert agent(page) == states[i + 1], (i, a)
         assert swiped
         page.tap("#btn-yes")
+        web.send_reviewed(page, [(0, 2)], m["regions"], tap=True)
         page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
         stored = client.demonstrations(job["id"])
         assert [(d["start"], d["actions"], d["word"]) for d in stored] == [(list(start), actions, [0, 2])]

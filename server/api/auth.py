@@ -14,9 +14,10 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
-from ..db.models import Job, Secret
+from ..db.models import DemonstratorToken, Job, Secret
 from ..errors import Forbidden
 from ..jobs.service import Caller, authorize, authorize_map
 from .deps import DbDep, IdPath
@@ -59,6 +60,11 @@ def authenticate(db, token: str) -> Caller | None:
             job = s.get(Job, job_id)
             if job is not None and hmac.compare_digest(job.token_hash, given):
                 return Caller(admin=False, job_id=job_id)
+            # a named demonstrator's (looked up by digest: the digest is the secret's stand-in)
+            name = s.scalar(select(DemonstratorToken.name).where(
+                DemonstratorToken.job_id == job_id, DemonstratorToken.token_hash == given))
+            if job is not None and name is not None:
+                return Caller(admin=False, job_id=job_id, demonstrator=name)
     return None
 
 

@@ -62,7 +62,8 @@ def default_params(who: CallerDep) -> JobParams:
 
 
 def job_out(v: JobView) -> JobOut:
-    return JobOut(**job_summary(v).model_dump(exclude={"stage"}), history=v.job.history or [])
+    return JobOut(**job_summary(v).model_dump(exclude={"stage"}), history=v.job.history or [],
+                  instructions=v.job.instructions)
 
 
 def job_summary(v: JobView) -> JobSummary:
@@ -90,7 +91,8 @@ def create_job(body: JobCreate, request: Request, who: AdminDep, db: DbDep,
                executor: ExecutorDep, settings: SettingsDep) -> JobCreated:
     view, token = service.create_job(db, body.map_id, body.method, body.params.model_dump(),
                                      body.demonstrations_from, _issue_token,
-                                     job_webhooks(body.webhooks, settings.webhooks))
+                                     job_webhooks(body.webhooks, settings.webhooks),
+                                     instructions=body.instructions)
     out = job_out(view)
     executor.submit(out.id)
     return JobCreated(**out.model_dump(), demonstrator_token=token,

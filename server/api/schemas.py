@@ -245,6 +245,10 @@ class EffortOut(BaseModel):
     minutes_estimate: float
 
 
+#: the most characters a job's instructions may hold
+MAX_INSTRUCTIONS = 2000
+
+
 class JobCreate(StrictModel):
     map_id: str = Field(min_length=1, max_length=64, pattern=ID_PATTERN)
     method: Method = "atig-dirl"
@@ -253,6 +257,23 @@ class JobCreate(StrictModel):
     #: told of the job's events by signed POSTs (docs/api.md, "Webhooks")
     webhooks: list[Annotated[str, Field(max_length=MAX_URL_LENGTH, pattern=URL_PATTERN)]] = Field(
         default_factory=list, max_length=MAX_URLS)
+    #: the creator's words to the demonstrators: what the task is about (the answer page shows it)
+    instructions: str | None = Field(None, max_length=MAX_INSTRUCTIONS)
+
+
+class DemonstratorIn(StrictModel):
+    #: who the link is for (letters, digits, spaces and ``.-_@``); issuing it again revokes the old
+    name: str = Field(min_length=1, max_length=100, pattern=r"^[\w .@-]*\w[\w .@-]*$")
+
+
+class DemonstratorOut(BaseModel):
+    name: str
+    issued_at: UTCDatetime
+
+
+class DemonstratorIssued(DemonstratorOut):
+    token: str
+    answer_url: str
 
 
 class JobSummary(BaseModel):
@@ -286,6 +307,7 @@ class JobSummary(BaseModel):
 
 class JobOut(JobSummary):
     history: list[dict[str, Any]]
+    instructions: str | None = None
 
 
 class JobPage(BaseModel):

@@ -99,6 +99,8 @@ class Job(Base):
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     #: URLs told of the job's events (its own and the server's ``ATIG_WEBHOOKS``; null: none)
     webhooks: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
+    #: the creator's words to the job's demonstrators (shown on the answer page)
+    instructions: Mapped[str | None] = mapped_column(Text, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow)
 
@@ -235,3 +237,16 @@ class WebhookDelivery(Base):
     log: Mapped[list[Any]] = mapped_column(JSON, default=list)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
     delivered_at: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)
+
+
+class DemonstratorToken(Base):
+    """A named demonstrator's token for one job (``POST /api/jobs/{id}/demonstrators``): only
+    its digest; issuing the name again replaces it, so the old token stops working."""
+
+    __tablename__ = "demonstrator_tokens"
+    __table_args__ = (UniqueConstraint("job_id", "name", name="uq_demonstrator_tokens_job_name"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    name: Mapped[str] = mapped_column(String(100))
+    token_hash: Mapped[str] = mapped_column(String(128), unique=True)
+    issued_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)

@@ -337,7 +337,9 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
         answer_id = c.execute(_ANSWER["store"], {
             "query_id": q.id, "job_id": q.job_id, "accepted": body.accepted,
             "completed_at": body.completed_at, "digest": d,
-            "demonstrator": demonstrator or who.name}).scalar_one()
+            # a named token is who answered, never a name the caller gives
+            "demonstrator": who.name if who.demonstrator else demonstrator or who.name,
+        }).scalar_one()
         if body.demonstrations:
             c.execute(_ANSWER["demonstrations"], [
                 {"job_id": q.job_id, "answer_id": answer_id, "start_row": demo.start[0],

@@ -19,6 +19,7 @@ from sqlalchemy.orm import defer
 from ..db.models import (
     AnswerRow,
     DemonstrationRow,
+    DemonstratorToken,
     EvaluationRow,
     HypothesisRow,
     Job,
@@ -36,7 +37,7 @@ from .state import FINISHED
 
 #: rows of a job, children before parents (demonstrations name answers, answers queries)
 JOB_ROWS = (JobEvent, DemonstrationRow, AnswerRow, QueryRow, HypothesisRow, ModelRow,
-            EvaluationRow, WebhookDelivery)
+            EvaluationRow, WebhookDelivery, DemonstratorToken)
 #: a page's size when the caller names none, and the most it may ask for
 DEFAULT_PAGE = 50
 MAX_PAGE = 500

@@ -116,10 +116,14 @@ class Caller:
 
     admin: bool
     job_id: str | None = None
+    #: a named demonstrator token's name (None: the job creator's token)
+    demonstrator: str | None = None
 
     @property
     def name(self) -> str:
-        return "admin" if self.admin else f"job:{self.job_id}"
+        if self.admin:
+            return "admin"
+        return f"job:{self.job_id}" + (f"~{self.demonstrator}" if self.demonstrator else "")
 
 
 ANOTHER_JOB = "this token is for another job"
@@ -192,7 +196,8 @@ def view_of(s: Session, job: Job) -> JobView:
 
 def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
                demonstrations_from: str | None, issue_token: TokenIssuer,
-               webhooks: list[str] | None = None) -> tuple[JobView, str]:
+               webhooks: list[str] | None = None,
+               instructions: str | None = None) -> tuple[JobView, str]:
     """Store a queued job on ``map_id`` (borrowing ``demonstrations_from``'s, a job on the
     same map; told of its events at ``webhooks``); returns it and its demonstrator token."""
     with db.session() as s:
@@ -203,7 +208,7 @@ def create_job(db: Database, map_id: str, method: str, params: dict[str, Any],
                 raise Invalid("demonstrations_from must be a job on the same map")
         job = Job(map_id=map_id, method=method, params=params,
                   demonstrations_from=demonstrations_from, token_hash="", history=[],
-                  webhooks=webhooks)
+                  webhooks=webhooks, instructions=instructions)
         s.add(job)
         s.flush()
         token, job.token_hash = issue_token(job.id)

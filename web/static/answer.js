@@ -55,6 +55,10 @@ let renewTimer = 0;
 let released = null;     // the id of the question handed back while the page was hidden
 let armedAt = 0;         // input counts from this time on (performance.now())
 let finished = false;
+let reviewing = null;    // the demonstrations shown back to the person before they are sent
+
+/** On a touch screen the page names no keys. */
+function touch() { return coarse.matches; }
 
 function show(id, on) { $(id).hidden = !on; }
 
@@ -65,16 +69,46 @@ function log(text, cls = "") {
   while (list.children.length > 40) list.lastChild.remove();
 }
 
-function setError(msg) {
+function setError(msg, head = "Not accepted: ") {
   const box = $("answer-error");
   box.textContent = "";
+  delete box.dataset.step;
   if (!msg) {
     box.hidden = true;
     if (view) view.state.errorCell = null;
     return;
   }
   box.hidden = false;
-  box.append(el("strong", { text: "Not accepted: " }), msg);
+  box.append(el("strong", { text: head }), msg);
+  requestAnimationFrame(keepPadClear);
+}
+
+/** The answer bar is fixed at the bottom and grows with a message: the arrows stay above it. */
+function keepPadClear() {
+  const pad = $("pad");
+  if (pad.hidden) return;
+  const over = pad.getBoundingClientRect().bottom - $("answer-card").getBoundingClientRect().top;
+  if (over > 0) {
+    document.body.style.paddingBottom = `${$("answer-card").offsetHeight + 16}px`;
+    window.scrollBy(0, over + 8);
+  }
+}
+
+/** A message from the server in the page's words: region names for words, a cell by row and
+ * column, the answer buttons' labels for `accepted`, no 0-based demonstration prefix. */
+function plainWords(text, kind = null) {
+  if (!text) return "";
+  const spec = kind && KINDS[kind];
+  return String(text)
+    .replace(/^demonstration \d+: /, "")
+    .replace(/start cell \[(\d+), (\d+)\]/g, "start cell (row $1, column $2)")
+    .replace(/\[(\d+(?:, \d+)*)\]/g, (_, list) => list.split(", ").map((k) => regionName(Number(k))).join(", then "))
+    .replace(/\[\]/g, "no region")
+    .replace(/answer accepted=false/g, `answer “${spec && spec.no ? spec.no : "no"}”`)
+    .replace(/accepted=false/g, `“${spec && spec.no ? spec.no : "no"}”`)
+    .replace(/accepted=true/g, `“${spec ? spec.yes : "yes"}”`)
+    .replace(/"confirmed": true/g, "a confirmation")
+    .replace(/completed_at/g, "the subgoal count");
 }
 
 function setStatus(msg, pending = false) {
@@ -326,6 +360,7 @@ function wantsRecording(q) {
 function present(q) {
   query = q;
   released = null;
+  reviewing = null;
   saved = [];
   rec = { start: null, actions: [] };
   route = q.word ? planRoute(map, q.word) : null;
@@ -361,10 +396,7 @@ function present(q) {
     : q.word ? `New question: ${q.word.length ? wordWords(q.word) : "no subgoals"}.`
       : `New question (${q.kind}).`, "q");
   // visibly new, and deaf to input for a moment: a second tap meant for the last one is lost
-  armedAt = performance.now() + GUARD_MS;
-  const bar = $("answer-card");
-  bar.classList.add("arming");
-  setTimeout(() => { if (query === q) bar.classList.remove("arming"); }, GUARD_MS);
+  arm();
   box.classList.remove("fresh");
   void box.offsetWidth; // restart the highlight
   box.classList.add("fresh");
@@ -490,6 +522,7 @@ function startAt(cell) {
     return;
   }
   recordOpen = true;
+  reviewing = null;
   rec = { start: cell, actions: [] };
   cursor = cell;
   setError(null);
@@ -509,6 +542,7 @@ function move(action) {
     return;
   }
   rec.actions.push(action);
+  reviewing = null;
   setError(null);
   const r = current();
   const t = r.states.length - 1;
@@ -540,6 +574,7 @@ function undo() {
   if (!query || busy || !rec.start) return;
   if (rec.actions.length) rec.actions.pop();
   else { cursor = rec.start; rec = { start: null, actions: [] }; }
+  reviewing = null;
   setError(null);
   render();
 }
@@ -548,6 +583,7 @@ function restart() {
   if (!query || busy) return;
   if (rec.start) cursor = rec.start;
   rec = { start: null, actions: [] };
+  reviewing = null;
   setError(null);
   log("Restarted the demonstration.");
   render();
@@ -558,6 +594,7 @@ function wanted() { return query ? Math.max(query.demonstrations_wanted, 1) : 1;
 function keep() {
   if (!query || busy || !rec.start || saved.length + 1 >= wanted()) return;
   saved.push({ start: rec.start, actions: rec.actions.slice() });
+  reviewing = null;
   log(`Kept demonstration ${saved.length}.`);
   cursor = rec.start;
   rec = { start: null, actions: [] };
@@ -617,6 +654,10 @@ function render() {
   renderRecording(r);
   $("btn-yes").disabled = busy || !KINDS[query.kind];
   $("btn-no").disabled = busy || !KINDS[query.kind] || !KINDS[query.kind].no;
+  show("review", !!reviewing);
+  $("answer-buttons").hidden = !!reviewing;
+  $("btn-send").disabled = busy || !reviewing || reviewing.some((d) => !d.word.length);
+  $("btn-redo").disabled = busy;
 }
 
 /** The word with each subgoal's state; for a free demonstration, the regions entered, neutrally. */
@@ -658,11 +699,13 @@ function renderTrack(r) {
   if (!KINDS[query.kind]) {
     text = "";
   } else if (!recordOpen) {
-    text = "Answer with the buttons below (Y or N). Trying it on the map first is up to you.";
+    text = `Answer with the buttons below${touch() ? "" : " (Y or N)"}. Trying it on the map first is up to you.`;
   } else if (!r) {
-    text = query.start
-      ? "Start at the marked cell (Enter, or tap it), or choose another: click or tap a cell."
-      : "Pick a start cell: click or tap one, or press Enter to start at the marked cell (the arrow keys move the mark).";
+    text = touch()
+      ? `Tap the marked cell to start there, or tap another cell${query.start ? "" : " to start from"}.`
+      : query.start
+        ? "Start at the marked cell (Enter, or click it), or choose another: click a cell."
+        : "Pick a start cell: click one, or press Enter to start at the marked cell (the arrow keys move the mark).";
   } else if (!query.word) {
     text = produced.length
       ? `${produced.length} region${produced.length > 1 ? "s" : ""} entered. Send it once you have done the task.`
@@ -676,7 +719,7 @@ function renderTrack(r) {
     text = `On track: ${produced.length} of ${query.word.length} subgoals; next ${regionName(next)}.`;
     cls = "on";
   } else {
-    text = `✗ Off track: ${p.reason}. Undo (U) or restart (R).`;
+    text = `✗ Off track: ${p.reason}. ${touch() ? "Undo, or Restart." : "Undo (U) or restart (R)."}`;
     cls = "off";
   }
   const track = $("track");
@@ -697,9 +740,11 @@ function renderRecording(r) {
   $("rec-count").textContent = !query.demonstrations_wanted ? `${total} recorded (optional)`
     : total >= n ? `${total} of ${n} wanted: all there`
       : total ? `${total} of ${n} wanted: ${n - total} more would help` : `0 of ${n} wanted: at least one needed`;
+  const how = touch() ? "Move with the arrows under the map, or a swipe on it."
+    : `Move with the arrow keys, W A S D${moves.length === 8 ? " (Q E Z C or the keypad's 7 9 1 3 for the diagonals)" : ""}, ` +
+      "the arrows under the map, or a swipe on it.";
   $("rec-hint").textContent = r
-    ? `Move with the arrow keys, W A S D${moves.length === 8 ? " (Q E Z C or the keypad's 7 9 1 3 for the diagonals)" : ""}, ` +
-      `the arrows under the map, or a swipe on it. Each region you enter is marked on the map.${walled ? " Walls stop the agent." : ""}`
+    ? `${how} Each region you enter is marked on the map.${walled ? " Walls stop the agent." : ""}`
     : "Choose where the agent starts.";
   $("btn-start").disabled = !!r;
   $("btn-start").innerHTML = "";
@@ -729,17 +774,22 @@ function renderRecording(r) {
 async function answer(accepted, confirmed = false) {
   if (!query || busy || !KINDS[query.kind]) return;
   if (!accepted && !KINDS[query.kind].no) return;
+  if (reviewing && !accepted) return; // "redo" is the way back from the review
   const demos = [];
   if (accepted) {
     demos.push(...saved);
     if (rec.start) demos.push({ start: rec.start, actions: rec.actions.slice() });
     if (!demos.length && (KINDS[query.kind].demonstration_required || query.demonstrations_wanted > 0)) {
-      setError("record at least one demonstration first: pick a start cell and fly the agent through the subgoals.");
+      setError("record at least one demonstration first: pick a start cell and fly the agent through the subgoals.",
+        "Not sent yet: ");
       recordOpen = true;
       render();
       return;
     }
+    if (query.word && !shortOfWord(demos)) return;
+    if (!query.word && !reviewing) { openReview(demos); return; }
   }
+  reviewing = null;
   const body = { accepted, demonstrations: demos.map((d) => ({ start: [d.start[0], d.start[1]], actions: d.actions })) };
   if (confirmed) body.confirmed = true;
   busy = true;
@@ -749,9 +799,11 @@ async function answer(accepted, confirmed = false) {
   try {
     await api.post(`/api/queries/${encodeURIComponent(query.id)}/answer`, body,
       { query: { demonstrator: demonstratorName(jobId) } });
+    const kind = KINDS[query.kind];
     const what = query.kind === QueryKind.DEMONSTRATE ? "Demonstration sent"
-      : accepted ? `Answered “completes the task”${demos.length ? ` with ${demos.length} demonstration${demos.length > 1 ? "s" : ""}` : ""}`
-        : "Answered “does not complete the task”";
+      : query.kind === QueryKind.ALTERNATIVE ? (accepted ? "Another way sent" : `Answered “${kind.no}”`)
+        : accepted ? `Answered “${kind.yes.toLowerCase()}”${demos.length ? ` with ${demos.length} demonstration${demos.length > 1 ? "s" : ""}` : ""}`
+          : `Answered “${kind.no.toLowerCase()}”`;
     log(`${what}.`, "sent");
     setStatus(`${what}. Thank you!`);
     busy = false;
@@ -785,12 +837,93 @@ async function answer(accepted, confirmed = false) {
   }
 }
 
+/** Deaf to input for a moment (a second tap meant for what was there before is lost), visibly. */
+function arm() {
+  const q = query;
+  armedAt = performance.now() + GUARD_MS;
+  const bar = $("answer-card");
+  bar.classList.add("arming");
+  setTimeout(() => { if (query === q && performance.now() >= armedAt) bar.classList.remove("arming"); }, GUARD_MS);
+}
+
+/** A membership answer's demonstrations checked on the page before sending: each must realise the
+ * word; one that doesn't is named, with where it left the word or how far it got (false). */
+function shortOfWord(demos) {
+  for (let i = 0; i < demos.length; i++) {
+    const d = demos[i];
+    const rp = replay(map, d.start, d.actions);
+    const p = progress(query.word, rp.word);
+    if (p.state === "done") continue;
+    const which = demos.length > 1 ? `Demonstration ${i + 1}` : "Your demonstration";
+    let text;
+    let t = rp.states.length - 1;
+    if (p.state === "off") {
+      text = `${which} ${p.reason}.`;
+      let seen = 0;
+      rp.events.forEach((e, s) => { if (e != null && seen++ === p.at) t = s; });
+    } else {
+      const next = query.word[rp.word.length];
+      text = `${which} ends after ${rp.word.length} of the word's ${query.word.length} subgoals ` +
+        `(next: ${regionName(next)}). Carry on to it, or undo.`;
+    }
+    setError(text, "Not sent yet: ");
+    $("answer-error").dataset.step = String(t - 1);
+    view.state.errorCell = rp.states[t];
+    log(`Not sent: ${text}`, "off");
+    render();
+    return false;
+  }
+  return true;
+}
+
+/** A free or `alternative` demonstration shown back before it is sent: the regions it visited,
+ * in order and by name, with "send" and "redo". */
+function openReview(demos) {
+  reviewing = demos.map((d) => ({ ...d, word: replay(map, d.start, d.actions).word }));
+  setError(null);
+  const box = $("review-list");
+  box.textContent = "";
+  reviewing.forEach((d, i) => {
+    const head = reviewing.length > 1 ? `Demonstration ${i + 1}` : "Your demonstration";
+    const item = el("li", { class: d.word.length ? "" : "bad", "data-word": d.word.join(",") });
+    if (!d.word.length) {
+      item.append(`${head} visits no region, so it completes nothing: redo it.`);
+    } else {
+      item.append(`${head} visits ${d.word.length} region${d.word.length > 1 ? "s" : ""}, in this order: `);
+      const row = el("ol", { class: "word review-word", "aria-label": wordWords(d.word) });
+      d.word.forEach((k, j) => row.append(el("li", { class: "subgoal" }, el("span", { class: "idx", text: String(j + 1) }), regionChip(k, "seen"))));
+      item.append(row, el("span", { class: "muted small", text: `In words: ${wordWords(d.word)}.` }));
+    }
+    box.append(item);
+  });
+  $("btn-send").disabled = reviewing.some((d) => !d.word.length);
+  arm(); // a double tap on "send the demonstration" is not a "send"
+  log(`Check before sending: ${reviewing.map((d) => wordWords(d.word)).join("; ")}.`);
+  render();
+  $("review-title").focus({ preventScroll: true });
+}
+
+function closeReview() {
+  if (!reviewing) return;
+  reviewing = null;
+  render();
+}
+
+function redo() {
+  if (!query || busy) return;
+  reviewing = null;
+  saved = [];
+  restart();
+}
+
 function showRejection(err, demos) {
   const detail = err.detail;
   setStatus("");
   if (err.code === Reason.ALREADY_ACCEPTED) {
     // an "another way?" answer showing a way the hypothesis already has: the whole walk is fine
-    setError(`That way completes the task in hypothesis ${detail.hypothesis} too: show a way it misses, ` +
+    const d = demos[detail.demonstration];
+    const way = d ? ` (${wordWords(replay(map, d.start, d.actions).word)})` : "";
+    setError(`the learner already knows that way${way}: show a way it misses, ` +
       `or answer “${KINDS[QueryKind.ALTERNATIVE].no}”.`);
     log(`Not accepted: the learner already knows that way. Show another, or answer “${KINDS[QueryKind.ALTERNATIVE].no}”.`, "off");
   } else if (err.code === Reason.DEMONSTRATION_REFUSED) {
@@ -798,21 +931,22 @@ function showRejection(err, demos) {
     const d = demos[i];
     const stepText = detail.step >= 0 ? `step ${detail.step + 1}` : "the start cell";
     const label = demos.length > 1 ? `Demonstration ${i + 1}, ${stepText}` : `At ${stepText}`;
-    setError(`${label}: ${detail.reason}.`);
+    setError(`${label}: ${plainWords(detail.reason, query.kind)}.`);
     $("answer-error").dataset.step = String(detail.step);
     if (d) {
       const rp = replay(map, d.start, d.actions);
       const cell = rp.states[Math.min(detail.step + 1, rp.states.length - 1)];
       view.state.errorCell = cell;
       if (i === saved.length) {
-        log(`Not accepted: ${detail.reason} (${stepText}). Undo or carry on, then answer again.`, "off");
+        log(`Not accepted: ${plainWords(detail.reason, query.kind)} (${stepText}). Undo or carry on, then answer again.`, "off");
       } else {
-        log(`Not accepted: kept demonstration ${i + 1}: ${detail.reason}. Discard it and answer again.`, "off");
+        log(`Not accepted: kept demonstration ${i + 1}: ${plainWords(detail.reason, query.kind)}. Discard it and answer again.`, "off");
       }
     }
   } else {
-    setError(describeDetail(detail) || "the server did not accept this answer");
-    log(`Not accepted: ${describeDetail(detail)}`, "off");
+    const text = plainWords(describeDetail(detail), query.kind) || "the server did not accept this answer";
+    setError(text);
+    log(`Not accepted: ${text}`, "off");
   }
 }
 
@@ -878,6 +1012,9 @@ function wire() {
   $("btn-record").onclick = input(() => openRecord(!recordOpen));
   $("btn-yes").onclick = input(() => answer(true));
   $("btn-no").onclick = input(() => answer(false));
+  $("btn-send").onclick = input(() => answer(true));
+  $("btn-redo").onclick = input(redo);
+  $("btn-back").onclick = input(closeReview);
   for (const b of document.querySelectorAll("[data-move]")) {
     // a finger moves on touch down: quick taps on one arrow are steps, never a double tap
     // (the browser may fold a second quick tap into a gesture and send no click for it)
@@ -930,7 +1067,7 @@ function onKey(ev) {
   if (key === "Enter" || key === " ") { if (!rec.start) startAt(cursor); return; }
   switch (key.toLowerCase()) {
     case "u": case "backspace": undo(); break;
-    case "r": restart(); break;
+    case "r": if (reviewing) redo(); else restart(); break;
     case "k": keep(); break;
     case "h": toggleRoute(); break;
     case "y": answer(true); break;

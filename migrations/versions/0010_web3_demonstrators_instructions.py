@@ -1,0 +1,41 @@
+"""Named demonstrator tokens per job (digests only), and a job's instructions
+
+Revision ID: 0010_web3
+Revises: 0009
+Create Date: 2027-01-28 10:00:00
+"""
+
+from collections.abc import Sequence
+
+import sqlalchemy as sa
+from alembic import op
+
+revision: str = "0010_web3"
+down_revision: str | None = "0009"
+branch_labels: str | Sequence[str] | None = None
+depends_on: str | Sequence[str] | None = None
+
+
+def upgrade() -> None:
+    with op.batch_alter_table("jobs", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("instructions", sa.Text(), nullable=True))
+    op.create_table(
+        "demonstrator_tokens",
+        sa.Column("id", sa.Integer(), autoincrement=True, nullable=False),
+        sa.Column("job_id", sa.String(length=32), nullable=False),
+        sa.Column("name", sa.String(length=100), nullable=False),
+        sa.Column("token_hash", sa.String(length=128), nullable=False),
+        sa.Column("issued_at", sa.DateTime(), nullable=False),
+        sa.ForeignKeyConstraint(["job_id"], ["jobs.id"]),
+        sa.PrimaryKeyConstraint("id"),
+        sa.UniqueConstraint("job_id", "name", name="uq_demonstrator_tokens_job_name"),
+        sa.UniqueConstraint("token_hash"),
+    )
+    op.create_index("ix_demonstrator_tokens_job_id", "demonstrator_tokens", ["job_id"])
+
+
+def downgrade() -> None:
+    op.drop_index("ix_demonstrator_tokens_job_id", table_name="demonstrator_tokens")
+    op.drop_table("demonstrator_tokens")
+    with op.batch_alter_table("jobs", schema=None) as batch_op:
+        batch_op.drop_column("instructions")
