@@ -23,7 +23,9 @@ class Settings(BaseSettings):
     #: ``answer_url`` of a new job); unset: the address the request arrived on (never the
     #: client's ``Host`` header)
     public_base_url: str | None = Field(None, pattern=r"^https?://[^\s/?#]+(/[^\s?#]*)?$")
-    lease_ttl_seconds: float = Field(300.0, gt=0)
+    #: how long a leased query stays its holder's: short, since an open answer page renews its
+    #: lease (every third of it), so only a device that vanished holds a question this long
+    lease_ttl_seconds: float = Field(90.0, gt=0)
     max_long_poll_seconds: float = Field(60.0, ge=0)
     cors_origins: list[str] = Field(default_factory=list)
     #: who runs job steps: ``inprocess`` (this process; the embedded default, any database) or

@@ -84,8 +84,9 @@ def world_map(client):
 
 
 #: requests a page ends itself: a long poll for the next question (aborted when the page hides
-#: or closes) and the event stream (closed with the page)
-OWN_ABORTS = re.compile(r"/queries/lease|/events")
+#: or closes), the event stream (closed with the page) and the waiting page's look at the
+#: questions other devices hold (cut off when the page goes)
+OWN_ABORTS = re.compile(r"/queries/lease|/events|/queries\?status=open")
 CSP_WATCH = (
     "window.__csp = []; document.addEventListener('securitypolicyviolation', "
     "e => window.__csp.push(e.violatedDirective + ' ' + e.blockedURI));"
@@ -494,6 +495,7 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     page.fill("#p-demos", "3")
     page.fill("#p-steps", "40")
     page.fill("#p-seed", "7")
+    page.fill("#instructions", "Visit the regions in the order the task asks; never touch water.")
     page.click("#start-btn")
     page.wait_for_selector("#created:not([hidden])")
     url = page.locator("#created-url").input_value()
@@ -502,6 +504,8 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     assert created["method"] == "irl-ib" and url.split("/answer/")[1].startswith(created["id"] + "#")
     assert created["params"]["demonstrations_per_word"] == 3
     assert created["params"]["max_steps"] == 40 and created["params"]["seed"] == 7
+    assert client.job(created["id"])["instructions"] == (
+        "Visit the regions in the order the task asks; never touch water.")
     page.wait_for_selector(f"#jobs-body tr[data-job-id='{created['id']}']")
     time.sleep(0.2)
     screenshot(page, "screenshot-jobs.png")
@@ -515,6 +519,8 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     page.goto(url)
     page.wait_for_selector("#question[data-kind='demonstrate']:not([hidden])")
     page.wait_for_selector("#answer-card:not(.arming)")
+    assert page.inner_text("#instructions-text") == (  # the creator's words, on the answer page
+        "Visit the regions in the order the task asks; never touch water.")
     assert not page.locator("#btn-no").is_visible()  # its place is kept, so "send" stays put
     world = GridMap(np.asarray(client.get_map(created["map_id"])["grid"]))
     task = load_task("task1")

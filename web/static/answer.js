@@ -157,6 +157,8 @@ async function begin(t) {
     return;
   }
   showJob(job);
+  $("instructions-text").textContent = job.instructions || "";
+  show("instructions", !!job.instructions);
   const look = useWorld(map.world);
   moves = look.moves;
   walled = map.grid.some((row) => row.some((o) => look.objects[o].blocks));
@@ -245,6 +247,7 @@ async function nextQuery() {
   let failures = 0;
   while (mine === leaseLoop) {
     if (document.visibilityState === "hidden") return; // taken up again when the page shows
+    showHeld(mine);
     const ctl = new AbortController();
     leaseAbort = ctl;
     try {
@@ -264,6 +267,28 @@ async function nextQuery() {
       await new Promise((r) => setTimeout(r, Math.min(1000 * 2 ** failures, 15000)));
     }
   }
+}
+
+/** While waiting: the open questions other devices hold, and until when (a device that vanished
+ * holds its question until its lease runs out; then it comes here). */
+async function showHeld(mine) {
+  let open;
+  try {
+    open = await api.get(`${jobPath}/queries`, { query: { status: "open" } });
+  } catch { return; }
+  if (mine !== leaseLoop || query) return;
+  const me = `/${demonstratorName(jobId)}`;
+  const now = Date.now();
+  const held = open.map((q) => ({ q, until: expiresAt(q) }))
+    .filter(({ q, until }) => q.lease_holder && !q.lease_holder.endsWith(me) && until && until.getTime() > now);
+  const box = $("waiting-held");
+  box.hidden = !held.length;
+  if (!held.length) { box.textContent = ""; return; }
+  const last = new Date(Math.max(...held.map((h) => h.until.getTime())));
+  box.textContent = held.length === 1
+    ? `One question is being answered on another device, held for it until ${last.toLocaleTimeString()}; if it is not answered by then, it comes here.`
+    : `${held.length} questions are being answered on other devices, held for them until ${last.toLocaleTimeString()} at the latest; any not answered by then come here.`;
+  box.dataset.held = String(held.length);
 }
 
 function expiresAt(q) {

@@ -74,6 +74,7 @@ async function begin(t) {
     $(id).hidden = false;
   }
   setupLink();
+  setupNamed();
   map = await api.get(`/api/maps/${encodeURIComponent(job.map_id)}`);
   useWorld(map.world);
   demoView = new MapView($("demo-map"), map, { maxCell: 28, minCell: 3 });
@@ -599,7 +600,45 @@ function setupLink() {
   };
 }
 
-function showLink(url) {
+/** With the admin token: named links, one per person (issued again: a new one, the old revoked). */
+async function setupNamed() {
+  if (isDemonstratorToken(token)) return;
+  const path = `/api/jobs/${encodeURIComponent(jobId)}/demonstrators`;
+  const list = async () => {
+    const people = await api.get(path);
+    const ul = $("named-list");
+    ul.textContent = "";
+    for (const p of people) {
+      ul.append(el("li", { "data-name": p.name }, el("span", { text: p.name }), " ",
+        el("span", { class: "muted small", text: `link issued ${new Date(p.issued_at).toLocaleString()}` }), " ",
+        el("button", { class: "btn small", type: "button", "aria-label": `A new link for ${p.name}`, text: "New link",
+          onclick: () => issue(p.name) })));
+    }
+  };
+  const issue = async (name) => {
+    const err = $("link-error");
+    try {
+      const got = await api.post(path, { name });
+      err.hidden = true;
+      showLink(got.answer_url, `The link for ${got.name} (the one before it no longer works):`);
+      await list();
+    } catch (e) {
+      err.hidden = false;
+      err.textContent = `Could not issue a link for ${name}: ${e.message}`;
+    }
+  };
+  $("named").hidden = false;
+  $("named-form").onsubmit = (ev) => {
+    ev.preventDefault();
+    const name = $("named-name").value.trim();
+    if (name) issue(name);
+    $("named-name").value = "";
+  };
+  try { await list(); } catch { /* shown again on the next issue */ }
+}
+
+function showLink(url, text = "Hand this link to the person who answers the questions.") {
+  $("link-known").querySelector("p").textContent = text;
   $("link-known").hidden = false;
   $("link-url").value = url;
   $("link-open").href = url;

@@ -227,7 +227,10 @@ async function startJob() {
   for (const [id, key] of Object.entries(FORM_PARAMS)) params[key] = num(id);
   $("start-btn").disabled = true;
   try {
-    const job = await api.post("/api/jobs", { map_id: m.id, method: $("method").value, params });
+    const body = { map_id: m.id, method: $("method").value, params };
+    const words = $("instructions").value.trim();
+    if (words) body.instructions = words;
+    const job = await api.post("/api/jobs", body);
     answerLinks.set(job.id, job.answer_url);
     $("created").hidden = false;
     $("created-url").value = job.answer_url;

@@ -1,0 +1,52 @@
+"""Named links from the job page: with the admin token it issues a link per person, lists the
+names, and issues one again (the old link stops working, the new one opens the job). Chromium
+and the fixtures as in test_web.py."""
+
+from __future__ import annotations
+
+import pytest
+import test_web as web
+from test_web import ADMIN, open_context
+
+pytestmark = pytest.mark.browser
+browser, server, client, world_map = web.browser, web.server, web.client, web.world_map
+
+
+def test_the_job_page_issues_a_named_link_and_issues_it_again(client, browser, world_map, monkeypatch):
+    job = client.create_job(world_map["id"], params=web.PARAMS)
+    context, watch = open_context(browser)
+    watch.allow(r"HTTP 401|status of 401")  # the revoked link, refused on purpose
+    try:
+        page = context.new_page()
+        page.goto(f"{client.http.base_url}/jobs/{job['id']}#token={ADMIN}")
+        page.wait_for_selector("#named:not([hidden])")
+        page.fill("#named-name", "Ada")
+        page.press("#named-name", "Enter")
+        page.wait_for_selector("#named-list li[data-name='Ada']")
+        first = page.locator("#link-url").input_value()
+        assert f"/answer/{job['id']}#token={job['id']}." in first
+        assert "Ada" in page.inner_text("#link-known")
+        page.fill("#named-name", "Bo")
+        page.click("#named-form button")
+        page.wait_for_selector("#named-list li[data-name='Bo']")
+        # the link can't be shown again (only its digest is kept): a new one is issued instead
+        page.click("#named-list li[data-name='Ada'] button")
+        page.wait_for_function(
+            "u => document.getElementById('link-url').value !== u && "
+            "document.getElementById('link-known').textContent.includes('Ada')", arg=first)
+        second = page.locator("#link-url").input_value()
+        assert second != first and page.locator("#named-list li").count() == 2
+
+        old = context.new_page()
+        old.goto(first)
+        old.wait_for_selector("#auth-card:not([hidden])")
+        assert "does not open this job" in old.inner_text("#auth-card")
+        fresh = context.new_page()
+        fresh.goto(second)
+        fresh.wait_for_selector("#question:not([hidden])")
+        holder, _ = web.lease_of(client, job["id"], fresh.locator("#question").get_attribute("data-query-id"))
+        assert holder.startswith(f"job:{job['id']}~Ada/")
+        watch.check()
+    finally:
+        context.close()
+        client.cancel(job["id"])
