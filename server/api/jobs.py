@@ -161,7 +161,7 @@ def list_queries(job_id: IdPath, who: JobCallerDep, db: DbDep,
     return [QueryOut(id=q.id, kind=q.kind, word=q.word, status=q.status, purpose=q.purpose,
                      demonstrations_wanted=q.demonstrations_wanted,
                      lease_holder=q.lease_holder, lease_expires_at=q.lease_expires_at,
-                     accepted=acc)
+                     accepted=acc, seq=q.seq)
             for q, acc in service.queries_of(db, job_id, status_)]
 
 

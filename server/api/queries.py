@@ -13,10 +13,19 @@ from starlette.concurrency import run_in_threadpool
 from ..errors import Invalid
 from ..jobs import queries
 from ..jobs.queries import GivenAnswer, GivenDemonstration
-from ..vocabulary import QueryStatus
+from ..jobs.repeats import repeat_of
+from ..vocabulary import QueryKind, QueryStatus
 from .auth import CallerDep, JobCallerDep, header_or_body_caller
 from .deps import DbDep, ExecutorDep, IdPath, SettingsDep
-from .schemas import ERRORS, AnswerIn, AnswerOut, ErrorOut, LeaseOut
+from .schemas import (
+    ERRORS,
+    AnswerIn,
+    AnswerOut,
+    EarlierAnswerOut,
+    ErrorOut,
+    LeaseOut,
+    RepeatOut,
+)
 
 router = APIRouter(prefix="/api", tags=["queries"], responses=ERRORS)
 
@@ -37,7 +46,14 @@ async def lease(job_id: IdPath, request: Request, who: JobCallerDep, db: DbDep,
                                   wait, executor.wakeups, request.is_disconnected)
     if got is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
-    return LeaseOut.model_validate(got, from_attributes=True)
+    out = LeaseOut.model_validate(got, from_attributes=True)
+    if got.kind == QueryKind.CONFIRM:
+        r = await run_in_threadpool(repeat_of, db, got.id)
+        if r is not None:
+            out.repeat = RepeatOut(earlier=[EarlierAnswerOut(seq=e.seq, accepted=e.accepted)
+                                            for e in r.earlier],
+                                   vote=r.vote, max_votes=r.max_votes, at_most_left=r.at_most_left)
+    return out
 
 
 @router.post("/queries/{query_id}/answer", response_model=AnswerOut,

@@ -324,6 +324,21 @@ class JobCreated(JobOut):
 
 
 # -- queries -------------------------------------------------------------------------------------
+class EarlierAnswerOut(BaseModel):
+    #: the earlier question's number (``seq``) and its answer
+    seq: int
+    accepted: bool
+
+
+class RepeatOut(BaseModel):
+    earlier: list[EarlierAnswerOut]
+    #: this answer's number among the word's answers (2: the second)
+    vote: int
+    max_votes: int
+    #: answers this word may still be asked for, this one included
+    at_most_left: int
+
+
 class LeaseOut(BaseModel):
     id: str
     #: the query's number within its job (1, 2, ...), in the order the job asked
@@ -338,6 +353,8 @@ class LeaseOut(BaseModel):
     lease_expires_at: UTCDatetime
     purpose: str
     reason: str | None = None
+    #: a word asked again: the earlier answers to it and how often it may still be asked
+    repeat: RepeatOut | None = None
 
 
 class DemonstrationIn(StrictModel):
@@ -374,6 +391,8 @@ class QueryOut(BaseModel):
     lease_holder: str | None
     lease_expires_at: UTCDatetime | None
     accepted: bool | None = None
+    #: its number within the job, as the answer page shows it ("Question 16")
+    seq: int | None = None
 
 
 class DescriptionOut(BaseModel):

@@ -108,6 +108,7 @@ function plainWords(text, kind = null) {
     .replace(/accepted=false/g, `“${spec && spec.no ? spec.no : "no"}”`)
     .replace(/accepted=true/g, `“${spec ? spec.yes : "yes"}”`)
     .replace(/"confirmed": true/g, "a confirmation")
+    .replace(/would be True\b/g, "would complete the task").replace(/would be False\b/g, "would not complete the task")
     .replace(/completed_at/g, "the subgoal count");
 }
 
@@ -503,9 +504,28 @@ function showNeed(q) {
   reason.hidden = !q.reason;
   reason.textContent = !q.reason ? ""
     : q.kind === QueryKind.DEMONSTRATE ? `Why there: ${q.reason}.`
-      : q.kind === QueryKind.ALTERNATIVE ? "" : `Why it is asked again: ${q.reason}.`;
+      : q.kind === QueryKind.ALTERNATIVE ? "" : `Why it is asked again: ${plainWords(q.reason, q.kind)}.`;
   if (q.kind === QueryKind.ALTERNATIVE) reason.hidden = true;
+  showRepeat(q);
   $("q-purpose").textContent = purposeWords(q);
+}
+
+/** A word asked again: which earlier answers are in doubt, and how many more times it may come. */
+function showRepeat(q) {
+  const box = $("q-repeat");
+  const r = q.repeat;
+  box.hidden = !r;
+  box.textContent = "";
+  if (!r) return;
+  const kind = KINDS[q.kind];
+  const said = (e) => `question ${e.seq}: “${e.accepted ? kind.yes.toLowerCase() : kind.no.toLowerCase()}”`;
+  const earlier = r.earlier.length
+    ? `Your earlier answer${r.earlier.length > 1 ? "s" : ""} to this word, the one${r.earlier.length > 1 ? "s" : ""} in doubt: ${r.earlier.map(said).join("; ")}.`
+    : "Your earlier answer to this word is the one in doubt.";
+  const left = r.at_most_left;
+  box.append(earlier, " ", `It asks this word at most ${left === 1 ? "this once more" : `${left} more times, this one included`}; ` +
+    "it stops as soon as your answers agree enough.");
+  box.dataset.left = String(left);
 }
 
 function showMeta() {

@@ -44,7 +44,7 @@ export function purposeWords(query) {
     case "counterexample search":
       return "The learner's policy falls short of the target; it looks for a sequence its guess of the task gets wrong.";
     case "asked again":
-      return "Answers to this sequence (or ones it implies) disagreed, so it is asked again; the majority of votes counts.";
+      return "A person can slip, so before the learner relies on this answer it asks once more; the majority of your answers to it counts.";
     case "free demonstration":
       return "A demonstration is the learner's example of the task done: the reward network learns from it.";
     case "another way?":
