@@ -8,6 +8,7 @@ import {
   MapView, blocked, centralFreeCell, legend, movesOf, planRoute, progress, regionChip, regionName, replay, step,
   useWorld, wordWords,
 } from "./map.js";
+import { mapWords, nearWords } from "./describe.js";
 import { effortWords, purposeWords, verdict } from "./status.js";
 import { FINISHED, JobStatus, KINDS, QueryKind, Reason } from "./vocabulary.js";
 
@@ -164,6 +165,7 @@ async function begin(t) {
   moves = look.moves;
   walled = map.grid.some((row) => row.some((o) => look.objects[o].blocks));
   $("legend-slot").append(legend());
+  $("map-desc").textContent = mapWords(map);
   showMoves();
   // the map, its controls and the answer bar fit on one screen
   view = new MapView($("map"), map, {
@@ -208,6 +210,8 @@ function showWaiting(title, text, next = "") {
   show("pad", false);
   show("pad-hint", false);
   $("waiting-title").textContent = title;
+  // signed in, or the question gone: the focus goes where the page now speaks, never the body
+  if (document.activeElement === document.body || !document.activeElement) $("waiting-title").focus({ preventScroll: true });
   $("waiting-text").textContent = text;
   $("waiting-next").textContent = next;
   $("waiting-next").hidden = !next;
@@ -691,8 +695,8 @@ function render() {
   canvas.dataset.suggested = suggest ? suggest.join(",") : "";
   canvas.classList.toggle("steer", recordOpen);
   $("position").textContent = r
-    ? `Agent at row ${at[0]}, column ${at[1]} · ${rec.actions.length} step${rec.actions.length === 1 ? "" : "s"}`
-    : recordOpen ? `Start cell: row ${at[0]}, column ${at[1]}` : "";
+    ? `Agent at row ${at[0]}, column ${at[1]}, ${nearWords(map, at)} · ${rec.actions.length} step${rec.actions.length === 1 ? "" : "s"}`
+    : recordOpen ? `Start cell: row ${at[0]}, column ${at[1]}, ${nearWords(map, at)}` : "";
 
   renderWord(r);
   renderTrack(r);
