@@ -90,6 +90,8 @@ def test_a_free_demonstration_is_shown_back_before_it_is_sent_and_can_be_redone(
         page.keyboard.press(KEYS[a])
     page.keyboard.press("y")
     word = tuple(replay_word(world, start, actions))
+    page.wait_for_selector("#review:not([hidden])")
+    web.screenshot(page, "screenshot-review.png", full_page=False)
     web.send_reviewed(page, [word], regions)
     page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
     assert len(sent) == 1
