@@ -91,6 +91,7 @@ def test_a_free_demonstration_is_shown_back_before_it_is_sent_and_can_be_redone(
     page.keyboard.press("y")
     word = tuple(replay_word(world, start, actions))
     page.wait_for_selector("#review:not([hidden])")
+    page.wait_for_selector("#answer-card:not(.arming)")
     web.screenshot(page, "screenshot-review.png", full_page=False)
     web.send_reviewed(page, [word], regions)
     page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
@@ -119,13 +120,14 @@ def test_on_a_phone_a_short_membership_path_is_named_before_sending_plainly(clie
             page.tap(f"[data-move='{a}']")
         body = page.inner_text("body")
         assert not KEY_NAMES.search(body), KEY_NAMES.search(body)
+        first = page.locator("#question").get_attribute("data-query-id")
         page.tap("#btn-yes")
         web.send_reviewed(page, [tuple(replay_word(world, start, actions))], world_map["regions"], tap=True)
         page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
         assert len(sent) == 1
 
         # membership questions: a no for the empty word, then a yes with a path cut short
-        qid, word = web.next_question(page, page.locator("#question").get_attribute("data-query-id"))
+        qid, word = web.next_question(page, first)
         while not word:
             page.tap("#btn-no")
             qid, word = web.next_question(page, qid)
