@@ -8,6 +8,7 @@ import time
 
 import httpx
 import pytest
+from service_helpers import BOTH_BACKENDS
 
 from client.api import AtigClient
 from client.oracle import ScriptedOracle
@@ -21,6 +22,7 @@ def quick_tokens(monkeypatch):
     monkeypatch.setenv("ATIG_TOKEN_CACHE_SECONDS", "0")
 
 
+@BOTH_BACKENDS
 def test_named_links_are_issued_listed_revoked_and_answer_as_their_person(quick_tokens, live_server,
                                                                          admin_token):
     admin = AtigClient(live_server.url, admin_token)
@@ -89,6 +91,10 @@ def test_named_links_are_issued_listed_revoked_and_answer_as_their_person(quick_
     assert r.status_code == 422, r.text
     admin.cancel(other["id"])
     admin.cancel(jid)
+    # a deleted job takes its named tokens with it
+    assert httpx.delete(f"{base}/api/jobs/{jid}", headers=h).status_code == 204
+    with live_server.app.state.db.session() as s:
+        assert s.query(DemonstratorToken).count() == 0
     admin.close()
 
 
