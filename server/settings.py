@@ -26,6 +26,8 @@ class Settings(BaseSettings):
     #: how long a leased query stays its holder's: short, since an open answer page renews its
     #: lease (every third of it), so only a device that vanished holds a question this long
     lease_ttl_seconds: float = Field(90.0, gt=0)
+    #: a question handed back as "not sure" is not offered to the same person for this long
+    unsure_hold_seconds: float = Field(120.0, ge=0)
     max_long_poll_seconds: float = Field(60.0, ge=0)
     cors_origins: list[str] = Field(default_factory=list)
     #: who runs job steps: ``inprocess`` (this process; the embedded default, any database) or

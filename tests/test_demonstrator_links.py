@@ -80,8 +80,22 @@ def test_named_links_are_issued_listed_revoked_and_answer_as_their_person(quick_
     assert [d["name"] for d in httpx.get(f"{base}/api/jobs/{jid}/demonstrators",
                                          headers=h).json()] == ["Ada L.", "Bo"]
 
+    # the longest name, leasing under the longest device name: held, handed back, in the columns
+    long = httpx.post(f"{base}/api/jobs/{other['id']}/demonstrators", json={"name": "n" * 64},
+                      headers=h).json()
+    device = "d" * 100
+    lh = {"Authorization": f"Bearer {long['token']}"}
+    r = httpx.post(f"{base}/api/jobs/{other['id']}/queries/lease", params={"demonstrator": device},
+                   headers=lh)
+    assert r.status_code == 200, r.text
+    held = {q["id"]: q for q in admin.queries(other["id"])}[r.json()["id"]]["lease_holder"]
+    assert len(held) <= 128 and held.startswith(f"job:{other['id']}~{'n' * 64}/")
+    r = httpx.post(f"{base}/api/queries/{r.json()['id']}/release", json={"demonstrator": device},
+                   headers=lh)
+    assert r.status_code == 204, r.text
+
     # bad names and long instructions: 422, never a 500
-    for bad in ({"name": ""}, {"name": "a" * 101}, {"name": "<script>"}, {}, {"name": 3}):
+    for bad in ({"name": ""}, {"name": "a" * 65}, {"name": "<script>"}, {}, {"name": 3}):
         r = httpx.post(f"{base}/api/jobs/{jid}/demonstrators", json=bad, headers=h)
         assert r.status_code == 422, (bad, r.text)
     assert httpx.post(f"{base}/api/jobs/nosuchjob/demonstrators", json={"name": "x"},
@@ -94,7 +108,8 @@ def test_named_links_are_issued_listed_revoked_and_answer_as_their_person(quick_
     # a deleted job takes its named tokens with it
     assert httpx.delete(f"{base}/api/jobs/{jid}", headers=h).status_code == 204
     with live_server.app.state.db.session() as s:
-        assert s.query(DemonstratorToken).count() == 0
+        assert s.query(DemonstratorToken).filter_by(job_id=jid).count() == 0
+        assert s.query(DemonstratorToken).filter_by(job_id=other["id"]).count() == 1
     admin.close()
 
 

@@ -1,4 +1,5 @@
-"""Named demonstrator tokens per job (digests only), and a job's instructions
+"""Named demonstrator tokens per job (digests only), a job's instructions, and who handed a
+query back as "not sure" (and until when it isn't theirs)
 
 Revision ID: 0010_web3
 Revises: 0009
@@ -32,9 +33,15 @@ def upgrade() -> None:
         sa.UniqueConstraint("token_hash"),
     )
     op.create_index("ix_demonstrator_tokens_job_id", "demonstrator_tokens", ["job_id"])
+    with op.batch_alter_table("queries", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("unsure_holder", sa.String(length=128), nullable=True))
+        batch_op.add_column(sa.Column("unsure_until", sa.DateTime(), nullable=True))
 
 
 def downgrade() -> None:
+    with op.batch_alter_table("queries", schema=None) as batch_op:
+        batch_op.drop_column("unsure_until")
+        batch_op.drop_column("unsure_holder")
     op.drop_index("ix_demonstrator_tokens_job_id", table_name="demonstrator_tokens")
     op.drop_table("demonstrator_tokens")
     with op.batch_alter_table("jobs", schema=None) as batch_op:

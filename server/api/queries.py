@@ -144,9 +144,13 @@ def _release_fields(raw: bytes, content_type: str) -> dict[str, str]:
                  "that closes can only send `navigator.sendBeacon`, which cannot set an "
                  "Authorization header, and a token in the URL would reach logs. With an "
                  "Authorization header as well, the two must be the same token."))
-async def release(query_id: IdPath, request: Request, db: DbDep) -> Response:
+async def release(query_id: IdPath, request: Request, db: DbDep, settings: SettingsDep,
+                  unsure: bool = Query(False, description=(
+                      "\"not sure\": the same demonstrator is not leased this query again for "
+                      "`ATIG_UNSURE_HOLD_SECONDS`; anyone else may take it at once"))) -> Response:
     raw = await request.body()
     fields = _release_fields(raw, request.headers.get("content-type", ""))
     who = await header_or_body_caller(request, db, fields.get("token"))
-    await run_in_threadpool(queries.release, db, query_id, who, fields.get("demonstrator"))
+    await run_in_threadpool(queries.release, db, query_id, who, fields.get("demonstrator"),
+                            settings.unsure_hold_seconds if unsure else None)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -263,7 +263,7 @@ class JobCreate(StrictModel):
 
 class DemonstratorIn(StrictModel):
     #: who the link is for (letters, digits, spaces and ``.-_@``); issuing it again revokes the old
-    name: str = Field(min_length=1, max_length=100, pattern=r"^[\w .@-]*\w[\w .@-]*$")
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[\w .@-]*\w[\w .@-]*$")
 
 
 class DemonstratorOut(BaseModel):

@@ -130,6 +130,9 @@ class Query(Base):
     status: Mapped[str] = mapped_column(String(16), default=QueryStatus.OPEN)
     lease_holder: Mapped[str | None] = mapped_column(String(128), nullable=True)
     lease_expires_at: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)
+    #: the last holder who handed it back as "not sure", and until when it isn't theirs to lease
+    unsure_holder: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    unsure_until: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
 
 

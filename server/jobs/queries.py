@@ -61,9 +61,18 @@ def _get_query(s: Session, query_id: str, who: Caller) -> QueryRow:
 
 
 # -- leases ----------------------------------------------------------------------------------
+#: the longest lease holder's name the queries table takes
+HOLDER_LENGTH = 128
+
+
 def holder_of(who: Caller, demonstrator: str | None) -> str:
-    """The lease holder's name: the token's, and the demonstrator's behind it."""
-    return f"{who.name}/{demonstrator or 'default'}"
+    """The lease holder's name: the token's, and the demonstrator's behind it (a name too long
+    for the column is cut, with a digest of the whole, so each name still has one holder)."""
+    holder = f"{who.name}/{demonstrator or 'default'}"
+    if len(holder) <= HOLDER_LENGTH:
+        return holder
+    tag = hashlib.sha256(holder.encode()).hexdigest()[:12]
+    return f"{holder[:HOLDER_LENGTH - 13]}~{tag}"
 
 
 #: a long poll looks again at least this often even when nothing wakes it (a lease handed
@@ -108,7 +117,11 @@ def _lease_statements(gated: bool) -> tuple[Update, Select]:
     job, holder, now = bindparam("b_job"), bindparam("b_holder"), bindparam("b_now")
     mine = and_(q.lease_holder == holder, q.lease_expires_at > now)
     free = or_(q.lease_expires_at.is_(None), q.lease_expires_at <= now)
-    takeable = and_(q.job_id == job, q.status == QueryStatus.OPEN, or_(mine, free))
+    # a query the holder handed back as "not sure" is not theirs again for a while (spelled
+    # without NOT: a NULL column must read as "not handed back")
+    not_unsure = or_(q.unsure_holder.is_(None), q.unsure_holder != holder,
+                     q.unsure_until.is_(None), q.unsure_until <= now)
+    takeable = and_(q.job_id == job, q.status == QueryStatus.OPEN, or_(mine, and_(free, not_unsure)))
     runs = and_(j.id == job, j.status.in_(UNFINISHED))
     if gated:
         newest = select(func.max(a.id)).where(a.job_id == job)
@@ -193,9 +206,11 @@ async def lease(db: Database, job_id: str, holder: str, limits: Settings, wait: 
             timed_out = True
 
 
-def release(db: Database, query_id: str, who: Caller, demonstrator: str | None) -> None:
+def release(db: Database, query_id: str, who: Caller, demonstrator: str | None,
+            unsure_for: float | None = None) -> None:
     """Clear the caller's lease on an open query (nothing to do when nobody holds it);
-    Conflict when the query is closed, someone else holds it, or it changed meanwhile."""
+    Conflict when the query is closed, someone else holds it, or it changed meanwhile.
+    ``unsure_for``: "not sure", so the same holder isn't leased it for that many seconds."""
     with db.session() as s:
         q = _get_query(s, query_id, who)
         if q.status != QueryStatus.OPEN:
@@ -204,7 +219,7 @@ def release(db: Database, query_id: str, who: Caller, demonstrator: str | None) 
         if holder is None or expires is None or expires <= utcnow():
             return  # nobody holds it: nothing to do
         if demonstrator is not None:
-            mine = holder == f"{who.name}/{demonstrator}"
+            mine = holder == holder_of(who, demonstrator)
         else:
             mine = who.admin or holder.startswith(f"{who.name}/")
         if not mine:
@@ -212,7 +227,11 @@ def release(db: Database, query_id: str, who: Caller, demonstrator: str | None) 
         # only the lease read here: one answered or re-leased meanwhile is left alone
         res = s.execute(update(QueryRow).where(
             QueryRow.id == q.id, QueryRow.status == QueryStatus.OPEN, QueryRow.lease_holder == holder,
-            QueryRow.lease_expires_at == expires).values(lease_holder=None, lease_expires_at=None))
+            QueryRow.lease_expires_at == expires).values(
+                lease_holder=None, lease_expires_at=None,
+                **({} if unsure_for is None else {
+                    "unsure_holder": holder,
+                    "unsure_until": utcnow() + dt.timedelta(seconds=unsure_for)})))
         if res.rowcount != 1:
             s.rollback()
             raise Conflict("the query changed meanwhile (answered, or leased again)")

@@ -57,6 +57,7 @@ let released = null;     // the id of the question handed back while the page wa
 let armedAt = 0;         // input counts from this time on (performance.now())
 let finished = false;
 let reviewing = null;    // the demonstrations shown back to the person before they are sent
+let handedOn = null;     // {id, seq}: the question last handed on as "not sure"
 
 /** On a touch screen the page names no keys. */
 function touch() { return coarse.matches; }
@@ -287,12 +288,17 @@ async function showHeld(mine) {
   const held = open.map((q) => ({ q, until: expiresAt(q) }))
     .filter(({ q, until }) => q.lease_holder && !q.lease_holder.endsWith(me) && until && until.getTime() > now);
   const box = $("waiting-held");
-  box.hidden = !held.length;
-  if (!held.length) { box.textContent = ""; return; }
+  const mineBack = handedOn && open.some((q) => q.id === handedOn.id && !held.some((h) => h.q.id === q.id));
+  box.hidden = !held.length && !mineBack;
+  box.textContent = "";
+  if (mineBack) {
+    box.append(`You handed on question ${handedOn.seq}: it waits for someone else, and comes back to you after a while if nobody answers it. `);
+  }
+  if (!held.length) return;
   const last = new Date(Math.max(...held.map((h) => h.until.getTime())));
-  box.textContent = held.length === 1
+  box.append(held.length === 1
     ? `One question is being answered on another device, held for it until ${last.toLocaleTimeString()}; if it is not answered by then, it comes here.`
-    : `${held.length} questions are being answered on other devices, held for them until ${last.toLocaleTimeString()} at the latest; any not answered by then come here.`;
+    : `${held.length} questions are being answered on other devices, held for them until ${last.toLocaleTimeString()} at the latest; any not answered by then come here.`);
   box.dataset.held = String(held.length);
 }
 
@@ -330,6 +336,27 @@ async function renew() {
     return;
   } // none: the server is catching up on answers; try again soon
   scheduleRenew();
+}
+
+/** "Not sure": the question goes back for someone else, and this page isn't offered it again
+ * for a while (the server's ATIG_UNSURE_HOLD_SECONDS). */
+async function unsure() {
+  if (!query || busy) return;
+  const q = query;
+  busy = true;
+  try {
+    await api.post(`/api/queries/${encodeURIComponent(q.id)}/release`, { demonstrator: demonstratorName(jobId) },
+      { query: { unsure: true } });
+  } catch (err) {
+    busy = false;
+    setError(`could not hand the question on (${err.message}). Answer it, or try again.`);
+    return;
+  }
+  busy = false;
+  handedOn = { id: q.id, seq: q.seq };
+  log(`Handed on (not sure): question ${q.seq} goes to someone else; you won't be asked it again for a while.`, "sent");
+  setStatus("Handed on: someone else can answer that one. Here is the next.");
+  nextQuery();
 }
 
 /** Release a lease with a beacon: it still goes out while the page closes. */
@@ -1062,6 +1089,7 @@ function wire() {
   $("btn-yes").onclick = input(() => answer(true));
   $("btn-no").onclick = input(() => answer(false));
   $("btn-send").onclick = input(() => answer(true));
+  $("btn-unsure").onclick = input(unsure);
   $("btn-redo").onclick = input(redo);
   $("btn-back").onclick = input(closeReview);
   for (const b of document.querySelectorAll("[data-move]")) {
