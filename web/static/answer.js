@@ -221,6 +221,7 @@ function showWaiting(title, text, next = "") {
   show("answer-card", !finished);
   $("btn-yes").disabled = true;
   $("btn-no").disabled = true;
+  $("btn-unsure").disabled = true;
 }
 
 function showFinished(j) {
@@ -730,6 +731,7 @@ function render() {
   renderRecording(r);
   $("btn-yes").disabled = busy || !KINDS[query.kind];
   $("btn-no").disabled = busy || !KINDS[query.kind] || !KINDS[query.kind].no;
+  $("btn-unsure").disabled = busy;
   show("review", !!reviewing);
   $("answer-buttons").hidden = !!reviewing;
   $("btn-send").disabled = busy || !reviewing || reviewing.some((d) => !d.word.length);
