@@ -963,8 +963,11 @@ def test_another_way_shows_the_hypothesis_refuses_a_way_it_has_and_takes_none(cl
     send_reviewed(page, [tuple(free["word"])], world_map["regions"])
     err = page.wait_for_selector("#answer-error:not([hidden])")
     assert "the learner already knows that way" in err.inner_text()
-    # no other way: the job ends, resting on that answer
+    assert "accepted=" not in err.inner_text() and not re.search(r"\[\d", err.inner_text())
+    # no other way: the job ends, resting on that answer, logged in the button's words
     page.keyboard.press("n")
+    page.wait_for_selector("#log li:has-text('Answered “There is no other way”')")
+    assert "does not complete the task" not in page.inner_text("#log")
     final = wait_finished(client, job["id"], timeout=120)
     assert final["status"] == "succeeded", final
     assert "no other way" in final["confirmed_by"]
