@@ -84,8 +84,9 @@ def world_map(client):
 
 
 #: requests a page ends itself: a long poll for the next question (aborted when the page hides
-#: or closes) and the event stream (closed with the page)
-OWN_ABORTS = re.compile(r"/queries/lease|/events")
+#: or closes), the event stream (closed with the page) and the waiting page's look at the
+#: questions other devices hold (cut off when the page goes)
+OWN_ABORTS = re.compile(r"/queries/lease|/events|/queries\?status=open")
 CSP_WATCH = (
     "window.__csp = []; document.addEventListener('securitypolicyviolation', "
     "e => window.__csp.push(e.violatedDirective + ' ' + e.blockedURI));"
@@ -190,6 +191,23 @@ def next_question(p, after: str | None) -> tuple[str, tuple[int, ...]]:
     return q.get_attribute("data-query-id"), tuple(
         int(x) for x in (q.get_attribute("data-word") or "").split(",") if x
     )
+
+
+def send_reviewed(page, words: list[tuple[int, ...]], regions: list[str], tap: bool = False) -> None:
+    """A free or `alternative` demonstration is shown back before it goes: the regions each
+    visited, in order and by name (``regions``: the map's "R<k> name"s); then sent."""
+    page.wait_for_selector("#review:not([hidden])")
+    assert page.locator("#answer-buttons").is_hidden()
+    items = page.locator("#review-list > li").all()
+    got = [tuple(int(x) for x in (li.get_attribute("data-word") or "").split(",") if x) for li in items]
+    assert got == words
+    shown = [" ".join(c.inner_text().split()) for c in page.locator("#review-list .chip").all()]
+    assert shown == [regions[k] for w in words for k in w]
+    page.wait_for_selector("#answer-card:not(.arming)")
+    if tap:
+        page.tap("#btn-send")
+    else:
+        page.keyboard.press("y")
 
 
 def test_answer_page_negative_positive_and_a_rejected_path(client, watched, world_map):
@@ -477,6 +495,7 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     page.fill("#p-demos", "3")
     page.fill("#p-steps", "40")
     page.fill("#p-seed", "7")
+    page.fill("#instructions", "Visit the regions in the order the task asks; never touch water.")
     page.click("#start-btn")
     page.wait_for_selector("#created:not([hidden])")
     url = page.locator("#created-url").input_value()
@@ -485,6 +504,8 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     assert created["method"] == "irl-ib" and url.split("/answer/")[1].startswith(created["id"] + "#")
     assert created["params"]["demonstrations_per_word"] == 3
     assert created["params"]["max_steps"] == 40 and created["params"]["seed"] == 7
+    assert client.job(created["id"])["instructions"] == (
+        "Visit the regions in the order the task asks; never touch water.")
     page.wait_for_selector(f"#jobs-body tr[data-job-id='{created['id']}']")
     time.sleep(0.2)
     screenshot(page, "screenshot-jobs.png")
@@ -498,6 +519,8 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     page.goto(url)
     page.wait_for_selector("#question[data-kind='demonstrate']:not([hidden])")
     page.wait_for_selector("#answer-card:not(.arming)")
+    assert page.inner_text("#instructions-text") == (  # the creator's words, on the answer page
+        "Visit the regions in the order the task asks; never touch water.")
     assert not page.locator("#btn-no").is_visible()  # its place is kept, so "send" stays put
     world = GridMap(np.asarray(client.get_map(created["map_id"])["grid"]))
     task = load_task("task1")
@@ -532,6 +555,8 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     assert page.locator("#q-word .chip.done").count() == 0 and "✓" not in page.inner_text("#track")
     assert "✓" not in marks(page, "#q-word")
     page.keyboard.press("y")
+    regions = client.get_map(created["map_id"])["regions"]
+    send_reviewed(page, [tuple(replay_word(world, start, actions))], regions)
     page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
     stored = client.demonstrations(created["id"])
     assert len(stored) == 1 and stored[0]["start"] == list(start) and stored[0]["actions"] == actions
@@ -656,6 +681,7 @@ def test_phone_free_demonstration_by_touch(client, browser, world_map):
         assert "✓" not in page.inner_text("#track") and "✓" not in marks(page, "#q-word")
         qid = page.locator("#question").get_attribute("data-query-id")
         page.tap("#btn-yes")
+        send_reviewed(page, [tuple(produced)], world_map["regions"], tap=True)
         page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
         stored = client.demonstrations(job["id"])
         assert [(d["start"], d["actions"]) for d in stored] == [(list(start), actions)]
@@ -813,6 +839,7 @@ def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, serv
     for a in actions:
         page.keyboard.press(KEYS[a])
     page.keyboard.press("y")
+    send_reviewed(page, [tuple(replay_word(world, start, actions))], world_map["regions"])
     page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
 
     qid, word = next_question(page, first["id"])
@@ -933,10 +960,14 @@ def test_another_way_shows_the_hypothesis_refuses_a_way_it_has_and_takes_none(cl
     for a in found[1]:
         page.keyboard.press(KEYS[a])
     page.keyboard.press("y")
+    send_reviewed(page, [tuple(free["word"])], world_map["regions"])
     err = page.wait_for_selector("#answer-error:not([hidden])")
-    assert "completes the task in hypothesis" in err.inner_text()
-    # no other way: the job ends, resting on that answer
+    assert "the learner already knows that way" in err.inner_text()
+    assert "accepted=" not in err.inner_text() and not re.search(r"\[\d", err.inner_text())
+    # no other way: the job ends, resting on that answer, logged in the button's words
     page.keyboard.press("n")
+    page.wait_for_selector("#log li:has-text('Answered “There is no other way”')")
+    assert "does not complete the task" not in page.inner_text("#log")
     final = wait_finished(client, job["id"], timeout=120)
     assert final["status"] == "succeeded", final
     assert "no other way" in final["confirmed_by"]

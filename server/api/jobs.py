@@ -65,7 +65,8 @@ def default_params(who: CallerDep) -> JobParams:
 
 
 def job_out(v: JobView) -> JobOut:
-    return JobOut(**job_summary(v).model_dump(exclude={"stage"}), history=v.job.history or [])
+    return JobOut(**job_summary(v).model_dump(exclude={"stage"}), history=v.job.history or [],
+                  instructions=v.job.instructions)
 
 
 def job_summary(v: JobView) -> JobSummary:
@@ -95,7 +96,7 @@ def create_job(body: JobCreate, request: Request, who: AdminDep, db: DbDep,
                                      body.demonstrations_from, _issue_token,
                                      job_webhooks(body.webhooks, settings.webhooks),
                                      task=body.task, demonstrations=given(body.demonstrations),
-                                     limits=settings)
+                                     instructions=body.instructions, limits=settings)
     out = job_out(view)
     executor.submit(out.id)
     return JobCreated(**out.model_dump(), demonstrator_token=token,
@@ -168,7 +169,7 @@ def list_queries(job_id: IdPath, who: JobCallerDep, db: DbDep,
     return [QueryOut(id=q.id, kind=q.kind, word=q.word, status=q.status, purpose=q.purpose,
                      demonstrations_wanted=q.demonstrations_wanted,
                      lease_holder=q.lease_holder, lease_expires_at=q.lease_expires_at,
-                     accepted=acc)
+                     accepted=acc, seq=q.seq)
             for q, acc in service.queries_of(db, job_id, status_)]
 
 

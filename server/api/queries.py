@@ -13,10 +13,19 @@ from starlette.concurrency import run_in_threadpool
 from ..errors import Invalid
 from ..jobs import queries
 from ..jobs.queries import GivenAnswer, GivenDemonstration
-from ..vocabulary import QueryStatus
+from ..jobs.repeats import repeat_of
+from ..vocabulary import QueryKind, QueryStatus
 from .auth import CallerDep, JobCallerDep, header_or_body_caller
 from .deps import DbDep, ExecutorDep, IdPath, SettingsDep
-from .schemas import ERRORS, AnswerIn, AnswerOut, ErrorOut, LeaseOut
+from .schemas import (
+    ERRORS,
+    AnswerIn,
+    AnswerOut,
+    EarlierAnswerOut,
+    ErrorOut,
+    LeaseOut,
+    RepeatOut,
+)
 
 router = APIRouter(prefix="/api", tags=["queries"], responses=ERRORS)
 
@@ -37,7 +46,14 @@ async def lease(job_id: IdPath, request: Request, who: JobCallerDep, db: DbDep,
                                   wait, executor.wakeups, request.is_disconnected)
     if got is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
-    return LeaseOut.model_validate(got, from_attributes=True)
+    out = LeaseOut.model_validate(got, from_attributes=True)
+    if got.kind == QueryKind.CONFIRM:
+        r = await run_in_threadpool(repeat_of, db, got.id)
+        if r is not None:
+            out.repeat = RepeatOut(earlier=[EarlierAnswerOut(seq=e.seq, accepted=e.accepted)
+                                            for e in r.earlier],
+                                   vote=r.vote, max_votes=r.max_votes, at_most_left=r.at_most_left)
+    return out
 
 
 @router.post("/queries/{query_id}/answer", response_model=AnswerOut,
@@ -128,9 +144,13 @@ def _release_fields(raw: bytes, content_type: str) -> dict[str, str]:
                  "that closes can only send `navigator.sendBeacon`, which cannot set an "
                  "Authorization header, and a token in the URL would reach logs. With an "
                  "Authorization header as well, the two must be the same token."))
-async def release(query_id: IdPath, request: Request, db: DbDep) -> Response:
+async def release(query_id: IdPath, request: Request, db: DbDep, settings: SettingsDep,
+                  unsure: bool = Query(False, description=(
+                      "\"not sure\": the same demonstrator is not leased this query again for "
+                      "`ATIG_UNSURE_HOLD_SECONDS`; anyone else may take it at once"))) -> Response:
     raw = await request.body()
     fields = _release_fields(raw, request.headers.get("content-type", ""))
     who = await header_or_body_caller(request, db, fields.get("token"))
-    await run_in_threadpool(queries.release, db, query_id, who, fields.get("demonstrator"))
+    await run_in_threadpool(queries.release, db, query_id, who, fields.get("demonstrator"),
+                            settings.unsure_hold_seconds if unsure else None)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -253,6 +253,9 @@ class DemonstrationIn(StrictModel):
 #: recorded demonstrations one request may hand in
 MAX_RECORDED = 1000
 
+#: the most characters a job's instructions may hold
+MAX_INSTRUCTIONS = 2000
+
 
 class JobCreate(StrictModel):
     map_id: str = Field(min_length=1, max_length=64, pattern=ID_PATTERN)
@@ -271,6 +274,23 @@ class JobCreate(StrictModel):
     #: told of the job's events by signed POSTs (docs/api.md, "Webhooks")
     webhooks: list[Annotated[str, Field(max_length=MAX_URL_LENGTH, pattern=URL_PATTERN)]] = Field(
         default_factory=list, max_length=MAX_URLS)
+    #: the creator's words to the demonstrators: what the task is about (the answer page shows it)
+    instructions: str | None = Field(None, max_length=MAX_INSTRUCTIONS)
+
+
+class DemonstratorIn(StrictModel):
+    #: who the link is for (letters, digits, spaces and ``.-_@``); issuing it again revokes the old
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[\w .@-]*\w[\w .@-]*$")
+
+
+class DemonstratorOut(BaseModel):
+    name: str
+    issued_at: UTCDatetime
+
+
+class DemonstratorIssued(DemonstratorOut):
+    token: str
+    answer_url: str
 
 
 class JobSummary(BaseModel):
@@ -306,6 +326,7 @@ class JobSummary(BaseModel):
 
 class JobOut(JobSummary):
     history: list[dict[str, Any]]
+    instructions: str | None = None
 
 
 class JobPage(BaseModel):
@@ -322,6 +343,21 @@ class JobCreated(JobOut):
 
 
 # -- queries -------------------------------------------------------------------------------------
+class EarlierAnswerOut(BaseModel):
+    #: the earlier question's number (``seq``) and its answer
+    seq: int
+    accepted: bool
+
+
+class RepeatOut(BaseModel):
+    earlier: list[EarlierAnswerOut]
+    #: this answer's number among the word's answers (2: the second)
+    vote: int
+    max_votes: int
+    #: answers this word may still be asked for, this one included
+    at_most_left: int
+
+
 class LeaseOut(BaseModel):
     id: str
     #: the query's number within its job (1, 2, ...), in the order the job asked
@@ -336,6 +372,8 @@ class LeaseOut(BaseModel):
     lease_expires_at: UTCDatetime
     purpose: str
     reason: str | None = None
+    #: a word asked again: the earlier answers to it and how often it may still be asked
+    repeat: RepeatOut | None = None
 
 
 class RecordedIn(StrictModel):
@@ -381,6 +419,8 @@ class QueryOut(BaseModel):
     lease_holder: str | None
     lease_expires_at: UTCDatetime | None
     accepted: bool | None = None
+    #: its number within the job, as the answer page shows it ("Question 16")
+    seq: int | None = None
 
 
 class DescriptionOut(BaseModel):
