@@ -3,7 +3,7 @@
 
 Revision ID: 0010
 Revises: 0009
-Create Date: 2027-01-27 10:00:00
+Create Date: 2026-12-21 19:10:00
 """
 
 from collections.abc import Sequence
