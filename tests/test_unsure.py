@@ -19,7 +19,9 @@ def test_a_not_sure_hands_the_question_on_and_keeps_it_from_the_same_person_a_wh
     job = admin.create_job(admin.generate_map(10, 10, seed=2)["id"])
     base, h = live_server.url, {"Authorization": f"Bearer {job['demonstrator_token']}"}
     lease = f"{base}/api/jobs/{job['id']}/queries/lease"
-    q = httpx.post(lease, params={"demonstrator": "ann"}, headers=h).json()
+    # the job's first question may take a moment to come (a long poll waits for it)
+    q = httpx.post(lease, params={"demonstrator": "ann", "wait": 60}, headers=h,
+                   timeout=90).json()
     r = httpx.post(f"{base}/api/queries/{q['id']}/release", params={"unsure": "true"},
                    json={"demonstrator": "ann"}, headers=h)
     assert r.status_code == 204, r.text
