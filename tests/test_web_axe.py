@@ -6,9 +6,12 @@ test_web.py."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 import test_web as web
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from test_web import ADMIN, PARAMS, PHONE, open_context
 
 from client.oracle import ScriptedOracle
@@ -122,8 +125,15 @@ def test_focus_after_sign_in_touch_targets_and_the_map_in_words(client, browser,
             assert f"{world_map['regions'][k]} ({n} cell{'s' if n > 1 else ''})" in desc, (k, desc)
         assert "map-desc" in page.locator("#map").get_attribute("aria-describedby")
         start = next(cell for cell, k in zip(cells, labels, strict=True) if k is None)
-        x, y, _ = web.cell_centre(page, world, start)
-        page.touchscreen.tap(x, y)
+        # the tap places the agent (the position line changes from the suggested start); the
+        # map may still move while the page settles after sign-in, so a tap that missed is
+        # made again where the cell is now
+        for _ in range(3):
+            x, y, _ = web.cell_centre(page, world, start)
+            page.touchscreen.tap(x, y)
+            with contextlib.suppress(PlaywrightTimeout):
+                page.wait_for_selector("#position:text-matches('^Agent at')", timeout=3000)
+                break
         pos = page.inner_text("#position")
         assert pos.startswith(f"Agent at row {start[0]}, column {start[1]}, on no region; nearest: R"), pos
         watch.check()
