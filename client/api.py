@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import base64
 import functools
+import json
 import ssl
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -165,7 +168,19 @@ class AtigClient:
         return self._json("GET", f"/api/jobs/{job_id}/demonstrations")
 
     def model(self, job_id: str) -> dict[str, Any]:
+        """The job's reward bundle as the server sends it: ``card`` and the weights in base64
+        (docs/bundle.md)."""
         return self._json("GET", f"/api/jobs/{job_id}/model")
+
+    def export(self, job_id: str, directory: str | Path) -> Path:
+        """Write the job's reward bundle (``card.json``, ``reward.safetensors``) into
+        ``directory``; load it with :mod:`client.reward_bundle`."""
+        sent = self.model(job_id)
+        out = Path(directory)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / sent["weights_file"]).write_bytes(base64.b64decode(sent["weights_safetensors_base64"]))
+        (out / "card.json").write_text(json.dumps(sent["card"], indent=2) + "\n")
+        return out
 
     def evaluate(self, job_id: str, wait: float = 20.0, poll: float = 0.5,
                  timeout: float = 3600.0, **body) -> dict[str, Any]:

@@ -143,6 +143,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         worker.join(timeout=10)
         hyps = admin.hypotheses(job["id"])
         wall = time.monotonic() - t0
+        bundle = _export_quietly(admin, job["id"], run_dir / "bundle")
     effort = state["effort"]
     if not hyps:
         console.print(f"[red]job {state['status']}[/]: {state.get('error') or state['phase']}")
@@ -164,7 +165,7 @@ def cmd_run(args: argparse.Namespace) -> int:
               "dfa": dfa.to_json(), "dfa_equivalent_to_task": exact,
               "success_ratio": state["success_ratio"], "iterations": state["iteration"],
               "questions": state["questions_answered"], "history": state["history"],
-              "wall_seconds": round(wall, 2)}
+              "wall_seconds": round(wall, 2), "bundle": str(bundle) if bundle else None}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
     (run_dir / "dfa.svg").write_text(dfa_svg(dfa, list(world.short_names)))
     (run_dir / "dfa.dot").write_text(dfa.to_dot())
@@ -184,8 +185,20 @@ def cmd_run(args: argparse.Namespace) -> int:
                      f"{it['success_ratio'] if it['success_ratio'] is not None else '-'} | "
                      f"{cx if cx else '-'} ({it.get('counterexample_source') or '-'}) |")
     (run_dir / "report.md").write_text("\n".join(lines) + "\n")
-    console.print(f"report: {run_dir / 'report.md'}")
+    console.print(f"report: {run_dir / 'report.md'}"
+                  + (f"; reward bundle: {bundle}" if bundle else ""))
     return 0 if exact and state["status"] == JobStatus.SUCCEEDED else 1
+
+
+def _export_quietly(admin, job_id: str, directory: Path) -> Path | None:
+    """The job's bundle in ``directory``, or None (said) when the job has no model."""
+    from .api import ApiError
+
+    try:
+        return admin.export(job_id, directory)
+    except ApiError as exc:
+        console.print(f"[yellow]no reward bundle: {exc.detail}[/]")
+        return None
 
 
 def _map_request(args: argparse.Namespace):
@@ -333,6 +346,19 @@ def cmd_jobs(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from .api import ApiError
+
+    client = _client(args)
+    try:
+        out = client.export(args.job_id, args.directory)
+    except ApiError as exc:
+        console.print(f"[red]{exc}[/]")
+        return 1
+    console.print(f"bundle of job {args.job_id}: {out / 'card.json'}, {out / 'reward.safetensors'}")
+    return 0
+
+
 # -- reproduce -------------------------------------------------------------------------------------
 def cmd_reproduce(args: argparse.Namespace) -> int:
     try:
@@ -411,6 +437,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--url", default=os.environ.get("ATIG_URL", "http://127.0.0.1:8000"))
     p.add_argument("--token", default=None, help="admin or demonstrator token (or ATIG_TOKEN)")
     p.set_defaults(func=cmd_jobs)
+
+    p = sub.add_parser("export", help="write a job's reward bundle (safetensors + JSON card)")
+    p.add_argument("job_id")
+    p.add_argument("directory")
+    p.add_argument("--url", default=os.environ.get("ATIG_URL", "http://127.0.0.1:8000"))
+    p.add_argument("--token", default=None, help="admin or demonstrator token (or ATIG_TOKEN)")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("reproduce", help="the paper's table: 3 tasks x 3 methods x unseen maps")
     try:  # the options only: the experiment (and torch) is imported when it runs

@@ -7,14 +7,13 @@ a worker computing while the web process only enqueues, is in test_workers.py.)"
 from __future__ import annotations
 
 import base64
-import io
 import secrets
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
-import torch
+from safetensors.torch import load as safetensors_load
 from service_helpers import ServeProcess, run_oracles, start_job, wait_finished
 from sqlalchemy import create_engine, text, update
 
@@ -70,13 +69,14 @@ def expected(t: Trained, worlds: list[GridMap], rollouts: int,
     to: the job's DFA judges, each map's rollouts from ``default_rng(job seed)`` (or
     ``seed``)."""
     export = t.admin.model(t.job["id"])
-    state = torch.load(io.BytesIO(base64.b64decode(export["state_dict_pt_base64"])))
-    dfa = DFA.from_json(export["dfa"])
+    state = safetensors_load(base64.b64decode(export["weights_safetensors_base64"]))
+    card = export["card"]
+    dfa = DFA.from_json(card["dfa"])
     if seed is None:
         seed = AtigParams.from_flat("atig-dirl", t.job["params"]).seed
     out = []
     for world in worlds:
-        mdp, pol = policy_on(world, dfa_memory(dfa), state, export["gamma"])
+        mdp, pol = policy_on(world, dfa_memory(dfa), state, card["gamma"])
         out.append(score(mdp, pol, task_judge(dfa), rollouts, np.random.default_rng(seed))
                    .success_ratio)
     return out

@@ -34,7 +34,7 @@ def test_task1_job_answered_over_http_ends_with_the_right_dfa(live_server, admin
     assert final["success_ratio"] >= 0.9
     assert final["questions_answered"] == oracles[0].answered
     # the model and its svg are served
-    assert admin.model(job["id"])["dfa"] == hyps[-1]["dfa"]
+    assert admin.model(job["id"])["card"]["dfa"] == hyps[-1]["dfa"]
     r = admin.http.get(f"/api/jobs/{job['id']}/hypotheses/{hyps[-1]['iteration']}.svg")
     assert r.status_code == 200 and r.text.count('class="state') == 7
     ev = admin.evaluate(job["id"], generate={"height": 16, "width": 16, "seed": 100}, count=2)

@@ -10,7 +10,6 @@ in ``server.api.jobs`` only parse, call these and shape the answer.
 from __future__ import annotations
 
 import base64
-import io
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -18,7 +17,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 from sqlalchemy import Connection, Row, func, select
 from sqlalchemy.orm import Session
 
@@ -26,8 +24,10 @@ from ..db.models import AnswerRow, DemonstrationRow, HypothesisRow, Job, MapRow,
 from ..db.models import Query as QueryRow
 from ..db.session import Database
 from ..errors import Conflict, Forbidden, Invalid, NotFound
+from ..learning.bundle import WEIGHTS_FILE, Bundle, make_bundle
 from ..learning.dfa import DFA
 from ..learning.effort import Effort
+from ..learning.product import dfa_memory, memoryless, visited_bits
 from ..learning.training import TrainingState
 from ..learning.world import NO_LABEL, GridMap, World
 from ..vocabulary import Doing, JobStatus, Phase, QueryStatus
@@ -286,23 +286,35 @@ def final_model(s: Session, job: Job) -> tuple[ModelRow, DFA | None]:
     return row, dfa
 
 
-def model_export(db: Database, job_id: str) -> dict[str, Any]:
-    """The trained reward network (a base64 ``torch.save`` of its state dict) and its DFA."""
+def model_bundle(db: Database, job_id: str) -> Bundle:
+    """The job's reward bundle (:mod:`server.learning.bundle`): its final network, the memory
+    it was trained with, and where it came from."""
     with db.session() as s:
         job = get_job(s, job_id)
         row, dfa = final_model(s, job)
         state = TrainingState.from_bytes(row.state)
-        world = World.from_json(get_map(s, job.map_id).world)
-        buf = io.BytesIO()
-        torch.save(state.net_state, buf)
-        return {
-            "job_id": job.id, "method": job.method, "iteration": row.iteration,
-            "memory": row.memory_kind, "dfa": dfa.to_json() if dfa is not None else None,
-            "gamma": params_from_job(job).training.gamma, "training_steps": state.step,
+        world = world_of(get_map(s, job.map_id))
+        effort = job_efforts(s, [job.id])[job.id]
+        kind = row.memory_kind
+        if kind == "dfa" and dfa is None:
+            raise Conflict("the job's model has no DFA stored with it")
+        memory = (dfa_memory(dfa) if kind == "dfa" else visited_bits(world.n_symbols)
+                  if kind == "irl-ib" else memoryless(world.n_symbols))
+        provenance = {
+            "job_id": job.id, "method": job.method, "status": job.status, "map_id": job.map_id,
+            "iteration": row.iteration, "training_steps": state.step,
+            "success_ratio_training_map": state.success_ratio,
             "success_curve": [list(p) for p in state.curve],
-            "architecture": f"7x7x{world.n_objects} one-hot -> conv6 2x2 -> conv8 2x2 -> "
-                            f"[200 | memory | action{world.n_actions}] -> 214 -> 50 -> 1 "
-                            "(server.learning.reward_net.RewardNet)",
-            "world": world.to_json(),
-            "state_dict_pt_base64": base64.b64encode(buf.getvalue()).decode(),
+            "answers": effort.answers, "demonstrations": effort.demonstrations,
+            "demonstrated_actions": effort.actions,
         }
+        gamma = params_from_job(job).training.gamma
+    return make_bundle(world, memory, dfa, state.net_state, gamma, provenance)
+
+
+def model_export(db: Database, job_id: str) -> dict[str, Any]:
+    """The bundle as ``GET /api/jobs/{id}/model`` serves it: the card, and the weights file
+    in base64 (docs/bundle.md says why one JSON document and not a zip)."""
+    bundle = model_bundle(db, job_id)
+    return {"card": bundle.card, "weights_file": WEIGHTS_FILE,
+            "weights_safetensors_base64": base64.b64encode(bundle.weights).decode()}
