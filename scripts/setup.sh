@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Create ./.venv with the `atig` command in it. `--dev` adds the test tools and the optional
-# MiniGrid extra (and, through apt-get when they are missing, Chromium for the browser tests
+# MiniGrid and Gymnasium (`gym`: the reward bundle's environment, stable-baselines3) extras (and, through apt-get when they are missing, Chromium for the browser tests
 # and PostgreSQL 15 for the database tests); `--bench` adds the comparators the benchmarks run against (AALpy,
 # imitation). They combine: `--dev --bench`; on an existing .venv, `--bench` alone adds the
 # comparators to what is there.
@@ -11,7 +11,7 @@ extras=()
 dev=0
 for arg in "$@"; do
   case "$arg" in
-    --dev) extras+=(dev minigrid); dev=1 ;;
+    --dev) extras+=(dev minigrid gym); dev=1 ;;
     --bench) extras+=(bench) ;;
     *) echo "usage: bash scripts/setup.sh [--dev] [--bench]" >&2; exit 2 ;;
   esac
