@@ -20,8 +20,9 @@ service's horizon. For reference, the success of the learned reward's own soft-o
 ``--bundle TASK=DIR`` takes a bundle exported already (``atig export``); otherwise each task's
 is learned first with ``atig run`` (its time is reported apart). ``--out FILE`` gets the JSON
 after every run (a partial run leaves what it measured); ``--plot FILE`` draws mean success
-against budget. ``--quick``: one map, 10x10, budgets of 512 and 1024 steps, 10 episodes, and an
-untrained network in place of a learned bundle (it checks the pipeline, not the reward).
+against budget. ``--quick``: one map, 10x10, budgets of 512 and 1024 steps (PPO rollouts of
+256 steps, not 2048, so that they are), 10 episodes, and an untrained network in place of a
+learned bundle (it checks the pipeline, not the reward).
 Steps per second (PPO's learning, env steps over wall time) are printed per run and in total.
 """
 
@@ -42,6 +43,8 @@ TASKS = ("task1", "task3")
 BUDGETS = (50_000, 100_000, 200_000)
 MAP_SEED0, SIZE = 1001, 16
 REWARDS = ("learned", "sparse")
+#: --quick only: rollouts of 256 steps instead of PPO's 2048, so a budget of 512 is 512 steps
+QUICK_PPO = {"n_steps": 256, "batch_size": 64}
 
 
 def learn_bundle(task: str, out: Path) -> tuple[Path, float]:
@@ -129,7 +132,7 @@ def planner_success(bundle, grid, task, episodes: int, seed: int) -> float:
 
 
 def one_run(bundle_dir: Path, task_name: str, map_seed: int, size: int, reward: str,
-            budgets: tuple[int, ...], episodes: int, seed: int) -> dict:
+            budgets: tuple[int, ...], episodes: int, seed: int, ppo: dict | None = None) -> dict:
     import torch
     from stable_baselines3 import PPO
 
@@ -146,7 +149,7 @@ def one_run(bundle_dir: Path, task_name: str, map_seed: int, size: int, reward: 
     def make_env() -> ProductGridEnv:
         return ProductGridEnv(bundle, grid, reward=reward)
 
-    model = PPO("MlpPolicy", make_env(), seed=seed, device="cpu", verbose=0)
+    model = PPO("MlpPolicy", make_env(), seed=seed, device="cpu", verbose=0, **(ppo or {}))
     eval_envs = [make_env() for _ in range(episodes)]
     checkpoints, learn_s, done = [], 0.0, 0
     for b in budgets:
@@ -241,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = [MAP_SEED0 + i for i in range(args.maps)]
     result: dict = {"config": {"tasks": args.tasks, "map_seeds": seeds, "size": args.size,
                                "budgets": args.budgets, "episodes": args.episodes,
-                               "ppo": "stable-baselines3 PPO, MlpPolicy, default hyperparameters",
+                               "ppo": "stable-baselines3 PPO, MlpPolicy, default hyperparameters"
+                                      + (f" but {QUICK_PPO}" if args.quick else ""),
                                "quick": args.quick},
                     "bundles": {t: {"dir": str(d), "provenance": load(d).card.get("provenance")}
                                 for t, d in bundles.items()},
@@ -255,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         for t in args.tasks:
             for kind in REWARDS:
                 r = one_run(bundles[t], t, s, args.size, kind, tuple(args.budgets), args.episodes,
-                            seed=i)
+                            seed=i, ppo=QUICK_PPO if args.quick else None)
                 result["runs"].append(r)
                 total_steps += r["env_steps"]
                 total_learn += r["learn_seconds"]
