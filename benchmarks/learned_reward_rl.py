@@ -2,8 +2,9 @@
 
 For each task, a reward bundle learned by the service (``atig run --task T``: the scripted
 oracle, service defaults, the 16x16 map of seed 0), and each of ``--maps`` unseen 16x16 maps
-(seeds 1001, 1002, ...): PPO (stable-baselines3, default hyperparameters, ``MlpPolicy``, one
-environment, CPU) trained in the Gymnasium environment of that map (``atig/ProductGrid-v0``)
+(seeds 1001, 1002, ...): PPO (stable-baselines3, ``MlpPolicy``, default hyperparameters, CPU; its
+2048 samples per update come from 8 environments stepped side by side, 256 steps each, which
+halves the time of a step) trained in the Gymnasium environment of that map (``atig/ProductGrid-v0``)
 once with the learned reward (``reward="learned"``: R divided by its range in training) and
 once with the sparse task reward (1 on completing the task), with the same seed. At every
 budget of ``--budgets`` the run stops, its policy is evaluated and training goes on (one run
@@ -20,8 +21,8 @@ service's horizon. For reference, the success of the learned reward's own soft-o
 ``--bundle TASK=DIR`` takes a bundle exported already (``atig export``); otherwise each task's
 is learned first with ``atig run`` (its time is reported apart). ``--out FILE`` gets the JSON
 after every run (a partial run leaves what it measured); ``--plot FILE`` draws mean success
-against budget. ``--quick``: one map, 10x10, budgets of 512 and 1024 steps (PPO rollouts of
-256 steps, not 2048, so that they are), 10 episodes, and an untrained network in place of a
+against budget. ``--quick``: one map, 10x10, budgets of 512 and 1024 steps (256 samples per
+PPO update, not 2048, so that they are), 10 episodes, and an untrained network in place of a
 learned bundle (it checks the pipeline, not the reward).
 Steps per second (PPO's learning, env steps over wall time) are printed per run and in total.
 """
@@ -43,8 +44,12 @@ TASKS = ("task1", "task3")
 BUDGETS = (50_000, 100_000, 200_000)
 MAP_SEED0, SIZE = 1001, 16
 REWARDS = ("learned", "sparse")
-#: --quick only: rollouts of 256 steps instead of PPO's 2048, so a budget of 512 is 512 steps
-QUICK_PPO = {"n_steps": 256, "batch_size": 64}
+#: environments stepped side by side: PPO's default 2048 samples per update come as ENVS
+#: rollouts of 2048 / ENVS steps (the policy's forward pass, most of the time of a single
+#: environment's step, then runs once for ENVS of them); every other hyperparameter is SB3's
+ENVS, PPO_SAMPLES = 8, 2048
+#: --quick only: 256 samples per update instead of 2048, so a budget of 512 is 512 steps
+QUICK_PPO = {"n_steps": 32}
 
 
 def learn_bundle(task: str, out: Path) -> tuple[Path, float]:
@@ -132,9 +137,11 @@ def planner_success(bundle, grid, task, episodes: int, seed: int) -> float:
 
 
 def one_run(bundle_dir: Path, task_name: str, map_seed: int, size: int, reward: str,
-            budgets: tuple[int, ...], episodes: int, seed: int, ppo: dict | None = None) -> dict:
+            budgets: tuple[int, ...], episodes: int, seed: int, ppo: dict | None = None,
+            n_envs: int = ENVS) -> dict:
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
 
     from client.gym_env import ProductGridEnv
     from client.reward_bundle import load
@@ -149,7 +156,9 @@ def one_run(bundle_dir: Path, task_name: str, map_seed: int, size: int, reward: 
     def make_env() -> ProductGridEnv:
         return ProductGridEnv(bundle, grid, reward=reward)
 
-    model = PPO("MlpPolicy", make_env(), seed=seed, device="cpu", verbose=0, **(ppo or {}))
+    hyper = {"n_steps": PPO_SAMPLES // n_envs, **(ppo or {})}
+    model = PPO("MlpPolicy", make_vec_env(make_env, n_envs=n_envs, seed=seed), seed=seed,
+                device="cpu", verbose=0, **hyper)
     eval_envs = [make_env() for _ in range(episodes)]
     checkpoints, learn_s, done = [], 0.0, 0
     for b in budgets:
@@ -209,6 +218,27 @@ def plot(result: dict, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def merge(args: argparse.Namespace) -> int:
+    parts = [json.loads(f.read_text()) for f in args.merge]
+    result = {**parts[0], "runs": [r for p in parts for r in p["runs"]],
+              "planner": {k: v for p in parts for k, v in p["planner"].items()},
+              "bundles": {k: v for p in parts for k, v in p["bundles"].items()},
+              "wall_seconds": max(p.get("wall_seconds", 0) for p in parts),
+              "parts": [str(f) for f in args.merge]}
+    tasks = list(result["planner"])
+    result["config"] = {**result["config"], "tasks": tasks}
+    result["summary"] = summarise(result["runs"])
+    result["target_met_at"] = target_met(result["summary"], tasks)
+    steps = sum(r["env_steps"] for r in result["runs"])
+    result["steps_per_second"] = round(steps / max(sum(r["learn_seconds"] for r in result["runs"]), 1e-9), 1)
+    if args.out:
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.plot:
+        plot(result, args.plot)
+    print(json.dumps(result if args.json else result["summary"], indent=2))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(TASKS))
@@ -221,7 +251,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--out", type=Path, default=None, help="write the JSON here after every run")
     p.add_argument("--plot", type=Path, default=None)
+    p.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
+                   help="no runs: merge results written by --out (say, one process per task), "
+                        "print and plot them")
     args = p.parse_args(argv)
+    if args.merge:
+        return merge(args)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if args.quick:
         args.maps, args.size, args.budgets, args.episodes = 1, 10, [512, 1024], 10
@@ -245,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     result: dict = {"config": {"tasks": args.tasks, "map_seeds": seeds, "size": args.size,
                                "budgets": args.budgets, "episodes": args.episodes,
                                "ppo": "stable-baselines3 PPO, MlpPolicy, default hyperparameters"
-                                      + (f" but {QUICK_PPO}" if args.quick else ""),
+                                      f" but {ENVS} environments x n_steps "
+                                      f"{QUICK_PPO['n_steps'] if args.quick else PPO_SAMPLES // ENVS}",
                                "quick": args.quick},
                     "bundles": {t: {"dir": str(d), "provenance": load(d).card.get("provenance")}
                                 for t, d in bundles.items()},
