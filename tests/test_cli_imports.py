@@ -50,7 +50,7 @@ def run_atig(args: list[str], tmp_path: Path) -> tuple[int, list[str]]:
 
 
 @pytest.mark.parametrize("args", [["--help"], ["jobs", "--help"], ["oracle", "--help"],
-                                  ["reproduce", "--help"], ["run", "--help"]])
+                                  ["reproduce", "--help"], ["run", "--help"], ["export", "--help"]])
 def test_help_imports_no_heavy_module(args, tmp_path) -> None:
     rc, mods = run_atig(args, tmp_path)
     assert rc == 0

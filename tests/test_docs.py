@@ -63,6 +63,7 @@ SMOKE = {
     ".venv/bin/python -m benchmarks.task_family": "--tasks 2 --workers 1",
     ".venv/bin/python -m benchmarks.worlds": "--tasks 1 --maps 1 --workers 1 --worlds warehouse "
                                              "minigrid",
+    ".venv/bin/python -m benchmarks.learned_reward_rl": "--quick",
 }
 #: benchmarks that compare with AALpy or imitation (``scripts/setup.sh --bench``)
 NEEDS_COMPARATORS = (".venv/bin/python -m benchmarks.queries",
