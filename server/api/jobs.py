@@ -207,7 +207,11 @@ def hypothesis_svg(job_id: IdPath, iteration: Annotated[int, Path(ge=0, le=MAX_D
     return Response(dfa_svg(dfa, names, direction=direction), media_type="image/svg+xml")
 
 
-@router.get("/{job_id}/model", summary="The trained reward network and its DFA")
+@router.get("/{job_id}/model", summary="The job's reward bundle: the card and the weights",
+            description="`card`: the bundle's JSON card (format version, world, feature layout, "
+                        "DFA, gamma, reward range, provenance; docs/bundle.md); "
+                        "`weights_safetensors_base64`: the network's weights, the file "
+                        "`weights_file` in base64. 409 before a model is trained.")
 def read_model(job_id: IdPath, who: JobCallerDep, db: DbDep) -> dict:
     return service.model_export(db, job_id)
 
