@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from client import reward_bundle
+
 ATIG = str(Path(sys.executable).with_name("atig"))
 WORLD = {"objects": [{"name": "floor"}, {"name": "wall", "blocks": True},
                      {"name": "charger"}, {"name": "shelf"}, {"name": "dock"}],
@@ -64,3 +66,10 @@ def test_a_named_task_on_a_walled_map_of_ones_own(files):
     assert out.returncode == 0, out.stdout + out.stderr
     report = json.loads(next((files / "runs").glob("*/report.json")).read_text())
     assert report["dfa_equivalent_to_task"] and report["status"] == "succeeded"
+    # the run folder holds the job's reward bundle, of this world, usable on another map of it
+    bundle = reward_bundle.load(report["bundle"])
+    assert bundle.card["world"]["moves"] == 8 and bundle.region_names == ("charger", "shelf", "dock")
+    assert bundle.card["provenance"]["job_id"] == report["job_id"]
+    other = [[0] * 12 for _ in range(9)]
+    other[4][3], other[8][11] = 2, 4
+    assert bundle.reward_table(bundle.map(other)).shape == (bundle.n_memory, 9, 12, 8)
