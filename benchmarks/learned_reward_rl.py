@@ -138,7 +138,8 @@ def planner_success(bundle, grid, task, episodes: int, seed: int) -> float:
 
 def one_run(bundle_dir: Path, task_name: str, map_seed: int, size: int, reward: str,
             budgets: tuple[int, ...], episodes: int, seed: int, ppo: dict | None = None,
-            n_envs: int = ENVS) -> dict:
+            n_envs: int = ENVS, on_checkpoint=None) -> dict:
+    """One PPO run, evaluated at every budget; ``on_checkpoint(run)`` sees it grow."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
@@ -160,18 +161,21 @@ def one_run(bundle_dir: Path, task_name: str, map_seed: int, size: int, reward: 
     model = PPO("MlpPolicy", make_vec_env(make_env, n_envs=n_envs, seed=seed), seed=seed,
                 device="cpu", verbose=0, **hyper)
     eval_envs = [make_env() for _ in range(episodes)]
-    checkpoints, learn_s, done = [], 0.0, 0
+    run: dict = {"task": task_name, "map_seed": map_seed, "reward": reward, "seed": seed,
+                 "checkpoints": [], "env_steps": 0, "learn_seconds": 0.0, "steps_per_second": 0.0}
+    learn_s, done = 0.0, 0
     for b in budgets:
         t0 = time.monotonic()
         model.learn(total_timesteps=b - done, reset_num_timesteps=done == 0)
         learn_s += time.monotonic() - t0
         done = b
         ev = evaluate(model, eval_envs, task, seed=10_000 + seed)
-        checkpoints.append({"steps": b, **ev})
-    return {"task": task_name, "map_seed": map_seed, "reward": reward, "seed": seed,
-            "checkpoints": checkpoints, "env_steps": int(model.num_timesteps),
-            "learn_seconds": round(learn_s, 1),
-            "steps_per_second": round(model.num_timesteps / learn_s, 1)}
+        run["checkpoints"].append({"steps": b, **ev})
+        run.update(env_steps=int(model.num_timesteps), learn_seconds=round(learn_s, 1),
+                   steps_per_second=round(model.num_timesteps / learn_s, 1))
+        if on_checkpoint is not None:
+            on_checkpoint(run)
+    return run
 
 
 def summarise(runs: list[dict]) -> dict:
@@ -246,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, default=SIZE)
     p.add_argument("--budgets", type=int, nargs="+", default=list(BUDGETS))
     p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=REWARDS)
     p.add_argument("--bundle", action="append", default=[], metavar="TASK=DIR")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -290,24 +295,28 @@ def main(argv: list[str] | None = None) -> int:
         b, task = load(bundles[t]), load_task(t)
         result["planner"][t] = {str(s): planner_success(b, generate_map(args.size, args.size, s).grid,
                                                         task, args.episodes, seed=s) for s in seeds}
-    total_steps, total_learn = 0, 0.0
+    def record(run: dict) -> None:
+        if not result["runs"] or result["runs"][-1] is not run:
+            result["runs"].append(run)
+        c = run["checkpoints"][-1]
+        print(f"{run['task']} map {run['map_seed']} {run['reward']:7s}: {c['steps']}: "
+              f"{c['success']:.2f} · {run['steps_per_second']:.0f} steps/s", file=sys.stderr)
+        result["summary"] = summarise(result["runs"])
+        result["target_met_at"] = target_met(result["summary"], args.tasks)
+        result["wall_seconds"] = round(time.monotonic() - t_start, 1)
+        steps = sum(r["env_steps"] for r in result["runs"])
+        learn = sum(r["learn_seconds"] for r in result["runs"])
+        result["steps_per_second"] = round(steps / max(learn, 1e-9), 1)
+        if args.out:
+            args.out.write_text(json.dumps(result, indent=2) + "\n")
+
     for i, s in enumerate(seeds):  # map by map, so that a partial run covers both tasks
         for t in args.tasks:
-            for kind in REWARDS:
-                r = one_run(bundles[t], t, s, args.size, kind, tuple(args.budgets), args.episodes,
-                            seed=i, ppo=QUICK_PPO if args.quick else None)
-                result["runs"].append(r)
-                total_steps += r["env_steps"]
-                total_learn += r["learn_seconds"]
-                print(f"{t} map {s} {kind:7s}: "
-                      + " ".join(f"{c['steps']}: {c['success']:.2f}" for c in r["checkpoints"])
-                      + f" · {r['steps_per_second']:.0f} steps/s", file=sys.stderr)
-                result["summary"] = summarise(result["runs"])
-                result["target_met_at"] = target_met(result["summary"], args.tasks)
-                result["wall_seconds"] = round(time.monotonic() - t_start, 1)
-                result["steps_per_second"] = round(total_steps / max(total_learn, 1e-9), 1)
-                if args.out:
-                    args.out.write_text(json.dumps(result, indent=2) + "\n")
+            for kind in args.rewards:
+                one_run(bundles[t], t, s, args.size, kind, tuple(args.budgets), args.episodes,
+                        seed=i, ppo=QUICK_PPO if args.quick else None, on_checkpoint=record)
+    total_steps = sum(r["env_steps"] for r in result["runs"])
+    total_learn = sum(r["learn_seconds"] for r in result["runs"])
     print(f"PPO: {total_steps} env steps in {total_learn:.0f} s of learning, "
           f"{result['steps_per_second']:.0f} steps/s; wall time {result['wall_seconds']:.0f} s",
           file=sys.stderr)
