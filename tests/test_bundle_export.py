@@ -103,3 +103,15 @@ def test_an_exported_bundle_reproduces_the_services_success_ratio_elsewhere(fini
     p = (service + got["success"]) / 2
     noise = 4 * math.sqrt(max(p * (1 - p), 0.01) * 2 / ROLLOUTS)
     assert abs(got["success"] - service) <= noise, (got["success"], service, noise)
+
+
+def test_a_job_without_a_model_has_no_bundle(finished, capsys):
+    srv, admin, _, tmp, token = finished
+    m = admin.generate_map(10, 10, 3)
+    job = admin.create_job(m["id"], "atig-dirl", {})
+    r = admin.http.get(f"/api/jobs/{job['id']}/model")
+    assert r.status_code == 409 and "no trained model" in r.json()["detail"]
+    assert atig(["export", job["id"], str(tmp / "none"), "--url", srv.url, "--token", token]) == 1
+    assert "no trained model" in " ".join(capsys.readouterr().out.split())
+    assert not (tmp / "none").exists()
+    admin.cancel(job["id"])
