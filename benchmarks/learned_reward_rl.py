@@ -5,8 +5,9 @@ oracle, service defaults, the 16x16 map of seed 0), and each of ``--maps`` unsee
 (seeds 1001, 1002, ...): PPO (stable-baselines3, ``MlpPolicy``, default hyperparameters, CPU; its
 2048 samples per update come from 8 environments stepped side by side, 256 steps each, which
 halves the time of a step) trained in the Gymnasium environment of that map (``atig/ProductGrid-v0``)
-once with the learned reward (``reward="learned"``: R divided by its range in training) and
-once with the sparse task reward (1 on completing the task), with the same seed. At every
+with the learned reward (``reward="learned"``: R divided by its range in training), with the
+learned reward shaped by its own soft value on that map as a potential (``"learned-shaped"``)
+and with the sparse task reward (1 on completing the task), the same seed for all three. At every
 budget of ``--budgets`` the run stops, its policy is evaluated and training goes on (one run
 per configuration, evaluated at the checkpoints). Success is judged by the *true* task on the
 episode's event word: ``--episodes`` episodes of the stochastic policy (sampled, as the
@@ -43,7 +44,7 @@ import numpy as np
 TASKS = ("task1", "task3")
 BUDGETS = (50_000, 100_000, 200_000)
 MAP_SEED0, SIZE = 1001, 16
-REWARDS = ("learned", "sparse")
+REWARDS = ("learned", "learned-shaped", "sparse")
 #: environments stepped side by side: PPO's default 2048 samples per update come as ENVS
 #: rollouts of 2048 / ENVS steps (the policy's forward pass, most of the time of a single
 #: environment's step, then runs once for ENVS of them); every other hyperparameter is SB3's
@@ -189,12 +190,15 @@ def summarise(runs: list[dict]) -> dict:
 
 
 def target_met(summary: dict, tasks) -> dict:
-    """Per task: the budgets where the learned reward's mean is >= 0.9 and the sparse's < 0.5."""
+    """Per task and learned reward: the budgets where its mean is >= 0.9 and the sparse
+    reward's < 0.5."""
     met = {}
     for t in tasks:
         s = summary.get(t, {})
-        met[t] = [b for b, v in s.get("learned", {}).items()
-                  if v["mean"] >= 0.9 and s.get("sparse", {}).get(b, {"mean": 1})["mean"] < 0.5]
+        sparse = s.get("sparse", {})
+        met[t] = {k: [b for b, v in s.get(k, {}).items()
+                      if v["mean"] >= 0.9 and b in sparse and sparse[b]["mean"] < 0.5]
+                  for k in REWARDS if k != "sparse"}
     return met
 
 
@@ -207,11 +211,13 @@ def plot(result: dict, path: Path) -> None:
     tasks = list(result["summary"])
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.4), squeeze=False)
     for ax, t in zip(axes[0], tasks, strict=True):
-        for kind, style in (("learned", "o-"), ("sparse", "s--")):
+        for kind, style in (("learned", "o-"), ("learned-shaped", "^-"), ("sparse", "s--")):
             by = result["summary"][t].get(kind, {})
             xs = sorted(by, key=int)
+            if not xs:
+                continue
             ax.plot([int(x) for x in xs], [by[x]["mean"] for x in xs], style,
-                    label=f"{kind} reward ({by[xs[-1]]['maps'] if xs else 0} maps)")
+                    label=f"{kind} reward ({by[xs[0]]['maps']} maps)")
         ax.axhline(0.9, color="grey", lw=0.6, ls=":")
         ax.set_title(f"{t}: PPO on unseen maps")
         ax.set_xlabel("environment steps")

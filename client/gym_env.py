@@ -19,6 +19,14 @@ window can't tell two places with the same surroundings apart.
 Reward (``reward=``): ``"learned"`` (default) is the learned R(s, q, a) of the state the move
 is made from, divided by the width of the reward's range in training (a positive scale, which
 leaves the optimal policy as it is; the values are then of order 1, as PPO's defaults expect);
+``"learned-shaped"`` adds to that the potential-based shaping gamma' Phi(s') - Phi(s) with Phi
+the learned reward's own soft value on this map (soft value iteration at the bundle's gamma,
+scaled alike; 0 once the task is done) and gamma' = ``shaping_gamma``: by default the bundle's
+gamma, which makes the step's reward the soft advantage Q - V of the learned reward on a
+deterministic map (0 for the planner's best move, below 0 for worse ones); set to the RL
+algorithm's own discount, the optimal policy is provably that of ``"learned"`` (Ng, Harada and
+Russell 1999). Either way it puts what planning with the learned reward knows about the way to
+the goal into every step;
 ``"learned-raw"`` is R as the network gives it; ``"sparse"`` is 1 on the move that completes the
 task, else 0. ``terminated`` is True when the task DFA accepts, ``truncated`` when ``horizon``
 moves were made (default 4 (H + W) + 50, the service's rollout horizon). An episode starts on
@@ -40,7 +48,7 @@ from gymnasium import spaces
 from .reward_bundle import NO_LABEL, RewardBundle, load
 
 ENV_ID = "atig/ProductGrid-v0"
-REWARDS = ("learned", "learned-raw", "sparse")
+REWARDS = ("learned", "learned-shaped", "learned-raw", "sparse")
 
 __all__ = ["ENV_ID", "REWARDS", "ProductGridEnv", "TaskDFA"]
 
@@ -76,7 +84,7 @@ class ProductGridEnv(gym.Env):
     def __init__(self, bundle: RewardBundle | str | Path, grid: Any, labels: Any = None,
                  slip: float | None = None, reward: str = "learned", horizon: int | None = None,
                  start: tuple[int, int] | None = None, task: dict[str, Any] | None = None,
-                 render_mode: str | None = None) -> None:
+                 shaping_gamma: float | None = None, render_mode: str | None = None) -> None:
         self.bundle = bundle if isinstance(bundle, RewardBundle) else load(bundle)
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {', '.join(REWARDS)}, not {reward!r}")
@@ -101,8 +109,12 @@ class ProductGridEnv(gym.Env):
         self._starts = free if len(free) else np.flatnonzero(standable)
         table = b.reward_table(m).reshape(b.n_memory, m.n_cells, m.n_moves)
         lo, hi = b.reward_range
-        scale = 1.0 / (hi - lo) if reward == "learned" and hi > lo else 1.0
+        scale = 1.0 / (hi - lo) if reward in ("learned", "learned-shaped") and hi > lo else 1.0
         self._rewards = (table * scale).astype(np.float64)
+        # the potential of learned-shaped: the learned reward's own soft value on this map
+        self._potential = (b.soft_values(m, table=table)[0] * scale if reward == "learned-shaped"
+                           else np.zeros((b.n_memory, m.n_cells)))
+        self.shaping_gamma = b.gamma if shaping_gamma is None else float(shaping_gamma)
         # the observation: per cell [window | row one-hot | column one-hot]; memory in between
         n_win = len(b.object_names) * 49
         windows = b.windows(m).reshape(m.n_cells, n_win).numpy()
@@ -149,7 +161,7 @@ class ProductGridEnv(gym.Env):
 
     def step(self, action):
         a = int(action)
-        learned = self._rewards[self._memory, self._cell, a]
+        learned = self._rewards[self._memory, self._cell, a] - self._potential[self._memory, self._cell]
         d = a if self.map.slip == 0.0 else int((self.np_random.random() > self._cdf[a]).sum())
         e = int(self.map.events[self._cell, d])
         self._cell = int(self.map.next_cell[self._cell, d])
@@ -157,7 +169,11 @@ class ProductGridEnv(gym.Env):
         self._event(e)
         self._t += 1
         done = bool(self.task.accepting[self._q])
-        reward = float(done and not was) if self.reward_kind == "sparse" else float(learned)
+        if self.reward_kind == "sparse":
+            reward = float(done and not was)
+        else:  # the potential is 0 once the task is done: nothing comes after
+            reward = float(learned + (0.0 if done else self.shaping_gamma
+                                      * self._potential[self._memory, self._cell]))
         return self._obs(), reward, done, self._t >= self.horizon and not done, self._info()
 
     def render(self) -> str | None:

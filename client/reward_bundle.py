@@ -10,6 +10,7 @@ file next to your code and it works there too. A bundle is a directory with ``ca
     q = bundle.start_memory(m, (r, c))             # the DFA state after the start cell
     r2c2, e = m.move((r, c), a); q = bundle.step_memory(q, e)  # track q as the agent moves
     policy = bundle.soft_policy(m)                 # soft value iteration with R, gamma
+    V, Q = bundle.soft_values(m)                   # its values
 
 The network is rebuilt exactly as trained (same parameter names as the service's): the 7x7
 window around the agent, one-hot over the world's objects (all zeros off the map) -> conv 6
@@ -278,11 +279,11 @@ class RewardBundle:
             return float(self.net(self.windows(m)[s:s + 1], torch.from_numpy(self.features[q:q + 1]),
                                   torch.eye(len(self.moves))[move:move + 1])[0])
 
-    def soft_policy(self, m: BundleMap, tol: float = 1e-5, max_iter: int = 100_000,
-                    table: np.ndarray | None = None) -> np.ndarray:
-        """The soft-optimal policy of the learned reward on ``m``: (M, H*W, moves) action
-        probabilities, by soft value iteration Q = R + gamma E[V(next)], V = logsumexp Q,
-        V = 0 at terminal memory states (as the service plans)."""
+    def soft_values(self, m: BundleMap, tol: float = 1e-5, max_iter: int = 100_000,
+                    table: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Soft value iteration with the learned reward on ``m``, as the service plans:
+        Q = R + gamma E[V(next)], V = logsumexp Q, V = 0 at terminal memory states. Returns V
+        (M, H*W) and Q (M, H*W, moves)."""
         R = (self.reward_table(m) if table is None else table).reshape(self.n_memory, m.n_cells, -1)
         R = R.astype(np.float64)
         nxt, ev = m.next_cell, m.events
@@ -292,6 +293,7 @@ class RewardBundle:
         P = np.stack([m.move_probabilities(a) for a in range(m.n_moves)])  # (A, D)
         live = ~self.terminal
         V = np.zeros(self.n_memory * m.n_cells)
+        Q = R
         for _ in range(max_iter):
             EV = V[flat_next] @ P.T  # (M, S, A): expected V after each chosen move
             Q = R + self.gamma * EV
@@ -302,6 +304,13 @@ class RewardBundle:
             V = V_new
             if done:
                 break
+        return V.reshape(self.n_memory, m.n_cells), Q
+
+    def soft_policy(self, m: BundleMap, tol: float = 1e-5, max_iter: int = 100_000,
+                    table: np.ndarray | None = None) -> np.ndarray:
+        """The soft-optimal policy of the learned reward on ``m`` (:meth:`soft_values`):
+        (M, H*W, moves) action probabilities, uniform at terminal memory states."""
+        _, Q = self.soft_values(m, tol, max_iter, table)
         pol = np.exp(Q - Q.max(axis=2, keepdims=True))
         pol /= pol.sum(axis=2, keepdims=True)
         pol[self.terminal] = 1.0 / m.n_moves

@@ -126,3 +126,25 @@ def test_a_baselines_bundle_needs_the_task(tmp_path):
     check_env(env, skip_render_check=True)
     env.reset(seed=0)
     assert env.layout["memory"][1] - env.layout["memory"][0] == 4
+
+
+def test_the_shaped_reward_adds_the_learned_rewards_own_soft_value_as_a_potential(tmp_path):
+    train, other = generate_map(12, 12, 1), generate_map(12, 12, 6)
+    path, _, _ = bundle_dir(tmp_path, train, load_task("task1"))
+    raw = gym_env.ProductGridEnv(path, other.grid, reward="learned-raw", start=(0, 0))
+    shaped = gym_env.ProductGridEnv(path, other.grid, reward="learned-shaped", start=(0, 0))
+    b = raw.bundle
+    V, _ = b.soft_values(raw.map)
+    width = b.reward_range[1] - b.reward_range[0]
+    _, info = raw.reset(seed=0)
+    shaped.reset(seed=0)
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        q, cell = raw._memory, other.index(info["cell"])
+        a = int(rng.integers(4))
+        _, r, term, _, info = raw.step(a)
+        _, r_shaped, *_ = shaped.step(a)
+        phi_next = 0.0 if term else V[raw._memory, other.index(info["cell"])]
+        assert r_shaped == pytest.approx((r + b.gamma * phi_next - V[q, cell]) / width, rel=1e-6)
+        if term:
+            break
