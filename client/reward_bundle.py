@@ -8,7 +8,8 @@ file next to your code and it works there too. A bundle is a directory with ``ca
     m = bundle.map(grid)                           # any grid of the bundle's world
     R = bundle.reward_table(m)                     # (memory states, H, W, moves)
     q = bundle.start_memory(m, (r, c))             # the DFA state after the start cell
-    r2c2, e = m.move((r, c), a); q = bundle.step_memory(q, e)  # track q as the agent moves
+    (r, c), e = m.move((r, c), a)                  # a move: where it leads, what it emits
+    q = bundle.step_memory(q, e)                   # track q as the agent moves
     policy = bundle.soft_policy(m)                 # soft value iteration with R, gamma
     V, Q = bundle.soft_values(m)                   # its values
 
