@@ -217,13 +217,19 @@ def plot(result: dict, path: Path) -> None:
             if not xs:
                 continue
             ax.plot([int(x) for x in xs], [by[x]["mean"] for x in xs], style,
-                    label=f"{kind} reward ({by[xs[0]]['maps']} maps)")
+                    label=f"{kind} reward ({'/'.join(str(by[x]['maps']) for x in xs)} maps)")
+        planner = list(result["planner"].get(t, {}).values())
+        if planner:
+            ax.axhline(float(np.mean(planner)), color="black", lw=0.8, ls="-.",
+                       label="planning with the learned reward (no RL)")
         ax.axhline(0.9, color="grey", lw=0.6, ls=":")
+        budgets = sorted({int(b) for by in result["summary"][t].values() for b in by})
+        ax.set_xticks(budgets, [f"{b:.0e}".replace("e+0", "e") for b in budgets])
         ax.set_title(f"{t}: PPO on unseen maps")
         ax.set_xlabel("environment steps")
         ax.set_ylabel("success (true task)")
         ax.set_ylim(-0.03, 1.03)
-        ax.legend(loc="lower right", fontsize=8)
+        ax.legend(loc="upper left", bbox_to_anchor=(0.0, 0.88), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
