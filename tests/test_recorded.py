@@ -74,6 +74,10 @@ def irl_job_asks_nothing(url: str, admin_token: str) -> None:
     assert [h["dfa"] for h in hyps] == [task3().to_json()]
     sources = {d["source"] for d in admin._json("GET", f"/api/jobs/{job['id']}/demonstrations")}
     assert sources == {"upload"}
+    # its bundle carries the task it was trained for
+    card = admin.model(job["id"])["card"]
+    assert card["dfa"] == task3().to_json() and card["provenance"]["method"] == "irl"
+    assert card["provenance"]["answers"] == 0
 
 
 def test_an_irl_job_without_demonstrations_asks_for_them_and_checks_them_by_its_task(
