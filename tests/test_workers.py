@@ -278,7 +278,9 @@ def test_evaluations_run_on_a_worker_and_the_web_process_only_enqueues(
     assert f"evaluate[{task}]" in log  # the worker ran the task the web process queued
     assert f"evaluation {lost} is pending and not queued" in log
     assert after["status"] == "done" and took < 6.0, (after, took)
-    assert f"evaluation {long['id']} was cancelled: stopping it" in log
+    # the run stopped, writing nothing: whichever saw the cancel first, the worker's sweep
+    # ("stopping it") or the run's own look between two maps
+    assert f"evaluation {long['id']} interrupted; it stays cancelled" in log
     assert _scalar(postgres_url, "SELECT status FROM evaluations WHERE id = :id",
                    id=long["id"]) == "cancelled"
     assert trained["success_ratio"] is not None, trained  # it trained, within a minute
