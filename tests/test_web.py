@@ -381,9 +381,12 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
     assert chart.get_attribute("data-hypotheses") == str(len(hyps))
     assert page.inner_text("#qs-answered") == str(final["questions_answered"])
     put, done = int(chart.get_attribute("data-asked")), final["questions_answered"]
-    assert page.inner_text("#qs-note") == f"{put} put, {done} answered" + (
+    note = f"{put} put, {done} answered" + (
         f", {put - done} withdrawn unanswered (no longer needed)" if put > done else ""
     )
+    # the note learns that the job has ended from the job's refresh after its last events
+    page.wait_for_selector(f"#qs-note:text-is('{note}')")
+    assert page.inner_text("#qs-note") == note
     assert put - done == len([q for q in queries if q["status"] != "answered"])
     e = final["effort"]
     assert page.inner_text("#st-effort").startswith(

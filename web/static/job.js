@@ -198,6 +198,7 @@ async function refreshJob() {
     absorbHistory(job.history);
     renderJob();
     drawCurve();
+    drawQuestions(); // once the job has ended, what was never answered reads as withdrawn
   } catch { /* the next event retries */ }
 }
 
