@@ -11,6 +11,7 @@ import torch
 
 gym = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
+from test_bundle import WAREHOUSE  # noqa: E402
 
 from client import gym_env  # noqa: E402
 from client.reward_bundle import load  # noqa: E402
@@ -19,14 +20,7 @@ from server.learning.dfa import DFA, load_task  # noqa: E402
 from server.learning.mapgen import generate_map  # noqa: E402
 from server.learning.product import ProductMDP, dfa_memory, visited_bits  # noqa: E402
 from server.learning.reward_net import RewardNet, neighbourhoods  # noqa: E402
-from server.learning.worlds import World  # noqa: E402
 
-WAREHOUSE = World.from_json({
-    "objects": [{"name": "floor"}, {"name": "wall", "blocks": True}, {"name": "charger"},
-                {"name": "shelf"}, {"name": "dock"}],
-    "regions": [{"name": "charger", "object": "charger"}, {"name": "shelf", "object": "shelf"},
-                {"name": "dock", "object": "dock"}],
-    "labelling": "cell", "moves": 8})
 #: charger, then dock (a shelf in between changes nothing)
 CHARGER_THEN_DOCK = {"states": ["a", "b", "c"], "initial": "a", "accepting": ["c"],
                      "transitions": {"a": {"charger": "b", "shelf": "a", "dock": "a"},
