@@ -9,10 +9,11 @@ import pytest
 from server.learning.atig import AtigSession, run_atig
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import task1, task3
+from server.learning.knowledge import Answer
 from server.learning.library import Demonstrator, learn, learn_reward, require_demonstrator
 from server.learning.mapgen import generate_map
 from server.learning.params import AtigParams
-from server.learning.protocol import AskDemonstration, AskMembership, Recorded
+from server.learning.protocol import AskAgain, AskDemonstration, AskMembership, Recorded
 
 
 @pytest.fixture(scope="module")
@@ -81,5 +82,11 @@ def test_recorded_demonstrations_stand_for_the_first_request(world):
     assert isinstance(asked, AskDemonstration)
     session = AtigSession(world, AtigParams())
     session.receive(Recorded(tuple(demos)))
+    # evidence, not truth: each demonstrated word is confirmed before anything rests on it
+    confirm = session.next()
+    assert isinstance(confirm, AskAgain) and set(confirm.words) == set(session.beliefs.free_words)
+    assert "demonstration" in confirm.reasons[0]
+    for w in confirm.words:
+        session.receive_answer(Answer(w, True))
     assert isinstance(session.next(), AskMembership)
     assert session.free_requested == 0 and len(session.beliefs.free_words) >= 1

@@ -63,6 +63,7 @@ def test_before_a_first_slip_the_audit_is_a_spot_check_when_another_way_is_asked
     for query in (True, False):
         s = AtigSession(world, AtigParams(alternative_query=query))
         s.receive_free_demonstrations(ScriptedDemonstrator(world, task, seed=1).demonstrate(1))
+        s.receive_answer(Answer(s.beliefs.free_words[0], True))  # the demonstration confirmed
         for w in nos:
             s.receive_answer(Answer(w, False))
         s.final.audit(task)

@@ -105,10 +105,11 @@ def waiting_job(live_server, admin_token):
     truth = ScriptedDemonstrator(world, load_task("task1"), demonstrations_per_word=5)
     for _ in range(30):
         lease = demo.lease(job["id"], wait=30)
-        assert lease is not None and lease.kind == "membership"
-        if lease.word:
+        assert lease is not None and lease.kind in ("membership", "confirm")
+        if lease.kind == "membership" and lease.word:
             return admin, job, demo, lease, world
-        ans, demos = truth.answer(lease.word)  # the empty word: answer it and go on
+        # the demonstration's confirmation, or the empty word: answer it and go on
+        ans, demos = truth.answer(lease.word, lease.demonstrations_wanted)
         demo.answer(lease.id, ans.accepted, ans.completed_at, [demo_json(d) for d in demos])
     raise AssertionError("no non-empty membership query came")
 

@@ -44,6 +44,12 @@ def gated_lease(db: Database, job_id: str) -> queries.LeasedQuery | None:
     return queries.lease_once(db, job_id, "job/tab", 60.0, gated=True).query
 
 
+def shown_word(db: Database, job_id: str) -> list[int]:
+    """The word of the job's one demonstration."""
+    [demo] = service.demonstrations_of(db, job_id)
+    return list(demo.word)
+
+
 def demonstrate(db: Database, job_id: str, world: GridMap) -> queries.AnswerTaken:
     """Answer the job's free demonstration query with a demonstration of task1."""
     q = gated_lease(db, job_id)
@@ -68,14 +74,16 @@ def test_a_step_after_an_answer_takes_it_and_asks_the_next_question(db, steps):
     assert runner.advance(job_id) is Outcome.WAITING
     view = service.read_job(db, job_id)
     assert (view.job.status, view.job.answers_seen) == ("waiting", taken.answer_id)
-    assert open_queries(db, job_id) == [("membership", [])]  # L*'s first question
+    # the demonstration is evidence, not truth: its word is confirmed first
+    confirming = [("confirm", shown_word(db, job_id))]
+    assert open_queries(db, job_id) == confirming
     assert (view.questions_asked, view.questions_answered) == (2, 1)
     assert len(service.demonstrations_of(db, job_id)) == 1
     leased = gated_lease(db, job_id)
-    assert leased is not None and (leased.kind, leased.word) == ("membership", [])
+    assert leased is not None and [(leased.kind, leased.word)] == confirming
 
     assert runner.advance(job_id) is Outcome.WAITING  # nothing new: nothing changes
-    assert open_queries(db, job_id) == [("membership", [])]
+    assert open_queries(db, job_id) == confirming
     assert service.read_job(db, job_id).questions_asked == 2
 
 
@@ -86,7 +94,7 @@ def test_a_process_that_never_saw_the_job_takes_the_same_step(db, steps):
     taken = demonstrate(db, job_id, world)
     assert steps().advance(job_id) is Outcome.WAITING  # restored from the database
     assert service.read_job(db, job_id).job.answers_seen == taken.answer_id
-    assert open_queries(db, job_id) == [("membership", [])]
+    assert open_queries(db, job_id) == [("confirm", shown_word(db, job_id))]
 
 
 def recorded(world: GridMap, n: int, key: int) -> list[queries.GivenDemonstration]:
@@ -110,8 +118,11 @@ def test_recorded_demonstrations_stand_for_the_first_request_and_survive_a_resto
     assert view.effort.demonstrations == 2
     runner = steps()
     assert runner.advance(job_id) is Outcome.WAITING
-    # task inference starts from them: L*'s first question, no free demonstration asked for
-    assert open_queries(db, job_id) == [("membership", [])]
+    # task inference starts from them: no free demonstration asked for, their words
+    # confirmed first
+    shown = {tuple(d.word) for d in service.demonstrations_of(db, job_id)}
+    asked = open_queries(db, job_id)
+    assert {k for k, _ in asked} == {"confirm"} and {tuple(w) for _, w in asked} == shown
     before = ledger()
     # more come later, by the job's token, while it waits; its next step takes them
     upload_id = service.upload(db, job_id, recorded(world, 1, 2),

@@ -220,6 +220,9 @@ class JobParams(StrictModel):
     explore_temperature: float = Field(_S.explore_temperature, gt=0.0, le=100.0)
     max_check_questions: int = Field(_S.max_check_questions, ge=0, le=1000)
     search_questions: int = Field(_S.search_questions, ge=0, le=1000)
+    min_demonstrators: int = Field(_S.min_demonstrators, ge=1, le=20, description=(
+        "a word's belief rests on votes from at least this many demonstrator tokens (words "
+        "decided without asking are exempt); with fewer people answering, the job waits"))
     gamma: float = Field(_T.gamma, gt=0.0, lt=1.0)
     learning_rate: float = Field(_T.learning_rate, gt=0.0, le=1.0)
     max_steps: int = Field(_T.max_steps, ge=1, le=5000)

@@ -25,11 +25,12 @@ from typing import Any
 from .beliefs import Beliefs
 from .conjecture import ConjectureCheck, TrainedPolicies
 from .dfa import DFA
-from .effort import Effort
+from .effort import Contributions, Effort
 from .final_checks import FinalChecks
 from .knowledge import Answer, Conflict, Knowledge
-from .ledger import Counterexample, Iteration, Ledger, from_json, to_json
+from .ledger import Counterexample, Iteration, Ledger, VoterStats, from_json, to_json
 from .lstar import Conjecture, LStar, Questions
+from .panel import Panel
 from .params import METHODS, AtigParams
 from .planner import executable
 from .product import Memory, dfa_memory, memoryless, visited_bits
@@ -46,7 +47,6 @@ from .protocol import (
     Step,
     Train,
     Vote,
-    require_demonstrator,
 )
 from .training import Demonstration, Trainer, TrainingState
 from .votes import MAX_VOTES
@@ -78,11 +78,15 @@ class AtigSession:
         self.task = task  # given outright (method "irl": no task inference, no questions)
         self.knowledge = Knowledge(task_like=True, executable=lambda w: executable(world, w))
         self.learner = LStar(world.n_symbols, self.knowledge)
-        self.beliefs = Beliefs(self.knowledge, lambda: self.learner.rebuild())
+        # with no task inference there is nothing to confirm a demonstration against
+        self.beliefs = Beliefs(self.knowledge, lambda: self.learner.rebuild(),
+                               trust_shown=self.params.method != "atig-dirl",
+                               min_voters=self.params.min_demonstrators)
         self.policies = TrainedPolicies(world, self.params)
         self.conjecture = ConjectureCheck(self)
         self.final = FinalChecks(self)
         self.demonstrations: list[tuple[Demonstration, Word]] = []
+        self.contributions = Contributions()
         #: another job's demonstrations, for a baseline trained on them
         self.borrowed: list[Demonstration] = []
         self.free_requested = 0
@@ -103,57 +107,63 @@ class AtigSession:
     def receive(self, given: SessionInput) -> list[Conflict]:
         """Take one input; returns the contradictions a vote revealed (asked again first)."""
         if isinstance(given, Vote):
-            return self.receive_answer(given.answer, given.demonstrations)
+            return self.receive_answer(given.answer, given.demonstrations, given.voter)
         if isinstance(given, FreeDemonstrations):
-            self.receive_free_demonstrations(given.demonstrations)
-        elif isinstance(given, Recorded):  # not asked for: evidence, answering no request
+            return self.receive_free_demonstrations(given.demonstrations, given.voter)
+        if isinstance(given, Recorded):  # not asked for: evidence, answering no request
             self.inputs += 1
-            self._take_positives(given.demonstrations)
-        else:
-            self.receive_alternative(given.index, given.demonstrations)
-        return []
+            return self._take_positives(given.demonstrations, given.voter, answered=False)[1]
+        return self.receive_alternative(given.index, given.demonstrations, given.voter)
 
-    def receive_answer(self, answer: Answer,
-                       demos: Sequence[Demonstration] = ()) -> list[Conflict]:
+    def receive_answer(self, answer: Answer, demos: Sequence[Demonstration] = (),
+                       voter: str = "") -> list[Conflict]:
         """One vote on a word (a membership answer, or the answer to asking it again) and its
         demonstrations when it is positive. Returns the contradictions it revealed; their
         words are asked again before anything else."""
         self.questions += 1
         self.inputs += 1
-        self.beliefs.ballot.add(answer)
+        self.beliefs.ballot.add(answer, voter)
+        self.contributions.count(voter, True, len(demos) if answer.accepted else 0)
         if answer.accepted:
             for d in demos:
                 self.demonstrations.append((d, answer.word))
         return self.beliefs.settle()
 
-    def receive_free_demonstrations(self, demos: Sequence[Demonstration]) -> None:
-        """Free demonstrations: each one's event word completes the task."""
+    def receive_free_demonstrations(self, demos: Sequence[Demonstration],
+                                    voter: str = "") -> list[Conflict]:
+        """Free demonstrations: each one's event word is shown to complete the task (a vote,
+        confirmed before anything rests on it)."""
         self.free_requested += 1
         self.inputs += 1
         last = self.iterations[-1] if self.iterations else None
         if self.free_requested > 1 and last is not None and last.hypothesis is not None \
                 and last.training is not None and last.training.done and demos:
             self.policies.agreements.append(self.policies.agreement(last, demos))
-        self._take_positives(demos)
+        return self._take_positives(demos, voter)[1]
 
-    def receive_alternative(self, index: int, demos: Sequence[Demonstration]) -> None:
+    def receive_alternative(self, index: int, demos: Sequence[Demonstration],
+                            voter: str = "") -> list[Conflict]:
         """The answer to alternative question ``index``: demonstrations of ways the named
-        hypothesis misses (each a positive and a counterexample), or none ("no other way")."""
+        hypothesis misses (each shown to complete the task, a counterexample once
+        confirmed), or none ("no other way")."""
         self.inputs += 1
-        self.final.answered(index, self._take_positives(demos))
+        words, conflicts = self._take_positives(demos, voter)
+        self.final.answered(index, words)
+        return conflicts
 
-    def _take_positives(self, demos: Sequence[Demonstration]) -> list[Word]:
-        """Demonstrations the demonstrator chose the way of (free, or another way): each one's
-        event word is a positive; returns them."""
+    def _take_positives(self, demos: Sequence[Demonstration], voter: str,
+                        answered: bool = True) -> tuple[list[Word], list[Conflict]]:
+        """Demonstrations the demonstrator chose the way of (free, another way, recorded):
+        each one's event word is shown to complete the task. Returns the words, and the
+        contradictions their votes revealed."""
         words = []
         for d in demos:
             word = replay(self.world, d.start, list(d.actions)).word
             self.demonstrations.append((d, word))
-            if word not in self.beliefs.free_words:
-                self.beliefs.free_words.append(word)
             words.append(word)
-        self.beliefs.settle(rebuild=True)
-        return words
+        self.contributions.count(voter, answered, len(demos))
+        self.beliefs.show(words, voter)
+        return words, self.beliefs.settle(rebuild=self.beliefs.trust_shown)
 
     def receive_training(self, iteration: int, state: TrainingState) -> None:
         self.iterations[iteration].training = state
@@ -174,6 +184,9 @@ class AtigSession:
             return train_once(self)
         if self.free_requested == 0 and not self.beliefs.free_words:  # (none recorded either)
             return AskDemonstration(0, p.demonstrations_per_request)
+        if not self.beliefs.has_positive() and self.free_requested < p.max_free_demonstrations:
+            # every demonstrated word so far was voted out: the task is still a needle
+            return AskDemonstration(self.free_requested, p.demonstrations_per_request)
         while True:
             st = self.learner.status()
             if isinstance(st, Questions):
@@ -233,6 +246,11 @@ class AtigSession:
         ok = success > kappa and (dfa is not None or self.params.method != "atig-dirl")
         if not ok and success <= kappa:
             reason = f"success ratio {success:.3f} is not above kappa {kappa:g} ({reason})"
+        pending = self.beliefs.unconfirmed()
+        if ok and pending:  # the outcome rule: nothing may rest on an unconfirmed demonstration
+            ok = False
+            reason = (f"{len(pending)} demonstrated words were never confirmed "
+                      f"({', '.join(str(list(w)) for w in pending[:3])}) ({reason})")
         self._finished = Finished(dfa, success, reason, succeeded=ok, confirmed_by=confirmed_by)
         return self._finished
 
@@ -295,7 +313,7 @@ class AtigSession:
             search_asked=self.conjecture.search_asked,
             questions=self.questions, counterexamples=self.counterexamples,
             iterations=self.iterations, asked_for=list(self.asked_for.items()),
-            finished=self._finished, **self.beliefs.stored()))
+            finished=self._finished, voters=self.voters(), **self.beliefs.stored()))
 
     @classmethod
     def restore(cls, world: GridMap, params: AtigParams, ledger: dict[str, Any] | None,
@@ -303,43 +321,7 @@ class AtigSession:
                 training: dict[int, TrainingState], task: DFA | None = None) -> AtigSession:
         """Rebuild a session from its ledger and the inputs it was given, in their order;
         ``training`` maps iteration -> state; ``task``: the one given outright ("irl")."""
-        s = cls(world, params, task)
-        stored = from_json(Ledger, ledger) if ledger else None
-        # The inputs the ledger reflects are replayed, then settled once from the ledger
-        # (settling after each, as the live session did, would only be undone, at a cost
-        # growing with the square of the answers); later inputs are taken as the live
-        # session took them. A ledger from before it said how many inputs it reflects:
-        # every input replayed, each settled.
-        reflected = len(given) if stored is None else stored.inputs
-        s.beliefs.replaying = reflected is not None
-        reflected = len(given) if reflected is None else min(reflected, len(given))
-        for g in given[:reflected]:
-            s.receive(g)
-        s.beliefs.replaying = False
-        if stored is None:
-            s.beliefs.settle(rebuild=True)
-            return s
-        s.free_requested = max(s.free_requested, stored.free_requested)
-        s.conjecture.searched = stored.searched
-        s.beliefs.restore(stored)
-        s.policies.agreements = stored.agreements
-        for a in stored.alternatives:
-            slot = s.final.slot(a.index)
-            slot.iteration, slot.hypothesis = a.iteration, a.hypothesis
-        s.beliefs.settle(rebuild=True)
-        s.conjecture.search_asked = stored.search_asked
-        s.questions = s.questions if stored.questions is None else stored.questions
-        s.counterexamples = stored.counterexamples
-        s.learner = LStar(world.n_symbols, s.knowledge,
-                          counterexamples=[c.word for c in s.counterexamples])
-        s.asked_for = dict(stored.asked_for)
-        for it in stored.iterations:
-            it.training = training.get(it.index)
-        s.iterations.extend(stored.iterations)
-        s._finished = stored.finished
-        for g in given[reflected:]:
-            s.receive(g)
-        return s
+        return _restored(cls(world, params, task), ledger, given, training)
 
     def effort(self) -> Effort:
         """What the demonstrator gave this session (every answer, free requests included)."""
@@ -349,12 +331,64 @@ class AtigSession:
                       actions=sum(len(d.actions) for d, _ in self.demonstrations))
 
     def training_demonstrations(self) -> list[Demonstration]:
-        """Free demonstrations, and those of words still believed to complete the task."""
+        """The demonstrations of words believed to complete the task (a demonstrated word
+        voted out takes its demonstrations out of training)."""
         return self.borrowed + [d for d, w in self.demonstrations
-                                if w in self.beliefs.free_words or self.knowledge.lookup(w) is True]
+                                if self.beliefs.trusted(w) or self.knowledge.lookup(w) is True]
+
+    def voters(self) -> list[VoterStats]:
+        """Per demonstrator: what they gave, their estimated error rate, and their votes
+        against what is believed now."""
+        ballot = self.beliefs.ballot
+        rates = ballot.error_rates() if ballot.votes else {}
+        against = ballot.against()
+        return [VoterStats(v, given[0], given[1], round(rates.get(v, ballot.error_rate), 4),
+                           against.get(v, 0)) for v, given in self.contributions.by.items()]
 
     def history(self) -> list[dict[str, Any]]:
         return [it.summary() for it in self.iterations]
+
+
+def _restored(s: AtigSession, ledger: dict[str, Any] | None, given: Sequence[SessionInput],
+              training: dict[int, TrainingState]) -> AtigSession:
+    """:meth:`AtigSession.restore`'s work, on a new session ``s``."""
+    world = s.world
+    stored = from_json(Ledger, ledger) if ledger else None
+    # The inputs the ledger reflects are replayed, then settled once from the ledger
+    # (settling after each, as the live session did, would only be undone, at a cost
+    # growing with the square of the answers); later inputs are taken as the live
+    # session took them. A ledger from before it said how many inputs it reflects:
+    # every input replayed, each settled.
+    reflected = len(given) if stored is None else stored.inputs
+    s.beliefs.replaying = reflected is not None
+    reflected = len(given) if reflected is None else min(reflected, len(given))
+    for g in given[:reflected]:
+        s.receive(g)
+    s.beliefs.replaying = False
+    if stored is None:
+        s.beliefs.settle(rebuild=True)
+        return s
+    s.free_requested = max(s.free_requested, stored.free_requested)
+    s.conjecture.searched = stored.searched
+    s.beliefs.restore(stored)
+    s.policies.agreements = stored.agreements
+    for a in stored.alternatives:
+        slot = s.final.slot(a.index)
+        slot.iteration, slot.hypothesis = a.iteration, a.hypothesis
+    s.beliefs.settle(rebuild=True)
+    s.conjecture.search_asked = stored.search_asked
+    s.questions = s.questions if stored.questions is None else stored.questions
+    s.counterexamples = stored.counterexamples
+    s.learner = LStar(world.n_symbols, s.knowledge,
+                      counterexamples=[c.word for c in s.counterexamples])
+    s.asked_for = dict(stored.asked_for)
+    for it in stored.iterations:
+        it.training = training.get(it.index)
+    s.iterations.extend(stored.iterations)
+    s._finished = stored.finished
+    for g in given[reflected:]:
+        s.receive(g)
+    return s
 
 
 def train_once(session: AtigSession) -> Step:
@@ -394,34 +428,43 @@ class AtigResult:
     confirmed_by: str = ""
 
 
-def run_atig(world: GridMap, demonstrator: Demonstrator, params: AtigParams | None = None,
+def run_atig(world: GridMap, demonstrator: Demonstrator | Panel,
+             params: AtigParams | None = None,
              on_progress: Callable[[str, dict[str, Any]], None] | None = None,
              session: AtigSession | None = None, train_judge: Callable | None = None) -> AtigResult:
     """Drive a session to the end with an in-process demonstrator (a
-    :class:`~.protocol.Demonstrator`: TypeError for one without all its methods). The public
-    entry points are :mod:`.library`'s."""
-    demonstrator = require_demonstrator(demonstrator)
+    :class:`~.protocol.Demonstrator`: TypeError for one without all its methods), or a
+    :class:`~.panel.Panel` of them, each a voter of their own. The public entry points are
+    :mod:`.library`'s."""
+    panel = demonstrator if isinstance(demonstrator, Panel) else Panel({"": demonstrator})
     session = session or AtigSession(world, params)
     p = session.params
+    if len(panel) < p.min_demonstrators:
+        raise ValueError(f"min_demonstrators is {p.min_demonstrators}, and the panel has "
+                         f"{len(panel)} demonstrator(s)")
     notify = on_progress or (lambda *_: None)
     while True:
         step = session.next()
         if isinstance(step, AskDemonstration):
             notify("demonstrate", {"index": step.index})
+            voter, d = panel.pick()
             session.receive_free_demonstrations(
-                demonstrator.demonstrate(step.demonstrations_wanted, start=step.start))
+                d.demonstrate(step.demonstrations_wanted, start=step.start), voter)
         elif isinstance(step, AskMembership):
             notify("questions", {"n": len(step.words), "purpose": step.purpose})
             for w in step.words:
                 if session.knowledge.lookup(w) is None:
-                    ans, demos = demonstrator.answer(w, step.demonstrations_wanted)
-                    session.receive_answer(ans, demos)
+                    voter, d = panel.pick()
+                    ans, demos = d.answer(w, step.demonstrations_wanted)
+                    session.receive_answer(ans, demos, voter)
         elif isinstance(step, AskAgain):
-            for w in step.words:
-                session.receive_answer(demonstrator.answer(w, 0)[0])
+            for i, w in enumerate(step.words):
+                voter, d = panel.pick(step.not_for[i] if step.not_for else ())
+                session.receive_answer(d.answer(w, 0)[0], (), voter)
         elif isinstance(step, AskAlternative):
             notify("alternative", {"index": step.index})
-            session.receive_alternative(step.index, demonstrator.alternative(step.hypothesis))
+            voter, d = panel.pick()
+            session.receive_alternative(step.index, d.alternative(step.hypothesis), voter)
         elif isinstance(step, Train):
             notify("train", {"iteration": step.iteration})
             judge = train_judge or session.judge(step.hypothesis)

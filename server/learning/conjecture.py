@@ -161,7 +161,7 @@ class ConjectureCheck:
             s.refuted(hyp, sorted(self.search_asked, key=shortlex), source)
             return None
         cands: dict[Word, None] = {}
-        for w in s.beliefs.free_words + [a.word for a in s.knowledge.answers.values() if a.accepted]:
+        for w in s.beliefs.believed_shown() + [a.word for a in s.knowledge.answers.values() if a.accepted]:
             for i in range(len(w) + 1):
                 for a in range(s.world.n_symbols):
                     cands.setdefault((*w[:i], a, *w[i:]), None)

@@ -12,12 +12,12 @@ import numpy as np
 from .dfa import DFA
 from .knowledge import Answer
 from .planner import plan, planner_for
-from .world import Demonstration, GridMap, Word, emits
+from .world import Demonstration, GridMap, Word, emits, replay
 
 
 class ScriptedDemonstrator:
     def __init__(self, world: GridMap, task: DFA, demonstrations_per_word: int = 10,
-                 seed: int = 0, noise: float = 0.0) -> None:
+                 seed: int = 0, noise: float = 0.0, slipped_requests: int = 0) -> None:
         if not 0.0 <= noise < 0.5:
             raise ValueError(f"noise is a chance of a wrong answer below one half, not {noise}")
         self.world = world
@@ -27,6 +27,9 @@ class ScriptedDemonstrator:
         #: the chance that an answer is flipped (independently each time, so a word asked
         #: again is answered afresh); demonstrations are never wrong — the map checks them
         self.noise = noise
+        #: the first this many free-demonstration requests are answered with a slip: each
+        #: route stops before the move that would complete the task (a word it rejects)
+        self.slipped_requests = slipped_requests
         self._slips = np.random.default_rng([seed, 3])
         self.questions = 0
         self.slips = 0
@@ -95,9 +98,23 @@ class ScriptedDemonstrator:
             if len(out) >= n:
                 break
             path = shortest_completion(self.world, self.task, self.world.cell(int(c)), rng)
+            if path is not None and self.free_demonstrations <= self.slipped_requests:
+                path = stopped_short(self.world, self.world.cell(int(c)), path)
             if path is not None:
                 out.append(Demonstration.of(self.world.cell(int(c)), path, self.world.world))
         return out
+
+
+def stopped_short(world: GridMap, start: tuple[int, int], path: list[str]) -> list[str] | None:
+    """``path`` cut before the move that adds its word's last event: the route of a person
+    who stopped one subgoal early (None when the word has no event to drop)."""
+    full = replay(world, start, path).word
+    if not full:
+        return None
+    k = len(path)
+    while k > 0 and len(replay(world, start, path[:k]).word) == len(full):
+        k -= 1
+    return path[:k]
 
 
 def shortest_missed_way(world: GridMap, task: DFA, hypothesis: DFA,

@@ -10,7 +10,7 @@ says what the same job would cost a person.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 SECONDS_PER_ANSWER = 3.0
 SECONDS_PER_DEMONSTRATION = 10.0
@@ -32,3 +32,16 @@ class Effort:
 
     def to_dict(self) -> dict[str, float | int]:
         return {**asdict(self), "minutes_estimate": self.minutes_estimate}
+
+
+@dataclass
+class Contributions:
+    """What each demonstrator (voter) gave a session: answers (membership answers, free
+    demonstrations, "another way?" answers) and demonstrations."""
+
+    by: dict[str, list[int]] = field(default_factory=dict)
+
+    def count(self, voter: str, answered: bool, demonstrations: int) -> None:
+        tally = self.by.setdefault(voter, [0, 0])
+        tally[0] += answered
+        tally[1] += demonstrations

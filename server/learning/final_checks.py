@@ -61,7 +61,7 @@ class FinalChecks:
         :data:`SPOT_CHECKS` are audited: a spot check of the demonstrator's care, not a
         second vote on every answer. True if it asked for anything."""
         beliefs, answers = self.s.beliefs, self.s.knowledge.answers
-        known = [*beliefs.free_words, *(w for w, a in answers.items() if a.accepted)]
+        known = [*beliefs.believed_shown(), *(w for w, a in answers.items() if a.accepted)]
         # each as the hypothesis completes it (a yes to a longer word shows the shorter way)
         positives = {w[:k] if (k := hyp.first_acceptance(w)) is not None else w for w in known}
         careful = beliefs.ballot.careful
@@ -74,7 +74,7 @@ class FinalChecks:
         words = [w for w in words if w not in beliefs.ballot.audited]
         beliefs.ballot.audit(words)
         beliefs.ask_again_because(words, "checking a no: the word contains a way of completing the task")
-        return bool(beliefs.ballot.unsettled())
+        return bool(beliefs.unsettled())
 
     def alternative(self, hyp: DFA, it: Iteration) -> AskAlternative | None:
         """The "another way?" question for this hypothesis, unless it was answered "none"
@@ -145,7 +145,7 @@ class FinalChecks:
             return None
         p = self.params
         if it.ways_asked < p.conformance_questions:
-            known = [*s.beliefs.free_words, *knowledge.answers]
+            known = [*s.beliefs.believed_shown(), *knowledge.answers]
             finer = any(c.source == "conformance test" for c in s.counterexamples)
             ways = (w for w in accepted_ways(hyp, known, knowledge.is_executable, finer)
                     if unknown(w) is None and w not in it.conformance_asked)
@@ -186,4 +186,14 @@ class FinalChecks:
             parts.append(f"{len(self.alternatives)} alternative questions (budget spent)")
         if self.s.beliefs.ballot.audited:
             parts.append(f"{len(self.s.beliefs.ballot.audited)} audited answers")
+        beliefs = self.s.beliefs
+        shown = [w for w in beliefs.believed_shown() if hyp.completes(w)]
+        answered = [w for w, a in self.s.knowledge.answers.items()
+                    if a.accepted and w not in shown]
+        rests = [f"{list(w)} {beliefs.rests_on(w)}" for w in shown]
+        if answered:
+            rests.append(f"{len(answered)} words answered yes (each believed on the votes "
+                         "the ballot wants)")
+        if rests:
+            parts.append("the ways it accepts rest on: " + ", ".join(rests))
         return "; ".join(parts)

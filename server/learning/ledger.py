@@ -133,6 +133,20 @@ class Iteration:
 
 
 @dataclass
+class VoterStats:
+    """One demonstrator as the session counts them (informational: a restore recounts)."""
+
+    voter: str
+    #: answers given: membership answers, free demonstrations, "another way?" answers
+    answers: int
+    demonstrations: int
+    #: the estimated chance of a wrong answer (:meth:`~.votes.Ballot.error_rates`)
+    error_rate: float
+    #: votes against what the session believes now (the final belief, once it has finished)
+    against: int
+
+
+@dataclass
 class Ledger:
     """A session's own decisions (:meth:`.atig.AtigSession.export_ledger`): answers,
     demonstrations and training states are kept by whoever feeds them. A field a ledger
@@ -154,3 +168,4 @@ class Ledger:
     iterations: list[Iteration] = field(default_factory=list)
     asked_for: list[tuple[Word, str]] = field(default_factory=list)
     finished: Finished | None = None
+    voters: list[VoterStats] = field(default_factory=list)

@@ -79,6 +79,9 @@ class AtigParams:
     probe_demonstrations: int = 3
     max_alternatives: int = 4
     search_questions: int = 20
+    #: a word's belief rests on votes from at least this many demonstrators (tokens); words
+    #: decided without asking are exempt
+    min_demonstrators: int = 1
     seed: int = 0
 
     @classmethod

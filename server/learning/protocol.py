@@ -21,6 +21,8 @@ class FreeDemonstrations:
     """The answer to a free-demonstration request: demonstrations of the task, any way."""
 
     demonstrations: tuple[Demonstration, ...]
+    #: who gave it (a token of their own; "" where one demonstrator answers everything)
+    voter: str = ""
 
 
 @dataclass(frozen=True)
@@ -30,6 +32,7 @@ class Vote:
 
     answer: Answer
     demonstrations: tuple[Demonstration, ...] = ()
+    voter: str = ""
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,7 @@ class AlternativeAnswer:
 
     index: int
     demonstrations: tuple[Demonstration, ...] = ()
+    voter: str = ""
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,7 @@ class Recorded:
     request."""
 
     demonstrations: tuple[Demonstration, ...]
+    voter: str = ""
 
 
 #: everything a demonstrator gives a session, in the order it was given
@@ -80,6 +85,9 @@ class AskAgain:
     words: tuple[Word, ...]
     votes: tuple[int, ...]
     reasons: tuple[str, ...]
+    #: per word, the voters who can't give the vote it needs (it wants another person's:
+    #: ``min_demonstrators``); empty: anyone
+    not_for: tuple[tuple[str, ...], ...] = ()
 
 
 @dataclass(frozen=True)
