@@ -458,8 +458,10 @@ def run_atig(world: GridMap, demonstrator: Demonstrator | Panel,
                     ans, demos = d.answer(w, step.demonstrations_wanted)
                     session.receive_answer(ans, demos, voter)
         elif isinstance(step, AskAgain):
+            rates = session.beliefs.ballot.error_rates() if len(panel) > 1 else None
             for i, w in enumerate(step.words):
-                voter, d = panel.pick(step.not_for[i] if step.not_for else ())
+                voted = {c.voter for c in session.beliefs.ballot.votes.get(w, ())}
+                voter, d = panel.pick(step.not_for[i] if step.not_for else (), voted, rates)
                 session.receive_answer(d.answer(w, 0)[0], (), voter)
         elif isinstance(step, AskAlternative):
             notify("alternative", {"index": step.index})

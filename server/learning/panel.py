@@ -21,13 +21,21 @@ class Panel:
     def __len__(self) -> int:
         return len(self.members)
 
-    def pick(self, not_for: Iterable[str] = ()) -> tuple[str, Demonstrator]:
-        """The next demonstrator in turn who is not in ``not_for``, and their name."""
-        names, barred = list(self.members), set(not_for)
-        for k in range(len(names)):
-            name = names[(self._turn + k) % len(names)]
-            if name not in barred:
-                self._turn = (self._turn + k + 1) % len(names)
-                return name, self.members[name]
-        raise LookupError(f"every demonstrator on the panel ({', '.join(names)}) has voted on "
-                          "this word, and it needs another person's vote")
+    def pick(self, not_for: Iterable[str] = (), rather_not: Iterable[str] = (),
+             rates: Mapping[str, float] | None = None) -> tuple[str, Demonstrator]:
+        """Who answers next, and their name: not one of ``not_for``. With ``rates`` (each
+        voter's estimated error rate: a word asked again), the most reliable of the others —
+        their vote settles it soonest; else, the next in turn, passing over ``rather_not``
+        (who voted on the word already) where someone else can answer."""
+        names, barred, spared = list(self.members), set(not_for), set(rather_not)
+        order = [names[(self._turn + k) % len(names)] for k in range(len(names))]
+        candidates = [n for n in [*[n for n in order if n not in spared], *order]
+                      if n not in barred]
+        if not candidates:
+            raise LookupError(f"every demonstrator on the panel ({', '.join(names)}) has voted "
+                              "on this word, and it needs another person's vote")
+        name = candidates[0]
+        if rates:
+            name = min(candidates, key=lambda n: rates.get(n, 1.0))  # first of the most reliable
+        self._turn = (names.index(name) + 1) % len(names)
+        return name, self.members[name]

@@ -93,11 +93,12 @@ class _Odds:
     #: each voter's vote, in pooled votes (1.0 for a voter as careful as the pool)
     weights: dict[str, float] = field(default_factory=dict)
 
-    def lead(self, side: bool) -> int:
-        """Votes of lead that make ``side`` believable (at least one)."""
+    def lead(self, side: bool) -> float:
+        """The lead, in pooled votes, that makes ``side`` believable (at least one). Not
+        rounded up: one voter's leads are whole votes, and weighed votes' leads need not be."""
         prior = self.yes if side else self.no
         need = math.log(1 / WRONG_SIDE) - prior
-        return max(1, min(MAX_VOTES, math.ceil(need / self.vote - 1e-9)))
+        return max(1.0, min(float(MAX_VOTES), need / self.vote))
 
     def weight(self, voter: str) -> float:
         return self.weights.get(voter, 1.0)
@@ -219,7 +220,7 @@ class Ballot:
         o = odds or self.odds()
         return sum(o.weight(c.voter) * (1 if c.accepted else -1) for c in self.votes.get(w, ()))
 
-    def wanted(self, w: Word, odds: _Odds | None = None) -> int:
+    def wanted(self, w: Word, odds: _Odds | None = None) -> float:
         """The lead ``w``'s side needs before it is believed (for one voter: its votes)."""
         o = odds or self.odds()
         yes, no = self.counts(w)
@@ -247,7 +248,10 @@ class Ballot:
         if len(vs) < self.checks.get(w, 0):
             return False
         o = odds or self.odds()
-        return abs(self.lead(w, o)) >= self.wanted(w, o) - 1e-9
+        need = self.wanted(w, o)
+        if need <= 1 and not self.counts(w)[0]:
+            return True  # a no that stands alone stands alone whoever gave it
+        return abs(self.lead(w, o)) >= need - 1e-9
 
     def unsettled(self) -> list[Word]:
         """Words that must be asked again, in the order they were first asked."""
