@@ -26,8 +26,11 @@ class ScriptedOracle:
     def __init__(self, client: AtigClient, job_id: str, task: DFA, seed: int = 0,
                  stop: threading.Event | None = None,
                  on_answer: Callable[[str, tuple | None, bool], None] | None = None,
-                 noise: float = 0.0) -> None:
+                 noise: float = 0.0, slipped_requests: int = 0) -> None:
         self.client = client
+        #: the first this many free-demonstration requests get a slipped route (one that
+        #: stops a subgoal short), as a person's first try sometimes is
+        self.slipped_requests = slipped_requests
         self.job_id = job_id
         self.task = task
         self.seed = seed
@@ -44,7 +47,8 @@ class ScriptedOracle:
             m = self.client.get_map(job["map_id"])
             world = GridMap.from_json(m)
             self._demonstrator = ScriptedDemonstrator(world, self.task, seed=self.seed,
-                                                      noise=self.noise)
+                                                      noise=self.noise,
+                                                      slipped_requests=self.slipped_requests)
         return self._demonstrator
 
     def _demos(self, demos) -> list[dict]:

@@ -66,7 +66,8 @@ def test_named_links_are_issued_listed_revoked_and_answer_as_their_person(quick_
     httpx.post(f"{base}/api/jobs/{jid}/demonstrators", json={"name": "Bo"}, headers=h)
     listed = httpx.get(f"{base}/api/jobs/{jid}/demonstrators", headers=h).json()
     assert [d["name"] for d in listed] == ["Ada L.", "Bo"]
-    assert all(set(d) == {"name", "issued_at"} for d in listed)
+    assert all("token" not in d for d in listed)
+    assert all((d["answers"], d["error_rate"]) == (0, None) for d in listed)  # none yet
 
     # issued again: a new token, the old one revoked
     again = httpx.post(f"{base}/api/jobs/{jid}/demonstrators", json={"name": "Ada L."},

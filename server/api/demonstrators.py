@@ -31,7 +31,8 @@ def issue(job_id: IdPath, body: DemonstratorIn, request: Request, who: AdminDep,
 
 
 @router.get("/{job_id}/demonstrators", response_model=list[DemonstratorOut],
-            summary="The job's named demonstrators (names and when issued; no tokens)")
+            summary="The job's demonstrators: names (no tokens), answers, demonstrations, "
+                    "estimated error rates, votes against the job's belief")
 def listed(job_id: IdPath, who: AdminDep, db: DbDep) -> list[DemonstratorOut]:
-    return [DemonstratorOut(name=d.name, issued_at=d.issued_at)
+    return [DemonstratorOut.model_validate(d, from_attributes=True)
             for d in demonstrators.listed(db, job_id)]

@@ -43,7 +43,7 @@ async def lease(job_id: IdPath, request: Request, who: JobCallerDep, db: DbDep,
     with (polls.hold(who.name, settings.max_long_polls_per_token, "long polls") if wait > 0
           else contextlib.nullcontext()):
         got = await queries.lease(db, job_id, queries.holder_of(who, demonstrator), settings,
-                                  wait, executor.wakeups, request.is_disconnected)
+                                  wait, executor.wakeups, request.is_disconnected, who.name)
     if got is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     out = LeaseOut.model_validate(got, from_attributes=True)

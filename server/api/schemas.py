@@ -287,11 +287,25 @@ class DemonstratorIn(StrictModel):
 
 
 class DemonstratorOut(BaseModel):
+    """A person on a job: a named link, or the job creator's token or the admin once they
+    answered; their counts are as of the job's last step."""
+
+    name: str
+    #: when the link was issued (None: the job creator's token, the admin)
+    issued_at: UTCDatetime | None = None
+    answers: int = Field(0, description="membership answers, free demonstrations and "
+                         "\"another way?\" answers given")
+    demonstrations: int = 0
+    error_rate: float | None = Field(None, description=(
+        "their estimated chance of a wrong answer (the pooled rate until they have given a "
+        "few judged votes); null before they answered"))
+    against_belief: int = Field(0, description=(
+        "their votes against what the job believes now (its final belief once finished)"))
+
+
+class DemonstratorIssued(BaseModel):
     name: str
     issued_at: UTCDatetime
-
-
-class DemonstratorIssued(DemonstratorOut):
     token: str
     answer_url: str
 

@@ -136,6 +136,9 @@ class Query(Base):
     #: the last holder who handed it back as "not sure", and until when it isn't theirs to lease
     unsure_holder: Mapped[str | None] = mapped_column(String(128), nullable=True)
     unsure_until: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)
+    #: the voters who can't answer it (a word asked again that needs another person's vote:
+    #: ``min_demonstrators``), as a JSON list of strings; NULL: anyone
+    not_for: Mapped[str | None] = mapped_column(Text, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
 
 
@@ -149,6 +152,9 @@ class AnswerRow(Base):
     #: digest of the canonical answer body, for idempotent retries
     digest: Mapped[str] = mapped_column(String(64))
     demonstrator: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    #: who answered, as a voter: the token (admin, the job's creator, or a named
+    #: demonstrator), never a name the caller gives; NULL on answers from before it was kept
+    voter: Mapped[str | None] = mapped_column(String(160), nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
 
 

@@ -10,10 +10,10 @@ from dataclasses import dataclass
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from ..db.models import DemonstratorToken, utcnow
+from ..db.models import DemonstratorToken, Job, utcnow
 from ..db.session import Database
 from ..errors import Conflict
-from .service import TokenIssuer, get_job
+from .service import TokenIssuer, get_job, voter_label
 
 
 @dataclass(frozen=True)
@@ -46,10 +46,34 @@ def _issue(db: Database, job_id: str, name: str, make_token: TokenIssuer) -> Iss
         return Issued(row.name, row.issued_at, token)
 
 
-def listed(db: Database, job_id: str) -> list[Issued]:
-    """The job's named demonstrators, in the order first issued (names, never tokens)."""
+@dataclass(frozen=True)
+class Standing:
+    """One person on a job: their link (None for the job creator's token and the admin) and
+    what the session counts of them (:class:`~server.learning.ledger.VoterStats`)."""
+
+    name: str
+    issued_at: dt.datetime | None
+    answers: int = 0
+    demonstrations: int = 0
+    #: None until they have answered
+    error_rate: float | None = None
+    #: their votes against what the job believes now (its final belief once finished)
+    against_belief: int = 0
+
+
+def listed(db: Database, job_id: str) -> list[Standing]:
+    """The job's named demonstrators, in the order first issued (names, never tokens), then
+    anyone else who answered (the job creator's token, the admin), each with their counts as
+    of the job's last step."""
     with db.session() as s:
-        get_job(s, job_id)
+        job = get_job(s, job_id)
         rows = s.scalars(select(DemonstratorToken).where(DemonstratorToken.job_id == job_id)
                          .order_by(DemonstratorToken.id))
-        return [Issued(r.name, r.issued_at) for r in rows]
+        out = {r.name: Standing(r.name, r.issued_at) for r in rows}
+        ledger = s.scalar(select(Job.ledger).where(Job.id == job.id)) or {}
+        for v in ledger.get("voters") or []:
+            name = voter_label(v["voter"], job_id)
+            out[name] = Standing(name, out[name].issued_at if name in out else None,
+                                 v["answers"], v["demonstrations"], v["error_rate"],
+                                 v["against"])
+        return list(out.values())

@@ -13,7 +13,7 @@ import datetime as dt
 import hashlib
 import json
 import time
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Awaitable, Callable, Iterable, Sequence
 from dataclasses import dataclass, field, fields
 from functools import partial
 from typing import Any
@@ -30,6 +30,7 @@ from sqlalchemy import (
     exists,
     func,
     insert,
+    not_,
     or_,
     select,
     update,
@@ -117,12 +118,15 @@ def _lease_statements(gated: bool) -> tuple[Update, Select]:
     q, j, a = QueryRow.__table__.c, Job.__table__.c, AnswerRow.__table__.c
     job, holder, now = bindparam("b_job"), bindparam("b_holder"), bindparam("b_now")
     mine = and_(q.lease_holder == holder, q.lease_expires_at > now)
+    # a word asked again that needs another person's vote is not the voters' who gave one
+    allowed = or_(q.not_for.is_(None), not_(q.not_for.like(bindparam("b_barred"), escape="/")))
     free = or_(q.lease_expires_at.is_(None), q.lease_expires_at <= now)
     # a query the holder handed back as "not sure" is not theirs again for a while (spelled
     # without NOT: a NULL column must read as "not handed back")
     not_unsure = or_(q.unsure_holder.is_(None), q.unsure_holder != holder,
                      q.unsure_until.is_(None), q.unsure_until <= now)
-    takeable = and_(q.job_id == job, q.status == QueryStatus.OPEN, or_(mine, and_(free, not_unsure)))
+    takeable = and_(q.job_id == job, q.status == QueryStatus.OPEN, allowed,
+                    or_(mine, and_(free, not_unsure)))
     runs = and_(j.id == job, j.status.in_(UNFINISHED))
     if gated:
         newest = select(func.max(a.id)).where(a.job_id == job)
@@ -144,15 +148,28 @@ def _lease_statements(gated: bool) -> tuple[Update, Select]:
 _LEASE = {gated: _lease_statements(gated) for gated in (False, True)}
 
 
-def lease_once(db: Database, job_id: str, holder: str, ttl: float, gated: bool) -> LeaseAttempt:
-    """The holder's open lease, renewed, or else the next free open query, claimed for
-    ``ttl`` seconds — one conditional UPDATE, so two demonstrators never both win. Nothing
-    while the job has ended or, ``gated``, while the runner has answers it has not acted on
-    yet: a query open now may be implied or no longer needed once it has."""
+def barred_pattern(voter: str) -> str:
+    """The LIKE pattern (escape ``/``) that finds ``voter`` in a query's ``not_for`` list."""
+    quoted = json.dumps(voter)
+    return "%" + quoted.replace("/", "//").replace("%", "/%").replace("_", "/_") + "%"
+
+
+def not_for_of(voters: Iterable[str]) -> str | None:
+    """A query's ``not_for`` column for these voters (None: anyone may answer)."""
+    voters = sorted(voters)
+    return json.dumps(voters) if voters else None
+
+
+def lease_once(db: Database, job_id: str, holder: str, ttl: float, gated: bool,
+               voter: str = "") -> LeaseAttempt:
+    """The holder's open lease, renewed, or else the next free open query ``voter`` may
+    answer, claimed for ``ttl`` seconds — one conditional UPDATE, so two demonstrators never
+    both win. Nothing while the job has ended or, ``gated``, while the runner has answers it
+    has not acted on yet: a query open now may be implied or no longer needed once it has."""
     claim, state = _LEASE[gated]
     now = utcnow()
     args = {"b_job": job_id, "b_holder": holder, "b_now": now,
-            "b_expires": now + dt.timedelta(seconds=ttl)}
+            "b_expires": now + dt.timedelta(seconds=ttl), "b_barred": barred_pattern(voter)}
     with db.engine.begin() as c:
         got = c.execute(claim, args).one_or_none()
         if got is not None:
@@ -166,7 +183,7 @@ def lease_once(db: Database, job_id: str, holder: str, ttl: float, gated: bool) 
 
 async def lease(db: Database, job_id: str, holder: str, limits: Settings, wait: float,
                 wakeups: QueryWakeups | None,
-                gone: Callable[[], Awaitable[bool]]) -> LeasedQuery | None:
+                gone: Callable[[], Awaitable[bool]], voter: str = "") -> LeasedQuery | None:
     """:func:`lease_once`, retried for up to ``wait`` seconds (at most the long-poll limit)
     until a query is free; None at once for a job that has ended. ``wakeups`` are the
     runner's (None: no runner here, so poll); ``gone`` says the caller stopped waiting."""
@@ -184,7 +201,8 @@ async def lease(db: Database, job_id: str, holder: str, limits: Settings, wait: 
         else:
             unacted = 0.0
             got = await anyio.to_thread.run_sync(partial(
-                lease_once, db, job_id, holder, limits.lease_ttl_seconds, ev is not None))
+                lease_once, db, job_id, holder, limits.lease_ttl_seconds, ev is not None,
+                voter))
             if got.query is not None:
                 return got.query
             left = deadline - time.monotonic()
@@ -290,6 +308,8 @@ class _Answering:
     map_id: str
     #: the job's task given outright ("irl"; stored JSON), or None
     task: dict[str, Any] | None
+    #: the voters who can't answer it (JSON list), or None
+    not_for: str | None
 
 
 def _answer_statements() -> dict[str, Executable]:
@@ -298,7 +318,7 @@ def _answer_statements() -> dict[str, Executable]:
     query, job = bindparam("b_query"), bindparam("b_job")
     return {
         "read": select(q.id, q.job_id, q.kind, q.word, q.status, q.demonstrations_wanted,
-                       q.hypothesis_id, j.status, j.map_id, j.task)
+                       q.hypothesis_id, j.status, j.map_id, j.task, q.not_for)
         .join_from(QueryRow.__table__, Job.__table__, j.id == q.job_id).where(q.id == query),
         "previous": select(a.accepted, a.completed_at, a.digest).where(a.query_id == query),
         # of two answers racing for a query one takes it; the other waits for the row, then
@@ -336,6 +356,9 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
             return _answered_before(c, q, d, n)
         if q.status == QueryStatus.OBSOLETE or q.job_status not in UNFINISHED:
             raise Conflict("this query is closed: the job no longer needs it")
+        if q.not_for is not None and who.name in json.loads(q.not_for):
+            raise Conflict("this word needs another person's answer (the job's "
+                           "min_demonstrators): you have answered it already")
         spec = QueryKind(q.kind).spec
         word = tuple(q.word or ()) if spec.word else None  # else the demonstrator picks it
         _check_answer(q, spec, body, word)
@@ -353,6 +376,7 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
             "completed_at": body.completed_at, "digest": d,
             # a named token is who answered, never a name the caller gives
             "demonstrator": who.name if who.demonstrator else demonstrator or who.name,
+            "voter": who.name,
         }).scalar_one()
         if body.demonstrations:
             c.execute(_ANSWER["demonstrations"], [

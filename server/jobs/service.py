@@ -137,6 +137,15 @@ class Caller:
         return f"job:{self.job_id}" + (f"~{self.demonstrator}" if self.demonstrator else "")
 
 
+def voter_label(voter: str, job_id: str) -> str:
+    """How a person reads a voter (a :attr:`Caller.name`): a named demonstrator's name, "job
+    creator" for the job's own token, "admin"; as it is for anything else."""
+    own = f"job:{job_id}"
+    if voter == own or voter == "":
+        return "job creator"
+    return voter.removeprefix(own + "~") if voter.startswith(own + "~") else voter
+
+
 ANOTHER_JOB = "this token is for another job"
 
 

@@ -221,12 +221,14 @@ def _demonstrations(s, condition, world: World,
 
 def _recorded(s, condition, world: World) -> list[tuple[InputKey, SessionInput]]:
     """Stored uploads as the session's inputs, each with its place in their order."""
-    ups = s.execute(select(UploadRow.id, UploadRow.after_answer).where(condition)).all()
+    ups = s.execute(select(UploadRow.id, UploadRow.after_answer, UploadRow.uploaded_by)
+                    .where(condition)).all()
     if not ups:
         return []
-    demos = _demonstrations(s, DemonstrationRow.upload_id.in_([u for u, _ in ups]), world,
+    demos = _demonstrations(s, DemonstrationRow.upload_id.in_([u for u, _, _ in ups]), world,
                             source="upload_id")
-    return [(InputKey(after, u), Recorded(tuple(demos.get(u, [])))) for u, after in ups]
+    return [(InputKey(after, u), Recorded(tuple(demos.get(u, [])), by))
+            for u, after, by in ups]
 
 
 def _inputs(s, job_id: str, world: World) -> tuple[list[SessionInput], set[int], set[int]]:
@@ -245,8 +247,9 @@ def _inputs(s, job_id: str, world: World) -> tuple[list[SessionInput], set[int],
 def _as_input(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> SessionInput:
     """A stored answer as the session's input: a free demonstration, another way, or
     one more vote on a word (a membership answer, or the answer to a word asked again)."""
+    voter = ans.voter or ""  # (answers from before voters were kept: one voter)
     if q.kind == QueryKind.DEMONSTRATE:
-        return FreeDemonstrations(tuple(demos))
+        return FreeDemonstrations(tuple(demos), voter)
     if q.kind == QueryKind.ALTERNATIVE:
-        return AlternativeAnswer(int(q.key.split(":")[1]), tuple(demos))
-    return Vote(Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), tuple(demos))
+        return AlternativeAnswer(int(q.key.split(":")[1]), tuple(demos), voter)
+    return Vote(Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), tuple(demos), voter)

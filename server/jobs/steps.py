@@ -41,6 +41,7 @@ from ..learning.training import Trainer, TrainingState
 from ..vocabulary import UNFINISHED, Doing, JobStatus, Phase, QueryKind, QueryStatus
 from . import events
 from .budget import BudgetExceeded, StepCancelled, StepGuard
+from .queries import not_for_of
 from .sessions import InputKey, JobContext, JobSessions
 from .state import ClaimLost, end_job, hold, job_effort, lost, transition, word_key
 from .transient import BACKOFF, is_transient
@@ -262,6 +263,7 @@ class JobSteps:
                 s.add(Query(job_id=job_id, seq=seq, kind=spec.kind, key=spec.key,
                             word=spec.word, purpose=spec.purpose, reason=spec.reason,
                             demonstrations_wanted=spec.demonstrations_wanted,
+                            not_for=not_for_of(spec.not_for),
                             start=start if spec.kind == QueryKind.DEMONSTRATE else None,
                             hypothesis_id=ctx.hypotheses.get(step.iteration)
                             if isinstance(step, AskAlternative) else None))
@@ -366,6 +368,8 @@ class QuerySpec:
     purpose: str
     reason: str | None
     demonstrations_wanted: int
+    #: the voters who can't answer it (it needs another person's vote)
+    not_for: tuple[str, ...] = ()
 
 
 def _wanted_queries(step: Step) -> tuple[list[QuerySpec], Phase | None]:
@@ -390,8 +394,11 @@ def _wanted_queries(step: Step) -> tuple[list[QuerySpec], Phase | None]:
                            "Show it, or say there is none", 1)], Phase.asking(kind))
     if isinstance(step, AskAgain):
         kind = QueryKind.CONFIRM
-        return ([QuerySpec(f"c:{n}:{word_key(w)}", kind, list(w), kind.spec.purpose, reason, 0)
-                 for w, n, reason in zip(step.words, step.votes, step.reasons, strict=True)],
+        barred = step.not_for or ((),) * len(step.words)
+        return ([QuerySpec(f"c:{n}:{word_key(w)}", kind, list(w), kind.spec.purpose, reason, 0,
+                           voters)
+                 for w, n, reason, voters in zip(step.words, step.votes, step.reasons, barred,
+                                                 strict=True)],
                 Phase.asking(kind))
     return [], None  # training or finished: nothing to ask
 

@@ -1,0 +1,238 @@
+"""Every mistake a person makes, and several people on one job: a demonstrated word is
+evidence, confirmed before anything rests on it and voted out when it was a slip (its
+demonstrations leave the training data); each person's votes weigh by their own error rate;
+``min_demonstrators`` K wants votes from K people, and the lease and the answer hold to it."""
+
+from __future__ import annotations
+
+import pytest
+from service_helpers import BOTH_BACKENDS, start_job, stored_job, wait_finished
+
+from client.api import AtigClient
+from client.oracle import ScriptedOracle
+from server.errors import Conflict
+from server.jobs import queries, service
+from server.jobs.budget import StepGuard
+from server.jobs.runner import UNBOUNDED
+from server.jobs.service import Caller
+from server.jobs.steps import JobSteps, Outcome
+from server.learning.atig import AtigSession, run_atig
+from server.learning.demonstrator import ScriptedDemonstrator
+from server.learning.dfa import load_task
+from server.learning.knowledge import Answer
+from server.learning.mapgen import generate_map
+from server.learning.panel import Panel
+from server.learning.params import AtigParams
+from server.learning.protocol import AskAgain, AskDemonstration
+from server.learning.training import TrainingParams
+from server.learning.votes import Ballot
+from server.learning.world import replay
+from server.settings import Settings
+from testkit.paper import ACTIONS
+
+QUICK = AtigParams(training=TrainingParams(max_steps=60, min_steps=40), seed=0)
+
+
+@pytest.fixture(scope="module")
+def world():
+    return generate_map(16, 16, seed=0)
+
+
+# -- a demonstration is evidence ---------------------------------------------------------------
+def test_a_slipped_demonstration_is_asked_about_voted_out_and_leaves_the_training_data(world):
+    task = load_task("task1")
+    slipper = ScriptedDemonstrator(world, task, seed=1, slipped_requests=1)
+    s = AtigSession(world, QUICK)
+    assert isinstance(s.next(), AskDemonstration)
+    [demo] = slipper.demonstrate(1)
+    slipped = replay(world, demo.start, list(demo.actions)).word
+    assert not task.completes(slipped)
+    s.receive_free_demonstrations([demo])
+    assert s.training_demonstrations() == []  # nothing rests on it yet
+    confirm = s.next()
+    assert isinstance(confirm, AskAgain) and confirm.words == (slipped,)
+    while isinstance(step := s.next(), AskAgain):  # the truth, as often as the ballot asks
+        for w in step.words:
+            s.receive_answer(slipper.answer(w, 0)[0])
+    assert s.knowledge.lookup(slipped) is False
+    assert s.training_demonstrations() == []
+    assert s.beliefs.unconfirmed() == []
+    # every demonstrated word so far was voted out: another demonstration is asked for
+    assert isinstance(step, AskDemonstration) and step.index == 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task_name", ["task1", "task3"])
+def test_a_slipped_first_demonstration_still_ends_with_the_task(world, task_name):
+    task = load_task(task_name)
+    result = run_atig(world, ScriptedDemonstrator(world, task, seed=1, slipped_requests=1), QUICK)
+    assert result.dfa is not None and result.dfa.equivalent(task), result.reason
+    assert result.succeeded
+    assert "rest on" in result.confirmed_by and "shown 1" in result.confirmed_by
+    # the slip's demonstration is not training data: every one left completes the task
+    assert all(task.completes(replay(world, d.start, list(d.actions)).word)
+               for d in result.demonstrations)
+
+
+def test_a_word_the_other_evidence_implies_is_not_asked(world):
+    s = AtigSession(world, QUICK)
+    s.receive_answer(Answer((0,), True))
+    s.receive_answer(Answer((0,), True))  # (0,) completes the task, so (0, 1) does too
+    s.beliefs.show([(0, 1)])
+    assert s.beliefs.implied((0, 1)) and s.beliefs.ask_again() is None
+
+
+def test_seen_again_in_a_later_answer_confirms_and_two_in_one_answer_do_not(world):
+    s = AtigSession(world, QUICK)
+    demos = ScriptedDemonstrator(world, load_task("task1"), seed=1).demonstrate(2)
+    words = {replay(world, d.start, list(d.actions)).word for d in demos}
+    s.receive_free_demonstrations(demos)  # one answer: one vote per word
+    assert set(s.beliefs.unconfirmed()) == words
+    s.receive_free_demonstrations(demos)  # shown again, in a separate answer
+    assert s.beliefs.unconfirmed() == [] and all(s.knowledge.lookup(w) for w in words)
+
+
+# -- several people ------------------------------------------------------------------------------
+def test_each_person_has_an_error_rate_and_a_careful_vote_weighs_more():
+    b = Ballot()
+    for k in range(30):  # both vote on every word; the careless one is wrong on a third
+        b.add(Answer((k,), False), "careful")
+        b.add(Answer((k,), k % 3 == 0), "careless")
+        b.add(Answer((k,), False), "careful")
+    rates = b.error_rates()
+    assert rates["careful"] < 0.05 < 0.2 < rates["careless"]
+    o = b.odds()
+    assert o.weight("careful") > 1 > o.weight("careless")
+    b.add(Answer((99,), True), "careless")
+    b.add(Answer((99,), False), "careful")
+    b.add(Answer((99,), True), "careless")
+    # two careless yes against one careful no: the careful no leads
+    assert b.lead((99,)) < 0
+
+
+def test_one_voter_is_exactly_the_pooled_rule():
+    pooled, named = Ballot(), Ballot()
+    for k in range(40):
+        for v in (False, True, False, False) if k % 5 == 0 else (False,):
+            pooled.add(Answer((k,), v))
+            named.add(Answer((k,), v), "ada")
+    assert pooled.unsettled() == named.unsettled()
+    assert pooled.error_rate == named.error_rates()["ada"]
+    assert pooled.beliefs() == named.beliefs()
+
+
+def test_k_demonstrators_each_word_needs_votes_from_k_people():
+    b = Ballot(min_voters=2)
+    b.add(Answer((1,), False), "ada")
+    assert not b.settled((1,)) and b.short_of_voters((1,)) == {"ada"}
+    b.add(Answer((1,), False), "ada")
+    assert not b.settled((1,)), "the same person twice is one person"
+    b.add(Answer((1,), False), "bo")
+    assert b.settled((1,)) and b.short_of_voters((1,)) == set()
+
+
+def test_a_panel_below_k_is_refused_and_a_panel_of_k_asks_each_word_of_two(world):
+    task = load_task("task1")
+    one = Panel({"ada": ScriptedDemonstrator(world, task, seed=1)})
+    with pytest.raises(ValueError, match="min_demonstrators"):
+        run_atig(world, one, AtigParams(min_demonstrators=2))
+    s = AtigSession(world, AtigParams(min_demonstrators=2))
+    s.receive_free_demonstrations(ScriptedDemonstrator(world, task, seed=1).demonstrate(1), "ada")
+    step = s.next()
+    assert isinstance(step, AskAgain) and step.not_for == (("ada",),)
+    assert "2 different people" in step.reasons[0]
+
+
+# -- the service ----------------------------------------------------------------------------------
+@pytest.fixture
+def steps(db):
+    made: list[JobSteps] = []
+
+    def make() -> JobSteps:
+        made.append(JobSteps(db, StepGuard(UNBOUNDED)))
+        return made[-1]
+
+    yield make
+    for s in made:
+        s.guard.stop()
+
+
+def _open(db, job_id):
+    return [(q.kind, q.word, q.not_for) for q, _ in service.queries_of(db, job_id, status="open")]
+
+
+def _demonstrate(db, job_id, world, who: Caller, slipped: int = 0):
+    q = queries.lease_once(db, job_id, f"{who.name}/tab", 60.0, gated=True, voter=who.name).query
+    assert q is not None and q.kind == "demonstrate"
+    demos = ScriptedDemonstrator(world, load_task("task1"), slipped_requests=slipped
+                                 ).demonstrate(1, key=q.seq)
+    body = queries.GivenAnswer(accepted=True, demonstrations=[
+        queries.GivenDemonstration(list(d.start), [ACTIONS[a] for a in d.actions]) for d in demos])
+    return queries.answer(db, q.id, body, who, "tab", Settings())
+
+
+@BOTH_BACKENDS
+def test_a_restart_in_the_middle_of_a_confirmation_asks_nothing_twice(db, steps):
+    job_id, _, world = stored_job(db)
+    creator = Caller(admin=False, job_id=job_id)
+    assert steps().advance(job_id) is Outcome.WAITING
+    _demonstrate(db, job_id, world, creator, slipped=1)
+    assert steps().advance(job_id) is Outcome.WAITING
+    [(kind, word, _)] = asked = _open(db, job_id)
+    assert kind == "confirm"
+    assert steps().advance(job_id) is Outcome.WAITING  # a process that never saw the job
+    assert _open(db, job_id) == asked
+    q = queries.lease_once(db, job_id, "x/tab", 60.0, gated=True, voter=creator.name).query
+    queries.answer(db, q.id, queries.GivenAnswer(accepted=False), creator, "tab", Settings())
+    assert steps().advance(job_id) is Outcome.WAITING
+    # shown yes, answered no: the word's third vote is asked (a new question, not the old)
+    assert _open(db, job_id) == [("confirm", word, None)]
+    keys = [q.key for q, _ in service.queries_of(db, job_id)]
+    assert len(keys) == len(set(keys)) and keys[-1].startswith("c:3:")
+    assert steps().advance(job_id) is Outcome.WAITING  # restored again: the same, once
+    assert [q.key for q, _ in service.queries_of(db, job_id)] == keys
+
+
+@BOTH_BACKENDS
+def test_with_k_2_a_word_asked_again_is_not_for_who_answered_it(db, steps):
+    _, map_id, world = stored_job(db)
+    view, _ = service.create_job(db, map_id, "atig-dirl", {"seed": 0, "min_demonstrators": 2},
+                                 None, lambda j: ("t2", "h2"))
+    job_id = view.job.id
+    ada = Caller(admin=False, job_id=job_id, demonstrator="ada")
+    bo = Caller(admin=False, job_id=job_id, demonstrator="bo")
+    assert steps().advance(job_id) is Outcome.WAITING
+    _demonstrate(db, job_id, world, ada)
+    assert steps().advance(job_id) is Outcome.WAITING
+    [(kind, _, not_for)] = _open(db, job_id)
+    assert kind == "confirm" and ada.name in not_for
+    # ada is not offered it, and can't answer it; bo can
+    assert queries.lease_once(db, job_id, "a/tab", 60.0, gated=True, voter=ada.name).query is None
+    q = queries.lease_once(db, job_id, "b/tab", 60.0, gated=True, voter=bo.name).query
+    assert q is not None and q.kind == "confirm"
+    with pytest.raises(Conflict, match="another person"):
+        queries.answer(db, q.id, queries.GivenAnswer(accepted=True), ada, "tab", Settings())
+    queries.answer(db, q.id, queries.GivenAnswer(accepted=True), bo, "tab", Settings())
+    assert steps().advance(job_id) is Outcome.WAITING
+    from server.jobs import demonstrators
+    people = {d.name: d for d in demonstrators.listed(db, job_id)}
+    assert people["ada"].demonstrations == 1 and people["bo"].answers == 1
+
+
+@pytest.mark.slow
+def test_over_http_a_slipped_first_demonstration_ends_with_the_task(live_server, admin_token):
+    admin, job = start_job(live_server.url, admin_token, params={"demonstrations_per_word": 0})
+    oracle = ScriptedOracle(AtigClient(live_server.url, job["demonstrator_token"]), job["id"],
+                            load_task("task1"), seed=1, slipped_requests=1)
+    oracle.run(poll=1.0)
+    final = wait_finished(admin, job["id"])
+    assert final["status"] == "succeeded", final["error"]
+    from server.learning.dfa import DFA
+    learned = DFA.from_json(admin.hypotheses(job["id"])[-1]["dfa"])
+    assert learned.equivalent(load_task("task1"))
+    # the slip was put to the demonstrator, and its word voted out
+    confirms = [q for q in admin.queries(job["id"]) if q["kind"] == "confirm"]
+    assert confirms and not load_task("task1").completes(tuple(confirms[0]["word"]))
+    people = admin.http.get(f"/api/jobs/{job['id']}/demonstrators").json()
+    assert [p["name"] for p in people] == ["job creator"]
+    assert people[0]["against_belief"] >= 1  # the slipped demonstration
