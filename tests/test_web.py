@@ -218,6 +218,8 @@ def test_answer_page_negative_positive_and_a_rejected_path(client, watched, worl
     kinds: list[str] = []
     oracle = ScriptedOracle(client, job["id"], task, seed=1, on_answer=lambda k, w, a: kinds.append(k))
     assert oracle.answer_one(wait=30) and kinds == ["demonstrate"]
+    # the demonstration is evidence: its word is confirmed before anything rests on it
+    assert oracle.answer_one(wait=30) and kinds == ["demonstrate", "confirm"]
 
     page.goto(job["answer_url"])
     assert "#token=" not in page.url  # the token leaves the address bar
@@ -318,17 +320,18 @@ def test_job_page_draws_the_dfa_and_the_curve_live(client, page, world_map):
         seed=1,
         stop=stop,
     )
-    # the free demonstration only: then L* asks and waits, and the page says so while it waits
-    assert oracle.answer_one(wait=30)
+    # the free demonstration and its confirmation only: then L* asks and waits, and the page
+    # says so while it waits
+    assert oracle.answer_one(wait=30) and oracle.answer_one(wait=30)
     page.wait_for_selector('#st-phase:has-text("Waiting for answers: working out the task\'s rules")')
-    page.wait_for_selector("#q-chart svg[data-asked]:not([data-asked='0']):not([data-asked='1'])")
+    page.wait_for_selector("#q-chart svg[data-answered='2']")
     chart = page.locator("#q-chart svg")
-    assert int(chart.get_attribute("data-answered")) == 1 < int(chart.get_attribute("data-asked"))
+    assert int(chart.get_attribute("data-answered")) == 2 < int(chart.get_attribute("data-asked"))
     assert page.locator("#q-chart svg polyline.asked").count() == 1
     assert page.locator("#q-chart svg polyline.answered").count() == 1
     assert page.inner_text("#guess-text").startswith("No guess yet")
     assert page.inner_text("#verdict-title") == "Waiting for the demonstrator"
-    assert "1 answer, 1 demonstration" in page.inner_text("#st-effort")
+    assert "2 answers, 1 demonstration" in page.inner_text("#st-effort")
     runner = threading.Thread(target=oracle.run, kwargs={"poll": 1.0}, daemon=True)
     runner.start()
     try:
