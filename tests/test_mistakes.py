@@ -5,6 +5,8 @@ demonstrations leave the training data); each person's votes weigh by their own 
 
 from __future__ import annotations
 
+import time
+
 import pytest
 from service_helpers import BOTH_BACKENDS, start_job, stored_job, wait_finished
 
@@ -236,3 +238,25 @@ def test_over_http_a_slipped_first_demonstration_ends_with_the_task(live_server,
     people = admin.http.get(f"/api/jobs/{job['id']}/demonstrators").json()
     assert [p["name"] for p in people] == ["job creator"]
     assert people[0]["against_belief"] >= 1  # the slipped demonstration
+
+
+def test_over_http_with_k_2_the_word_waits_for_another_person_and_says_so(live_server,
+                                                                         admin_token):
+    admin, job = start_job(live_server.url, admin_token, params={"min_demonstrators": 2})
+    links = [admin.http.post(f"/api/jobs/{job['id']}/demonstrators", json={"name": n}).json()
+             for n in ("Ada", "Bo")]
+    ada, bo = (AtigClient(live_server.url, link["token"]) for link in links)
+    oracle = ScriptedOracle(ada, job["id"], load_task("task1"), seed=1)
+    assert oracle.answer_one(wait=30)  # Ada's demonstration
+    deadline = time.monotonic() + 30
+    while not (asked := [q for q in ada.queries(job["id"]) if q["status"] == "open"]):
+        assert time.monotonic() < deadline
+        time.sleep(0.2)
+    [confirm] = asked
+    assert confirm["kind"] == "confirm" and confirm["needs_someone_else"]
+    assert ada.lease(job["id"], wait=0) is None  # not offered to Ada
+    assert not [q for q in bo.queries(job["id"]) if q["needs_someone_else"]]
+    got = bo.lease(job["id"], wait=5)
+    assert got is not None and got.id == confirm["id"] and "2 different people" in got.reason
+    people = {p["name"]: p for p in admin.http.get(f"/api/jobs/{job['id']}/demonstrators").json()}
+    assert people["Ada"]["demonstrations"] == 1 and people["Bo"]["answers"] == 0

@@ -1,12 +1,16 @@
 """Named links from the job page: with the admin token it issues a link per person, lists the
-names, and issues one again (the old link stops working, the new one opens the job). Chromium
-and the fixtures as in test_web.py."""
+names, and issues one again (the old link stops working, the new one opens the job); what each
+person gives is counted as theirs. Chromium and the fixtures as in test_web.py."""
 
 from __future__ import annotations
 
 import pytest
 import test_web as web
 from test_web import ADMIN, open_context
+
+from client.api import AtigClient
+from client.oracle import ScriptedOracle
+from server.learning.dfa import load_task
 
 pytestmark = pytest.mark.browser
 browser, server, client, world_map = web.browser, web.server, web.client, web.world_map
@@ -46,6 +50,14 @@ def test_the_job_page_issues_a_named_link_and_issues_it_again(client, browser, w
         fresh.wait_for_selector("#question:not([hidden])")
         holder, _ = web.lease_of(client, job["id"], fresh.locator("#question").get_attribute("data-query-id"))
         assert holder.startswith(f"job:{job['id']}~Ada/")
+        # what Ada gives is counted as hers on the job page: a demonstration, its confirmation
+        fresh.close()  # the closed tab hands its question back
+        ada = AtigClient(str(client.http.base_url), second.split("#token=", 1)[1])
+        oracle = ScriptedOracle(ada, job["id"], load_task("task1"), seed=1)
+        assert oracle.answer_one(wait=30) and oracle.answer_one(wait=30)
+        page.wait_for_selector("#named-list li[data-name='Ada'] .person-counts:has-text("
+                               "'2 answers, 1 demonstration')", timeout=30_000)
+        assert "no answers yet" in page.inner_text("#named-list li[data-name='Bo']")
         watch.check()
     finally:
         context.close()

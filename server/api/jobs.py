@@ -5,6 +5,7 @@ and shape the answer."""
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import re
 from collections.abc import AsyncIterator
@@ -169,7 +170,8 @@ def list_queries(job_id: IdPath, who: JobCallerDep, db: DbDep,
     return [QueryOut(id=q.id, kind=q.kind, word=q.word, status=q.status, purpose=q.purpose,
                      demonstrations_wanted=q.demonstrations_wanted,
                      lease_holder=q.lease_holder, lease_expires_at=q.lease_expires_at,
-                     accepted=acc, seq=q.seq)
+                     accepted=acc, seq=q.seq,
+                     needs_someone_else=q.not_for is not None and who.name in json.loads(q.not_for))
             for q, acc in service.queries_of(db, job_id, status_)]
 
 

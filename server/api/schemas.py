@@ -438,6 +438,9 @@ class QueryOut(BaseModel):
     accepted: bool | None = None
     #: its number within the job, as the answer page shows it ("Question 16")
     seq: int | None = None
+    #: the word needs another person's vote than the caller's (``min_demonstrators``): it is
+    #: not offered to them
+    needs_someone_else: bool = False
 
 
 class DescriptionOut(BaseModel):

@@ -290,8 +290,15 @@ async function showHeld(mine) {
     .filter(({ q, until }) => q.lease_holder && !q.lease_holder.endsWith(me) && until && until.getTime() > now);
   const box = $("waiting-held");
   const mineBack = handedOn && open.some((q) => q.id === handedOn.id && !held.some((h) => h.q.id === q.id));
-  box.hidden = !held.length && !mineBack;
+  const others = open.filter((q) => q.needs_someone_else && !held.some((h) => h.q.id === q.id)).length;
+  box.hidden = !held.length && !mineBack && !others;
   box.textContent = "";
+  box.dataset.othersNeeded = String(others);
+  if (others) {
+    box.append(others === 1
+      ? "One question waits for another person's answer: this job wants answers from more than one person on every word, and you have answered it already. "
+      : `${others} questions wait for other people's answers: this job wants answers from more than one person on every word, and you have answered them already. `);
+  }
   if (mineBack) {
     box.append(`You handed on question ${handedOn.seq}: it waits for someone else, and comes back to you after a while if nobody answers it. `);
   }

@@ -199,6 +199,7 @@ async function refreshJob() {
     renderJob();
     drawCurve();
     drawQuestions(); // once the job has ended, what was never answered reads as withdrawn
+    refreshPeople();
   } catch { /* the next event retries */ }
 }
 
@@ -601,6 +602,19 @@ function setupLink() {
   };
 }
 
+/** What one person gave the job, and how far the job trusts them, in words. */
+function personCounts(p) {
+  if (!p.answers && !p.demonstrations) return "no answers yet";
+  const parts = [`${p.answers} answer${p.answers === 1 ? "" : "s"}`,
+    `${p.demonstrations} demonstration${p.demonstrations === 1 ? "" : "s"}`];
+  if (p.error_rate != null) parts.push(`wrong about ${Math.round(p.error_rate * 1000) / 10}% of the time (estimated)`);
+  parts.push(`${p.against_belief} against what the job believes`);
+  return parts.join(", ");
+}
+
+/** Redraws the people list (set once the admin's list is on the page). */
+let refreshPeople = () => {};
+
 /** With the admin token: named links, one per person (issued again: a new one, the old revoked). */
 async function setupNamed() {
   if (isDemonstratorToken(token)) return;
@@ -610,12 +624,17 @@ async function setupNamed() {
     const ul = $("named-list");
     ul.textContent = "";
     for (const p of people) {
-      ul.append(el("li", { "data-name": p.name }, el("span", { text: p.name }), " ",
-        el("span", { class: "muted small", text: `link issued ${new Date(p.issued_at).toLocaleString()}` }), " ",
-        el("button", { class: "btn small", type: "button", "aria-label": `A new link for ${p.name}`, text: "New link",
-          onclick: () => issue(p.name) })));
+      const li = el("li", { "data-name": p.name }, el("span", { text: p.name }), " ",
+        el("span", { class: "muted small person-counts", text: personCounts(p) }));
+      if (p.issued_at) {  // a named link (the job creator's token and the admin have none to renew)
+        li.append(" ", el("span", { class: "muted small", text: `link issued ${new Date(p.issued_at).toLocaleString()}` }), " ",
+          el("button", { class: "btn small", type: "button", "aria-label": `A new link for ${p.name}`, text: "New link",
+            onclick: () => issue(p.name) }));
+      }
+      ul.append(li);
     }
   };
+  refreshPeople = () => list().catch(() => { /* the next refresh tries again */ });
   const issue = async (name) => {
     const err = $("link-error");
     try {
