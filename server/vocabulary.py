@@ -33,6 +33,7 @@ class QueryStatus(StrEnum):
     OPEN = "open"
     ANSWERED = "answered"
     OBSOLETE = "obsolete"  # no longer needed (implied since, or the job ended); may reopen
+    WITHDRAWN = "withdrawn"  # answered, then taken back by who answered (what it asked may come again)
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,7 @@ def test_session_restored_from_its_records_asks_nothing_again(world):
     pending = session.next()
     rebuilt = AtigSession(world, PARAMS)
     rebuilt.receive_free_demonstrations(
-        [d for d, w in session.demonstrations if w in session.beliefs.free_words])
+        [d for d, w, _ in session.demonstrations if w in session.beliefs.free_words])
     for ans, demos in answered:
         rebuilt.receive_answer(ans, demos)
     again = rebuilt.next()

@@ -12,8 +12,8 @@ from service_helpers import BOTH_BACKENDS, start_job, stored_job, wait_finished
 
 from client.api import AtigClient
 from client.oracle import ScriptedOracle
-from server.errors import Conflict
-from server.jobs import queries, service
+from server.errors import Conflict, Forbidden
+from server.jobs import queries, service, withdrawals
 from server.jobs.budget import StepGuard
 from server.jobs.runner import UNBOUNDED
 from server.jobs.service import Caller
@@ -25,7 +25,7 @@ from server.learning.knowledge import Answer
 from server.learning.mapgen import generate_map
 from server.learning.panel import Panel
 from server.learning.params import AtigParams
-from server.learning.protocol import AskAgain, AskDemonstration
+from server.learning.protocol import AskAgain, AskDemonstration, Withdrawal
 from server.learning.training import TrainingParams
 from server.learning.votes import Ballot
 from server.learning.world import replay
@@ -260,3 +260,69 @@ def test_over_http_with_k_2_the_word_waits_for_another_person_and_says_so(live_s
     assert got is not None and got.id == confirm["id"] and "2 different people" in got.reason
     people = {p["name"]: p for p in admin.http.get(f"/api/jobs/{job['id']}/demonstrators").json()}
     assert people["Ada"]["demonstrations"] == 1 and people["Bo"]["answers"] == 0
+
+
+# -- taking an answer back -------------------------------------------------------------------------
+def test_a_withdrawn_answer_leaves_the_ballot_and_what_it_asked_comes_again(world):
+    s = AtigSession(world, QUICK)
+    s.receive_free_demonstrations(
+        ScriptedDemonstrator(world, load_task("task1"), seed=1).demonstrate(1), ref=1)
+    [w] = s.beliefs.free_words
+    s.receive_answer(Answer(w, False), ref=2)  # a wrong click
+    assert s.beliefs.ballot.careful
+    s.receive(Withdrawal(2))
+    # not counted as an error; the word is asked again, as a vote it never had a number of
+    assert not s.beliefs.ballot.careful and len(s.beliefs.ballot.votes[w]) == 1
+    step = s.next()
+    assert isinstance(step, AskAgain) and step.words == (w,) and step.votes == (3,)
+    s.receive(Withdrawal(1))  # the demonstration too: no word, no training data
+    assert w not in s.beliefs.ballot.votes and s.training_demonstrations() == []
+    assert isinstance(s.next(), AskDemonstration)
+
+
+@BOTH_BACKENDS
+def test_only_who_answered_takes_it_back_and_the_job_goes_on_without_it(db, steps):
+    job_id, _, world = stored_job(db)
+    creator = Caller(admin=False, job_id=job_id)
+    other = Caller(admin=False, job_id=job_id, demonstrator="bo")
+    assert steps().advance(job_id) is Outcome.WAITING
+    _demonstrate(db, job_id, world, creator)
+    assert steps().advance(job_id) is Outcome.WAITING
+    q = queries.lease_once(db, job_id, "x/tab", 60.0, gated=True, voter=creator.name).query
+    assert q is not None and q.kind == "confirm"
+    queries.answer(db, q.id, queries.GivenAnswer(accepted=False), creator, "tab", Settings())
+    assert steps().advance(job_id) is Outcome.WAITING  # a disagreement: asked once more
+    with pytest.raises(Forbidden):
+        withdrawals.withdraw(db, q.id, other)
+    assert withdrawals.withdraw(db, q.id, creator).new
+    assert not withdrawals.withdraw(db, q.id, creator).new  # the same again: nothing changes
+    assert steps().advance(job_id) is Outcome.WAITING
+    rows = {r.id: r for r, _ in service.queries_of(db, job_id)}
+    assert rows[q.id].status == "withdrawn" and "~withdrawn:" in rows[q.id].key
+    # the session went on without the no: the shown yes alone, asked once more
+    [(kind, word, _)] = _open(db, job_id)
+    assert kind == "confirm" and word == q.word
+    again = steps()  # a process that never saw the job restores the same
+    assert again.advance(job_id) is Outcome.WAITING and _open(db, job_id) == [(kind, word, None)]
+    service.cancel(db, job_id)
+    nxt = [r for r, _ in service.queries_of(db, job_id) if r.status != "withdrawn"][-1]
+    with pytest.raises(Conflict):
+        withdrawals.withdraw(db, nxt.id, creator)
+
+
+def test_over_http_a_withdraw_is_the_answerers_own(live_server, admin_token):
+    admin, job = start_job(live_server.url, admin_token)
+    demo = AtigClient(live_server.url, job["demonstrator_token"])
+    oracle = ScriptedOracle(demo, job["id"], load_task("task1"), seed=1)
+    assert oracle.answer_one(wait=30)
+    [q] = [q for q in admin.queries(job["id"]) if q["kind"] == "demonstrate"]
+    r = admin.http.post(f"/api/queries/{q['id']}/withdraw")
+    assert r.status_code == 403, r.text  # the admin did not answer it
+    r = demo.http.post(f"/api/queries/{q['id']}/withdraw")
+    assert r.status_code == 200 and r.json() == {"query_id": q["id"], "status": "withdrawn"}
+    # the demonstration is asked for again
+    deadline = time.monotonic() + 30
+    while not [x for x in demo.queries(job["id"]) if x["status"] == "open"
+               and x["kind"] == "demonstrate"]:
+        assert time.monotonic() < deadline
+        time.sleep(0.2)

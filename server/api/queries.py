@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from ..errors import Invalid
-from ..jobs import queries
+from ..jobs import queries, withdrawals
 from ..jobs.queries import GivenAnswer, GivenDemonstration
 from ..jobs.repeats import repeat_of
 from ..vocabulary import QueryKind, QueryStatus
@@ -25,6 +25,7 @@ from .schemas import (
     ErrorOut,
     LeaseOut,
     RepeatOut,
+    WithdrawnOut,
 )
 
 router = APIRouter(prefix="/api", tags=["queries"], responses=ERRORS)
@@ -154,3 +155,20 @@ async def release(query_id: IdPath, request: Request, db: DbDep, settings: Setti
     await run_in_threadpool(queries.release, db, query_id, who, fields.get("demonstrator"),
                             settings.unsure_hold_seconds if unsure else None)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post("/queries/{query_id}/withdraw", response_model=WithdrawnOut,
+             summary="Take back your answer to a query",
+             description=(
+                 "Only the token that gave the answer, and only while the job runs. The vote "
+                 "leaves the ballot without counting as an error (a demonstration's "
+                 "demonstrations leave the training data), the session goes on from the "
+                 "ballot as it is then, and what the query asked may be asked again. The "
+                 "answer stays stored, marked withdrawn. The same request again: 200, "
+                 "nothing changes. 403 for another token; 409 for a query with no answer, or "
+                 "a job that has ended."))
+def withdraw(query_id: IdPath, who: CallerDep, db: DbDep, executor: ExecutorDep) -> WithdrawnOut:
+    got = withdrawals.withdraw(db, query_id, who)
+    if got.new:
+        executor.notify_answer(got.job_id)  # its next step takes the withdrawal
+    return WithdrawnOut(query_id=got.query_id)

@@ -426,6 +426,11 @@ class AnswerOut(BaseModel):
     status: Literal[QueryStatus.ANSWERED]
 
 
+class WithdrawnOut(BaseModel):
+    query_id: str
+    status: Literal[QueryStatus.WITHDRAWN] = QueryStatus.WITHDRAWN
+
+
 class QueryOut(BaseModel):
     id: str
     kind: QueryKind

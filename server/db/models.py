@@ -155,6 +155,10 @@ class AnswerRow(Base):
     #: who answered, as a voter: the token (admin, the job's creator, or a named
     #: demonstrator), never a name the caller gives; NULL on answers from before it was kept
     voter: Mapped[str | None] = mapped_column(String(160), nullable=True)
+    #: taken back by who gave it: when, and the newest answer id of its job then (where the
+    #: withdrawal falls among the session's inputs)
+    withdrawn_at: Mapped[dt.datetime | None] = mapped_column(DateTime, nullable=True)
+    withdrawn_after: Mapped[int | None] = mapped_column(Integer, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
 
 

@@ -34,6 +34,7 @@ from ..learning.protocol import (
     Recorded,
     SessionInput,
     Vote,
+    Withdrawal,
 )
 from ..learning.training import Demonstration, TrainingState
 from ..learning.world import GridMap, World
@@ -48,12 +49,16 @@ log = logging.getLogger("atig.steps")
 @dataclass(frozen=True, order=True)
 class InputKey:
     """A stored input's place in the order its session is given them (the same on every
-    restore): an answer by its id; an upload right after the answer it followed."""
+    restore): an answer by its id; an upload, or an answer's withdrawal, right after the
+    newest answer when it came."""
 
-    #: the answer's id; for an upload, its ``after_answer``
+    #: the answer's id; for an upload, its ``after_answer``; for a withdrawal, the answer's
+    #: ``withdrawn_after``
     position: int
     #: 0 for an answer; the upload's id
     upload: int = 0
+    #: the id of the answer withdrawn (0: not a withdrawal)
+    withdrawal: int = 0
 
 
 @dataclass
@@ -74,6 +79,8 @@ class JobContext:
     claim: int = 0
     #: ids of the stored uploads the session has been given
     uploads: set[int] = field(default_factory=set)
+    #: ids of the withdrawn answers whose withdrawal the session has been given
+    withdrawn: set[int] = field(default_factory=set)
 
     @property
     def acted_on(self) -> int:
@@ -132,7 +139,7 @@ class JobSessions:
         job_id = job.id
         world = world_of(s.get(MapRow, job.map_id))
         params = params_from_job(job)
-        given, fed, uploads = _inputs(s, job_id, world.world)
+        given, fed, uploads, withdrawn = _inputs(s, job_id, world.world)
         training = {
             r.iteration: TrainingState.from_bytes(r.state)
             for r in s.scalars(select(ModelRow).where(ModelRow.job_id == job_id))
@@ -150,13 +157,15 @@ class JobSessions:
         hypotheses = dict(s.execute(select(HypothesisRow.iteration, HypothesisRow.id)
                                     .where(HypothesisRow.job_id == job_id)).all())
         return JobContext(job_id, world, params, session, fed, job.revision, hypotheses,
-                          claim=claim, uploads=uploads)
+                          claim=claim, uploads=uploads, withdrawn=withdrawn)
 
     def _borrow(self, s, session: AtigSession, source_id: str) -> None:
         """A baseline trained on another job's demonstrations, judged by its final DFA."""
         src = s.get(Job, source_id)
-        given, _, _ = _inputs(s, source_id, session.world.world)
+        given, _, _, withdrawn = _inputs(s, source_id, session.world.world)
         for g in given:
+            if getattr(g, "ref", None) in withdrawn:
+                continue  # taken back
             if isinstance(g, FreeDemonstrations | Recorded):
                 session.borrowed.extend(g.demonstrations)
             elif isinstance(g, Vote):
@@ -171,26 +180,34 @@ class JobSessions:
         """The stored answers and uploads the session has not been given, in its order. All
         ids are read: an answer committed late can carry a lower id than one already fed, so
         "ids above the last" would skip it."""
-        ids = s.scalars(select(AnswerRow.id).where(AnswerRow.job_id == ctx.job_id)).all()
+        rows = s.execute(select(AnswerRow.id, AnswerRow.withdrawn_after)
+                         .where(AnswerRow.job_id == ctx.job_id)).all()
         ups = s.execute(select(UploadRow.id, UploadRow.after_answer)
                         .where(UploadRow.job_id == ctx.job_id)).all()
-        return sorted([InputKey(i) for i in ids if i not in ctx.fed]
-                      + [InputKey(after, u) for u, after in ups if u not in ctx.uploads])
+        return sorted([InputKey(i) for i, _ in rows if i not in ctx.fed]
+                      + [InputKey(after, u) for u, after in ups if u not in ctx.uploads]
+                      + [InputKey(after, 0, i) for i, after in rows
+                         if after is not None and i not in ctx.withdrawn])
 
     def feed(self, s, ctx: JobContext, fresh: list[InputKey]) -> bool:
         """Give the session the stored inputs ``fresh`` names; True if there were any."""
         if not fresh:
             return False
-        new = _answers(s, AnswerRow.id.in_([k.position for k in fresh if not k.upload]))
+        new = _answers(s, AnswerRow.id.in_([k.position for k in fresh
+                                            if not k.upload and not k.withdrawal]))
         demos = _demonstrations(s, DemonstrationRow.answer_id.in_([a.id for a, _ in new]),
                                ctx.world.world)
         recorded = _recorded(s, UploadRow.id.in_([k.upload for k in fresh if k.upload]),
                              ctx.world.world)
         inputs = sorted([(InputKey(a.id), _as_input(a, q, demos.get(a.id, [])))
-                         for a, q in new] + recorded, key=lambda kv: kv[0])
+                         for a, q in new] + recorded
+                        + [(k, Withdrawal(k.withdrawal)) for k in fresh if k.withdrawal],
+                        key=lambda kv: kv[0])
         for key, given in inputs:
             if key.upload:
                 ctx.uploads.add(key.upload)
+            elif key.withdrawal:
+                ctx.withdrawn.add(key.withdrawal)
             else:
                 ctx.fed.add(key.position)
             for conflict in ctx.session.receive(given):
@@ -227,21 +244,25 @@ def _recorded(s, condition, world: World) -> list[tuple[InputKey, SessionInput]]
         return []
     demos = _demonstrations(s, DemonstrationRow.upload_id.in_([u for u, _, _ in ups]), world,
                             source="upload_id")
-    return [(InputKey(after, u), Recorded(tuple(demos.get(u, [])), by))
+    # (an upload's ref is its id, negated: answers' ids are positive)
+    return [(InputKey(after, u), Recorded(tuple(demos.get(u, [])), by, -u))
             for u, after, by in ups]
 
 
-def _inputs(s, job_id: str, world: World) -> tuple[list[SessionInput], set[int], set[int]]:
-    """Everything the job's session was given, in its order; the answers' ids and the
-    uploads'."""
+def _inputs(s, job_id: str, world: World
+            ) -> tuple[list[SessionInput], set[int], set[int], set[int]]:
+    """Everything the job's session was given, in its order; the answers' ids, the
+    uploads', and the withdrawn answers'."""
     rows = _answers(s, AnswerRow.job_id == job_id)
     demos = _demonstrations(s, (DemonstrationRow.job_id == job_id)
                             & DemonstrationRow.answer_id.is_not(None), world)
     recorded = _recorded(s, UploadRow.job_id == job_id, world)
+    withdrawals = [(InputKey(ans.withdrawn_after, 0, ans.id), Withdrawal(ans.id))
+                   for ans, _ in rows if ans.withdrawn_after is not None]
     inputs = sorted([(InputKey(ans.id), _as_input(ans, q, demos.get(ans.id, [])))
-                     for ans, q in rows] + recorded, key=lambda kv: kv[0])
+                     for ans, q in rows] + recorded + withdrawals, key=lambda kv: kv[0])
     return ([g for _, g in inputs], {ans.id for ans, _ in rows},
-            {k.upload for k, _ in recorded})
+            {k.upload for k, _ in recorded}, {k.withdrawal for k, _ in withdrawals})
 
 
 def _as_input(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> SessionInput:
@@ -249,7 +270,9 @@ def _as_input(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> SessionIn
     one more vote on a word (a membership answer, or the answer to a word asked again)."""
     voter = ans.voter or ""  # (answers from before voters were kept: one voter)
     if q.kind == QueryKind.DEMONSTRATE:
-        return FreeDemonstrations(tuple(demos), voter)
+        return FreeDemonstrations(tuple(demos), voter, ans.id)
     if q.kind == QueryKind.ALTERNATIVE:
-        return AlternativeAnswer(int(q.key.split(":")[1]), tuple(demos), voter)
-    return Vote(Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), tuple(demos), voter)
+        index = int(q.key.split("~")[0].split(":")[1])  # (a withdrawn one's key is set aside)
+        return AlternativeAnswer(index, tuple(demos), voter, ans.id)
+    return Vote(Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), tuple(demos), voter,
+                ans.id)

@@ -47,6 +47,7 @@ from .protocol import (
     Step,
     Train,
     Vote,
+    Withdrawal,
 )
 from .training import Demonstration, Trainer, TrainingState
 from .votes import MAX_VOTES
@@ -85,7 +86,8 @@ class AtigSession:
         self.policies = TrainedPolicies(world, self.params)
         self.conjecture = ConjectureCheck(self)
         self.final = FinalChecks(self)
-        self.demonstrations: list[tuple[Demonstration, Word]] = []
+        #: every demonstration given, its word, and the input it came with
+        self.demonstrations: list[tuple[Demonstration, Word, int]] = []
         self.contributions = Contributions()
         #: another job's demonstrations, for a baseline trained on them
         self.borrowed: list[Demonstration] = []
@@ -106,63 +108,77 @@ class AtigSession:
     # -- feeding --------------------------------------------------------------------------
     def receive(self, given: SessionInput) -> list[Conflict]:
         """Take one input; returns the contradictions a vote revealed (asked again first)."""
+        if isinstance(given, Withdrawal):
+            return self.receive_withdrawal(given.ref)
+        ref = given.ref
         if isinstance(given, Vote):
-            return self.receive_answer(given.answer, given.demonstrations, given.voter)
+            return self.receive_answer(given.answer, given.demonstrations, given.voter, ref)
         if isinstance(given, FreeDemonstrations):
-            return self.receive_free_demonstrations(given.demonstrations, given.voter)
+            return self.receive_free_demonstrations(given.demonstrations, given.voter, ref)
         if isinstance(given, Recorded):  # not asked for: evidence, answering no request
-            self.inputs += 1
-            return self._take_positives(given.demonstrations, given.voter, answered=False)[1]
-        return self.receive_alternative(given.index, given.demonstrations, given.voter)
+            return self._take_positives(given.demonstrations, given.voter, self._ref(ref),
+                                        answered=False)[1]
+        return self.receive_alternative(given.index, given.demonstrations, given.voter, ref)
+
+    def _ref(self, ref: int | None) -> int:
+        """Count one input; what names it for a withdrawal (by default its place)."""
+        self.inputs += 1
+        return self.inputs - 1 if ref is None else ref
 
     def receive_answer(self, answer: Answer, demos: Sequence[Demonstration] = (),
-                       voter: str = "") -> list[Conflict]:
+                       voter: str = "", ref: int | None = None) -> list[Conflict]:
         """One vote on a word (a membership answer, or the answer to asking it again) and its
         demonstrations when it is positive. Returns the contradictions it revealed; their
         words are asked again before anything else."""
         self.questions += 1
-        self.inputs += 1
-        self.beliefs.ballot.add(answer, voter)
+        ref = self._ref(ref)
+        self.beliefs.ballot.add(answer, voter, ref=ref)
         self.contributions.count(voter, True, len(demos) if answer.accepted else 0)
         if answer.accepted:
-            for d in demos:
-                self.demonstrations.append((d, answer.word))
+            self.demonstrations.extend((d, answer.word, ref) for d in demos)
         return self.beliefs.settle()
 
-    def receive_free_demonstrations(self, demos: Sequence[Demonstration],
-                                    voter: str = "") -> list[Conflict]:
+    def receive_withdrawal(self, ref: int) -> list[Conflict]:
+        """Input ``ref`` taken back (:class:`~.protocol.Withdrawal`): the knowledge and the
+        learner start over from the ballot without it."""
+        self.inputs += 1
+        self.beliefs.ballot.withdraw(ref)
+        self.demonstrations = [d for d in self.demonstrations if d[2] != ref]
+        self.beliefs.keep_shown({w for _, w, _ in self.demonstrations})
+        self.final.withdrawn(ref)
+        return self.beliefs.settle(rebuild=True)
+
+    def receive_free_demonstrations(self, demos: Sequence[Demonstration], voter: str = "",
+                                    ref: int | None = None) -> list[Conflict]:
         """Free demonstrations: each one's event word is shown to complete the task (a vote,
         confirmed before anything rests on it)."""
         self.free_requested += 1
-        self.inputs += 1
+        ref = self._ref(ref)
         last = self.iterations[-1] if self.iterations else None
         if self.free_requested > 1 and last is not None and last.hypothesis is not None \
                 and last.training is not None and last.training.done and demos:
             self.policies.agreements.append(self.policies.agreement(last, demos))
-        return self._take_positives(demos, voter)[1]
+        return self._take_positives(demos, voter, ref)[1]
 
-    def receive_alternative(self, index: int, demos: Sequence[Demonstration],
-                            voter: str = "") -> list[Conflict]:
+    def receive_alternative(self, index: int, demos: Sequence[Demonstration], voter: str = "",
+                            ref: int | None = None) -> list[Conflict]:
         """The answer to alternative question ``index``: demonstrations of ways the named
         hypothesis misses (each shown to complete the task, a counterexample once
         confirmed), or none ("no other way")."""
-        self.inputs += 1
-        words, conflicts = self._take_positives(demos, voter)
-        self.final.answered(index, words)
+        ref = self._ref(ref)
+        words, conflicts = self._take_positives(demos, voter, ref)
+        self.final.answered(index, words, ref)
         return conflicts
 
-    def _take_positives(self, demos: Sequence[Demonstration], voter: str,
+    def _take_positives(self, demos: Sequence[Demonstration], voter: str, ref: int,
                         answered: bool = True) -> tuple[list[Word], list[Conflict]]:
         """Demonstrations the demonstrator chose the way of (free, another way, recorded):
         each one's event word is shown to complete the task. Returns the words, and the
         contradictions their votes revealed."""
-        words = []
-        for d in demos:
-            word = replay(self.world, d.start, list(d.actions)).word
-            self.demonstrations.append((d, word))
-            words.append(word)
+        words = [replay(self.world, d.start, list(d.actions)).word for d in demos]
+        self.demonstrations.extend((d, w, ref) for d, w in zip(demos, words, strict=True))
         self.contributions.count(voter, answered, len(demos))
-        self.beliefs.show(words, voter)
+        self.beliefs.show(words, voter, ref)
         return words, self.beliefs.settle(rebuild=self.beliefs.trust_shown)
 
     def receive_training(self, iteration: int, state: TrainingState) -> None:
@@ -328,12 +344,12 @@ class AtigSession:
         return Effort(answers=self.questions + self.free_requested
                       + sum(a.answered for a in self.final.alternatives),
                       demonstrations=len(self.demonstrations),
-                      actions=sum(len(d.actions) for d, _ in self.demonstrations))
+                      actions=sum(len(d.actions) for d, _, _ in self.demonstrations))
 
     def training_demonstrations(self) -> list[Demonstration]:
         """The demonstrations of words believed to complete the task (a demonstrated word
         voted out takes its demonstrations out of training)."""
-        return self.borrowed + [d for d, w in self.demonstrations
+        return self.borrowed + [d for d, w, _ in self.demonstrations
                                 if self.beliefs.trusted(w) or self.knowledge.lookup(w) is True]
 
     def voters(self) -> list[VoterStats]:

@@ -82,14 +82,18 @@ class Beliefs:
         """A demonstrated word taken as it is (``trust_shown``), never asked."""
         return self.trust_shown and w in self.free_words
 
-    def show(self, words: Iterable[Word], voter: str = "") -> None:
+    def show(self, words: Iterable[Word], voter: str = "", ref: int = -1) -> None:
         """Words one input's demonstrations showed: one shown vote each, however many
         demonstrations showed it (then :meth:`settle`)."""
         for w in dict.fromkeys(words):
             if w not in self.free_words:
                 self.free_words.append(w)
             if not self.trust_shown:
-                self.ballot.add(Answer(w, True), voter, shown=True)
+                self.ballot.add(Answer(w, True), voter, shown=True, ref=ref)
+
+    def keep_shown(self, words: set[Word]) -> None:
+        """After a withdrawal: the demonstrated words still shown by some demonstration."""
+        self.free_words = [w for w in self.free_words if w in words]
 
     def implied(self, w: Word) -> bool:
         """Only shown, and the other evidence already says it completes the task: nothing to
@@ -112,8 +116,8 @@ class Beliefs:
 
     def unconfirmed(self) -> list[Word]:
         """Demonstrated words nothing confirmed yet (what no DFA may rest on)."""
-        return [w for w in self.free_words
-                if not self.trusted(w) and self.knowledge.lookup(w) is None]
+        return [w for w in self.free_words if not self.trusted(w)
+                and w in self.ballot.votes and self.knowledge.lookup(w) is None]
 
     def rests_on(self, w: Word) -> str:
         """What a believed positive rests on, in words: its votes, and how many people gave
@@ -140,7 +144,7 @@ class Beliefs:
         again = self.unsettled()
         if not again:
             return None
-        return AskAgain(tuple(again), tuple(len(self.ballot.votes[w]) + 1 for w in again),
+        return AskAgain(tuple(again), tuple(self.ballot.next_number(w) for w in again),
                         tuple(self._reason_again(w) for w in again),
                         tuple(tuple(sorted(self.ballot.short_of_voters(w))) for w in again))
 

@@ -39,6 +39,8 @@ class FinalChecks:
         self.s = session
         self.params = session.params
         self.alternatives: list[Alternative] = []
+        #: the input that answered each alternative question, by its ref
+        self._answers: dict[int, int] = {}
 
     def next(self, hyp: DFA, it: Iteration) -> Step | None:
         """What to ask before ``hyp`` is final; None when nothing is left (unless one of the
@@ -101,12 +103,21 @@ class FinalChecks:
                 Alternative(len(self.alternatives), -1, DFA.reject_all(self.s.world.n_symbols)))
         return self.alternatives[index]
 
-    def answered(self, index: int, words: list[Word]) -> None:
+    def answered(self, index: int, words: list[Word], ref: int = -1) -> None:
         """Alternative question ``index`` was answered with the ways of ``words`` (none: there
-        is no other way)."""
+        is no other way), by input ``ref``."""
         a = self.slot(index)
         a.answered, a.none = True, not words
         a.words.extend(words)
+        self._answers[ref] = index
+
+    def withdrawn(self, ref: int) -> None:
+        """Input ``ref`` was taken back: if it answered an alternative question, that question
+        is open again."""
+        index = self._answers.pop(ref, None)
+        if index is not None:
+            a = self.slot(index)
+            a.answered, a.none, a.words = False, False, []
 
     def shown_by(self, word: Word) -> str | None:
         """The alternative question whose answer showed ``word``, as a counterexample source."""

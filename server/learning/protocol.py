@@ -23,6 +23,9 @@ class FreeDemonstrations:
     demonstrations: tuple[Demonstration, ...]
     #: who gave it (a token of their own; "" where one demonstrator answers everything)
     voter: str = ""
+    #: what names this input for a :class:`Withdrawal` (the service: the answer's id;
+    #: None: its place among the inputs)
+    ref: int | None = None
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,7 @@ class Vote:
     answer: Answer
     demonstrations: tuple[Demonstration, ...] = ()
     voter: str = ""
+    ref: int | None = None
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,7 @@ class AlternativeAnswer:
     index: int
     demonstrations: tuple[Demonstration, ...] = ()
     voter: str = ""
+    ref: int | None = None
 
 
 @dataclass(frozen=True)
@@ -52,10 +57,20 @@ class Recorded:
 
     demonstrations: tuple[Demonstration, ...]
     voter: str = ""
+    ref: int | None = None
+
+
+@dataclass(frozen=True)
+class Withdrawal:
+    """A person took back the answer ``ref`` names: its votes leave the ballot (not counted
+    as errors), its demonstrations leave the training data, and what it answered may be
+    asked again; the session goes on from the ballot as it is now."""
+
+    ref: int
 
 
 #: everything a demonstrator gives a session, in the order it was given
-SessionInput = FreeDemonstrations | Vote | AlternativeAnswer | Recorded
+SessionInput = FreeDemonstrations | Vote | AlternativeAnswer | Recorded | Withdrawal
 
 
 # -- what the session asks for ----------------------------------------------------------------

@@ -67,6 +67,8 @@ class Cast:
     answer: Answer
     voter: str = ""
     shown: bool = False
+    #: the input it came with (what a withdrawal names)
+    ref: int = -1
 
     @property
     def accepted(self) -> bool:
@@ -122,12 +124,35 @@ class Ballot:
     expected_yes: set[Word] = field(default_factory=set)
     #: a word's belief needs votes from this many voters (``min_demonstrators``)
     min_voters: int = 1
+    #: votes ever cast on each word, withdrawn ones included (what numbers the next)
+    cast: dict[Word, int] = field(default_factory=dict)
 
-    def add(self, answer: Answer, voter: str = "", shown: bool = False) -> None:
+    def add(self, answer: Answer, voter: str = "", shown: bool = False, ref: int = -1) -> None:
         earlier = self.votes.setdefault(answer.word, [])
         if any(c.accepted != answer.accepted for c in earlier):
             self.disagreements += 1
-        earlier.append(Cast(answer, voter, shown))
+        earlier.append(Cast(answer, voter, shown, ref))
+        self.cast[answer.word] = self.cast.get(answer.word, 0) + 1
+
+    def next_number(self, w: Word) -> int:
+        """The number the next vote on ``w`` has (2: a second; never one a vote had, even a
+        withdrawn one's)."""
+        return self.cast.get(w, 0) + 1
+
+    def withdraw(self, ref: int) -> list[Word]:
+        """Take the votes of input ``ref`` out, as if never cast (a word left with none is
+        unasked again); returns their words."""
+        words = [w for w, vs in self.votes.items() if any(c.ref == ref for c in vs)]
+        for w in words:
+            kept = [c for c in self.votes[w] if c.ref != ref]
+            if kept:
+                self.votes[w] = kept
+            else:
+                del self.votes[w]
+        self.disagreements = sum(
+            any(e.accepted != c.accepted for e in vs[:i])
+            for vs in self.votes.values() for i, c in enumerate(vs))
+        return words
 
     def check(self, words: Iterable[Word]) -> None:
         """Ask each word (that has votes) once more before believing it again."""

@@ -58,6 +58,8 @@ let armedAt = 0;         // input counts from this time on (performance.now())
 let finished = false;
 let reviewing = null;    // the demonstrations shown back to the person before they are sent
 let handedOn = null;     // {id, seq}: the question last handed on as "not sure"
+const mine = [];         // {id, seq, what, back}: this page's recent answers, newest first
+const MINE_SHOWN = 5;
 
 /** On a touch screen the page names no keys. */
 function touch() { return coarse.matches; }
@@ -890,6 +892,7 @@ async function answer(accepted, confirmed = false) {
         : accepted ? `Answered “${kind.yes.toLowerCase()}”${demos.length ? ` with ${demos.length} demonstration${demos.length > 1 ? "s" : ""}` : ""}`
           : `Answered “${kind.no.toLowerCase()}”`;
     log(`${what}.`, "sent");
+    remember(query, what);
     setStatus(`${what}. Thank you!`);
     busy = false;
     view.state.errorCell = null;
@@ -920,6 +923,40 @@ async function answer(accepted, confirmed = false) {
     }
     render();
   }
+}
+
+/** This page's recent answers, each with "take back" while the job runs. */
+function remember(q, what) {
+  mine.unshift({ id: q.id, seq: q.seq, what, back: false });
+  mine.length = Math.min(mine.length, MINE_SHOWN);
+  drawMine();
+}
+
+function drawMine() {
+  const ol = $("mine");
+  ol.textContent = "";
+  $("mine-card").hidden = !mine.length;
+  for (const m of mine) {
+    const li = el("li", { "data-query-id": m.id },
+      el("span", { text: `Question ${m.seq}: ${m.what}${m.back ? " (taken back)" : ""}` }));
+    if (!m.back) {
+      li.append(el("button", { class: "btn small", type: "button", text: "Take back",
+        "aria-label": `Take back your answer to question ${m.seq}`, onclick: () => takeBack(m) }));
+    }
+    ol.append(li);
+  }
+}
+
+async function takeBack(m) {
+  try {
+    await api.post(`/api/queries/${encodeURIComponent(m.id)}/withdraw`, {});
+    m.back = true;
+    log(`You took back your answer to question ${m.seq}; the learner may ask it again.`, "sent");
+    setStatus(`Your answer to question ${m.seq} is taken back.`);
+  } catch (err) {
+    setError(`could not take back the answer to question ${m.seq}: ${err.message}.`);
+  }
+  drawMine();
 }
 
 /** Deaf to input for a moment (a second tap meant for what was there before is lost), visibly. */
