@@ -37,7 +37,7 @@ from ..learning.protocol import (
     Withdrawal,
 )
 from ..learning.training import Demonstration, TrainingState
-from ..learning.world import GridMap, World
+from ..learning.world import GridMap, World, replay
 from ..vocabulary import Doing, JobStatus, Phase, QueryKind
 from . import events
 from .service import task_of, world_of
@@ -160,7 +160,9 @@ class JobSessions:
                           claim=claim, uploads=uploads, withdrawn=withdrawn)
 
     def _borrow(self, s, session: AtigSession, source_id: str) -> None:
-        """A baseline trained on another job's demonstrations, judged by its final DFA."""
+        """A baseline trained on another job's demonstrations, judged by its final DFA (and,
+        once it has one, only on those whose word that DFA completes: a slip the other job
+        voted out is not training data here either)."""
         src = s.get(Job, source_id)
         given, _, _, withdrawn = _inputs(s, source_id, session.world.world)
         for g in given:
@@ -174,6 +176,9 @@ class JobSessions:
                     session.borrowed.extend(g.demonstrations)
         if src is not None and src.ledger and (src.ledger.get("finished") or {}).get("dfa"):
             session.reference = DFA.from_json(src.ledger["finished"]["dfa"])
+            world = session.world
+            session.borrowed = [d for d in session.borrowed if session.reference.completes(
+                replay(world, d.start, list(d.actions)).word)]
 
     @staticmethod
     def unseen(s, ctx: JobContext) -> list[InputKey]:
