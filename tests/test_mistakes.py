@@ -326,3 +326,40 @@ def test_over_http_a_withdraw_is_the_answerers_own(live_server, admin_token):
                and x["kind"] == "demonstrate"]:
         assert time.monotonic() < deadline
         time.sleep(0.2)
+
+
+def test_a_policy_trained_on_a_demonstration_taken_back_is_trained_again_without_it(world):
+    from server.learning.protocol import AskMembership, Train
+    from server.learning.training import Trainer
+
+    task = load_task("task1")
+    truth = ScriptedDemonstrator(world, task, seed=1)
+    params = AtigParams(training=TrainingParams(max_steps=2, min_steps=1, eval_every=1),
+                        seed=0)
+    s = AtigSession(world, params)
+    s.receive_free_demonstrations(truth.demonstrate(1), ref=1)
+    ref = 100
+    while not isinstance(step := s.next(), Train):
+        assert isinstance(step, AskMembership | AskAgain), step
+        for w in step.words:
+            if s.knowledge.lookup(w) is None or isinstance(step, AskAgain):
+                ref += 1
+                s.receive_answer(truth.answer(w, 0)[0], (), "", ref)
+    trained_on = s.training_demonstrations()
+    assert len(trained_on) == 1
+    state = Trainer(world, step.memory, trained_on, params.training, s.judge(step.hypothesis)).run()
+    s.receive_training(step.iteration, state)
+    s.receive(Withdrawal(1))  # the demonstration it trained on, taken back
+    while isinstance(again := s.next(), AskAgain):  # its word, confirmed again by answers
+        for w in again.words:
+            ref += 1
+            s.receive_answer(truth.answer(w, 0)[0], (), "", ref)
+    # nothing left to learn from: a demonstration is asked for, then the new iteration trains
+    assert isinstance(again, AskDemonstration) and s.training_demonstrations() == []
+    s.receive_free_demonstrations(truth.demonstrate(1), ref=ref + 1)
+    while isinstance(again := s.next(), AskAgain):
+        for w in again.words:
+            ref += 2
+            s.receive_answer(truth.answer(w, 0)[0], (), "", ref)
+    assert isinstance(again, Train) and again.iteration == step.iteration + 1
+    assert len(s.training_demonstrations()) == 1

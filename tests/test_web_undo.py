@@ -35,6 +35,8 @@ def test_a_wrong_click_taken_back_leaves_the_ballot(client, watched, world_map):
         page.click(f"#mine li[data-query-id='{qid}'] button")
         page.wait_for_selector(f"#mine li[data-query-id='{qid}']:has-text('taken back')")
         assert page.locator(f"#mine li[data-query-id='{qid}'] button").count() == 0
+        page.locator("#mine-card").scroll_into_view_if_needed()
+        web.screenshot(page, "screenshot-undo.png", full_page=False)
         status = {q["id"]: q["status"] for q in client.queries(job["id"])}
         assert status[qid] == "withdrawn"
         # without the no, one yes settles the word: the next question is L*'s, not this word

@@ -221,6 +221,10 @@ class AtigSession:
             if it.training is None or not it.training.done:
                 if it.index >= p.max_iterations:
                     return self._finish(hyp, it, "iteration budget spent")
+                if not self.training_demonstrations():  # (all taken back, or voted out)
+                    if self.free_requested < p.max_free_demonstrations:
+                        return AskDemonstration(self.free_requested, p.demonstrations_per_request)
+                    return self._finish_without("no demonstrations left to learn the reward from")
                 it.demonstrations_used = len(self.training_demonstrations())
                 it.requests_used = self.free_requested
                 return Train(it.index, hyp, dfa_memory(hyp))
@@ -274,9 +278,11 @@ class AtigSession:
         if self.iterations and not self.iterations[-1].closed:
             last = self.iterations[-1]
             more = self.free_requested > last.requests_used + last.probes_asked
+            # demonstrations it trained on that are no longer training data (taken back)
+            fewer = len(self.training_demonstrations()) < last.demonstrations_used
             trained = last.training is not None and last.training.done
             if last.hypothesis is not None and last.hypothesis.equivalent(hyp) and \
-                    not (trained and more):
+                    not (trained and (more or fewer)):
                 return last
             last.closed = True
         it = Iteration(len(self.iterations), hyp, questions_before=self.questions)
@@ -355,11 +361,7 @@ class AtigSession:
     def voters(self) -> list[VoterStats]:
         """Per demonstrator: what they gave, their estimated error rate, and their votes
         against what is believed now."""
-        ballot = self.beliefs.ballot
-        rates = ballot.error_rates() if ballot.votes else {}
-        against = ballot.against()
-        return [VoterStats(v, given[0], given[1], round(rates.get(v, ballot.error_rate), 4),
-                           against.get(v, 0)) for v, given in self.contributions.by.items()]
+        return self.contributions.stats(self.beliefs.ballot)
 
     def history(self) -> list[dict[str, Any]]:
         return [it.summary() for it in self.iterations]

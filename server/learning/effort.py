@@ -12,6 +12,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+from .ledger import VoterStats
+from .votes import Ballot
+
 SECONDS_PER_ANSWER = 3.0
 SECONDS_PER_DEMONSTRATION = 10.0
 SECONDS_PER_ACTION = 0.5
@@ -45,3 +48,11 @@ class Contributions:
         tally = self.by.setdefault(voter, [0, 0])
         tally[0] += answered
         tally[1] += demonstrations
+
+    def stats(self, ballot: Ballot) -> list[VoterStats]:
+        """Each voter's counts, with the ballot's estimate of their error rate and their
+        votes against its beliefs."""
+        rates = ballot.error_rates() if ballot.votes else {}
+        against = ballot.against()
+        return [VoterStats(v, given[0], given[1], round(rates.get(v, ballot.error_rate), 4),
+                           against.get(v, 0)) for v, given in self.by.items()]
