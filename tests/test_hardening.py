@@ -124,12 +124,14 @@ def wait_for(cond, timeout: float, step: float = 0.1):
 
 
 def answer_membership_no_until(srv: ServeProcess, demo, job_id: str, done, timeout: float) -> None:
-    """Answer every membership query "no" until ``done()`` or ``timeout`` seconds."""
+    """Answer every membership query "no" until ``done()`` or ``timeout`` seconds (and confirm
+    the free demonstration's word: a demonstration is confirmed before anything rests on it)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not done():
         lease = demo.lease(job_id, wait=0.5)
         if lease is not None and lease.kind != "demonstrate":
-            answer(demo, lease.id, accepted=False)
+            shown = lease.kind == "confirm" and "demonstration" in (lease.reason or "")
+            answer(demo, lease.id, accepted=shown)
 
 
 def chunked(data: bytes, size: int = 65536) -> list[bytes]:
