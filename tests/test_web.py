@@ -218,8 +218,16 @@ def test_answer_page_negative_positive_and_a_rejected_path(client, watched, worl
     kinds: list[str] = []
     oracle = ScriptedOracle(client, job["id"], task, seed=1, on_answer=lambda k, w, a: kinds.append(k))
     assert oracle.answer_one(wait=30) and kinds == ["demonstrate"]
-    # the demonstration is evidence: its word is confirmed before anything rests on it
+    # the demonstration is evidence: its word is confirmed before anything rests on it; the
+    # oracle goes on until a question the truth says no to is next, and leaves it to the page
     assert oracle.answer_one(wait=30) and kinds == ["demonstrate", "confirm"]
+    while (lease := client.lease(job["id"], wait=30)) is not None and (
+            lease.kind != "membership" or task.first_acceptance(lease.word) is not None):
+        oracle.answer_lease(lease)
+    assert lease is not None
+    client.request("POST", f"/api/queries/{lease.id}/release")
+    given = wait_until(lambda: (e := client.job(job["id"])["effort"])["answers"] == oracle.answered
+                       and e, timeout=10)
 
     page.goto(job["answer_url"])
     assert "#token=" not in page.url  # the token leaves the address bar
@@ -249,9 +257,11 @@ def test_answer_page_negative_positive_and_a_rejected_path(client, watched, worl
     assert page.locator("#record-card").is_visible() and page.locator("#pad").is_visible()
     assert page.inner_text("#rec-count") == "0 of 2 wanted: at least one needed"
     effort = client.job(job["id"])["effort"]
-    assert effort["answers"] == negatives + 1
+    assert effort["answers"] == given["answers"] + negatives
+    demos = given["demonstrations"]
     assert page.inner_text("#effort") == (
-        f"Your effort so far: {negatives + 1} answers, 1 demonstration, {effort['actions']} moves "
+        f"Your effort so far: {given['answers'] + negatives} answers, {demos} demonstration"
+        f"{'s' if demos > 1 else ''}, {effort['actions']} moves "
         f"(key presses or taps) · about {effort['minutes_estimate']} min of a person's time."
     )
     page.keyboard.press("Enter")
@@ -847,8 +857,12 @@ def test_what_a_question_is_worth_double_taps_and_buttons_that_stay(client, serv
     page.keyboard.press("y")
     send_reviewed(page, [tuple(replay_word(world, start, actions))], world_map["regions"])
     page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
+    # the demonstration's word, confirmed before anything rests on it (and why, in words)
+    confirm, _ = next_question(page, first["id"])
+    assert "a demonstration went this way" in page.inner_text("#q-reason")
+    page.keyboard.press("y")
 
-    qid, word = next_question(page, first["id"])
+    qid, word = next_question(page, confirm)
     no_box = page.locator("#btn-no").bounding_box()
     assert page.locator("#btn-yes").bounding_box() == yes_box
     assert page.locator("#record-card").is_hidden() and page.locator("#pad").is_hidden()
