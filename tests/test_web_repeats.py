@@ -32,7 +32,8 @@ def test_a_repeat_says_which_answer_is_in_doubt_why_and_how_many_more(client, wa
         lease = script.lease(job["id"], wait=2.0)
         if lease is None:
             continue
-        if lease.kind == "confirm":
+        # (a demonstration's own confirmation has no earlier answer: the oracle gives it)
+        if lease.kind == "confirm" and "demonstration went this way" not in (lease.reason or ""):
             again = lease
             assert script.http.post(f"/api/queries/{lease.id}/release").status_code == 204
         else:

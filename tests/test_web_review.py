@@ -126,8 +126,12 @@ def test_on_a_phone_a_short_membership_path_is_named_before_sending_plainly(clie
         page.wait_for_selector("#answer-status:has-text('Demonstration sent')")
         assert len(sent) == 1
 
-        # membership questions: a no for the empty word, then a yes with a path cut short
+        # the demonstration's word confirmed (a tap), then membership questions: a no for the
+        # empty word, then a yes with a path cut short
         qid, word = web.next_question(page, first)
+        assert page.inner_text("#q-kind") == "asked again"
+        page.tap("#btn-yes")
+        qid, word = web.next_question(page, qid)
         while not word:
             page.tap("#btn-no")
             qid, word = web.next_question(page, qid)
