@@ -301,3 +301,22 @@ def stored_job(db) -> tuple[str, str, GridMap]:
         map_id = m.id
     view, _ = service.create_job(db, map_id, "atig-dirl", {"seed": 0}, None, lambda j: ("t", "h"))
     return view.job.id, map_id, world
+
+
+@pytest.fixture(name="steps")
+def job_steps(db):
+    """Makes job steps on the test's database (``JobSteps``; each a process's own, as a new
+    worker's), stopped after the test."""
+    from server.jobs.budget import StepGuard
+    from server.jobs.runner import UNBOUNDED
+    from server.jobs.steps import JobSteps
+
+    made: list[JobSteps] = []
+
+    def make() -> JobSteps:
+        made.append(JobSteps(db, StepGuard(UNBOUNDED)))
+        return made[-1]
+
+    yield make
+    for s in made:
+        s.guard.stop()

@@ -8,16 +8,14 @@ from __future__ import annotations
 import time
 
 import pytest
-from service_helpers import BOTH_BACKENDS, start_job, stored_job, wait_finished
+from service_helpers import BOTH_BACKENDS, job_steps, start_job, stored_job, wait_finished  # noqa: F401  (job_steps: the steps fixture)
 
 from client.api import AtigClient
 from client.oracle import ScriptedOracle
 from server.errors import Conflict, Forbidden
 from server.jobs import queries, service, withdrawals
-from server.jobs.budget import StepGuard
-from server.jobs.runner import UNBOUNDED
 from server.jobs.service import Caller
-from server.jobs.steps import JobSteps, Outcome
+from server.jobs.steps import Outcome
 from server.learning.atig import AtigSession, run_atig
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import load_task
@@ -146,19 +144,6 @@ def test_a_panel_below_k_is_refused_and_a_panel_of_k_asks_each_word_of_two(world
 
 
 # -- the service ----------------------------------------------------------------------------------
-@pytest.fixture
-def steps(db):
-    made: list[JobSteps] = []
-
-    def make() -> JobSteps:
-        made.append(JobSteps(db, StepGuard(UNBOUNDED)))
-        return made[-1]
-
-    yield make
-    for s in made:
-        s.guard.stop()
-
-
 def _open(db, job_id):
     return [(q.kind, q.word, q.not_for) for q, _ in service.queries_of(db, job_id, status="open")]
 

@@ -5,33 +5,17 @@ saw the job takes the same step from what is stored."""
 
 from __future__ import annotations
 
-import pytest
-from service_helpers import BOTH_BACKENDS, stored_job
+from service_helpers import BOTH_BACKENDS, job_steps, stored_job  # noqa: F401  (job_steps: the steps fixture)
 
 from server.db.session import Database
 from server.jobs import queries, service
-from server.jobs.budget import StepGuard
-from server.jobs.runner import UNBOUNDED
 from server.jobs.service import Caller
-from server.jobs.steps import JobSteps, Outcome
+from server.jobs.steps import Outcome
 from server.learning.demonstrator import ScriptedDemonstrator
 from server.learning.dfa import load_task
 from server.learning.world import GridMap
 from server.settings import Settings
 from testkit.paper import ACTIONS
-
-
-@pytest.fixture
-def steps(db):
-    made: list[JobSteps] = []
-
-    def make() -> JobSteps:
-        made.append(JobSteps(db, StepGuard(UNBOUNDED)))
-        return made[-1]
-
-    yield make
-    for s in made:
-        s.guard.stop()
 
 
 def open_queries(db: Database, job_id: str) -> list[tuple[str, list[int] | None]]:
