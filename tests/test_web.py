@@ -512,6 +512,8 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     page.fill("#p-steps", "40")
     page.fill("#p-seed", "7")
     page.fill("#instructions", "Visit the regions in the order the task asks; never touch water.")
+    assert page.input_value("#p-people") == "1"  # the service's default, from GET /api/params
+    page.fill("#p-people", "2")
     page.click("#start-btn")
     page.wait_for_selector("#created:not([hidden])")
     url = page.locator("#created-url").input_value()
@@ -520,6 +522,7 @@ def test_jobs_page_lists_jobs_and_starts_one(client, watched):
     assert created["method"] == "irl-ib" and url.split("/answer/")[1].startswith(created["id"] + "#")
     assert created["params"]["demonstrations_per_word"] == 3
     assert created["params"]["max_steps"] == 40 and created["params"]["seed"] == 7
+    assert created["params"]["min_demonstrators"] == 2
     assert client.job(created["id"])["instructions"] == (
         "Visit the regions in the order the task asks; never touch water.")
     page.wait_for_selector(f"#jobs-body tr[data-job-id='{created['id']}']")
@@ -954,6 +957,15 @@ def test_another_way_shows_the_hypothesis_refuses_a_way_it_has_and_takes_none(cl
         else:
             oracle.answer_lease(lease)
     assert alternative is not None, "the job never asked for another way"
+
+    # on a phone, the learner's guess (what the question is about) shows without scrolling
+    phone_context, _ = open_context(page.context.browser, **PHONE)
+    phone = phone_context.new_page()
+    phone.goto(job["answer_url"])
+    phone.wait_for_selector("#q-hyp-words:has-text('The learner thinks')")
+    guess = phone.locator("#q-hyp-words").bounding_box()
+    assert guess is not None and guess["y"] + guess["height"] <= PHONE["viewport"]["height"], guess
+    phone_context.close()  # (the closed tab hands the question back)
 
     page.goto(job["answer_url"])
     page.wait_for_selector("#question[data-kind='alternative']")

@@ -175,14 +175,16 @@ class Ballot:
     # -- error rates -------------------------------------------------------------------------
     def _judged(self, weights: dict[str, float] | None) -> dict[str, tuple[int, int]]:
         """Per voter: (wrong, judged) over the votes after each word's first, against the
-        word's majority (weighted by ``weights``, or one vote each). The first vote is left
-        out — it is what made the word be asked again, so counting it would read every slip
-        that was caught as two."""
+        word's majority (weighted by ``weights``, or one vote each). One voter's first vote is
+        left out — it is what made the word be asked again, so counting it would read every
+        slip that was caught as two; a word other voters answered too judges every vote
+        (else a person whose first answers others go on to check would never be caught)."""
         out: dict[str, list[int]] = {}
         for vs in self.votes.values():
             if len(vs) > 1:
                 side = self._majority(vs, weights)
-                for c in vs[1:]:
+                several = any(c.voter != vs[0].voter for c in vs)
+                for c in vs if several else vs[1:]:
                     tally = out.setdefault(c.voter, [0, 0])
                     tally[0] += c.accepted != side
                     tally[1] += 1

@@ -37,6 +37,7 @@ function askToken(message) {
 const FORM_PARAMS = {
   "p-demos": "demonstrations_per_word", "p-steps": "max_steps", "p-seed": "seed", "p-kappa": "kappa",
   "p-rollouts": "rollouts", "p-eval": "eval_every", "p-iters": "max_iterations",
+  "p-people": "min_demonstrators",
 };
 
 async function loadDefaults() {
