@@ -35,6 +35,9 @@ def test_a_wrong_click_taken_back_leaves_the_ballot(client, watched, world_map):
         page.click(f"#mine li[data-query-id='{qid}'] button")
         page.wait_for_selector(f"#mine li[data-query-id='{qid}']:has-text('taken back')")
         assert page.locator(f"#mine li[data-query-id='{qid}'] button").count() == 0
+        # the question on the page no longer names the taken-back answer as the one in doubt
+        page.wait_for_selector("#q-repeat:has-text('No earlier answer to this word')")
+        page.wait_for_selector("#q-reason:has-text('a demonstration went this way')")
         page.locator("#mine-card").scroll_into_view_if_needed()
         web.screenshot(page, "screenshot-undo.png", full_page=False)
         status = {q["id"]: q["status"] for q in client.queries(job["id"])}

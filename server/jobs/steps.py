@@ -271,6 +271,8 @@ class JobSteps:
                 changed = True
             elif q.status == QueryStatus.OBSOLETE:
                 changed |= _move_query(s, q.id, QueryStatus.OBSOLETE, QueryStatus.OPEN)
+            elif q.status == QueryStatus.OPEN and q.reason != spec.reason:
+                q.reason = spec.reason  # why it is asked changed (an answer was taken back)
         # open questions the session no longer needs (implied since) go away; an answer
         # may arrive meanwhile, so each move is conditional on the status read here
         for key, q in existing.items():

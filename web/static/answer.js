@@ -340,6 +340,11 @@ async function renew() {
     query.lease_expires_at = got.lease_expires_at;
     $("question").dataset.leaseExpires = got.lease_expires_at;
     showMeta();
+    if (got.repeat !== undefined || got.reason !== query.reason) { // (after a take-back)
+      query.repeat = got.repeat;
+      query.reason = got.reason;
+      showReason(query);
+    }
   } else if (got) {
     log("Your question went to someone else meanwhile; here is the next one.", "off");
     present(got);
@@ -541,14 +546,18 @@ function showNeed(q) {
   const fewer = q.kind !== QueryKind.ALTERNATIVE && n > 1 ? fewerWords(n) : "";
   $("q-fewer").textContent = fewer;
   $("q-fewer").hidden = !fewer;
+  showReason(q);
+  $("q-purpose").textContent = purposeWords(q);
+}
+
+/** Why the question is asked (where a demonstration should start; why a word comes again). */
+function showReason(q) {
   const reason = $("q-reason");
-  reason.hidden = !q.reason;
+  reason.hidden = !q.reason || q.kind === QueryKind.ALTERNATIVE;
   reason.textContent = !q.reason ? ""
     : q.kind === QueryKind.DEMONSTRATE ? `Why there: ${q.reason}.`
       : q.kind === QueryKind.ALTERNATIVE ? "" : `Why it is asked again: ${plainWords(q.reason, q.kind)}.`;
-  if (q.kind === QueryKind.ALTERNATIVE) reason.hidden = true;
   showRepeat(q);
-  $("q-purpose").textContent = purposeWords(q);
 }
 
 /** A word asked again: which earlier answers are in doubt, and how many more times it may come. */
@@ -562,7 +571,7 @@ function showRepeat(q) {
   const said = (e) => `question ${e.seq}: “${e.accepted ? kind.yes.toLowerCase() : kind.no.toLowerCase()}”`;
   const earlier = r.earlier.length
     ? `Your earlier answer${r.earlier.length > 1 ? "s" : ""} to this word, the one${r.earlier.length > 1 ? "s" : ""} in doubt: ${r.earlier.map(said).join("; ")}.`
-    : "Your earlier answer to this word is the one in doubt.";
+    : "No earlier answer to this word is in doubt: a demonstration went this way, and this asks whether that way completes the task.";
   const left = r.at_most_left;
   box.append(earlier, " ", `It asks this word at most ${left === 1 ? "this once more" : `${left} more times, this one included`}; ` +
     "it stops as soon as your answers agree enough.");
@@ -953,6 +962,9 @@ async function takeBack(m) {
     m.back = true;
     log(`You took back your answer to question ${m.seq}; the learner may ask it again.`, "sent");
     setStatus(`Your answer to question ${m.seq} is taken back.`);
+    // the question on the page may be asked because of it: its reasons anew, once the server's
+    // next step has taken the withdrawal in
+    for (const ms of [0, 1500, 4000]) setTimeout(renew, ms);
   } catch (err) {
     setError(`could not take back the answer to question ${m.seq}: ${err.message}.`);
   }
