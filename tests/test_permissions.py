@@ -21,7 +21,8 @@ TOKEN = "permissions-test-admin-token"
 #: routes under /api that name no permission dependency, and why
 PUBLIC = {("GET", "/api/health")}  # liveness: no token
 #: any known token; the rule is the service's (the query's job is known once it is read)
-ANY_CALLER = {("GET", "/api/params"), ("POST", "/api/queries/{query_id}/answer")}
+ANY_CALLER = {("GET", "/api/params"), ("POST", "/api/queries/{query_id}/answer"),
+              ("POST", "/api/queries/{query_id}/withdraw")}
 #: the token may come in the body: the route finds the caller, the service checks the job
 BODY_TOKEN = {("POST", "/api/queries/{query_id}/release")}
 PERMISSIONS = {admin, job_caller, map_reader}
