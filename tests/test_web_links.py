@@ -62,3 +62,23 @@ def test_the_job_page_issues_a_named_link_and_issues_it_again(client, browser, w
     finally:
         context.close()
         client.cancel(job["id"])
+
+
+def test_the_job_page_says_when_a_word_waits_for_another_person(client, browser, world_map):
+    job = client.create_job(world_map["id"], params={**web.PARAMS, "min_demonstrators": 2})
+    context, watch = open_context(browser)
+    try:
+        creator = AtigClient(str(client.http.base_url), job["demonstrator_token"])
+        oracle = ScriptedOracle(creator, job["id"], load_task("task1"), seed=1)
+        assert oracle.answer_one(wait=30)  # the demonstration: its word needs a second person
+        page = context.new_page()
+        page.goto(f"{client.http.base_url}/jobs/{job['id']}#token={ADMIN}")
+        page.wait_for_selector("#st-others:not([hidden]):has-text(\"another person's answer\")",
+                               timeout=30_000)
+        assert "2 different people" in page.inner_text("#st-others")
+        assert [q["waits_for_another"] for q in client.queries(job["id"])
+                if q["status"] == "open"] == [True]
+        watch.check()
+    finally:
+        context.close()
+        client.cancel(job["id"])

@@ -171,7 +171,8 @@ def list_queries(job_id: IdPath, who: JobCallerDep, db: DbDep,
                      demonstrations_wanted=q.demonstrations_wanted,
                      lease_holder=q.lease_holder, lease_expires_at=q.lease_expires_at,
                      accepted=acc, seq=q.seq,
-                     needs_someone_else=q.not_for is not None and who.name in json.loads(q.not_for))
+                     needs_someone_else=q.not_for is not None and who.name in json.loads(q.not_for),
+                     waits_for_another=q.not_for is not None)
             for q, acc in service.queries_of(db, job_id, status_)]
 
 

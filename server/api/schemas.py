@@ -446,6 +446,8 @@ class QueryOut(BaseModel):
     #: the word needs another person's vote than the caller's (``min_demonstrators``): it is
     #: not offered to them
     needs_someone_else: bool = False
+    #: the word needs a vote from someone who has not voted on it (``min_demonstrators``)
+    waits_for_another: bool = False
 
 
 class DescriptionOut(BaseModel):

@@ -6,7 +6,7 @@ import {
 } from "./api.js";
 import { MapView, legend, replay, shownWorld, symbolOf, useWorld, wordChips } from "./map.js";
 import { aboveTarget, effortWords, phaseWords, verdict } from "./status.js";
-import { EventKind, FINISHED, QueryKind } from "./vocabulary.js";
+import { EventKind, FINISHED, JobStatus, QueryKind } from "./vocabulary.js";
 
 const $ = (id) => document.getElementById(id);
 const jobId = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop());
@@ -250,6 +250,7 @@ function renderJob() {
   $("st-demos").textContent = String(demos.length);
   $("st-phase").textContent = phaseWords(job.stage);
   $("st-phase").title = job.phase;
+  noteOthersNeeded();
   $("cancel-btn").hidden = isDemonstratorToken(token) || FINISHED.includes(job.status);
   $("summary-card").dataset.status = job.status;
   if (FINISHED.includes(job.status)) drawQuestionsSoon(); // its note counts what was withdrawn
@@ -600,6 +601,20 @@ function setupLink() {
     $("link-copy").textContent = "Copied";
     setTimeout(() => { $("link-copy").textContent = "Copy"; }, 1500);
   };
+}
+
+/** With min_demonstrators above 1: say when the job waits for another person's answer. */
+async function noteOthersNeeded() {
+  const k = job && job.params && job.params.min_demonstrators;
+  const box = $("st-others");
+  if (!k || k < 2 || job.status !== JobStatus.WAITING) { box.hidden = true; return; }
+  let open;
+  try {
+    open = await api.get(`/api/jobs/${encodeURIComponent(jobId)}/queries`, { query: { status: "open" } });
+  } catch { return; }
+  const n = open.filter((q) => q.waits_for_another).length;
+  box.hidden = !n;
+  box.textContent = n ? `${n === 1 ? "One question waits" : `${n} questions wait`} for another person's answer: this job asks every word of ${k} different people. Issue a link for each below.` : "";
 }
 
 /** What one person gave the job, and how far the job trusts them, in words. */
