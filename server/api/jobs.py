@@ -5,7 +5,6 @@ and shape the answer."""
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import re
 from collections.abc import AsyncIterator
@@ -18,7 +17,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ..db.models import EvaluationRow, HypothesisRow
 from ..errors import Invalid
-from ..jobs import evaluations, retention, service
+from ..jobs import evaluations, queries, retention, service
 from ..jobs.evaluations import Generated
 from ..jobs.replays import GivenDemonstration
 from ..jobs.service import JobView
@@ -171,7 +170,7 @@ def list_queries(job_id: IdPath, who: JobCallerDep, db: DbDep,
                      demonstrations_wanted=q.demonstrations_wanted,
                      lease_holder=q.lease_holder, lease_expires_at=q.lease_expires_at,
                      accepted=acc, seq=q.seq,
-                     needs_someone_else=q.not_for is not None and who.name in json.loads(q.not_for),
+                     needs_someone_else=queries.barred(q.not_for, who.name),
                      waits_for_another=q.not_for is not None)
             for q, acc in service.queries_of(db, job_id, status_)]
 

@@ -160,6 +160,12 @@ def not_for_of(voters: Iterable[str]) -> str | None:
     return json.dumps(voters) if voters else None
 
 
+def barred(not_for: str | None, voter: str) -> bool:
+    """Whether a query's ``not_for`` column names ``voter`` (what :func:`barred_pattern`
+    finds in SQL)."""
+    return not_for is not None and voter in json.loads(not_for)
+
+
 def lease_once(db: Database, job_id: str, holder: str, ttl: float, gated: bool,
                voter: str = "") -> LeaseAttempt:
     """The holder's open lease, renewed, or else the next free open query ``voter`` may
@@ -356,7 +362,7 @@ def answer(db: Database, query_id: str, body: GivenAnswer, who: Caller, demonstr
             return _answered_before(c, q, d, n)
         if q.status == QueryStatus.OBSOLETE or q.job_status not in UNFINISHED:
             raise Conflict("this query is closed: the job no longer needs it")
-        if q.not_for is not None and who.name in json.loads(q.not_for):
+        if barred(q.not_for, who.name):
             raise Conflict("this word needs another person's answer (the job's "
                            "min_demonstrators): you have answered it already")
         spec = QueryKind(q.kind).spec

@@ -42,6 +42,7 @@ from ..vocabulary import Doing, JobStatus, Phase, QueryKind
 from . import events
 from .service import task_of, world_of
 from .state import hold, job_effort, lost, params_from_job, take_claim, transition
+from .withdrawals import asked_key
 
 log = logging.getLogger("atig.steps")
 
@@ -277,7 +278,7 @@ def _as_input(ans: AnswerRow, q: Query, demos: list[Demonstration]) -> SessionIn
     if q.kind == QueryKind.DEMONSTRATE:
         return FreeDemonstrations(tuple(demos), voter, ans.id)
     if q.kind == QueryKind.ALTERNATIVE:
-        index = int(q.key.split("~")[0].split(":")[1])  # (a withdrawn one's key is set aside)
+        index = int(asked_key(q.key).split(":")[1])
         return AlternativeAnswer(index, tuple(demos), voter, ans.id)
     return Vote(Answer(tuple(q.word or ()), ans.accepted, ans.completed_at), tuple(demos), voter,
                 ans.id)

@@ -16,6 +16,19 @@ from ..errors import Conflict, Forbidden, NotFound
 from ..vocabulary import UNFINISHED, QueryStatus
 from .service import Caller, authorize
 
+#: what follows a withdrawn query's key (then the answer's id): the key is free to ask again
+SET_ASIDE = "~withdrawn:"
+
+
+def set_aside(key: str, answer_id: int) -> str:
+    """A withdrawn query's key (its own cut to fit the column, for a long word)."""
+    return f"{key[:480]}{SET_ASIDE}{answer_id}"
+
+
+def asked_key(key: str) -> str:
+    """The key a query was asked with, withdrawn or not (a long word's cut short)."""
+    return key.split(SET_ASIDE, 1)[0]
+
 
 @dataclass(frozen=True)
 class Withdrawn:
@@ -50,7 +63,7 @@ def withdraw(db: Database, query_id: str, who: Caller) -> Withdrawn:
         newest = s.scalar(select(func.max(AnswerRow.id)).where(AnswerRow.job_id == q.job_id))
         moved = s.execute(update(QueryRow).where(
             QueryRow.id == q.id, QueryRow.status == QueryStatus.ANSWERED).values(
-                status=QueryStatus.WITHDRAWN, key=f"{q.key[:480]}~withdrawn:{ans.id}")
+                status=QueryStatus.WITHDRAWN, key=set_aside(q.key, ans.id))
             .execution_options(synchronize_session=False))
         if moved.rowcount != 1:
             s.rollback()

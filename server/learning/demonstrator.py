@@ -108,13 +108,11 @@ class ScriptedDemonstrator:
 def stopped_short(world: GridMap, start: tuple[int, int], path: list[str]) -> list[str] | None:
     """``path`` cut before the move that adds its word's last event: the route of a person
     who stopped one subgoal early (None when the word has no event to drop)."""
-    full = replay(world, start, path).word
-    if not full:
+    rep = replay(world, start, path)
+    if not rep.word:
         return None
-    k = len(path)
-    while k > 0 and len(replay(world, start, path[:k]).word) == len(full):
-        k -= 1
-    return path[:k]
+    last = len(rep.word) - 1  # (emitted by no move when the start cell emits it: nothing left)
+    return path[:next((i for i, e in enumerate(rep.step_events) if e == last), 0)]
 
 
 def shortest_missed_way(world: GridMap, task: DFA, hypothesis: DFA,

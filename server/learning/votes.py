@@ -116,8 +116,6 @@ class Ballot:
     votes: dict[Word, list[Cast]] = field(default_factory=dict)
     #: word -> the vote count it must reach (raised by :meth:`check`)
     checks: dict[Word, int] = field(default_factory=dict)
-    #: votes that disagreed with the word's earlier votes (a measure of the demonstrators' care)
-    disagreements: int = 0
     #: words under audit
     audited: set[Word] = field(default_factory=set)
     #: words asked because a hypothesis under test accepts them
@@ -128,10 +126,7 @@ class Ballot:
     cast: dict[Word, int] = field(default_factory=dict)
 
     def add(self, answer: Answer, voter: str = "", shown: bool = False, ref: int = -1) -> None:
-        earlier = self.votes.setdefault(answer.word, [])
-        if any(c.accepted != answer.accepted for c in earlier):
-            self.disagreements += 1
-        earlier.append(Cast(answer, voter, shown, ref))
+        self.votes.setdefault(answer.word, []).append(Cast(answer, voter, shown, ref))
         self.cast[answer.word] = self.cast.get(answer.word, 0) + 1
 
     def next_number(self, w: Word) -> int:
@@ -149,9 +144,6 @@ class Ballot:
                 self.votes[w] = kept
             else:
                 del self.votes[w]
-        self.disagreements = sum(
-            any(e.accepted != c.accepted for e in vs[:i])
-            for vs in self.votes.values() for i, c in enumerate(vs))
         return words
 
     def check(self, words: Iterable[Word]) -> None:
@@ -168,9 +160,21 @@ class Ballot:
         self.expected_yes.update(words)
 
     @property
+    def disagreements(self) -> int:
+        """Votes that disagree with an earlier vote on their word (a measure of the
+        demonstrators' care; a withdrawn vote is not one)."""
+        n = 0
+        for vs in self.votes.values():
+            seen: set[bool] = set()
+            for c in vs:
+                n += (not c.accepted) in seen
+                seen.add(c.accepted)
+        return n
+
+    @property
     def careful(self) -> bool:
         """Whether a mistake has been seen (a word voted both ways)."""
-        return self.disagreements > 0
+        return any(len({c.accepted for c in vs}) > 1 for vs in self.votes.values())
 
     # -- error rates -------------------------------------------------------------------------
     def _judged(self, weights: dict[str, float] | None) -> dict[str, tuple[int, int]]:
