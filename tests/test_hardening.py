@@ -624,6 +624,8 @@ def test_abuse_leaves_memory_latency_and_stored_data_alone(serve, admin_token):
           f"p99 {watch.p99 * 1000:.1f} ms, max {max(watch.latencies) * 1000:.1f} ms, "
           f"server VmHWM {peak / 2**20:.0f} MiB")
     assert peak < 1 << 30, f"server peak memory {peak / 2**20:.0f} MiB"
-    assert watch.p99 < 0.200, f"/api/health p99 {watch.p99 * 1000:.0f} ms"
+    # A stall check, not a speed target: handling any of these bodies on the event loop
+    # would hold health checks for seconds; a loaded 2-core CI machine alone gives 0.2 s.
+    assert watch.p99 < 0.500, f"/api/health p99 {watch.p99 * 1000:.0f} ms"
     assert counts(srv) == before
     assert all(admin.job(j["id"])["status"] == "waiting" for j in jobs)
