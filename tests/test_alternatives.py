@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from service_helpers import wait_finished
@@ -9,7 +11,7 @@ from service_helpers import wait_finished
 from client.api import ApiError, AtigClient
 from client.oracle import ScriptedOracle, demo_json
 from server.learning.atig import AtigSession, run_atig
-from server.learning.conformance import accepted_ways, w_method
+from server.learning.conformance import REPEAT_TESTS, accepted_ways, w_method
 from server.learning.demonstrator import ScriptedDemonstrator, shortest_missed_way
 from server.learning.dfa import DFA, load_task
 from server.learning.mapgen import generate_map
@@ -207,6 +209,39 @@ def test_the_accepted_ways_test_first_asks_merges_of_histories_that_entered_othe
     # shortest first would ask 1, 3, 2 and seven more ways that do complete the task
     assert wrong.completes(first) and not task.completes(first), first
     assert after_00 != after_3
+
+
+def test_the_accepted_ways_test_asks_whether_entering_a_type_again_at_once_is_nothing_new():
+    # "either 2,0,1 or 2,0,2,1" over 3 types: a fourth 2 right after "2, 0, 2" fails the task.
+    # On a map of single-cell objects that is an everyday way; a hypothesis that took it for
+    # nothing new (a loop on 2 there) agrees with every answer, and the two types-entered tiers
+    # never ask about it (the same types, the same last one)
+    task = sequences_task([(2, 0, 1), (2, 0, 2, 1)], n_symbols=3)
+    moves = task.transitions.copy()
+    moves[task.run((2, 0, 2)), 2] = task.run((2, 0, 2))
+    wrong = DFA(moves, task.accepting).minimise()
+    known = [(2, 0, 1), (2, 0, 2, 1), (0,), (1,)]
+    assert all(wrong.completes(w) == task.completes(w) for w in known)
+    ways = list(accepted_ways(wrong, known, lambda w: True))
+    assert (2, 0, 2, 2, 1) in ways and not task.completes((2, 0, 2, 2, 1))
+    # a tier that is right on most tasks costs few questions: a handful per hypothesis
+    right = list(accepted_ways(task, known, lambda w: True))
+    assert sum(any(a == b for a, b in itertools.pairwise(w)) for w in right) <= REPEAT_TESTS
+
+
+def test_the_accepted_ways_test_follows_each_way_out_of_a_merged_state():
+    # "either 0,2,0 or all of 1, 2": a hypothesis that takes "0, 0" for the start is right
+    # by the start's shortest way (0, 0, 1, 2 completes the task both ways) and wrong only
+    # by its other way (0, 0, 0, 2, 0), so each way out of the state is a test of its own
+    task = union(sequences_task([(0, 2, 0)], n_symbols=3), any_order_task([1, 2], n_symbols=3))
+    moves = task.transitions.copy()
+    moves[task.run((0,)), 0] = task.initial
+    wrong = DFA(moves, task.accepting).minimise()
+    known = [(0, 2, 0), (1, 2), (2, 1)]
+    assert all(wrong.completes(w) == task.completes(w) for w in known)
+    assert task.completes((0, 0, 1, 2))
+    ways = list(accepted_ways(wrong, known, lambda w: True))
+    assert any(wrong.completes(w) and not task.completes(w) for w in ways), ways
 
 
 @pytest.mark.parametrize("family", FAMILIES)

@@ -16,17 +16,21 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from itertools import product
+from itertools import pairwise, product
 
 from .dfa import DFA
 from .world import Word
+
+#: words of the repeat tier asked per hypothesis (see :func:`accepted_ways`)
+REPEAT_TESTS = 1
 
 
 def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], bool],
                   finer: bool = False) -> Iterator[Word]:
     """Words to test a hypothesis with, most telling first: a history u (a prefix of a known
-    word, or one symbol past one) continued by the shortest way v the hypothesis completes the
-    task from where u leaves it (u + v, first accepted at its end), executable ones only.
+    word, or one symbol past one) continued by a way v the hypothesis completes the task from
+    where u leaves it (u + v, first accepted at its end; see :func:`_completions` for which
+    ways), executable ones only.
 
     Each such word tests a claim of the hypothesis: that u and the shortest word reaching the
     same state ("its access word") are the same stretch of history. Two stretches of history
@@ -42,33 +46,73 @@ def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], 
     * with ``finer`` (once such a merge was found in the job), after those: histories that
       entered the same types but last entered another one (a re-entry, "0, 1, 0" taken for
       "0, 1");
+    * histories that enter a type again straight after entering it more or fewer times than
+      their access word ("2, 0, 2, 2" taken for "2, 0, 2"): on a map where one region type
+      has several regions close together (single-cell objects), that is a way of its own,
+      and a task may fail on it where the hypothesis took it for nothing new. Most tasks
+      don't, so only ``REPEAT_TESTS`` of these a call (the paper's tasks 1 and 2: one
+      question more each);
     * one word per claim (state, types entered) before a second word of the same claim;
     * then shorter words first.
     """
     to_accept = _shortest_completions(hyp)
+    ways = _completions(hyp, to_accept, known)
     access = access_words(hyp)
     histories = {w[:k] for w in known for k in range(len(w) + 1)}
     histories |= {(*u, a) for u in histories for a in range(hyp.n_symbols)}
     claims: dict[Word, tuple[tuple[int, bool], tuple[int, frozenset[int]]]] = {}
     for u in histories:
         q = hyp.run(u)
-        v = to_accept.get(q)
-        if v is None or hyp.completes(u):
+        if q not in to_accept or hyp.completes(u):
             continue
         p = access[q]
         surprise = (len(set(u) ^ set(p)), bool(u and p and u[-1] != p[-1]))
-        if surprise[0] == 0 and not (finer and surprise[1]):
+        tiered = surprise[0] > 0 or (finer and surprise[1])
+        if not tiered and _repeats(u) == _repeats(p):
             continue
-        w = (*u, *v)
-        if w not in claims or surprise > claims[w][0]:
-            claims[w] = (surprise, (q, frozenset(u)))
+        for v in ways[q]:
+            w = (*u, *v)
+            if w not in claims or surprise > claims[w][0]:
+                claims[w] = (surprise, (q, frozenset(u)))
     tested: dict[tuple[int, frozenset[int]], int] = {}
     ranked = []
     for w in sorted(claims, key=lambda w: (-claims[w][0][0], -claims[w][0][1], len(w), w)):
         (types, reentry), claim = claims[w]
         ranked.append((tested.get(claim, 0), -types, -reentry, len(w), w))
         tested[claim] = tested.get(claim, 0) + 1
-    return (w for *_, w in sorted(ranked) if executable(w))
+    repeats = 0
+    for _, types, reentry, _, w in sorted(ranked):
+        if not executable(w):
+            continue
+        if types == 0 and not (finer and reentry):  # a claim about a repeat only
+            repeats += 1
+            if repeats > REPEAT_TESTS:
+                continue
+        yield w
+
+
+def _completions(hyp: DFA, shortest: dict[int, Word],
+                 known: Sequence[Word]) -> dict[int, list[Word]]:
+    """Ways the hypothesis completes the task from each state, shortest first: the shortest
+    one, the shortest through each other first symbol, and the rest of each known word that
+    passes there. A claim false only on one way shows only on that way: "0, 0" taken for the
+    start is right by "0, 0, 1, 2" and wrong by "0, 0" + the known "0, 2, 0"."""
+    out: dict[int, list[Word]] = {q: [v] for q, v in shortest.items()}
+    for q, vs in out.items():
+        for a in range(hyp.n_symbols):
+            r = int(hyp.transitions[q, a])
+            if r in shortest:
+                vs.append((a, *shortest[r]))
+    for k in known:
+        end = hyp.first_acceptance(k)
+        for i in range(end or 0):
+            out[hyp.run(k[:i])].append(tuple(k[i:end]))
+    return {q: sorted(dict.fromkeys(vs), key=len) for q, vs in out.items()}
+
+
+def _repeats(u: Word) -> int:
+    """How many times ``u`` enters a region type right after entering the same type."""
+    return sum(a == b for a, b in pairwise(u))
 
 
 def _shortest_completions(hyp: DFA) -> dict[int, Word]:
