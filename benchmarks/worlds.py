@@ -1,7 +1,8 @@
 """The task family of :mod:`benchmarks.task_family` on worlds besides the paper's: generated
 tasks over each world's alphabet, learned in-process by the session the service runs (service
 defaults) with the scripted demonstrator, each on one of a world's training maps; the learned
-reward's policy is then judged by the true task on unseen maps of that world.
+reward's policy is then judged by the true task on unseen maps of that world, beside the best
+any policy can do there (``doable``).
 
 Worlds: ``paper`` (16x16, as in ``docs/task_family.md``); ``warehouse`` (walls, 6 ``cell``
 region types, 8 moves, 24x24, at least 15% wall cells and two regions of every type);
@@ -107,6 +108,20 @@ def map_facts(world: str, seeds: list[int]) -> dict:
             "fewest_regions_of_a_type": min(fewest)}
 
 
+def doable(world: str, task) -> float:
+    """The best any policy can do on the world's unseen maps: the share of rollout starts
+    from which some path completes ``task`` within the rollout horizon (a map may hold every
+    region type and still not allow the task's words: a door between a key and a ball)."""
+    from server.learning.evaluate import completion_costs, default_horizon, unlabelled_cells
+    from server.learning.product import ProductMDP, dfa_memory
+    shares = []
+    for s in unseen_seeds(world):
+        mdp = ProductMDP(map_of(world, s), dfa_memory(task.dfa))
+        costs = completion_costs(mdp)[unlabelled_cells(mdp)]
+        shares.append(float((costs <= default_horizon(mdp)).mean()))
+    return round(float(np.mean(shares)), 3)
+
+
 def run_one(world: str, k: int, map_seed: int, task) -> dict:
     from server.learning.atig import AtigParams, run_atig
     from server.learning.demonstrator import ScriptedDemonstrator
@@ -128,7 +143,8 @@ def run_one(world: str, k: int, map_seed: int, task) -> dict:
             "questions": res.effort.answers,
             "dfa_exact": res.dfa is not None and res.dfa.equivalent(task.dfa),
             "succeeded": res.succeeded, "test_success": round(float(np.mean(test)), 3)
-            if test else 0.0, "seconds": round(time.perf_counter() - t0, 1)}
+            if test else 0.0, "doable": doable(world, task),
+            "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def summarise(rows: list[dict], world: str, facts: dict) -> dict:
@@ -138,6 +154,7 @@ def summarise(rows: list[dict], world: str, facts: dict) -> dict:
             "exact_share": round(sum(r["dfa_exact"] for r in rs) / max(len(rs), 1), 3),
             "questions_mean": round(float(np.mean([r["questions"] for r in rs])), 1),
             "test_success_mean": round(float(np.mean([r["test_success"] for r in rs])), 3),
+            "doable_mean": round(float(np.mean([r["doable"] for r in rs])), 3),
             "seconds_per_task": round(float(np.mean([r["seconds"] for r in rs])), 1)}
 
 
@@ -147,18 +164,21 @@ def markdown(rows: list[dict], summary: list[dict], args: argparse.Namespace) ->
            f"Service defaults, the scripted demonstrator; test success: the learned reward's "
            f"policy on {TEST_MAPS} unseen maps of the world ({ROLLOUTS} rollouts each), judged "
            "by the true task.", "",
+           "Doable: the best any policy can do there, the share of rollout starts from "
+           "which some path completes the task within the horizon.", "",
            "| world | maps | tasks | exact DFA | questions (mean) | test success (mean) | "
-           "s/task |", "|---|---|---|---|---|---|---|"]
+           "doable (mean) | s/task |", "|---|---|---|---|---|---|---|---|"]
     for s in summary:
         out.append(f"| {s['world']} | {s['size']}, {len(s['regions'])} {s['labelling']} region "
                    f"types, {s['moves']} moves, walls >= {s['wall_share_min']:.0%}, >= "
                    f"{s['fewest_regions_of_a_type']} of each | {s['tasks']} | {s['dfa_exact']} "
                    f"({s['exact_share']:.0%}) | {s['questions_mean']} | "
-                   f"{s['test_success_mean']:.3f} | {s['seconds_per_task']} |")
-    out += ["", "| world | task | family | states | questions | exact | test success |",
-            "|---|---|---|---|---|---|---|"]
+                   f"{s['test_success_mean']:.3f} | {s['doable_mean']:.3f} | "
+                   f"{s['seconds_per_task']} |")
+    out += ["", "| world | task | family | states | questions | exact | test success | doable |",
+            "|---|---|---|---|---|---|---|---|"]
     out += [f"| {r['world']} | {r['task']} | {r['family']} | {r['states']} | {r['questions']} "
-            f"| {r['dfa_exact']} | {r['test_success']:.3f} |" for r in rows]
+            f"| {r['dfa_exact']} | {r['test_success']:.3f} | {r['doable']:.3f} |" for r in rows]
     return "\n".join(out) + "\n"
 
 

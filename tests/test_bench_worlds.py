@@ -8,7 +8,7 @@ import importlib.util
 import pytest
 
 from benchmarks.task_family import make_tasks
-from benchmarks.worlds import TEST_MAPS, TEST_SEED, map_facts, map_of, unseen_seeds
+from benchmarks.worlds import TEST_MAPS, TEST_SEED, doable, map_facts, map_of, unseen_seeds
 
 SEEDS = [0, 1, *(TEST_SEED + j for j in range(TEST_MAPS))]
 
@@ -38,3 +38,17 @@ def test_paper_tasks_are_the_task_familys():
     default = make_tasks(3, 0)
     via = make_tasks(3, 0, lambda s: map_of("paper", s))
     assert [(s, t.description) for s, t in default] == [(s, t.description) for s, t in via]
+
+
+def test_doable_is_the_share_of_starts_a_task_can_be_done_from():
+    from testkit.taskgen import GeneratedTask, sequences_task
+    reach_one = GeneratedTask("disjunction", "enter 0", sequences_task([(0,)]))
+    assert doable("paper", reach_one) == 1.0  # every region is reachable on a map of no walls
+    # "key, then ball" straight after: on KeyCorridor's maps a door stands between the two
+    # from most starts, so the best any policy can do is less than every start
+    if importlib.util.find_spec("minigrid") is not None:
+        rooms = map_of("minigrid-rooms", unseen_seeds("minigrid-rooms")[0])
+        key, ball = rooms.world.region_names.index("key"), rooms.world.region_names.index("ball")
+        task = GeneratedTask("disjunction", "key, ball", sequences_task(
+            [(key, ball)], n_symbols=rooms.n_symbols))
+        assert 0.0 <= doable("minigrid-rooms", task) < 1.0

@@ -104,6 +104,17 @@ def test_every_seed_of_an_env_id_is_a_map_of_one_world(env_id):
 
 
 @needs_minigrid
+def test_minigrids_level_generator_prints_nothing_on_stdout(capfd):
+    # BabyAI's GoToLocal retries its level on seed 48 and prints so: a command's --json
+    # lines on stdout must stay JSON
+    from server.learning.minigrid_maps import _layout, minigrid_map
+    _layout.cache_clear()  # built afresh here, whatever this process built before
+    minigrid_map("BabyAI-GoToLocalS8N7-v0", 48)
+    out, err = capfd.readouterr()
+    assert out == "" and "Sampling rejected" in err
+
+
+@needs_minigrid
 def test_regions_by_type_and_colour_and_its_limit():
     from server.learning.minigrid_maps import MiniGridError, minigrid_map
 

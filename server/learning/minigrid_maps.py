@@ -19,7 +19,9 @@ are imported only here, only when a MiniGrid map is asked for.
 
 from __future__ import annotations
 
+import contextlib
 import re
+import sys
 import warnings
 from functools import lru_cache
 from typing import Any
@@ -116,7 +118,9 @@ def _layout(env_id: str, seed: int) -> tuple[int, tuple[tuple[str, str], ...]]:
                             "MiniGrid-FourRooms-v0)")
     if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**31:
         raise MiniGridError(f"the seed must be an integer 0..2**31-1, got {seed!r}")
-    with warnings.catch_warnings():
+    # MiniGrid's level generators print their retries ("Sampling rejected: ...") on stdout,
+    # where they would land in the middle of a command's JSON lines: they go to stderr
+    with warnings.catch_warnings(), contextlib.redirect_stdout(sys.stderr):
         warnings.simplefilter("ignore")
         try:
             env = gym.make(env_id)
