@@ -105,8 +105,10 @@ def _completions(hyp: DFA, shortest: dict[int, Word],
                 vs.append((a, *shortest[r]))
     for k in known:
         end = hyp.first_acceptance(k)
+        q = hyp.initial
         for i in range(end or 0):
-            out[hyp.run(k[:i])].append(tuple(k[i:end]))
+            out[q].append(tuple(k[i:end]))
+            q = hyp.step(q, k[i])
     return {q: sorted(dict.fromkeys(vs), key=len) for q, vs in out.items()}
 
 
