@@ -23,6 +23,8 @@ from .world import Word
 
 #: words of the repeat tier asked per hypothesis (see :func:`accepted_ways`)
 REPEAT_TESTS = 1
+#: ways out of a state a claim is tested by, at most (see :func:`_completions`)
+MAX_WAYS = 16
 
 
 def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], bool],
@@ -109,7 +111,9 @@ def _completions(hyp: DFA, shortest: dict[int, Word],
         for i in range(end or 0):
             out[q].append(tuple(k[i:end]))
             q = hyp.step(q, k[i])
-    return {q: sorted(dict.fromkeys(vs), key=len) for q, vs in out.items()}
+    # the shortest few: a claim's first words (all a call asks) come from its shortest ways,
+    # and a job of hundreds of answers passes a state by hundreds of known words
+    return {q: sorted(dict.fromkeys(vs), key=len)[:MAX_WAYS] for q, vs in out.items()}
 
 
 def _repeats(u: Word) -> int:
