@@ -21,7 +21,8 @@ from itertools import pairwise, product
 from .dfa import DFA
 from .world import Word
 
-#: words of the repeat tier asked per hypothesis (see :func:`accepted_ways`)
+#: words of the repeat tier :func:`accepted_ways` yields a call (a word its caller then drops
+#: as already known counts too)
 REPEAT_TESTS = 1
 #: ways out of a state a claim is tested by, at most (see :func:`_completions`)
 MAX_WAYS = 16
@@ -37,7 +38,8 @@ def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], 
     Each such word tests a claim of the hypothesis: that u and the shortest word reaching the
     same state ("its access word") are the same stretch of history. Two stretches of history
     the hypothesis merged wrongly show here — from one of them v does not complete the task.
-    The order is what is most likely to split a state:
+    Which claims, in the order of what is most likely to split a state (a claim's first word
+    comes before any claim's second, and so on):
 
     * only claims between histories that entered different region types, the more types
       differ the sooner: a task over regions keeps track of what was entered, so merging

@@ -63,10 +63,11 @@ class AtigParams:
     #: this mean probability would barely move the reward: no more are asked for
     demonstration_agreement: float = 0.9
     #: before a DFA is final, ask about at most this many of the ways it accepts from where
-    #: known histories leave it (:func:`~.conformance.accepted_ways`: only merges of histories
-    #: that entered other types, and re-entries once a merge was found): an over-general
-    #: hypothesis accepts ways the policy, trained on the real ones, never takes. Asked once
-    #: the demonstrator has said there is no other way; a yes to one needs a vote less
+    #: known histories leave it (:func:`~.conformance.accepted_ways`: merges of histories
+    #: that entered other types, re-entries once a merge was found, and one repeat a call):
+    #: an over-general hypothesis accepts ways the policy, trained on the real ones, never
+    #: takes. Asked once the demonstrator has said there is no other way; a yes to one needs
+    #: a vote less
     conformance_questions: int = 8
     #: before a DFA is final, ask the demonstrator for a way of doing the task it misses
     alternative_query: bool = True
