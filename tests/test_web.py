@@ -84,9 +84,11 @@ def world_map(client):
 
 
 #: requests a page ends itself: a long poll for the next question (aborted when the page hides
-#: or closes), the event stream (closed with the page) and the waiting page's look at the
-#: questions other devices hold (cut off when the page goes)
-OWN_ABORTS = re.compile(r"/queries/lease|/events|/queries\?status=open")
+#: or closes), the event stream (closed with the page), the waiting page's look at the
+#: questions other devices hold, and the job page's reads of a running job that each event
+#: sets off (the job, its hypotheses, demonstrations and people), cut off when the page goes
+OWN_ABORTS = re.compile(r"/queries/lease|/events|/queries\?status=open|"
+                        r"/api/jobs/[0-9a-f]+(/hypotheses|/demonstrations|/demonstrators)?$")
 CSP_WATCH = (
     "window.__csp = []; document.addEventListener('securitypolicyviolation', "
     "e => window.__csp.push(e.violatedDirective + ' ' + e.blockedURI));"
