@@ -71,8 +71,7 @@ def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], 
             continue
         p = access[q]
         surprise = (len(set(u) ^ set(p)), bool(u and p and u[-1] != p[-1]))
-        tiered = surprise[0] > 0 or (finer and surprise[1])
-        if not tiered and _repeats(u) == _repeats(p):
+        if not _tiered(*surprise, finer) and _repeats(u) == _repeats(p):
             continue
         for v in ways[q]:
             w = (*u, *v)
@@ -88,20 +87,26 @@ def accepted_ways(hyp: DFA, known: Sequence[Word], executable: Callable[[Word], 
     for _, types, reentry, _, w in sorted(ranked):
         if not executable(w):
             continue
-        if types == 0 and not (finer and reentry):  # a claim about a repeat only
+        if not _tiered(-types, -reentry, finer):  # a claim about a repeat only
             repeats += 1
             if repeats > REPEAT_TESTS:
                 continue
         yield w
 
 
+def _tiered(types: int, reentry: bool, finer: bool) -> bool:
+    """Whether a claim is one of the types-entered tiers (else only its repeats differ)."""
+    return types > 0 or (finer and bool(reentry))
+
+
 def _completions(hyp: DFA, shortest: dict[int, Word],
                  known: Sequence[Word]) -> dict[int, list[Word]]:
-    """Ways the hypothesis completes the task from each state, shortest first: the shortest
-    one, the shortest through each other first symbol, and the rest of each known word that
-    passes there. A claim false only on one way shows only on that way: "0, 0" taken for the
-    start is right by "0, 0, 1, 2" and wrong by "0, 0" + the known "0, 2, 0"."""
-    out: dict[int, list[Word]] = {q: [v] for q, v in shortest.items()}
+    """Ways the hypothesis completes the task from each state it has not accepted in,
+    shortest first: the shortest one, the shortest through each other first symbol, and the
+    rest of each known word that passes there. A claim false only on one way shows only on
+    that way: "0, 0" taken for the start is right by "0, 0, 1, 2" and wrong by "0, 0" + the
+    known "0, 2, 0"."""
+    out: dict[int, list[Word]] = {q: [v] for q, v in shortest.items() if q not in hyp.accepting}
     for q, vs in out.items():
         for a in range(hyp.n_symbols):
             r = int(hyp.transitions[q, a])
